@@ -1,0 +1,1 @@
+"""uaq-monitor."""

@@ -1,0 +1,1 @@
+"""Rollouts and the benchmark harnesses that produce the results tables."""

@@ -1,0 +1,107 @@
+"""Checkpoints: ``weights.safetensors`` (online network) + ``config.json``.
+
+Loading reads tensors with safetensors and JSON with the json module: nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from uaq_monitor.errors import ArtifactError
+from uaq_monitor.train.config import TrainConfig
+
+FORMAT = "uaq-checkpoint"
+FORMAT_VERSION = 1
+WEIGHTS = "weights.safetensors"
+CONFIG = "config.json"
+
+
+def package_version() -> str:
+    try:
+        return version("uaq-monitor")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree
+        return "0+unknown"
+
+
+def _bounds(x) -> list | None:
+    if x is None:
+        return None
+    # JSON has no infinity: write None for unbounded dimensions.
+    return [None if not np.isfinite(v) else float(v) for v in np.asarray(x, dtype=np.float64).ravel()]
+
+
+def save_checkpoint(result, out_dir: Path, *, space, n_actions: int) -> None:
+    """Write the result's network and the metadata needed to rebuild and evaluate it."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous().clone() for k, v in result.q_net.state_dict().items()}
+    save_file(state, str(out_dir / WEIGHTS))
+    digest = hashlib.sha256((out_dir / WEIGHTS).read_bytes()).hexdigest()
+    meta: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "package_version": package_version(),
+        "torch_version": torch.__version__,
+        "config": result.config.to_dict(),
+        "observation": {
+            "shape": list(space.shape),
+            "dtype": str(np.dtype(space.dtype)),
+            "low": _bounds(getattr(space, "low", None)),
+            "high": _bounds(getattr(space, "high", None)),
+        },
+        "n_actions": int(n_actions),
+        "training_steps": result.config.total_steps,
+        "n_updates": result.n_updates,
+        "eval_return": result.eval_return,
+        "eval_returns": result.evaluation.returns,
+        "eval_seeds": result.evaluation.seeds,
+        "weights_sha256": digest,
+        "score_direction": "higher_is_in_distribution",
+    }
+    (out_dir / CONFIG).write_text(json.dumps(meta, indent=2, sort_keys=True), encoding="utf-8")
+
+
+def load_checkpoint(path: str | Path) -> tuple[TrainConfig, torch.nn.Module, dict[str, Any]]:
+    """Rebuild ``(config, q_net, metadata)`` from a checkpoint directory.
+
+    Raises :class:`ArtifactError` for a missing, corrupt or foreign checkpoint.
+    """
+    from uaq_monitor.train.trainer import build_q_network
+
+    d = Path(path)
+    cfg_file, w_file = d / CONFIG, d / WEIGHTS
+    if not cfg_file.is_file() or not w_file.is_file():
+        raise ArtifactError(f"{d} is not a checkpoint: expected {CONFIG} and {WEIGHTS} in it")
+    try:
+        meta = json.loads(cfg_file.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{cfg_file} is not valid JSON: {exc}") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ArtifactError(f"{cfg_file} is not a {FORMAT} file")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ArtifactError(
+            f"{cfg_file} has format_version {meta.get('format_version')!r}; "
+            f"this version reads {FORMAT_VERSION}"
+        )
+    digest = hashlib.sha256(w_file.read_bytes()).hexdigest()
+    if digest != meta.get("weights_sha256"):
+        raise ArtifactError(f"{w_file} does not match the SHA-256 recorded in {cfg_file}")
+    try:
+        config = TrainConfig.from_dict(meta["config"])
+        obs = meta["observation"]
+        q_net = build_q_network(config, tuple(obs["shape"]), np.dtype(obs["dtype"]),
+                                int(meta["n_actions"]))
+        state = load_file(str(w_file))
+        q_net.load_state_dict(state, strict=True)
+    except (KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as exc:
+        raise ArtifactError(f"cannot rebuild the network from {d}: {exc}") from exc
+    q_net.eval()
+    return config, q_net, meta

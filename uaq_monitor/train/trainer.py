@@ -1,0 +1,415 @@
+"""One DQN trainer for DQN, QR-DQN and the bootstrapped ensemble, with eq. 7's regulariser.
+
+The loop follows Stable-Baselines3's step counting, which the paper used (Table 3):
+
+* every env step increments ``step``; the first ``learning_starts`` steps take uniform random
+  actions, later steps are epsilon-greedy, epsilon decaying linearly from
+  ``exploration_initial_eps`` to ``exploration_final_eps`` over ``exploration_fraction`` of
+  ``total_steps``;
+* every ``target_update_interval`` env steps the online weights are copied to the target;
+* every ``train_freq`` env steps, once ``step > learning_starts``, ``gradient_steps`` gradient
+  steps are taken on batches of ``batch_size`` uniformly sampled transitions.
+
+Each gradient step minimises (eq. 7)
+
+    td_loss(batch) + reg_weight * mean_{s~ in U} max(logsumexp_a Q(s~, a) - e_out, 0)^2
+
+with a fresh batch of OOD training states U drawn from the configured source; with
+``reg_weight == 0`` no OOD batch is drawn and the step is vanilla DQN / QR-DQN.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from uaq_monitor.envs import register_envs
+from uaq_monitor.evaluation.rollouts import RolloutResult, rollout
+from uaq_monitor.train.config import TrainConfig
+from uaq_monitor.train.losses import (
+    dqn_td_loss,
+    energy,
+    energy_regularizer,
+    masked_ensemble_td_loss,
+    quantile_huber_loss,
+)
+from uaq_monitor.train.networks import (
+    EnsembleQNetwork,
+    QNetwork,
+    ensemble_score,
+    is_image_space,
+    numpy_actor,
+    q_from_output,
+)
+from uaq_monitor.train.ood import make_ood_source
+from uaq_monitor.train.replay import ReplayBatch, ReplayBuffer
+
+
+def build_q_network(config: TrainConfig, obs_shape, obs_dtype, n_actions: int) -> torch.nn.Module:
+    """The network the config describes (weights from torch's global RNG)."""
+    if config.q_kind == "ensemble":
+        return EnsembleQNetwork(
+            obs_shape, obs_dtype, n_actions,
+            n_heads=config.n_heads, prior_scale=config.prior_scale,
+            net=config.net, hidden_sizes=config.hidden_sizes,
+        )
+    return QNetwork(
+        obs_shape, obs_dtype, n_actions,
+        net=config.net, hidden_sizes=config.hidden_sizes,
+        n_quantiles=config.n_quantiles if config.q_kind == "qrdqn" else 1,
+    )
+
+
+def ood_score(q_net: torch.nn.Module, states: np.ndarray, batch_size: int = 4096) -> np.ndarray:
+    """The OOD score of each state, higher = in-distribution, float64 [n].
+
+    Energy-based networks (DQN, QR-DQN, ours): ``logsumexp_a Q(s, a)``. The ensemble:
+    ``-Var_k[Q_k(s, a_max)]``.
+    """
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(states), batch_size):
+            x = torch.as_tensor(np.asarray(states[i : i + batch_size]))
+            raw = q_net(x)
+            if isinstance(q_net, EnsembleQNetwork):
+                out.append(ensemble_score(raw))
+            else:
+                out.append(energy(q_from_output(raw)))
+    return torch.cat(out).double().numpy()
+
+
+def greedy_policy(q_net: torch.nn.Module):
+    """obs [B, *obs_shape] -> greedy actions [B] (ensemble: argmax of the mean over members)."""
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return q_net.q_values(torch.as_tensor(obs)).argmax(dim=1).numpy()
+
+    return act
+
+
+def linear_epsilon(config: TrainConfig, step: int) -> float:
+    """SB3's linear schedule: epsilon after ``step`` env steps."""
+    end = config.exploration_fraction * config.total_steps
+    if end <= 0 or step >= end:
+        return config.exploration_final_eps
+    frac = step / end
+    start = config.exploration_initial_eps
+    return start + frac * (config.exploration_final_eps - start)
+
+
+@dataclass
+class TrainResult:
+    """What a run produced. ``evaluation.states`` are the in-distribution evaluation states."""
+
+    config: TrainConfig
+    q_net: torch.nn.Module
+    evaluation: RolloutResult
+    wall_time_s: float
+    train_time_s: float
+    n_updates: int
+    log: list[dict] = field(default_factory=list)
+    out_dir: Path | None = None
+
+    @property
+    def steps_per_second(self) -> float:
+        """Environment steps per second of the training loop (evaluation excluded)."""
+        return self.config.total_steps / self.train_time_s
+
+    @property
+    def eval_return(self) -> float:
+        return self.evaluation.mean_return
+
+    def scores(self, states: np.ndarray) -> np.ndarray:
+        return ood_score(self.q_net, states)
+
+
+class _Learner:
+    """The gradient step of one run: the TD loss of its head plus eq. 7's regulariser."""
+
+    def __init__(self, config: TrainConfig, q_net, target_net, ood_source) -> None:
+        self.c = config
+        self.q_net = q_net
+        self.target_net = target_net
+        self.ood_source = ood_source
+        self.params = [p for p in q_net.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(
+            self.params, lr=config.learning_rate, eps=config.adam_eps, fused=True
+        )
+        # Per-step losses, read once per log row (a .item() per step would sync every step).
+        self.losses: list[torch.Tensor] = []  # [td, reg]
+        self.last_energy = (float("nan"), float("nan"))  # mean energy of the last ID/OOD batch
+        self._last_out: tuple[torch.Tensor, torch.Tensor | None] | None = None
+
+    def _targets(self, b: ReplayBatch, next_a: torch.Tensor | None = None) -> torch.Tensor:
+        """TD targets of batch ``b`` from the target network (no grad).
+
+        Returns [B] (DQN), [B, N] target quantiles (QR-DQN) or [B, K] per member (ensemble).
+        ``next_a`` [B] is the online network's greedy next action (double DQN) or None.
+        """
+        c = self.c
+        not_done = 1.0 - b.terminated  # [B]
+        with torch.no_grad():
+            next_out = self.target_net(b.next_obs)
+            if c.q_kind == "dqn":  # next_out [B, A]
+                if next_a is None:
+                    next_a = next_out.argmax(dim=1)
+                next_q = next_out.gather(1, next_a.unsqueeze(1)).squeeze(1)  # [B]
+                return b.rewards + not_done * c.gamma * next_q
+            if c.q_kind == "qrdqn":  # next_out [B, N, A]
+                if next_a is None:
+                    next_a = next_out.mean(dim=1).argmax(dim=1)
+                idx = next_a.view(-1, 1, 1).expand(-1, next_out.shape[1], 1)
+                next_z = next_out.gather(2, idx).squeeze(2)  # [B, N]
+                return b.rewards.unsqueeze(1) + (not_done * c.gamma).unsqueeze(1) * next_z
+            # ensemble, next_out [B, K, A]: each member bootstraps from its own target
+            next_q = next_out.max(dim=2).values  # [B, K]
+            return b.rewards.unsqueeze(1) + (not_done * c.gamma).unsqueeze(1) * next_q
+
+    def _td_loss(self, out: torch.Tensor, b: ReplayBatch, target: torch.Tensor) -> torch.Tensor:
+        c = self.c
+        if c.q_kind == "dqn":
+            q_sa = out.gather(1, b.actions.unsqueeze(1)).squeeze(1)  # [B]
+            return dqn_td_loss(q_sa, target, c.td_loss)
+        idx = b.actions.view(-1, 1, 1).expand(-1, out.shape[1], 1)
+        chosen = out.gather(2, idx).squeeze(2)  # [B, N] quantiles or [B, K] members
+        if c.q_kind == "qrdqn":
+            return quantile_huber_loss(chosen, target)
+        return masked_ensemble_td_loss(chosen, target, b.masks, c.td_loss)
+
+    def train_phase(self, buffer: ReplayBuffer, rng: np.random.Generator) -> None:
+        """``gradient_steps`` gradient steps on fresh batches.
+
+        The target network does not change inside a phase (it is copied on env steps), so the
+        phase's batches and OOD states are drawn at once and, without double DQN, the TD
+        targets are computed for blocks of steps: the same numbers as step by step, with fewer
+        small calls. Blocks of ~1024 rows keep the activations in cache.
+        """
+        c = self.c
+        bs, n = c.batch_size, c.gradient_steps
+        phase = buffer.sample(bs * n, rng)
+        ood_all = None
+        if self.ood_source is not None and c.reg_weight > 0:
+            ood_all = torch.from_numpy(self.ood_source(phase.obs.numpy(), rng))
+        block = max(1, 1024 // bs)
+        for start in range(0, n, block):
+            stop = min(n, start + block)
+            targets = None
+            if not c.double_dqn:
+                targets = self._targets(_rows(phase, start * bs, stop * bs))
+            for i in range(start, stop):
+                lo, hi = i * bs, (i + 1) * bs
+                b = _rows(phase, lo, hi)
+                if targets is None:
+                    with torch.no_grad():
+                        target = self._targets(b, self.q_net.q_values(b.next_obs).argmax(dim=1))
+                else:
+                    target = targets[lo - start * bs : hi - start * bs]
+                self._step(b, target, None if ood_all is None else ood_all[lo:hi])
+
+    def _step(self, b: ReplayBatch, target: torch.Tensor, ood: torch.Tensor | None) -> None:
+        c = self.c
+        if ood is not None:
+            # One forward pass over ID and OOD states (no batch-norm, so this equals two).
+            out_all = self.q_net(torch.cat([b.obs, ood]))
+            out, out_ood = out_all[: b.obs.shape[0]], out_all[b.obs.shape[0] :]
+        else:
+            out, out_ood = self.q_net(b.obs), None
+        td = self._td_loss(out, b, target)
+        if out_ood is not None:
+            reg = energy_regularizer(q_from_output(out_ood), c.e_out)
+            loss = td + c.reg_weight * reg
+        else:
+            reg = torch.zeros(())
+            loss = td
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if c.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.params, c.max_grad_norm, foreach=True)
+        self.optimizer.step()
+        self.losses.append(torch.stack([td.detach(), reg.detach()]))
+        self._last_out = (out.detach(), None if out_ood is None else out_ood.detach())
+
+    def pop_stats(self) -> dict[str, float]:
+        """Mean losses since the last call, and the mean energies of the last ID / OOD batch."""
+        if not self.losses:
+            return {}
+        td, reg = torch.stack(self.losses).mean(dim=0).tolist()
+        self.losses.clear()
+        out, out_ood = self._last_out
+        e_id = energy(q_from_output(out)).mean().item()
+        e_ood = float("nan") if out_ood is None else energy(q_from_output(out_ood)).mean().item()
+        return {"td_loss": td, "reg_loss": reg, "energy_id": e_id, "energy_ood": e_ood}
+
+
+def _rows(batch: ReplayBatch, lo: int, hi: int) -> ReplayBatch:
+    return ReplayBatch(*(None if t is None else t[lo:hi] for t in batch))
+
+
+def _sync_target(target_net, q_net) -> None:
+    with torch.no_grad():
+        for t, s in zip(target_net.parameters(), q_net.parameters()):
+            t.copy_(s)
+
+
+def train(
+    config: TrainConfig,
+    out_dir: str | Path | None = None,
+    *,
+    progress: bool = False,
+) -> TrainResult:
+    """Train one agent; write a checkpoint and ``metrics.jsonl`` to ``out_dir`` if given."""
+    import gymnasium as gym
+
+    config.validate()
+    register_envs()
+    torch.set_num_threads(config.torch_threads)
+    # Adam's second moments underflow into denormals, which are ~50x slower on x86.
+    torch.set_flush_denormal(True)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+
+    env = gym.make(config.env_id)
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise ValueError(f"{config.env_id} has a {env.action_space} action space; need Discrete")
+    space = env.observation_space
+    obs_shape, obs_dtype = tuple(space.shape), np.dtype(space.dtype)
+    n_actions = int(env.action_space.n)
+    image = is_image_space(obs_shape, obs_dtype)
+    low = getattr(space, "low", None)
+    high = getattr(space, "high", None)
+
+    q_net = build_q_network(config, obs_shape, obs_dtype, n_actions)
+    target_net = copy.deepcopy(q_net)
+    for p in target_net.parameters():
+        p.requires_grad_(False)
+    ood_source = None
+    if config.reg_weight > 0:
+        ood_source = make_ood_source(
+            config.ood_source, env_id=config.env_id, obs_shape=obs_shape, low=low, high=high,
+            std=config.ood_std,
+            alpha=config.noise_alpha, noise=config.noise_kind, image=image,
+        )
+    learner = _Learner(config, q_net, target_net, ood_source)
+    ensemble = config.q_kind == "ensemble"
+    buffer = ReplayBuffer(
+        config.buffer_size, obs_shape, obs_dtype,
+        n_heads=config.n_heads if ensemble else 0, bootstrap_prob=config.bootstrap_prob,
+    )
+
+    out_path = Path(out_dir) if out_dir is not None else None
+    log_file = None
+    if out_path is not None:
+        out_path.mkdir(parents=True, exist_ok=True)
+        log_file = open(out_path / "metrics.jsonl", "w", encoding="utf-8")  # noqa: SIM115
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=config.total_steps, unit="step", desc=f"{config.algo} {config.env_id}",
+                   dynamic_ncols=True)
+
+    log: list[dict] = []
+    recent_returns: deque[float] = deque(maxlen=20)
+    ep_return, episodes, n_updates = 0.0, 0, 0
+    dirty = False  # online weights changed since the last target copy
+    head = int(rng.integers(config.n_heads)) if ensemble else 0
+    actor = numpy_actor(q_net)
+    obs, _ = env.reset(seed=config.seed)
+    t0 = time.perf_counter()
+    last_log_t, last_log_step, bar_step = t0, 0, 0
+    try:
+        for step in range(1, config.total_steps + 1):
+            if step <= config.learning_starts or rng.random() < linear_epsilon(config, step - 1):
+                action = int(rng.integers(n_actions))
+            elif actor is not None:
+                action = actor(obs)
+            else:
+                with torch.inference_mode():
+                    raw = q_net(torch.from_numpy(np.asarray(obs)).unsqueeze(0))
+                    q = raw[:, head] if ensemble else q_from_output(raw)
+                    action = int(q.argmax(dim=1))
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+            buffer.add(obs, action, float(reward), next_obs, terminated, done, rng)
+            ep_return += float(reward)
+            if done:
+                recent_returns.append(ep_return)
+                episodes += 1
+                ep_return = 0.0
+                obs, _ = env.reset()
+                if ensemble:
+                    head = int(rng.integers(config.n_heads))
+            else:
+                obs = next_obs
+
+            if step % config.target_update_interval == 0 and dirty:
+                _sync_target(target_net, q_net)
+                dirty = False
+            if step % config.train_freq == 0 and step > config.learning_starts:
+                learner.train_phase(buffer, rng)
+                n_updates += config.gradient_steps
+                dirty = True
+
+            if step % config.log_interval == 0 or step == config.total_steps:
+                now = time.perf_counter()
+                row = {
+                    "step": step,
+                    "episodes": episodes,
+                    "recent_return": float(np.mean(recent_returns)) if recent_returns else None,
+                    "epsilon": linear_epsilon(config, step),
+                    "n_updates": n_updates,
+                    "steps_per_s": (step - last_log_step) / max(now - last_log_t, 1e-9),
+                    "wall_s": now - t0,
+                    **learner.pop_stats(),
+                }
+                last_log_t, last_log_step = now, step
+                log.append(row)
+                if log_file is not None:
+                    log_file.write(json.dumps(row) + "\n")
+                if bar is not None:
+                    bar.update(step - bar_step)
+                    bar_step = step
+                    bar.set_postfix(_postfix(row), refresh=False)
+        train_time = time.perf_counter() - t0
+    finally:
+        env.close()
+        if bar is not None:
+            bar.close()
+        if log_file is not None:
+            log_file.close()
+
+    q_net.eval()
+    evaluation = rollout(greedy_policy(q_net), config.env_id, config.eval_episodes,
+                         seed=1_000_000 + config.seed)
+    result = TrainResult(
+        config=config, q_net=q_net, evaluation=evaluation,
+        wall_time_s=time.perf_counter() - t0, train_time_s=train_time,
+        n_updates=n_updates, log=log, out_dir=out_path,
+    )
+    if out_path is not None:
+        from uaq_monitor.train.checkpoint import save_checkpoint
+
+        save_checkpoint(result, out_path, space=space, n_actions=n_actions)
+    return result
+
+
+def _postfix(row: dict) -> dict[str, str]:
+    def f(key: str, fmt: str) -> str:
+        v = row.get(key)
+        return "-" if v is None or v != v else format(v, fmt)
+
+    return {
+        "ret": f("recent_return", ".1f"),
+        "td": f("td_loss", ".3g"),
+        "E_id": f("energy_id", ".2f"),
+        "E_ood": f("energy_ood", ".2f"),
+    }
