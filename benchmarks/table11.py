@@ -50,8 +50,11 @@ def run_one(args: tuple[str, str, int, int, str]) -> dict:
     row = evaluate_detection(result)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(row, indent=2))
-    print(f"  {algo:13s} seed {seed}: FPR95 {row['fpr95']:.4f} AUROC {row['auroc']:.4f} "
-          f"return {row['eval_return']:.1f} ({row['steps_per_second']:.0f} steps/s)", flush=True)
+    print(
+        f"  {algo:13s} seed {seed}: FPR95 {row['fpr95']:.4f} AUROC {row['auroc']:.4f} "
+        f"return {row['eval_return']:.1f} ({row['steps_per_second']:.0f} steps/s)",
+        flush=True,
+    )
     return row
 
 
@@ -71,7 +74,8 @@ def table(rows: list[dict], env_id: str, steps: int, seeds: list[int]) -> str:
         "dimensions (seed 20000 + run seed). Score: energy logsumexp_a Q(s, a) "
         "(ensemble: -Var_k Q_k(s, a_max)); higher = in-distribution. Mean ± std over seeds.",
         "",
-        "| Method | FPR95 ↓ | AUROC ↑ | AUPR-In ↑ | Return | Paper FPR95 / AUROC / return | steps/s |",
+        "| Method | FPR95 ↓ | AUROC ↑ | AUPR-In ↑ | Return "
+        "| Paper FPR95 / AUROC / return | steps/s |",
         "|---|---|---|---|---|---|---|",
     ]
     for algo in METHODS:
@@ -87,10 +91,18 @@ def table(rows: list[dict], env_id: str, steps: int, seeds: list[int]) -> str:
             f"{p[0]:.4f} / {p[1]:.4f} / {p[2]} | "
             f"{np.median([r['steps_per_second'] for r in sel]):.0f} |"
         )
-    lines += ["", "Per run:", "", "| Method | seed | FPR95 | AUROC | return |", "|---|---|---|---|---|"]
+    lines += [
+        "",
+        "Per run:",
+        "",
+        "| Method | seed | FPR95 | AUROC | return |",
+        "|---|---|---|---|---|",
+    ]
     for r in sorted(rows, key=lambda r: (METHODS.index(r["algo"]), r["seed"])):
-        lines.append(f"| {LABELS[r['algo']]} | {r['seed']} | {r['fpr95']:.4f} | "
-                     f"{r['auroc']:.4f} | {r['eval_return']:.1f} |")
+        lines.append(
+            f"| {LABELS[r['algo']]} | {r['seed']} | {r['fpr95']:.4f} | "
+            f"{r['auroc']:.4f} | {r['eval_return']:.1f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -106,9 +118,15 @@ def main() -> None:
     a = ap.parse_args()
 
     jobs = [
-        (algo, a.env, seed, a.steps,
-         str(Path(a.runs_dir) / a.env.replace("/", "_") / f"{algo}-s{seed}-{a.steps}.json"))
-        for algo in a.methods for seed in a.seeds
+        (
+            algo,
+            a.env,
+            seed,
+            a.steps,
+            str(Path(a.runs_dir) / a.env.replace("/", "_") / f"{algo}-s{seed}-{a.steps}.json"),
+        )
+        for algo in a.methods
+        for seed in a.seeds
     ]
     # Longest runs first, so the pool stays busy to the end.
     jobs.sort(key=lambda j: j[0] != "ensemble")

@@ -37,11 +37,11 @@ def _parse_overrides(items: list[str]) -> dict[str, Any]:
 
 @app.command()
 def train(
-    algo: Annotated[str, typer.Option(help="dqn | energy-dqn | qrdqn | energy-qrdqn | ensemble")]
-    = "energy-dqn",
+    algo: Annotated[
+        str, typer.Option(help="dqn | energy-dqn | qrdqn | energy-qrdqn | ensemble")
+    ] = "energy-dqn",
     env: Annotated[str, typer.Option(help="gymnasium env id")] = "uaq/Chain-v0",
-    steps: Annotated[int | None, typer.Option(help="env steps (default: the env's preset)")]
-    = None,
+    steps: Annotated[int | None, typer.Option(help="env steps (default: the env's preset)")] = None,
     seed: Annotated[int, typer.Option(help="seed of torch, numpy and the env")] = 0,
     reg_weight: Annotated[float | None, typer.Option(help="lambda of eq. 7 (0 = off)")] = None,
     e_out: Annotated[float | None, typer.Option(help="energy margin E_out of eq. 7")] = None,

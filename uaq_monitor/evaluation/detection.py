@@ -18,7 +18,9 @@ N_TEST_OOD = 10_000
 OOD_SEED_OFFSET = 20_000
 
 
-def evaluate_detection(result, ood_set: str | None = None, n_ood: int = N_TEST_OOD) -> dict[str, Any]:
+def evaluate_detection(
+    result, ood_set: str | None = None, n_ood: int = N_TEST_OOD
+) -> dict[str, Any]:
     """FPR95 / AUROC / AUPR of a :class:`~uaq_monitor.train.trainer.TrainResult`, plus return."""
     cfg = result.config
     name = ood_set or DEFAULT_TEST_OOD.get(cfg.env_id)

@@ -36,7 +36,8 @@ def _bounds(x) -> list | None:
     if x is None:
         return None
     # JSON has no infinity: write None for unbounded dimensions.
-    return [None if not np.isfinite(v) else float(v) for v in np.asarray(x, dtype=np.float64).ravel()]
+    flat = np.asarray(x, dtype=np.float64).ravel()
+    return [float(v) if np.isfinite(v) else None for v in flat]
 
 
 def save_checkpoint(result, out_dir: Path, *, space, n_actions: int) -> None:
@@ -97,8 +98,9 @@ def load_checkpoint(path: str | Path) -> tuple[TrainConfig, torch.nn.Module, dic
     try:
         config = TrainConfig.from_dict(meta["config"])
         obs = meta["observation"]
-        q_net = build_q_network(config, tuple(obs["shape"]), np.dtype(obs["dtype"]),
-                                int(meta["n_actions"]))
+        q_net = build_q_network(
+            config, tuple(obs["shape"]), np.dtype(obs["dtype"]), int(meta["n_actions"])
+        )
         state = load_file(str(w_file))
         q_net.load_state_dict(state, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as exc:

@@ -126,9 +126,19 @@ class TrainConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        positive = ("total_steps", "buffer_size", "batch_size", "train_freq", "gradient_steps",
-                    "target_update_interval", "n_quantiles", "n_heads", "eval_episodes",
-                    "log_interval", "torch_threads")
+        positive = (
+            "total_steps",
+            "buffer_size",
+            "batch_size",
+            "train_freq",
+            "gradient_steps",
+            "target_update_interval",
+            "n_quantiles",
+            "n_heads",
+            "eval_episodes",
+            "log_interval",
+            "torch_threads",
+        )
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")

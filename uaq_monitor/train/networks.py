@@ -15,6 +15,7 @@ uint8 and an exported graph takes raw frames.
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import numpy as np
 import torch
@@ -131,7 +132,7 @@ class _EnsembleMLP(nn.Module):
         super().__init__()
         self.k = k
         widths = (in_features, *hidden)
-        self.hidden = nn.ModuleList(EnsembleLinear(k, a, b) for a, b in zip(widths, widths[1:]))
+        self.hidden = nn.ModuleList(EnsembleLinear(k, a, b) for a, b in pairwise(widths))
         self.out = EnsembleLinear(k, widths[-1], out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -217,8 +218,11 @@ def numpy_actor(q_net: nn.Module):
     mods = [m for m in q_net.torso if not isinstance(m, nn.Flatten)] + [q_net.head]
     if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in mods):
         return None  # image scaling or a CNN: keep torch
-    layers = [(m.weight.detach().numpy().T, m.bias.detach().numpy())
-              for m in mods if isinstance(m, nn.Linear)]
+    layers = [
+        (m.weight.detach().numpy().T, m.bias.detach().numpy())
+        for m in mods
+        if isinstance(m, nn.Linear)
+    ]
     n_q, n_a = q_net.n_quantiles, q_net.n_actions
 
     def act(obs: np.ndarray) -> int:

@@ -58,9 +58,7 @@ class ReplayBuffer:
         self.terminated = np.zeros(self.capacity, dtype=np.float32)
         # valid[i]: slot i starts a transition whose next observation is in slot i + 1.
         self.valid = np.zeros(self.capacity, dtype=bool)
-        self.masks = (
-            np.zeros((self.capacity, n_heads), dtype=np.float32) if n_heads > 0 else None
-        )
+        self.masks = np.zeros((self.capacity, n_heads), dtype=np.float32) if n_heads > 0 else None
         self.bootstrap_prob = float(bootstrap_prob)
         self.pos = 0  # next slot to write
         self.filled = 0  # slots written so far (<= capacity)

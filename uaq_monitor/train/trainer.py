@@ -56,13 +56,20 @@ def build_q_network(config: TrainConfig, obs_shape, obs_dtype, n_actions: int) -
     """The network the config describes (weights from torch's global RNG)."""
     if config.q_kind == "ensemble":
         return EnsembleQNetwork(
-            obs_shape, obs_dtype, n_actions,
-            n_heads=config.n_heads, prior_scale=config.prior_scale,
-            net=config.net, hidden_sizes=config.hidden_sizes,
+            obs_shape,
+            obs_dtype,
+            n_actions,
+            n_heads=config.n_heads,
+            prior_scale=config.prior_scale,
+            net=config.net,
+            hidden_sizes=config.hidden_sizes,
         )
     return QNetwork(
-        obs_shape, obs_dtype, n_actions,
-        net=config.net, hidden_sizes=config.hidden_sizes,
+        obs_shape,
+        obs_dtype,
+        n_actions,
+        net=config.net,
+        hidden_sizes=config.hidden_sizes,
         n_quantiles=config.n_quantiles if config.q_kind == "qrdqn" else 1,
     )
 
@@ -255,7 +262,7 @@ def _rows(batch: ReplayBatch, lo: int, hi: int) -> ReplayBatch:
 
 def _sync_target(target_net, q_net) -> None:
     with torch.no_grad():
-        for t, s in zip(target_net.parameters(), q_net.parameters()):
+        for t, s in zip(target_net.parameters(), q_net.parameters(), strict=True):
             t.copy_(s)
 
 
@@ -293,15 +300,24 @@ def train(
     ood_source = None
     if config.reg_weight > 0:
         ood_source = make_ood_source(
-            config.ood_source, env_id=config.env_id, obs_shape=obs_shape, low=low, high=high,
+            config.ood_source,
+            env_id=config.env_id,
+            obs_shape=obs_shape,
+            low=low,
+            high=high,
             std=config.ood_std,
-            alpha=config.noise_alpha, noise=config.noise_kind, image=image,
+            alpha=config.noise_alpha,
+            noise=config.noise_kind,
+            image=image,
         )
     learner = _Learner(config, q_net, target_net, ood_source)
     ensemble = config.q_kind == "ensemble"
     buffer = ReplayBuffer(
-        config.buffer_size, obs_shape, obs_dtype,
-        n_heads=config.n_heads if ensemble else 0, bootstrap_prob=config.bootstrap_prob,
+        config.buffer_size,
+        obs_shape,
+        obs_dtype,
+        n_heads=config.n_heads if ensemble else 0,
+        bootstrap_prob=config.bootstrap_prob,
     )
 
     out_path = Path(out_dir) if out_dir is not None else None
@@ -314,8 +330,12 @@ def train(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=config.total_steps, unit="step", desc=f"{config.algo} {config.env_id}",
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=config.total_steps,
+            unit="step",
+            desc=f"{config.algo} {config.env_id}",
+            dynamic_ncols=True,
+        )
 
     log: list[dict] = []
     recent_returns: deque[float] = deque(maxlen=20)
@@ -388,12 +408,18 @@ def train(
             log_file.close()
 
     q_net.eval()
-    evaluation = rollout(greedy_policy(q_net), config.env_id, config.eval_episodes,
-                         seed=1_000_000 + config.seed)
+    evaluation = rollout(
+        greedy_policy(q_net), config.env_id, config.eval_episodes, seed=1_000_000 + config.seed
+    )
     result = TrainResult(
-        config=config, q_net=q_net, evaluation=evaluation,
-        wall_time_s=time.perf_counter() - t0, train_time_s=train_time,
-        n_updates=n_updates, log=log, out_dir=out_path,
+        config=config,
+        q_net=q_net,
+        evaluation=evaluation,
+        wall_time_s=time.perf_counter() - t0,
+        train_time_s=train_time,
+        n_updates=n_updates,
+        log=log,
+        out_dir=out_path,
     )
     if out_path is not None:
         from uaq_monitor.train.checkpoint import save_checkpoint

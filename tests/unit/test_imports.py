@@ -1,0 +1,24 @@
+import subprocess
+import sys
+
+from uaq_monitor.errors import DependencyNotInstalled, UAQError, require
+
+
+def test_serving_side_modules_import_no_torch():
+    code = (
+        "import sys, uaq_monitor, uaq_monitor.runtime.metrics, uaq_monitor.envs.ood_states, "
+        "uaq_monitor.errors, uaq_monitor.cli\n"
+        "bad = [m for m in ('torch', 'gymnasium') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_missing_extra_names_the_pip_extra():
+    try:
+        require("surely_not_a_module_xyz", "train")
+    except DependencyNotInstalled as exc:
+        assert isinstance(exc, UAQError) and isinstance(exc, ImportError)
+        assert "uaq-monitor[train]" in str(exc)
+    else:  # pragma: no cover
+        raise AssertionError("require() did not raise")
