@@ -159,3 +159,34 @@ def test_cli_train_reports_detection(tmp_path):
     assert (out / "weights.safetensors").is_file()
     bad = CliRunner().invoke(app, ["train", "--algo", "ppo", "--no-progress"])
     assert bad.exit_code == 2 and "unknown algorithm" in bad.output
+
+
+class Float64Line(gym.Env):
+    """float64 observations; moving right (1) pays."""
+
+    def __init__(self):
+        self.observation_space = spaces.Box(-10.0, 10.0, (3,), np.float64)
+        self.action_space = spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.np_random.uniform(-1, 1, 3), {}
+
+    def step(self, action):
+        self.t += 1
+        return self.np_random.uniform(-1, 1, 3), float(action), False, self.t >= 5, {}
+
+
+def test_float64_envs_and_the_box_default_source(tmp_path):
+    if "uaq-test/Float64Line-v0" not in gym.registry:
+        gym.register("uaq-test/Float64Line-v0", entry_point=Float64Line)
+    r = train(preset("energy-dqn", "uaq-test/Float64Line-v0", **FAST), tmp_path)
+    assert r.eval_return == 5.0
+    _, _, meta = load_checkpoint(tmp_path)
+    assert meta["observation"]["dtype"] == "float32"
+
+
+def test_non_box_observations_are_refused():
+    with pytest.raises(ValueError, match="need a Box"):
+        train(preset("dqn", "FrozenLake-v1", **FAST))

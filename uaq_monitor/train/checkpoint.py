@@ -18,6 +18,7 @@ from safetensors.torch import load_file, save_file
 
 from uaq_monitor.errors import ArtifactError
 from uaq_monitor.train.config import TrainConfig
+from uaq_monitor.train.networks import input_dtype
 
 FORMAT = "uaq-checkpoint"
 FORMAT_VERSION = 1
@@ -54,7 +55,7 @@ def save_checkpoint(result, out_dir: Path, *, space, n_actions: int) -> None:
         "config": result.config.to_dict(),
         "observation": {
             "shape": list(space.shape),
-            "dtype": str(np.dtype(space.dtype)),
+            "dtype": str(input_dtype(space.dtype)),
             "low": _bounds(getattr(space, "low", None)),
             "high": _bounds(getattr(space, "high", None)),
         },

@@ -22,6 +22,12 @@ import torch
 from torch import nn
 
 
+def input_dtype(space_dtype) -> np.dtype:
+    """Network input dtype for an observation dtype: uint8 frames stay uint8 (scaled in the
+    network), everything else is float32."""
+    return np.dtype(np.uint8) if np.dtype(space_dtype) == np.uint8 else np.dtype(np.float32)
+
+
 def is_image_space(shape: tuple[int, ...], dtype: np.dtype) -> bool:
     """Channel-first uint8 images [C, H, W] are treated as images; everything else as vectors."""
     return len(shape) == 3 and np.dtype(dtype) == np.uint8

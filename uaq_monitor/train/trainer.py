@@ -44,6 +44,7 @@ from uaq_monitor.train.networks import (
     EnsembleQNetwork,
     QNetwork,
     ensemble_score,
+    input_dtype,
     is_image_space,
     numpy_actor,
     q_from_output,
@@ -74,6 +75,11 @@ def build_q_network(config: TrainConfig, obs_shape, obs_dtype, n_actions: int) -
     )
 
 
+def _to_input(obs) -> torch.Tensor:
+    arr = np.asarray(obs)
+    return torch.from_numpy(np.ascontiguousarray(arr, dtype=input_dtype(arr.dtype)))
+
+
 def ood_score(q_net: torch.nn.Module, states: np.ndarray, batch_size: int = 4096) -> np.ndarray:
     """The OOD score of each state, higher = in-distribution, float64 [n].
 
@@ -83,7 +89,7 @@ def ood_score(q_net: torch.nn.Module, states: np.ndarray, batch_size: int = 4096
     out = []
     with torch.inference_mode():
         for i in range(0, len(states), batch_size):
-            x = torch.as_tensor(np.asarray(states[i : i + batch_size]))
+            x = _to_input(states[i : i + batch_size])
             raw = q_net(x)
             if isinstance(q_net, EnsembleQNetwork):
                 out.append(ensemble_score(raw))
@@ -97,7 +103,7 @@ def greedy_policy(q_net: torch.nn.Module):
 
     def act(obs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
-            return q_net.q_values(torch.as_tensor(obs)).argmax(dim=1).numpy()
+            return q_net.q_values(_to_input(obs)).argmax(dim=1).numpy()
 
     return act
 
@@ -287,7 +293,9 @@ def train(
     if not isinstance(env.action_space, gym.spaces.Discrete):
         raise ValueError(f"{config.env_id} has a {env.action_space} action space; need Discrete")
     space = env.observation_space
-    obs_shape, obs_dtype = tuple(space.shape), np.dtype(space.dtype)
+    if not isinstance(space, gym.spaces.Box):
+        raise ValueError(f"{config.env_id} has a {space} observation space; need a Box")
+    obs_shape, obs_dtype = tuple(space.shape), input_dtype(space.dtype)
     n_actions = int(env.action_space.n)
     image = is_image_space(obs_shape, obs_dtype)
     low = getattr(space, "low", None)
@@ -354,7 +362,7 @@ def train(
                 action = actor(obs)
             else:
                 with torch.inference_mode():
-                    raw = q_net(torch.from_numpy(np.asarray(obs)).unsqueeze(0))
+                    raw = q_net(_to_input(obs).unsqueeze(0))
                     q = raw[:, head] if ensemble else q_from_output(raw)
                     action = int(q.argmax(dim=1))
             next_obs, reward, terminated, truncated, _ = env.step(action)
