@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from pathlib import Path
 
 TABLE3 = dict(
     learning_rate=2.3e-3,
@@ -72,6 +73,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1, help="torch threads, for all runs")
     ap.add_argument("--qrdqn", action="store_true", help="also QR-DQN vs sb3-contrib")
+    ap.add_argument("--out", default=None, help="also write the table to this markdown file")
     a = ap.parse_args()
 
     import torch
@@ -93,26 +95,36 @@ def main() -> None:
             print(f"repeat {rep}: {c:18s} {a.steps / dt:7.0f} steps/s", flush=True)
 
     med = {c: statistics.median(v) for c, v in times.items()}
-    print(
-        f"\nCartPole-v1, Table 3 config, {a.steps} steps, {a.repeats} repeats, "
-        f"{a.threads} torch thread(s); medians\n"
-    )
-    print("| run | steps/s (median) | min..max |")
-    print("|---|---|---|")
+    lines = [
+        f"CartPole-v1, Table 3 config, {a.steps} steps, {a.repeats} repeats, "
+        f"{a.threads} torch thread(s), medians. Produced by `python benchmarks/train_speed.py "
+        f"--steps {a.steps} --repeats {a.repeats} --threads {a.threads}"
+        f"{' --qrdqn' if a.qrdqn else ''}`.",
+        "",
+        "| run | steps/s (median) | min..max |",
+        "|---|---|---|",
+    ]
     for c in configs:
         sps = [a.steps / t for t in times[c]]
-        print(f"| {c} | {a.steps / med[c]:.0f} | {min(sps):.0f}..{max(sps):.0f} |")
-    print()
-    print(f"ours / SB3, DQN: {med['sb3 dqn'] / med['ours dqn']:.2f}x steps/s (target >= 2x)")
-    print(
-        f"energy-DQN / DQN wall time: {med['ours energy-dqn'] / med['ours dqn']:.3f}x "
-        "(target <= 1.25x)"
-    )
+        lines.append(f"| {c} | {a.steps / med[c]:.0f} | {min(sps):.0f}..{max(sps):.0f} |")
+    lines += [
+        "",
+        f"- ours / SB3, DQN: {med['sb3 dqn'] / med['ours dqn']:.2f}x steps/s (target >= 2x)",
+        f"- energy-DQN / DQN wall time: {med['ours energy-dqn'] / med['ours dqn']:.3f}x "
+        "(target <= 1.25x)",
+    ]
     if a.qrdqn:
-        print(f"ours / sb3-contrib, QR-DQN: {med['sb3 qrdqn'] / med['ours qrdqn']:.2f}x")
-        print(
-            f"energy-QR-DQN / QR-DQN wall time: {med['ours energy-qrdqn'] / med['ours qrdqn']:.3f}x"
-        )
+        lines += [
+            f"- ours / sb3-contrib, QR-DQN: {med['sb3 qrdqn'] / med['ours qrdqn']:.2f}x steps/s",
+            f"- energy-QR-DQN / QR-DQN wall time: "
+            f"{med['ours energy-qrdqn'] / med['ours qrdqn']:.3f}x",
+        ]
+    md = "\n".join(lines) + "\n"
+    print("\n" + md)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(md)
+        print(f"wrote {a.out}")
 
 
 if __name__ == "__main__":
