@@ -91,6 +91,144 @@ def train(
     )
 
 
+def _fail(exc: Exception) -> typer.Exit:
+    typer.echo(f"error: {exc}", err=True)
+    return typer.Exit(2)
+
+
+@app.command()
+def export(
+    checkpoint: Annotated[Path, typer.Argument(help="checkpoint directory from `uaq train`")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="ONNX file to write")] = Path(
+        "model.onnx"
+    ),
+) -> None:
+    """Export a checkpoint to ONNX (q_values, energy and action computed in the graph), after
+    checking the graph and its parity with torch."""
+    from uaq_monitor.errors import UAQError
+
+    try:
+        from uaq_monitor.train.export import export_onnx
+
+        meta = export_onnx(checkpoint, out)
+    except UAQError as exc:
+        raise _fail(exc) from exc
+    typer.echo(
+        f"wrote {out}: {meta['algorithm']} on {meta['env_id']}, score {meta['score_output']}"
+    )
+
+
+@app.command()
+def calibrate(
+    model: Annotated[str, typer.Argument(help="ONNX file or bundled model name")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="calibration JSON to write")] = Path(
+        "calibration.json"
+    ),
+    env: Annotated[str | None, typer.Option(help="roll out the greedy policy in this env")] = None,
+    episodes: Annotated[int, typer.Option(help="episodes to roll out")] = 20,
+    seed: Annotated[int, typer.Option(help="first episode seed; also the split seed")] = 0,
+    states: Annotated[Path | None, typer.Option(help="recorded ID states, .npy or .npz")] = None,
+    tpr: Annotated[float, typer.Option(help="target true-positive rate on ID states")] = 0.95,
+    confidence: Annotated[float, typer.Option(help="P(true TPR >= target)")] = 0.95,
+    heldout: Annotated[float, typer.Option(help="fraction held out to report the TPR")] = 0.2,
+    ood: Annotated[Path | None, typer.Option(help="OOD states (.npy/.npz) to report on")] = None,
+    ood_scenario: Annotated[str | None, typer.Option(help="named test OOD set")] = None,
+) -> None:
+    """Calibrate the OOD threshold at a target TPR on in-distribution states."""
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.errors import UAQError
+    from uaq_monitor.evaluation import calibrate as lib
+
+    try:
+        artifact = load_artifact(model)
+        id_states, source = _id_states(artifact, lib, env, episodes, seed, states)
+        ood_states, label = _ood_states(lib, ood, ood_scenario, seed)
+        cal = lib.calibrate_model(
+            artifact, id_states, source=source, tpr=tpr, confidence=confidence,
+            heldout_fraction=heldout, seed=seed, ood_states=ood_states, ood_label=label,
+        )  # fmt: skip
+    except UAQError as exc:
+        raise _fail(exc) from exc
+    cal.save(out)
+    typer.echo(
+        f"threshold {cal.threshold:.4f} (rank {cal.rank} of {cal.n}; TPR >= {tpr} with "
+        f"probability {cal.guaranteed_probability:.3f}); plain {1 - tpr:.2f} quantile "
+        f"{cal.empirical_quantile:.4f}"
+    )
+    if cal.heldout:
+        typer.echo(f"held-out TPR: {cal.heldout['realised_tpr']:.4f} on {cal.heldout['n']} states")
+    if cal.ood:
+        o = cal.ood
+        typer.echo(
+            f"OOD ({o['source']}, {o['n']}): FPR95 {o['fpr95']:.4f}  AUROC {o['auroc']:.4f}  "
+            f"FPR at threshold {o['fpr_at_threshold']:.4f}"
+        )
+    typer.echo(f"wrote {out}")
+
+
+def _id_states(artifact, lib, env, episodes, seed, states):
+    from uaq_monitor.errors import CalibrationError
+
+    if (env is None) == (states is None):
+        raise CalibrationError("give exactly one of --env (roll out the policy) or --states FILE")
+    if states is not None:
+        return lib.load_states(states), {"states_file": str(states)}
+    return lib.rollout_states(artifact, env, episodes, seed)
+
+
+def _ood_states(lib, ood, scenario, seed):
+    from uaq_monitor.errors import CalibrationError
+
+    if ood is not None and scenario is not None:
+        raise CalibrationError("give at most one of --ood FILE or --ood-scenario NAME")
+    if ood is not None:
+        return lib.load_states(ood), str(ood)
+    if scenario is not None:
+        try:
+            return lib.ood_scenario_states(scenario, 10_000, 20_000 + seed), scenario
+        except ValueError as exc:
+            raise CalibrationError(str(exc)) from exc
+    return None, ""
+
+
+@app.command()
+def evaluate(
+    model: Annotated[str, typer.Argument(help="ONNX file or bundled model name")],
+    calibration: Annotated[Path, typer.Option(help="calibration JSON of this model")],
+    id_states: Annotated[Path | None, typer.Option(help="ID states, .npy or .npz")] = None,
+    env: Annotated[str | None, typer.Option(help="roll out the greedy policy in this env")] = None,
+    episodes: Annotated[int, typer.Option(help="episodes to roll out")] = 10,
+    seed: Annotated[int, typer.Option(help="first episode seed")] = 1000,
+    ood_states: Annotated[Path | None, typer.Option(help="OOD states, .npy or .npz")] = None,
+    ood_scenario: Annotated[str | None, typer.Option(help="named test OOD set")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold."""
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.errors import CalibrationError, UAQError
+    from uaq_monitor.evaluation import calibrate as lib
+    from uaq_monitor.runtime.calibration import Calibration
+
+    try:
+        artifact = load_artifact(model)
+        cal = Calibration.load(calibration)
+        ids, _ = _id_states(artifact, lib, env, episodes, seed, id_states)
+        oods, _ = _ood_states(lib, ood_states, ood_scenario, seed)
+        if oods is None:
+            raise CalibrationError("give --ood-states FILE or --ood-scenario NAME")
+        res = lib.evaluate_model(artifact, cal, ids, oods)
+    except UAQError as exc:
+        raise _fail(exc) from exc
+    if as_json:
+        typer.echo(json.dumps(res, indent=2))
+        return
+    for key in ("fpr95", "auroc", "aupr_in", "aupr_out", "tpr_at_threshold", "fpr_at_threshold"):
+        typer.echo(f"{key:17s} {res[key]:.4f}")
+    typer.echo(
+        f"{'threshold':17s} {res['threshold']:.4f}  (n_id {res['n_id']}, n_ood {res['n_ood']})"
+    )
+
+
 def main() -> None:
     app()
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +26,9 @@ CONFIG = "config.json"
 
 
 def package_version() -> str:
-    try:
-        return version("uaq-monitor")
-    except PackageNotFoundError:  # pragma: no cover - running from a source tree
-        return "0+unknown"
+    from uaq_monitor import __version__
+
+    return __version__
 
 
 def _bounds(x) -> list | None:

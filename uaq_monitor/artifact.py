@@ -1,0 +1,185 @@
+"""The model artifact: an ONNX file whose metadata says what it is. onnxruntime only.
+
+Metadata: one JSON document under the ONNX metadata key ``uaq_monitor``:
+
+    schema_version   1
+    algorithm        'energy-dqn', 'dqn', 'qrdqn', 'energy-qrdqn', 'ensemble'
+    q_kind           'dqn' | 'qrdqn' | 'ensemble'
+    env_id           gymnasium id of the training env
+    observation      {shape, dtype: 'float32', stored_dtype, low, high} (None = unbounded)
+    n_actions        int
+    reg_weight       lambda of eq. 7 (0 for baselines)
+    e_out            energy margin E_out
+    training_steps, seed, eval_return, package_version
+    weights_sha256   SHA-256 of the checkpoint's weights file
+    score_output     'energy' or 'ensemble_score': the graph output to threshold
+    score_direction  'higher_is_in_distribution'
+
+A model's identity (what a calibration is paired with) is the SHA-256 of the ONNX file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from uaq_monitor.errors import ArtifactError
+
+METADATA_KEY = "uaq_monitor"
+SCHEMA_VERSION = 1
+REQUIRED = (
+    "schema_version", "algorithm", "env_id", "observation", "n_actions",
+    "score_output", "score_direction",
+)  # fmt: skip
+MODEL_FILE = "model.onnx"
+CALIBRATION_FILE = "calibration.json"
+
+
+def score_output_for(ensemble: bool) -> str:
+    """The graph output that carries the OOD score (higher = in-distribution)."""
+    return "ensemble_score" if ensemble else "energy"
+
+
+def bundled_dir() -> Path:
+    """Where the bundled models live: ``uaq_monitor/bundled`` in an installed wheel, the
+    top-level ``models/`` folder in a source checkout (and an editable install)."""
+    pkg = Path(__file__).resolve().parent
+    for d in (pkg / "bundled", pkg.parent / "models"):
+        if d.is_dir():
+            return d
+    return pkg / "bundled"
+
+
+def bundled_models() -> list[str]:
+    d = bundled_dir()
+    return sorted(p.parent.name for p in d.glob(f"*/{MODEL_FILE}")) if d.is_dir() else []
+
+
+def resolve_model(model: str | Path) -> tuple[Path, str]:
+    """A path, or the name of a bundled model -> (path of the ONNX file, display name)."""
+    p = Path(model)
+    if p.is_dir():
+        p = p / MODEL_FILE
+    if p.is_file():
+        return p, p.parent.name if p.name == MODEL_FILE else p.stem
+    if isinstance(model, str) and "/" not in model and model in bundled_models():
+        return bundled_dir() / model / MODEL_FILE, model
+    raise ArtifactError(
+        f"no model at {str(model)!r}: not a file, and not a bundled model "
+        f"(bundled: {', '.join(bundled_models()) or 'none'})"
+    )
+
+
+def session_options(intra_op_threads: int = 1, inter_op_threads: int = 1, spinning: bool = False):
+    """Low-latency defaults: one thread, no spin-waiting, sequential execution."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(intra_op_threads)
+    so.inter_op_num_threads = int(inter_op_threads)
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    allow = "1" if spinning else "0"
+    so.add_session_config_entry("session.intra_op.allow_spinning", allow)
+    so.add_session_config_entry("session.inter_op.allow_spinning", allow)
+    so.log_severity_level = 3
+    return so
+
+
+@dataclass
+class ModelArtifact:
+    """A loaded, validated model: path, name, metadata, SHA-256 and an onnxruntime session."""
+
+    path: Path
+    name: str
+    metadata: dict[str, Any]
+    sha256: str
+    session: Any = field(repr=False)
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        return tuple(int(d) for d in self.metadata["observation"]["shape"])
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.metadata["n_actions"])
+
+    @property
+    def score_output(self) -> str:
+        return str(self.metadata["score_output"])
+
+    @property
+    def output_names(self) -> list[str]:
+        return [o.name for o in self.session.get_outputs()]
+
+    def summary(self) -> dict[str, Any]:
+        m = self.metadata
+        return {
+            "name": self.name,
+            "sha256": self.sha256,
+            "algorithm": m["algorithm"],
+            "env_id": m["env_id"],
+            "package_version": m.get("package_version"),
+        }
+
+
+def load_artifact(
+    model: str | Path,
+    *,
+    intra_op_threads: int = 1,
+    inter_op_threads: int = 1,
+    spinning: bool = False,
+) -> ModelArtifact:
+    """Load and validate a model; raises :class:`ArtifactError` on anything but a good one."""
+    import onnxruntime as ort
+
+    path, name = resolve_model(model)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ArtifactError(f"cannot read {path}: {exc}") from exc
+    try:
+        sess = ort.InferenceSession(
+            data,
+            sess_options=session_options(intra_op_threads, inter_op_threads, spinning),
+            providers=["CPUExecutionProvider"],
+        )
+    except Exception as exc:  # onnxruntime raises several private exception types
+        raise ArtifactError(f"{path} is not a loadable ONNX model: {exc}") from exc
+    raw = sess.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
+    if raw is None:
+        raise ArtifactError(
+            f"{path} is an ONNX model but not a uaq-monitor model "
+            f"(no {METADATA_KEY!r} metadata; export one with `uaq export`)"
+        )
+    try:
+        meta = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise ArtifactError(f"{path}: the {METADATA_KEY!r} metadata is not JSON: {exc}") from exc
+    missing = [k for k in REQUIRED if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise ArtifactError(f"{path}: metadata lacks {missing}")
+    if meta["schema_version"] != SCHEMA_VERSION:
+        raise ArtifactError(
+            f"{path}: metadata schema_version {meta['schema_version']!r}; "
+            f"this version reads {SCHEMA_VERSION}"
+        )
+    _check_graph(path, sess, meta)
+    return ModelArtifact(path, name, meta, hashlib.sha256(data).hexdigest(), sess)
+
+
+def _check_graph(path: Path, sess, meta: dict[str, Any]) -> None:
+    inputs = sess.get_inputs()
+    if len(inputs) != 1 or inputs[0].name != "obs" or inputs[0].type != "tensor(float)":
+        got = [(i.name, i.type) for i in inputs]
+        raise ArtifactError(f"{path}: expected one float32 input 'obs', got {got}")
+    shape = list(meta["observation"]["shape"])
+    if list(inputs[0].shape[1:]) != shape:
+        raise ArtifactError(f"{path}: input shape {inputs[0].shape[1:]} != metadata shape {shape}")
+    outputs = {o.name for o in sess.get_outputs()}
+    need = {"q_values", "energy", "action", meta["score_output"]}
+    if not need <= outputs:
+        raise ArtifactError(f"{path}: outputs {sorted(outputs)} lack {sorted(need - outputs)}")

@@ -1,0 +1,107 @@
+"""Calibrating and evaluating a model artifact on ID and OOD states (the CLI's library side)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uaq_monitor.artifact import ModelArtifact
+from uaq_monitor.envs.ood_states import draw_ood_states
+from uaq_monitor.errors import CalibrationError
+from uaq_monitor.runtime.calibration import Calibration, calibrate_scores
+from uaq_monitor.runtime.metrics import detection_metrics
+from uaq_monitor.runtime.scoring import greedy_policy, score_states
+
+
+def load_states(path: str | Path) -> np.ndarray:
+    """States from ``.npy`` or ``.npz`` (the array named 'states', or the only array)."""
+    p = Path(path)
+    try:
+        if p.suffix == ".npz":
+            with np.load(p, allow_pickle=False) as z:
+                if "states" in z.files:
+                    return z["states"]
+                if len(z.files) == 1:
+                    return z[z.files[0]]
+                raise CalibrationError(f"{p} holds {z.files}; name the array 'states'")
+        return np.load(p, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise CalibrationError(f"cannot read states from {p}: {exc}") from exc
+
+
+def rollout_states(
+    artifact: ModelArtifact, env_id: str, episodes: int, seed: int
+) -> tuple[np.ndarray, dict]:
+    """States visited by the model's greedy policy, and a record of how they were made."""
+    from uaq_monitor.evaluation.rollouts import rollout
+
+    r = rollout(greedy_policy(artifact), env_id, episodes, seed)
+    return r.states, {
+        "env_id": env_id,
+        "episodes": episodes,
+        "seeds": r.seeds,
+        "mean_return": r.mean_return,
+    }
+
+
+def calibrate_model(
+    artifact: ModelArtifact,
+    id_states: np.ndarray,
+    *,
+    source: dict[str, Any],
+    tpr: float = 0.95,
+    confidence: float = 0.95,
+    heldout_fraction: float = 0.2,
+    seed: int = 0,
+    ood_states: np.ndarray | None = None,
+    ood_label: str = "",
+) -> Calibration:
+    from uaq_monitor import __version__
+
+    scores = score_states(artifact, id_states)
+    cal = calibrate_scores(
+        scores,
+        model_sha256=artifact.sha256,
+        tpr=tpr,
+        confidence=confidence,
+        heldout_fraction=heldout_fraction,
+        seed=seed,
+        score_output=artifact.score_output,
+        model_name=artifact.name,
+        source=source,
+        package_version=__version__,
+    )
+    if ood_states is not None:
+        ood = score_states(artifact, ood_states)
+        m = detection_metrics(scores, ood)
+        cal.ood = {
+            "source": ood_label,
+            "n": int(ood.size),
+            "fpr95": m.fpr95,
+            "auroc": m.auroc,
+            "fpr_at_threshold": float(np.mean(ood >= cal.threshold)),
+        }
+    return cal
+
+
+def evaluate_model(
+    artifact: ModelArtifact, cal: Calibration, id_states: np.ndarray, ood_states: np.ndarray
+) -> dict[str, Any]:
+    """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold."""
+    cal.check_model(artifact.sha256, artifact.name)
+    id_s, ood_s = score_states(artifact, id_states), score_states(artifact, ood_states)
+    m = detection_metrics(id_s, ood_s)
+    return {
+        "model": artifact.name,
+        "model_sha256": artifact.sha256,
+        **m.to_dict(),
+        "threshold": cal.threshold,
+        "tpr_at_threshold": float(np.mean(id_s >= cal.threshold)),
+        "fpr_at_threshold": float(np.mean(ood_s >= cal.threshold)),
+    }
+
+
+def ood_scenario_states(name: str, n: int, seed: int) -> np.ndarray:
+    return draw_ood_states(name, n, seed)

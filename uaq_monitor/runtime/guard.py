@@ -1,0 +1,294 @@
+"""The Guard: the policy's action plus its OOD score, with a fallback when the state is OOD.
+
+onnxruntime + numpy only. Score direction: higher = in-distribution; a state is accepted when
+``score >= threshold``. Decision reasons:
+
+* ``in_distribution``: score at or above the threshold; the policy's action is returned;
+* ``below_threshold``: score below the threshold (OOD);
+* ``non_finite_observation``: NaN or infinity in the observation; the model is not run;
+* ``non_finite_output``: the model returned NaN or infinity;
+* ``inference_error``: onnxruntime raised.
+
+Every reason but the first is an OOD decision: the fallback is taken (``on_ood="fallback"``) or
+the action is None (``on_ood="abstain"``), and the reason is counted. With ``strict=True`` the
+last two raise instead. A wrong shape raises :class:`ObservationError`: that is a bug in the
+caller, not a state of the world.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from uaq_monitor.artifact import ModelArtifact, load_artifact
+from uaq_monitor.errors import CalibrationError, ConfigError, ObservationError, UAQError
+from uaq_monitor.runtime.calibration import Calibration
+
+REASONS = (
+    "in_distribution",
+    "below_threshold",
+    "non_finite_observation",
+    "non_finite_output",
+    "inference_error",
+)
+ON_OOD = ("fallback", "abstain")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One guarded decision.
+
+    ``energy`` is the model's OOD score (the energy ``logsumexp_a Q``; for the ensemble
+    baseline its ``-Var`` score), higher = in-distribution; NaN where the model was not run.
+    """
+
+    action: int | None
+    requested_action: int | None
+    energy: float
+    threshold: float
+    in_distribution: bool
+    fallback_used: bool
+    reason: str
+
+
+@dataclass(frozen=True)
+class BatchDecision:
+    """Decisions for a batch of B observations, as arrays. ``action`` is -1 where abstaining,
+    ``requested_action`` -1 where the model was not (or could not be) run."""
+
+    action: np.ndarray  #: int64 [B]
+    requested_action: np.ndarray  #: int64 [B]
+    energy: np.ndarray  #: float64 [B], NaN where unavailable
+    threshold: float
+    in_distribution: np.ndarray  #: bool [B]
+    fallback_used: np.ndarray  #: bool [B]
+    reason: np.ndarray  #: str [B]
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    def __getitem__(self, i: int) -> Decision:
+        a, r = int(self.action[i]), int(self.requested_action[i])
+        return Decision(
+            action=None if a < 0 else a,
+            requested_action=None if r < 0 else r,
+            energy=float(self.energy[i]),
+            threshold=self.threshold,
+            in_distribution=bool(self.in_distribution[i]),
+            fallback_used=bool(self.fallback_used[i]),
+            reason=str(self.reason[i]),
+        )
+
+
+class Guard:
+    """Runs a model artifact and applies a calibrated threshold. Thread-safe."""
+
+    def __init__(
+        self,
+        artifact: ModelArtifact,
+        threshold: float,
+        *,
+        calibration: Calibration | None = None,
+        on_ood: str = "fallback",
+        fallback_action: int | None = None,
+        fallback_policy: Callable[[np.ndarray], int] | None = None,
+        strict: bool = False,
+    ) -> None:
+        if on_ood not in ON_OOD:
+            raise ConfigError(f"on_ood must be one of {ON_OOD}, got {on_ood!r}")
+        if not np.isfinite(threshold):
+            raise ConfigError(f"threshold must be finite, got {threshold!r}")
+        n_actions = artifact.n_actions
+        if fallback_action is not None and not 0 <= int(fallback_action) < n_actions:
+            raise ConfigError(
+                f"fallback_action must be in 0..{n_actions - 1}, got {fallback_action!r}"
+            )
+        if on_ood == "fallback" and fallback_action is None and fallback_policy is None:
+            raise ConfigError(
+                "on_ood='fallback' needs fallback_action or fallback_policy; "
+                "or use on_ood='abstain'"
+            )
+        self.artifact = artifact
+        self.threshold = float(threshold)
+        self.calibration = calibration
+        self.on_ood = on_ood
+        self.fallback_action = None if fallback_action is None else int(fallback_action)
+        self.fallback_policy = fallback_policy
+        self.strict = strict
+        self._obs_shape = artifact.obs_shape
+        self._outputs = ["action", artifact.score_output]
+        self._run = artifact.session.run
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
+
+    @classmethod
+    def load(
+        cls,
+        model: str | Path,
+        calibration: str | Path | Calibration | None = None,
+        *,
+        on_ood: str = "fallback",
+        fallback_action: int | None = None,
+        fallback_policy: Callable[[np.ndarray], int] | None = None,
+        threshold: float | None = None,
+        strict: bool = False,
+        intra_op_threads: int = 1,
+        spinning: bool = False,
+    ) -> Guard:
+        """Load ``model`` (a path or a bundled name) with its calibration or a threshold.
+
+        A bundled model comes with its calibration, used when neither is given. An explicit
+        ``threshold`` overrides the calibration's.
+        """
+        artifact = load_artifact(model, intra_op_threads=intra_op_threads, spinning=spinning)
+        if calibration is None and threshold is None:
+            default = artifact.path.parent / "calibration.json"
+            if artifact.path.name == "model.onnx" and default.is_file():
+                calibration = default
+        cal = None
+        if calibration is not None:
+            cal = (
+                calibration
+                if isinstance(calibration, Calibration)
+                else Calibration.load(calibration)
+            )
+            cal.check_model(artifact.sha256, artifact.name)
+            if cal.score_output != artifact.score_output:
+                raise CalibrationError(
+                    f"calibration thresholds {cal.score_output!r}, the model scores with "
+                    f"{artifact.score_output!r}"
+                )
+        if threshold is None:
+            if cal is None:
+                raise CalibrationError(
+                    f"no threshold for {artifact.name}: calibrate it first, e.g. "
+                    f"`uaq calibrate {artifact.path} --env {artifact.metadata['env_id']} "
+                    f"-o calibration.json`, then pass calibration='calibration.json' "
+                    "(or pass an explicit threshold=)"
+                )
+            threshold = cal.threshold
+        return cls(
+            artifact,
+            float(threshold),
+            calibration=cal,
+            on_ood=on_ood,
+            fallback_action=fallback_action,
+            fallback_policy=fallback_policy,
+            strict=strict,
+        )
+
+    # --- observations -------------------------------------------------------------------
+
+    def _check(self, obs, batched: bool) -> np.ndarray:
+        try:
+            x = np.asarray(obs, dtype=np.float32)
+        except (TypeError, ValueError) as exc:
+            raise ObservationError(f"observation is not numeric: {exc}") from exc
+        want = self._obs_shape
+        if batched:
+            if x.ndim != len(want) + 1 or x.shape[1:] != want:
+                raise ObservationError(
+                    f"expected a batch of shape [B, {', '.join(map(str, want))}], "
+                    f"got {list(x.shape)}"
+                )
+        elif x.shape != want:
+            raise ObservationError(f"expected observation shape {list(want)}, got {list(x.shape)}")
+        return x
+
+    # --- decisions ----------------------------------------------------------------------
+
+    def decide(self, obs) -> Decision:
+        """Decide for one observation of shape ``obs_shape``."""
+        x = self._check(obs, batched=False)
+        if not np.isfinite(x).all():
+            return self._ood(x, None, float("nan"), "non_finite_observation")
+        try:
+            action, score = self._run(self._outputs, {"obs": x[None]})
+        except Exception as exc:
+            if self.strict:
+                raise UAQError(f"inference failed: {exc}") from exc
+            return self._ood(x, None, float("nan"), "inference_error")
+        a, e = int(action[0]), float(score[0])
+        if not np.isfinite(e):
+            if self.strict:
+                raise UAQError(f"model returned a non-finite score {e!r}")
+            return self._ood(x, a, e, "non_finite_output")
+        if e >= self.threshold:
+            self._count("in_distribution")
+            return Decision(a, a, e, self.threshold, True, False, "in_distribution")
+        return self._ood(x, a, e, "below_threshold")
+
+    def _ood(self, x: np.ndarray, requested: int | None, e: float, reason: str) -> Decision:
+        self._count(reason)
+        action = self._fallback(x) if self.on_ood == "fallback" else None
+        return Decision(action, requested, e, self.threshold, False, action is not None, reason)
+
+    def _fallback(self, x: np.ndarray) -> int | None:
+        if self.fallback_policy is not None:
+            try:
+                return int(self.fallback_policy(x))
+            except Exception:
+                if self.fallback_action is None:
+                    raise
+        return self.fallback_action
+
+    def decide_batch(self, obs) -> BatchDecision:
+        """Decide for a batch [B, *obs_shape] in one model call (B may be 0)."""
+        x = self._check(obs, batched=True)
+        b = x.shape[0]
+        action = np.full(b, -1, np.int64)
+        requested = np.full(b, -1, np.int64)
+        energy = np.full(b, np.nan)
+        reason = np.full(b, "in_distribution", dtype=object)
+        finite_obs = np.isfinite(x.reshape(b, -1)).all(axis=1)
+        reason[~finite_obs] = "non_finite_observation"
+        rows = np.flatnonzero(finite_obs)
+        if rows.size:
+            try:
+                a, e = self._run(self._outputs, {"obs": x[rows]})
+            except Exception as exc:
+                if self.strict:
+                    raise UAQError(f"inference failed: {exc}") from exc
+                reason[rows] = "inference_error"
+            else:
+                requested[rows] = a
+                energy[rows] = e
+                bad = ~np.isfinite(e)
+                if bad.any() and self.strict:
+                    raise UAQError("model returned non-finite scores")
+                reason[rows[bad]] = "non_finite_output"
+                reason[rows[~bad & (e < self.threshold)]] = "below_threshold"
+        in_dist = reason == "in_distribution"
+        action[in_dist] = requested[in_dist]
+        fallback_used = np.zeros(b, bool)
+        if self.on_ood == "fallback":
+            for i in np.flatnonzero(~in_dist):
+                fb = self._fallback(x[i])
+                if fb is not None:
+                    action[i], fallback_used[i] = fb, True
+        with self._lock:
+            self._counts.update(reason.tolist())
+        return BatchDecision(
+            action, requested, energy, self.threshold, in_dist, fallback_used, reason.astype(str)
+        )
+
+    def __call__(self, obs) -> int | None:
+        """Guarded policy: obs -> action (None when abstaining)."""
+        return self.decide(obs).action
+
+    # --- counters -----------------------------------------------------------------------
+
+    def _count(self, reason: str) -> None:
+        with self._lock:
+            self._counts[reason] += 1
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Decisions so far, by reason."""
+        with self._lock:
+            return {r: self._counts.get(r, 0) for r in REASONS}
