@@ -245,7 +245,7 @@ class Guard:
         requested = np.full(b, -1, np.int64)
         energy = np.full(b, np.nan)
         reason = np.full(b, "in_distribution", dtype=object)
-        finite_obs = np.isfinite(x.reshape(b, -1)).all(axis=1)
+        finite_obs = np.isfinite(x).reshape(b, -1).all(axis=1) if b else np.zeros(0, bool)
         reason[~finite_obs] = "non_finite_observation"
         rows = np.flatnonzero(finite_obs)
         if rows.size:

@@ -16,6 +16,7 @@ on in-distribution and random inputs; any output off by more than ``tolerance`` 
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -103,7 +104,11 @@ def export_onnx(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     example = torch.zeros((1, *shape), dtype=torch.float32)
-    with torch.no_grad():
+    # The TorchScript exporter (dynamo=False) is deliberate: the dynamo exporter needs the
+    # onnxscript package and these graphs use only standard ops. Its deprecation notice is
+    # not actionable for our users.
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(
             graph,
             (example,),

@@ -1,0 +1,90 @@
+import math
+
+import numpy as np
+import pytest
+
+from uaq_monitor.errors import CalibrationError
+from uaq_monitor.runtime.calibration import (
+    Calibration,
+    binomial_sf,
+    calibrate_scores,
+    guaranteed_probability,
+    order_statistic_rank,
+)
+
+# Continuous score distributions with their survival functions (true TPR at a threshold).
+DISTS = {
+    "normal": (
+        lambda rng, n: rng.normal(3.0, 2.0, n),
+        lambda t: 0.5 * math.erfc((t - 3.0) / (2.0 * math.sqrt(2.0))),
+    ),
+    "exponential": (lambda rng, n: rng.exponential(1.5, n), lambda t: math.exp(-max(t, 0) / 1.5)),
+    "uniform": (
+        lambda rng, n: rng.uniform(-1.0, 4.0, n),
+        lambda t: min(1.0, max(0.0, (4.0 - t) / 5.0)),
+    ),
+    "gumbel_left_skew": (lambda rng, n: -rng.gumbel(0.0, 1.0, n), lambda t: math.exp(-math.exp(t))),
+}
+
+
+def test_binomial_tail_matches_direct_sum():
+    n, p = 30, 0.05
+    sf = binomial_sf(n, p)
+    direct = [
+        sum(math.comb(n, j) * p**j * (1 - p) ** (n - j) for j in range(k, n + 1))
+        for k in range(n + 1)
+    ]
+    assert np.allclose(sf, direct, atol=1e-12)
+
+
+@pytest.mark.parametrize("dist", sorted(DISTS))
+@pytest.mark.parametrize("n", [100, 1000])
+def test_guarantee_holds_by_simulation(dist, n):
+    sample, survival = DISTS[dist]
+    tpr, conf, reps = 0.95, 0.95, 2000
+    k = order_statistic_rank(n, tpr, conf)
+    p_guaranteed = guaranteed_probability(n, k, tpr)
+    assert p_guaranteed >= conf
+    rng = np.random.default_rng(12345)
+    hits = 0
+    for _ in range(reps):
+        cal = calibrate_scores(sample(rng, n), model_sha256="x", tpr=tpr, confidence=conf)
+        hits += survival(cal.threshold) >= tpr
+    frac = hits / reps
+    # The realised fraction estimates p_guaranteed (>= conf) with Monte Carlo error
+    # sqrt(p(1-p)/reps) ~ 0.005; allow three of those below it.
+    assert frac >= p_guaranteed - 3 * math.sqrt(p_guaranteed * (1 - p_guaranteed) / reps)
+    # And the plain empirical quantile does not give the guarantee.
+    assert k < round((1 - tpr) * n)
+
+
+def test_too_few_states_is_an_error_that_says_how_many():
+    with pytest.raises(CalibrationError, match="need at least 59"):
+        calibrate_scores(np.arange(40.0), model_sha256="x")
+    assert calibrate_scores(np.arange(59.0), model_sha256="x").threshold == 0.0
+
+
+def test_heldout_split_reports_realised_tpr():
+    s = np.random.default_rng(0).normal(size=5000)
+    cal = calibrate_scores(s, model_sha256="x", heldout_fraction=0.2, seed=1)
+    assert cal.n == 4000 and cal.heldout["n"] == 1000
+    assert 0.93 < cal.heldout["realised_tpr"] < 0.99
+
+
+def test_round_trip_and_model_pairing(tmp_path):
+    cal = calibrate_scores(np.arange(1000.0), model_sha256="a" * 64, model_name="m")
+    p = tmp_path / "c.json"
+    cal.save(p)
+    back = Calibration.load(p)
+    assert back == cal
+    back.check_model("a" * 64)
+    with pytest.raises(CalibrationError, match="recalibrate"):
+        back.check_model("b" * 64, "other")
+    p.write_text("{broken")
+    with pytest.raises(CalibrationError, match="cannot read"):
+        Calibration.load(p)
+    p.write_text('{"format": "uaq-calibration", "format_version": 1, "threshold": 1}')
+    with pytest.raises(CalibrationError, match="malformed"):
+        Calibration.load(p)
+    with pytest.raises(CalibrationError, match="finite"):
+        calibrate_scores([1.0, np.nan], model_sha256="x")

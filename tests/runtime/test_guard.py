@@ -1,0 +1,149 @@
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+from conftest import energy_of, linear_model
+
+from uaq_monitor import Guard
+from uaq_monitor.errors import CalibrationError, ConfigError, ObservationError, UAQError
+from uaq_monitor.runtime.calibration import calibrate_scores
+
+ID = np.array([1.0, 2.0, 3.0, 0.0], np.float32)  # energy ~ 6.9
+LOW = np.array([-3.0, -3.0, -3.0, 3.0], np.float32)  # energy ~ -3.5
+
+
+def test_in_distribution_and_below_threshold(model_path):
+    g = Guard.load(model_path, threshold=1.0, fallback_action=0)
+    d = g.decide(ID)
+    assert d.in_distribution and not d.fallback_used and d.reason == "in_distribution"
+    assert d.action == d.requested_action == 1
+    assert d.energy == pytest.approx(energy_of(ID), rel=1e-5) and d.threshold == 1.0
+    o = g.decide(LOW)
+    assert not o.in_distribution and o.fallback_used and o.reason == "below_threshold"
+    assert o.action == 0 and o.requested_action is not None
+    assert g.counts["in_distribution"] == 1 and g.counts["below_threshold"] == 1
+
+
+def test_abstain_and_fallback_policy(model_path):
+    g = Guard.load(model_path, threshold=1.0, on_ood="abstain")
+    d = g.decide(LOW)
+    assert d.action is None and not d.fallback_used and g(LOW) is None
+    seen = []
+    p = Guard.load(model_path, threshold=1.0, fallback_policy=lambda o: seen.append(o) or 1)
+    assert p.decide(LOW).action == 1 and np.array_equal(seen[0], LOW)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_observation_takes_the_fallback(model_path, bad):
+    g = Guard.load(model_path, threshold=1.0, fallback_action=0)
+    x = ID.copy()
+    x[2] = bad
+    d = g.decide(x)
+    assert (d.reason, d.action, d.fallback_used, d.requested_action) == (
+        "non_finite_observation",
+        0,
+        True,
+        None,
+    )
+    assert np.isnan(d.energy) and g.counts["non_finite_observation"] == 1
+
+
+def test_non_finite_output_and_inference_errors(tmp_path):
+    nan_model = linear_model(tmp_path / "nan.onnx", log_energy=True)  # log of a negative
+    g = Guard.load(nan_model, threshold=0.0, fallback_action=0)
+    d = g.decide(LOW)
+    assert d.reason == "non_finite_output" and d.action == 0
+    with pytest.raises(UAQError):
+        Guard.load(nan_model, threshold=0.0, fallback_action=0, strict=True).decide(LOW)
+    failing = linear_model(tmp_path / "fail.onnx", reshape_to=[3, -1])  # 4 values won't reshape
+    g = Guard.load(failing, threshold=0.0, fallback_action=1)
+    d = g.decide(ID)
+    assert d.reason == "inference_error" and d.action == 1 and g.counts["inference_error"] == 1
+    with pytest.raises(UAQError, match="inference failed"):
+        Guard.load(failing, threshold=0.0, fallback_action=1, strict=True).decide(ID)
+
+
+def test_wrong_shape_names_expected_and_received(model_path):
+    g = Guard.load(model_path, threshold=1.0, fallback_action=0)
+    with pytest.raises(ObservationError, match=r"expected observation shape \[4\], got \[3\]"):
+        g.decide(np.zeros(3))
+    with pytest.raises(ObservationError, match=r"\[B, 4\], got \[2, 5\]"):
+        g.decide_batch(np.zeros((2, 5)))
+    with pytest.raises(ObservationError, match="not numeric"):
+        g.decide(["a", "b", "c", "d"])
+
+
+def test_batch_equals_single_decisions_and_empty_batch(model_path):
+    g = Guard.load(model_path, threshold=1.0, fallback_action=0)
+    rng = np.random.default_rng(0)
+    x = rng.normal(0, 2, (64, 4)).astype(np.float32)
+    x[5, 1] = np.nan
+    b = g.decide_batch(x)
+    assert len(b) == 64
+    for i in range(64):
+        s = g.decide(x[i])
+        got = b[i]
+        assert (got.action, got.requested_action, got.reason, got.fallback_used) == (
+            s.action,
+            s.requested_action,
+            s.reason,
+            s.fallback_used,
+        )
+        assert got.energy == pytest.approx(s.energy, nan_ok=True)
+    assert b[5].reason == "non_finite_observation"
+    empty = g.decide_batch(np.zeros((0, 4), np.float32))
+    assert len(empty) == 0 and empty.action.dtype == np.int64
+
+
+def test_no_threshold_no_guard(model_path):
+    with pytest.raises(CalibrationError, match="uaq calibrate"):
+        Guard.load(model_path, fallback_action=0)
+    with pytest.raises(ConfigError, match="fallback_action or fallback_policy"):
+        Guard.load(model_path, threshold=1.0)
+    with pytest.raises(ConfigError, match="fallback_action must be in 0..1"):
+        Guard.load(model_path, threshold=1.0, fallback_action=7)
+
+
+def test_calibration_is_paired_with_its_model(tmp_path, model_path):
+    from uaq_monitor.artifact import load_artifact
+
+    art = load_artifact(model_path)
+    cal = calibrate_scores(
+        energy_of(np.random.default_rng(0).normal(size=(500, 4))), model_sha256=art.sha256
+    )
+    cal.save(tmp_path / "c.json")
+    g = Guard.load(model_path, tmp_path / "c.json", fallback_action=0)
+    assert g.threshold == cal.threshold
+    other = linear_model(tmp_path / "other.onnx", reshape_to=[-1, 4])  # different bytes
+    with pytest.raises(CalibrationError, match="recalibrate"):
+        Guard.load(other, tmp_path / "c.json", fallback_action=0)
+
+
+def test_thread_safe_counts(model_path):
+    g = Guard.load(model_path, threshold=1.0, fallback_action=0)
+
+    def work():
+        for _ in range(200):
+            g.decide(ID)
+            g.decide(LOW)
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert g.counts["in_distribution"] == 800 and g.counts["below_threshold"] == 800
+
+
+def test_guard_imports_neither_torch_nor_gymnasium(model_path):
+    code = (
+        "import sys, numpy as np\n"
+        "from uaq_monitor import Guard\n"
+        f"g = Guard.load({str(model_path)!r}, threshold=1.0, fallback_action=0)\n"
+        "g.decide(np.zeros(4, np.float32)); g.decide_batch(np.zeros((3, 4), np.float32))\n"
+        "bad = [m for m in ('torch', 'gymnasium') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

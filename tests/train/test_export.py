@@ -1,0 +1,60 @@
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from uaq_monitor import Guard
+from uaq_monitor.artifact import load_artifact
+from uaq_monitor.errors import ArtifactError
+from uaq_monitor.train import train
+from uaq_monitor.train.checkpoint import load_checkpoint
+from uaq_monitor.train.config import preset
+from uaq_monitor.train.export import export_onnx
+from uaq_monitor.train.networks import ensemble_score
+
+FAST = dict(
+    total_steps=800,
+    learning_starts=200,
+    train_freq=100,
+    gradient_steps=5,
+    hidden_sizes=(32, 32),
+    eval_episodes=2,
+)
+
+
+@pytest.mark.parametrize("algo", ["energy-dqn", "energy-qrdqn", "ensemble"])
+def test_export_parity_and_metadata(algo, tmp_path):
+    train(preset(algo, "CartPole-v1", seed=3, **FAST), tmp_path / "ck")
+    meta = export_onnx(tmp_path / "ck", tmp_path / "m.onnx")
+    art = load_artifact(tmp_path / "m.onnx")
+    assert art.metadata == meta
+    cfg, net, ck = load_checkpoint(tmp_path / "ck")
+    assert (meta["algorithm"], meta["env_id"], meta["seed"]) == (algo, "CartPole-v1", 3)
+    assert meta["weights_sha256"] == ck["weights_sha256"]
+    assert meta["reg_weight"] == cfg.reg_weight and meta["training_steps"] == 800
+    assert meta["score_direction"] == "higher_is_in_distribution"
+    x = np.random.default_rng(0).normal(0, 2, (300, 4)).astype(np.float32)
+    sess = ort.InferenceSession(str(tmp_path / "m.onnx"))
+    q, e, a = sess.run(["q_values", "energy", "action"], {"obs": x})
+    with torch.no_grad():
+        raw = net(torch.from_numpy(x))
+        want_q = net.q_values(torch.from_numpy(x)).numpy()
+    assert np.abs(q - want_q).max() <= 1e-4
+    assert np.abs(e - np.log(np.exp(want_q.astype(np.float64)).sum(1))).max() <= 1e-4
+    assert a.dtype == np.int64 and np.array_equal(a, want_q.argmax(1))
+    if algo == "ensemble":
+        assert meta["score_output"] == "ensemble_score"
+        (s,) = sess.run(["ensemble_score"], {"obs": x})
+        assert np.abs(s - ensemble_score(raw).numpy()).max() <= 1e-4
+        g = Guard.load(tmp_path / "m.onnx", threshold=-1.0, fallback_action=0)
+        assert g.decide(x[0]).energy == pytest.approx(float(s[0]), rel=1e-5)
+    else:
+        assert meta["score_output"] == "energy"
+    assert sess.get_inputs()[0].shape[0] == "batch"  # dynamic batch axis
+
+
+def test_export_fails_loudly_on_parity_and_leaves_no_file(tmp_path):
+    train(preset("dqn", "CartPole-v1", **FAST), tmp_path / "ck")
+    with pytest.raises(ArtifactError, match="parity"):
+        export_onnx(tmp_path / "ck", tmp_path / "m.onnx", tolerance=-1.0)
+    assert not (tmp_path / "m.onnx").exists()
