@@ -133,6 +133,7 @@ def calibrate(
     heldout: Annotated[float, typer.Option(help="fraction held out to report the TPR")] = 0.2,
     ood: Annotated[Path | None, typer.Option(help="OOD states (.npy/.npz) to report on")] = None,
     ood_scenario: Annotated[str | None, typer.Option(help="named test OOD set")] = None,
+    ood_seed: Annotated[int, typer.Option(help="seed of the named OOD set")] = 20_000,
 ) -> None:
     """Calibrate the OOD threshold at a target TPR on in-distribution states."""
     from uaq_monitor.artifact import load_artifact
@@ -142,7 +143,7 @@ def calibrate(
     try:
         artifact = load_artifact(model)
         id_states, source = _id_states(artifact, lib, env, episodes, seed, states)
-        ood_states, label = _ood_states(lib, ood, ood_scenario, seed)
+        ood_states, label = _ood_states(lib, ood, ood_scenario, ood_seed)
         cal = lib.calibrate_model(
             artifact, id_states, source=source, tpr=tpr, confidence=confidence,
             heldout_fraction=heldout, seed=seed, ood_states=ood_states, ood_label=label,
@@ -185,7 +186,7 @@ def _ood_states(lib, ood, scenario, seed):
         return lib.load_states(ood), str(ood)
     if scenario is not None:
         try:
-            return lib.ood_scenario_states(scenario, 10_000, 20_000 + seed), scenario
+            return lib.ood_scenario_states(scenario, 10_000, seed), scenario
         except ValueError as exc:
             raise CalibrationError(str(exc)) from exc
     return None, ""
@@ -201,6 +202,7 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="first episode seed")] = 1000,
     ood_states: Annotated[Path | None, typer.Option(help="OOD states, .npy or .npz")] = None,
     ood_scenario: Annotated[str | None, typer.Option(help="named test OOD set")] = None,
+    ood_seed: Annotated[int, typer.Option(help="seed of the named OOD set")] = 20_000,
     as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ) -> None:
     """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold."""
@@ -213,7 +215,7 @@ def evaluate(
         artifact = load_artifact(model)
         cal = Calibration.load(calibration)
         ids, _ = _id_states(artifact, lib, env, episodes, seed, id_states)
-        oods, _ = _ood_states(lib, ood_states, ood_scenario, seed)
+        oods, _ = _ood_states(lib, ood_states, ood_scenario, ood_seed)
         if oods is None:
             raise CalibrationError("give --ood-states FILE or --ood-scenario NAME")
         res = lib.evaluate_model(artifact, cal, ids, oods)
