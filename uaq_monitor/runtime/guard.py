@@ -17,11 +17,13 @@ caller, not a state of the world.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -39,9 +41,8 @@ REASONS = (
 ON_OOD = ("fallback", "abstain")
 
 
-@dataclass(frozen=True)
-class Decision:
-    """One guarded decision.
+class Decision(NamedTuple):
+    """One guarded decision (a NamedTuple: cheap to build on the per-step path).
 
     ``energy`` is the model's OOD score (the energy ``logsumexp_a Q``; for the ensemble
     baseline its ``-Var`` score), higher = in-distribution; NaN where the model was not run.
@@ -83,6 +84,14 @@ class BatchDecision:
             fallback_used=bool(self.fallback_used[i]),
             reason=str(self.reason[i]),
         )
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """True iff every element is finite. A dot product is NaN or inf whenever an element is,
+    and costs a fraction of ``np.isfinite(x).all()`` on small arrays; only when it overflows
+    (or an element is not finite) is the exact check needed."""
+    flat = x.reshape(-1)
+    return math.isfinite(flat.dot(flat)) or bool(np.isfinite(flat).all())
 
 
 class Guard:
@@ -205,7 +214,7 @@ class Guard:
     def decide(self, obs) -> Decision:
         """Decide for one observation of shape ``obs_shape``."""
         x = self._check(obs, batched=False)
-        if not np.isfinite(x).all():
+        if not _all_finite(x):
             return self._ood(x, None, float("nan"), "non_finite_observation")
         try:
             action, score = self._run(self._outputs, {"obs": x[None]})
@@ -213,8 +222,8 @@ class Guard:
             if self.strict:
                 raise UAQError(f"inference failed: {exc}") from exc
             return self._ood(x, None, float("nan"), "inference_error")
-        a, e = int(action[0]), float(score[0])
-        if not np.isfinite(e):
+        a, e = action.item(0), score.item(0)
+        if not math.isfinite(e):
             if self.strict:
                 raise UAQError(f"model returned a non-finite score {e!r}")
             return self._ood(x, a, e, "non_finite_output")

@@ -1,0 +1,131 @@
+"""Guard overhead: raw onnxruntime vs guard.decide, and ours vs the 10-member ensemble.
+
+    python benchmarks/guard_latency.py --n 20000 --repeats 5
+
+One process, one thread, the bundled cartpole-energy-dqn model. Single observation: p50 / p99
+latency of ``InferenceSession.run(["action", "energy"])`` on a session with the Guard's
+options, against ``guard.decide``. Batches of 4096: observations/s of the raw run against
+``guard.decide_batch``. The ensemble: a 10-member Bootstrapped DQN with the same 256x256
+members, trained briefly (its weights do not change its cost) and exported, under the same
+Guard. Prints medians over repeats and the ratios:
+
+* guard p50 / raw p50 (target <= 1.3x);
+* guard batch throughput / raw (target >= 0.9x);
+* ensemble / ours per decision (target >= 5x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def latencies(fn, x, n: int) -> np.ndarray:
+    for _ in range(min(1000, n)):
+        fn(x)
+    out = np.empty(n)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        t0 = clock()
+        fn(x)
+        out[i] = clock() - t0
+    return out / 1e3  # microseconds
+
+
+def throughput(fn, x, seconds: float = 1.0) -> float:
+    fn(x)
+    n, t0 = 0, time.perf_counter()
+    while (dt := time.perf_counter() - t0) < seconds:
+        fn(x)
+        n += 1
+    return n * len(x) / dt
+
+
+def ensemble_model(tmp: Path) -> Path:
+    from uaq_monitor.train import train
+    from uaq_monitor.train.config import preset
+    from uaq_monitor.train.export import export_onnx
+
+    train(preset("ensemble", "CartPole-v1", total_steps=1500, learning_starts=500,
+                 eval_episodes=1), tmp / "ck")  # fmt: skip
+    export_onnx(tmp / "ck", tmp / "ensemble.onnx")
+    return tmp / "ensemble.onnx"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=20_000, help="single-observation calls per repeat")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-ensemble", action="store_true")
+    ap.add_argument("--out", default=None, help="also write the table to this markdown file")
+    a = ap.parse_args()
+
+    from uaq_monitor import Guard
+
+    guard = Guard.load("cartpole-energy-dqn", fallback_action=0)
+    sess = guard.artifact.session
+    rng = np.random.default_rng(0)
+    one = rng.normal(0, 0.05, 4).astype(np.float32)
+    batch = rng.normal(0, 0.5, (4096, 4)).astype(np.float32)
+    one_b = one[None]
+
+    def raw(x):
+        return sess.run(["action", "energy"], {"obs": x})
+
+    runs = {"raw run": (raw, one_b, batch), "guard": (guard.decide, one, None)}
+    batch_fns = {"raw run": raw, "guard": guard.decide_batch}
+    if not a.no_ensemble:
+        tmp = Path(tempfile.mkdtemp())
+        ens = Guard.load(ensemble_model(tmp), threshold=-1e9, fallback_action=0)
+        runs["ensemble guard"] = (ens.decide, one, None)
+        batch_fns["ensemble guard"] = ens.decide_batch
+
+    p50 = {k: [] for k in runs}
+    p99 = {k: [] for k in runs}
+    tput = {k: [] for k in batch_fns}
+    for _ in range(a.repeats):
+        for k, (fn, x, _) in runs.items():
+            lat = latencies(fn, x, a.n)
+            p50[k].append(float(np.percentile(lat, 50)))
+            p99[k].append(float(np.percentile(lat, 99)))
+        for k, fn in batch_fns.items():
+            tput[k].append(throughput(fn, batch))
+    med = statistics.median
+    lines = [
+        f"Bundled cartpole-energy-dqn, 1 intra-op thread, {a.n} calls x {a.repeats} repeats, "
+        f"medians over repeats. Produced by `python benchmarks/guard_latency.py --n {a.n} "
+        f"--repeats {a.repeats}`.",
+        "",
+        "| path | p50 (us) | p99 (us) | batch 4096 (obs/s) |",
+        "|---|---|---|---|",
+    ]
+    for k in runs:
+        lines.append(f"| {k} | {med(p50[k]):.1f} | {med(p99[k]):.1f} | {med(tput[k]):,.0f} |")
+    lines += [
+        "",
+        f"- guard p50 / raw run p50: {med(p50['guard']) / med(p50['raw run']):.2f}x "
+        "(target <= 1.3x)",
+        f"- guard batch throughput / raw: {med(tput['guard']) / med(tput['raw run']):.2f}x "
+        "(target >= 0.9x)",
+    ]
+    if "ensemble guard" in runs:
+        lines.append(
+            f"- ensemble / ours per decision (p50): "
+            f"{med(p50['ensemble guard']) / med(p50['guard']):.1f}x (target >= 5x); batch: "
+            f"{med(tput['guard']) / med(tput['ensemble guard']):.1f}x"
+        )
+    md = "\n".join(lines) + "\n"
+    print(md)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(md)
+        print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
