@@ -35,6 +35,19 @@ def test_abstain_and_fallback_policy(model_path):
     assert p.decide(LOW).action == 1 and np.array_equal(seen[0], LOW)
 
 
+def test_a_failing_fallback_policy_never_crashes_the_loop(model_path):
+    def broken(obs):
+        raise RuntimeError("planner down")
+
+    g = Guard.load(model_path, threshold=1.0, fallback_policy=broken, fallback_action=0)
+    assert g.decide(LOW).action == 0 and g.counts["fallback_error"] == 1
+    g = Guard.load(model_path, threshold=1.0, fallback_policy=lambda o: 9)  # not an action
+    d = g.decide(LOW)
+    assert d.action is None and not d.fallback_used and g.counts["fallback_error"] == 1
+    with pytest.raises(UAQError, match="fallback policy failed"):
+        Guard.load(model_path, threshold=1.0, fallback_policy=broken, strict=True).decide(LOW)
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_observation_takes_the_fallback(model_path, bad):
     g = Guard.load(model_path, threshold=1.0, fallback_action=0)

@@ -238,13 +238,26 @@ class Guard:
         return Decision(action, requested, e, self.threshold, False, action is not None, reason)
 
     def _fallback(self, x: np.ndarray) -> int | None:
-        if self.fallback_policy is not None:
-            try:
-                return int(self.fallback_policy(x))
-            except Exception:
-                if self.fallback_action is None:
-                    raise
-        return self.fallback_action
+        """The fallback action for ``x``: ``fallback_policy(x)``, else ``fallback_action``.
+
+        A fallback policy that raises, or returns something that is not a valid action, is
+        counted as ``fallback_error`` and replaced by ``fallback_action`` (None = abstain);
+        with ``strict=True`` it raises.
+        """
+        if self.fallback_policy is None:
+            return self.fallback_action
+        try:
+            a = int(self.fallback_policy(x))
+            if not 0 <= a < self.artifact.n_actions:
+                raise ValueError(
+                    f"fallback policy returned {a}, not in 0..{self.artifact.n_actions - 1}"
+                )
+            return a
+        except Exception as exc:
+            if self.strict:
+                raise UAQError(f"fallback policy failed: {exc}") from exc
+            self._count("fallback_error")
+            return self.fallback_action
 
     def decide_batch(self, obs) -> BatchDecision:
         """Decide for a batch [B, *obs_shape] in one model call (B may be 0)."""
@@ -298,6 +311,6 @@ class Guard:
 
     @property
     def counts(self) -> dict[str, int]:
-        """Decisions so far, by reason."""
+        """Decisions so far by reason, and ``fallback_error``: fallback-policy failures."""
         with self._lock:
-            return {r: self._counts.get(r, 0) for r in REASONS}
+            return {r: self._counts.get(r, 0) for r in (*REASONS, "fallback_error")}
