@@ -98,6 +98,20 @@ class ModelArtifact:
     metadata: dict[str, Any]
     sha256: str
     session: Any = field(repr=False)
+    options: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A session cannot be pickled: keep where the model is and reload it on unpickling
+        # (deep copies, subprocess vector envs), refusing a file that changed meanwhile.
+        state = dict(self.__dict__)
+        state.pop("session")
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        fresh = load_artifact(state["path"], **state["options"])
+        if fresh.sha256 != state["sha256"]:
+            raise ArtifactError(f"{state['path']} changed since it was loaded")
+        self.__dict__.update(state, session=fresh.session)
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
@@ -168,7 +182,12 @@ def load_artifact(
             f"this version reads {SCHEMA_VERSION}"
         )
     _check_graph(path, sess, meta)
-    return ModelArtifact(path, name, meta, hashlib.sha256(data).hexdigest(), sess)
+    options = {
+        "intra_op_threads": intra_op_threads,
+        "inter_op_threads": inter_op_threads,
+        "spinning": spinning,
+    }
+    return ModelArtifact(path, name, meta, hashlib.sha256(data).hexdigest(), sess, options)
 
 
 def _check_graph(path: Path, sess, meta: dict[str, Any]) -> None:

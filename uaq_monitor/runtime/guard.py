@@ -191,6 +191,16 @@ class Guard:
             strict=strict,
         )
 
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        del state["_lock"], state["_run"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+        self._run = self.artifact.session.run
+
     # --- observations -------------------------------------------------------------------
 
     def _check(self, obs, batched: bool) -> np.ndarray:

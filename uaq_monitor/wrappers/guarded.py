@@ -1,0 +1,217 @@
+"""Run a deployed policy under the Guard, in-process.
+
+* :class:`GuardedEnv` wraps an env: the action passed to ``step`` is the policy's choice for the
+  current observation; the Guard scores that observation and, when it is OOD, the wrapper
+  executes the fallback instead, or abstains (a configured no-op action, or ends the episode).
+  ``info["uaq"]`` carries the decision.
+* :class:`GuardedPolicy` is the same decision as a callable ``obs -> action`` for code that
+  runs its own loop.
+* :class:`GuardedVectorEnv` is the vector-env variant, one batched Guard call per step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from uaq_monitor.errors import ConfigError
+from uaq_monitor.runtime.guard import Guard
+
+#: What to do on an OOD observation.
+ON_OOD = ("fallback", "noop", "terminate")
+
+
+def _uaq_info(d, requested: int, executed: int | None) -> dict[str, Any]:
+    return {
+        "energy": d.energy,
+        "threshold": d.threshold,
+        "in_distribution": d.in_distribution,
+        "requested_action": requested,
+        "executed_action": executed,
+        "reason": d.reason,
+    }
+
+
+def _check_mode(on_ood: str, guard: Guard, noop_action: int | None, n_actions: int) -> None:
+    if on_ood not in ON_OOD:
+        raise ConfigError(f"on_ood must be one of {ON_OOD}, got {on_ood!r}")
+    if on_ood == "noop" and (noop_action is None or not 0 <= int(noop_action) < n_actions):
+        raise ConfigError(
+            f"on_ood='noop' needs noop_action in 0..{n_actions - 1}, got {noop_action!r}"
+        )
+    if on_ood == "fallback" and guard.on_ood != "fallback":
+        raise ConfigError("on_ood='fallback' needs a Guard loaded with on_ood='fallback'")
+    if guard.artifact.n_actions != n_actions:
+        raise ConfigError(f"the model has {guard.artifact.n_actions} actions, the env {n_actions}")
+
+
+class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """An env whose ``step(action)`` runs ``action`` only when the current state is ID.
+
+    Args:
+        env: a gymnasium env with a Discrete action space and the model's observation shape.
+        guard: a loaded :class:`~uaq_monitor.runtime.guard.Guard`.
+        on_ood: 'fallback' (execute the Guard's fallback), 'noop' (execute ``noop_action``) or
+            'terminate' (end the episode: ``truncated=True``, the env is not stepped).
+        noop_action: the no-op action for ``on_ood='noop'``.
+
+    ``info["uaq"]``: energy, threshold, in_distribution, requested_action, executed_action
+    (None when the episode was ended), reason. ``reset`` puts the decision for the first
+    observation (with the Guard's own greedy action as ``requested_action``) in its info.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        guard: Guard,
+        *,
+        on_ood: str = "fallback",
+        noop_action: int | None = None,
+    ) -> None:
+        if not isinstance(env.action_space, gym.spaces.Discrete):
+            raise ConfigError(f"GuardedEnv needs a Discrete action space, got {env.action_space}")
+        shape = tuple(env.observation_space.shape or ())
+        if shape != guard.artifact.obs_shape:
+            raise ConfigError(
+                f"the env observes shape {list(shape)}, the model expects "
+                f"{list(guard.artifact.obs_shape)}"
+            )
+        _check_mode(on_ood, guard, noop_action, int(env.action_space.n))
+        gym.utils.RecordConstructorArgs.__init__(
+            self, guard=guard, on_ood=on_ood, noop_action=noop_action
+        )
+        gym.Wrapper.__init__(self, env)
+        self.guard = guard
+        self.on_ood = on_ood
+        self.noop_action = None if noop_action is None else int(noop_action)
+        self._obs: Any = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs = obs
+        d = self.guard.decide(obs)
+        info = dict(info)
+        info["uaq"] = _uaq_info(d, d.requested_action, None)
+        return obs, info
+
+    def step(self, action):
+        if self._obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        requested = int(action)
+        d = self.guard.decide(self._obs)
+        if d.in_distribution:
+            executed = requested
+        elif self.on_ood == "fallback":
+            executed = d.action
+        elif self.on_ood == "noop":
+            executed = self.noop_action
+        else:
+            executed = None
+        if executed is None:  # ended (or a Guard that abstains): do not step the env
+            info = {"uaq": _uaq_info(d, requested, None)}
+            return self._obs, 0.0, False, True, info
+        obs, reward, terminated, truncated, info = self.env.step(executed)
+        self._obs = obs
+        info = dict(info)
+        info["uaq"] = _uaq_info(d, requested, executed)
+        return obs, reward, terminated, truncated, info
+
+
+class GuardedPolicy:
+    """``obs -> action``: ``policy(obs)`` when the Guard accepts obs, else the fallback.
+
+    ``policy`` defaults to the model's own greedy action. ``on_ood='noop'`` returns
+    ``noop_action``; 'fallback' the Guard's fallback. The last decision is kept in
+    ``self.last`` (the same fields as ``info["uaq"]``).
+    """
+
+    def __init__(
+        self,
+        guard: Guard,
+        policy: Callable[[np.ndarray], int] | None = None,
+        *,
+        on_ood: str = "fallback",
+        noop_action: int | None = None,
+    ) -> None:
+        if on_ood == "terminate":
+            raise ConfigError("a policy cannot end the episode; use 'fallback' or 'noop'")
+        _check_mode(on_ood, guard, noop_action, guard.artifact.n_actions)
+        self.guard = guard
+        self.policy = policy
+        self.on_ood = on_ood
+        self.noop_action = noop_action
+        self.last: dict[str, Any] | None = None
+
+    def __call__(self, obs) -> int:
+        d = self.guard.decide(obs)
+        requested = d.requested_action
+        if self.policy is not None:
+            requested = int(self.policy(obs))
+        if d.in_distribution:
+            executed = requested
+        elif self.on_ood == "noop":
+            executed = self.noop_action
+        else:
+            executed = d.action
+        self.last = _uaq_info(d, requested, executed)
+        return executed
+
+
+class GuardedVectorEnv(gym.vector.VectorWrapper):
+    """Vector-env variant of :class:`GuardedEnv` ('fallback' or 'noop'), one batched Guard call
+    per step. ``infos["uaq"]`` holds arrays over the sub-envs."""
+
+    def __init__(
+        self,
+        env: gym.vector.VectorEnv,
+        guard: Guard,
+        *,
+        on_ood: str = "fallback",
+        noop_action: int | None = None,
+    ) -> None:
+        space = env.single_action_space
+        if not isinstance(space, gym.spaces.Discrete):
+            raise ConfigError(f"GuardedVectorEnv needs Discrete actions, got {space}")
+        if on_ood == "terminate":
+            raise ConfigError("GuardedVectorEnv supports on_ood='fallback' or 'noop'")
+        _check_mode(on_ood, guard, noop_action, int(space.n))
+        if on_ood == "fallback" and guard.fallback_action is None:
+            # Every sub-env must get an action; a fallback policy that fails needs a backstop.
+            raise ConfigError("GuardedVectorEnv with on_ood='fallback' needs a fallback_action")
+        super().__init__(env)
+        self.guard = guard
+        self.on_ood = on_ood
+        self.noop_action = noop_action
+        self._obs: np.ndarray | None = None
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs = obs
+        return obs, info
+
+    def step(self, actions):
+        if self._obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        requested = np.asarray(actions, dtype=np.int64)
+        b = self.guard.decide_batch(self._obs)
+        executed = requested.copy()
+        ood = ~b.in_distribution
+        if self.on_ood == "noop":
+            executed[ood] = self.noop_action
+        else:
+            executed[ood] = b.action[ood]
+        obs, reward, terminated, truncated, info = self.env.step(executed)
+        self._obs = obs
+        info = dict(info)
+        info["uaq"] = {
+            "energy": b.energy,
+            "threshold": b.threshold,
+            "in_distribution": b.in_distribution,
+            "requested_action": requested,
+            "executed_action": executed,
+            "reason": b.reason,
+        }
+        return obs, reward, terminated, truncated, info
