@@ -231,6 +231,31 @@ def evaluate(
     )
 
 
+@app.command()
+def serve(
+    model: Annotated[str | None, typer.Option(help="ONNX file or bundled model name")] = None,
+    calibration: Annotated[Path | None, typer.Option(help="calibration JSON")] = None,
+    host: Annotated[str | None, typer.Option(help="bind address")] = None,
+    port: Annotated[int | None, typer.Option(help="port")] = None,
+    workers: Annotated[int | None, typer.Option(help="worker processes")] = None,
+    on_ood: Annotated[str | None, typer.Option(help="fallback | abstain")] = None,
+    fallback_action: Annotated[int | None, typer.Option(help="action on OOD states")] = None,
+) -> None:
+    """Serve the guarded model over HTTP (default: the bundled cartpole-energy-dqn).
+
+    Settings come from UAQ_* environment variables; flags override them."""
+    from uaq_monitor.errors import DependencyNotInstalled
+
+    try:
+        from uaq_monitor.serve.run import run_server
+        from uaq_monitor.serve.settings import Settings
+    except (ImportError, DependencyNotInstalled) as exc:
+        raise _fail(DependencyNotInstalled("fastapi/uvicorn", "serve")) from exc
+    flags = dict(model=model, calibration=calibration, host=host, port=port, workers=workers,
+                 on_ood=on_ood, fallback_action=fallback_action)  # fmt: skip
+    run_server(Settings(**{k: v for k, v in flags.items() if v is not None}))
+
+
 def main() -> None:
     app()
 

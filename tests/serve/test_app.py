@@ -1,0 +1,159 @@
+import json
+
+import pytest
+from fastapi.testclient import TestClient
+
+from uaq_monitor.artifact import bundled_dir
+from uaq_monitor.errors import ConfigError
+from uaq_monitor.serve import Settings, create_app
+
+ID = [0.0, 0.1, 0.0, 0.0]
+FAR = [5.0, 5.0, 5.0, 5.0]
+
+
+@pytest.fixture
+def client():
+    with TestClient(create_app(Settings(fallback_action=0, on_ood="fallback"))) as c:
+        yield c
+
+
+def sample(client, metric, **labels):
+    from prometheus_client.parser import text_string_to_metric_families
+
+    for fam in text_string_to_metric_families(client.get("/metrics").text):
+        for s in fam.samples:
+            if s.name == metric and all(s.labels.get(k) == v for k, v in labels.items()):
+                return s.value
+    return None
+
+
+def test_act_single_and_batch(client):
+    r = client.post("/v1/act", json={"observation": ID})
+    assert r.status_code == 200
+    body = r.json()
+    (d,) = body["decisions"]
+    assert d["in_distribution"] and d["action"] == d["requested_action"]
+    assert body["model"]["name"] == "cartpole-energy-dqn" and len(body["model"]["sha256"]) == 64
+    r = client.post("/v1/act", json={"observations": [ID, FAR]})
+    far = r.json()["decisions"][1]
+    assert (far["in_distribution"], far["fallback_used"], far["action"]) == (False, True, 0)
+    assert far["reason"] == "below_threshold" and far["energy"] < body["threshold"]
+
+
+def test_non_finite_components_are_fallback_decisions_not_errors(client):
+    raw = b'{"observations": [[NaN, 0, 0, 0], [0, Infinity, 0, 0], [0, 0, null, 0]]}'
+    r = client.post("/v1/act", content=raw, headers={"content-type": "application/json"})
+    assert r.status_code == 200
+    for d in r.json()["decisions"]:
+        assert d["reason"] == "non_finite_observation" and d["action"] == 0
+        assert d["energy"] is None and d["fallback_used"]
+    assert sample(client, "uaq_decisions_total", outcome="ood") == 3.0
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "message"),
+    [
+        ({"observation": [0.0, 0.1]}, 422, "shape [4], got [2]"),
+        ({"observation": ["a", 0, 0, 0]}, 422, "numbers or null"),
+        ({"observation": [True, 0, 0, 0]}, 422, "numbers or null"),
+        ({"observations": [ID, [0, 0]]}, 422, "ragged"),
+        ({"observation": ID, "observations": [ID]}, 422, "exactly one"),
+        ({}, 422, "exactly one"),
+        ({"obs": ID}, 422, "obs"),
+        ({"observations": [ID] * 1025}, 413, "max_batch 1024"),
+    ],
+)
+def test_bad_input_is_a_4xx_naming_what_was_expected(client, body, status, message):
+    r = client.post("/v1/act", json=body)
+    assert r.status_code == status and message in r.json()["detail"]
+
+
+def test_malformed_and_oversize_bodies(client):
+    r = client.post("/v1/act", content=b"{nope", headers={"content-type": "application/json"})
+    assert r.status_code == 422 and "JSON" in r.json()["detail"]
+    big = json.dumps({"observations": [ID] * 200_000}).encode()
+    r = client.post("/v1/act", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413
+
+
+def test_score_models_and_health(client):
+    r = client.post("/v1/score", json={"observations": [ID, FAR]})
+    e = r.json()["energies"]
+    assert e[0] > r.json()["threshold"] > e[1]
+    m = client.get("/v1/models").json()
+    assert m["metadata"]["score_direction"] == "higher_is_in_distribution"
+    assert m["calibration"]["tpr_target"] == 0.95
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").status_code == 200
+    assert client.get("/openapi.json").status_code == 200
+
+
+def test_open_inference_protocol(client):
+    assert client.get("/v2/health/live").status_code == 200
+    assert client.get("/v2/health/ready").json() == {"ready": True}
+    meta = client.get("/v2/models/cartpole-energy-dqn").json()
+    assert meta["inputs"][0] == {"name": "obs", "datatype": "FP32", "shape": [-1, 4]}
+    assert client.get("/v2/models/cartpole-energy-dqn/ready").status_code == 200
+    assert client.get("/v2/models/other").status_code == 404
+    req = {"inputs": [{"name": "obs", "shape": [2, 4], "datatype": "FP32", "data": ID + FAR}]}
+    out = {t["name"]: t for t in client.post("/v2/models/cartpole-energy-dqn/infer",
+                                             json=req).json()["outputs"]}  # fmt: skip
+    assert out["in_distribution"]["data"] == [True, False]
+    assert out["q_values"]["shape"] == [2, 2] and out["action"]["datatype"] == "INT64"
+    bad = {"inputs": [{"name": "obs", "shape": [1, 3], "datatype": "FP32", "data": [0, 0, 0]}]}
+    r = client.post("/v2/models/cartpole-energy-dqn/infer", json=bad)
+    assert r.status_code == 422 and "[B, 4]" in r.json()["detail"]
+    wrong = {"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "INT8", "data": ID}]}
+    assert client.post("/v2/models/cartpole-energy-dqn/infer", json=wrong).status_code == 422
+
+
+def test_metrics(client):
+    client.post("/v1/act", json={"observations": [ID, ID, FAR]})
+    assert sample(client, "uaq_decisions_total", outcome="in_distribution") == 2.0
+    assert sample(client, "uaq_decisions_total", outcome="ood") == 1.0
+    assert sample(client, "uaq_fallbacks_total") == 1.0
+    thr = sample(client, "uaq_threshold")
+    assert sample(client, "uaq_energy_bucket", le=str(round(thr, 6))) is not None  # an edge
+    assert sample(client, "uaq_energy_count") == 3.0
+    assert sample(client, "uaq_model_info", name="cartpole-energy-dqn") == 1.0
+    assert sample(client, "uaq_request_duration_seconds_count", endpoint="/v1/act") >= 1.0
+
+
+def test_bearer_token(tmp_path):
+    key = tmp_path / "key"
+    key.write_text("s3cret\n")
+    with TestClient(create_app(Settings(api_key_file=key))) as c:
+        assert c.post("/v1/act", json={"observation": ID}).status_code == 401
+        bad = {"Authorization": "Bearer wrong"}
+        assert c.post("/v1/act", json={"observation": ID}, headers=bad).status_code == 401
+        good = {"Authorization": "Bearer s3cret"}
+        assert c.post("/v1/act", json={"observation": ID}, headers=good).status_code == 200
+        assert c.get("/v2/models/cartpole-energy-dqn", headers=good).status_code == 200
+        assert c.get("/v2/models/cartpole-energy-dqn").status_code == 401
+        assert c.get("/healthz").status_code == 200 and c.get("/metrics").status_code == 200
+
+
+def test_hot_reload_rejects_a_bad_pair_and_keeps_serving(tmp_path):
+    model = tmp_path / "model.onnx"
+    model.write_bytes((bundled_dir() / "cartpole-energy-dqn" / "model.onnx").read_bytes())
+    cal = tmp_path / "calibration.json"
+    cal.write_text((bundled_dir() / "cartpole-energy-dqn" / "calibration.json").read_text())
+    s = Settings(model=str(model), calibration=cal, api_key="k", admin_reload=True)
+    auth = {"Authorization": "Bearer k"}
+    with TestClient(create_app(s)) as c:
+        served = c.post("/v1/act", json={"observation": ID}, headers=auth).json()["model"]
+        assert c.post("/admin/reload").status_code == 401
+        assert c.post("/admin/reload", headers=auth).status_code == 200
+        model.write_bytes(b"corrupt")  # a bad model arrives on disk
+        r = c.post("/admin/reload", headers=auth)
+        assert r.status_code == 409 and "not a loadable ONNX model" in r.json()["detail"]
+        assert c.post("/v1/act", json={"observation": ID}, headers=auth).status_code == 200
+        model.write_bytes((bundled_dir() / "cartpole-dqn" / "model.onnx").read_bytes())
+        r = c.post("/admin/reload", headers=auth)  # the old calibration does not pair with it
+        assert r.status_code == 409 and "recalibrate" in r.json()["detail"]
+        r = c.post("/v1/act", json={"observation": ID}, headers=auth)
+        assert r.status_code == 200 and r.json()["model"] == served  # the old pair serves on
+    with pytest.raises(ConfigError, match="api_key"):
+        create_app(Settings(admin_reload=True))
+    with TestClient(create_app(Settings())) as c:
+        assert c.post("/admin/reload").status_code == 404  # off by default

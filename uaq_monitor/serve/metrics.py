@@ -1,0 +1,114 @@
+"""Prometheus metrics of the service (and, optionally, the in-process wrappers).
+
+Names follow ``uaq_<what>_<unit>``; labels are bounded (outcome, endpoint, model). With
+``PROMETHEUS_MULTIPROC_DIR`` set, prometheus-client's multiprocess mode merges the values of
+all worker processes at scrape time.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+    multiprocess,
+)
+
+OUTCOMES = ("in_distribution", "ood", "error")
+#: Guard reasons -> decision outcome.
+OUTCOME_OF = {
+    "in_distribution": "in_distribution",
+    "below_threshold": "ood",
+    "non_finite_observation": "ood",
+    "non_finite_output": "error",
+    "inference_error": "error",
+}
+LATENCY_BUCKETS = (
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0,
+)  # fmt: skip
+
+
+def energy_buckets(id_quantiles: dict[str, float] | None, threshold: float) -> tuple[float, ...]:
+    """Histogram edges from the calibration's ID score quantiles, with the threshold as an edge,
+    plus a few edges below (where OOD states fall)."""
+    edges = {round(float(threshold), 6)}
+    if id_quantiles:
+        edges |= {round(float(v), 6) for v in id_quantiles.values()}
+    lo = min(edges)
+    spread = max(abs(lo), 1.0)
+    edges |= {round(lo - spread * m, 6) for m in (0.5, 1, 2, 4, 8)}
+    return tuple(sorted(edges))
+
+
+class Metrics:
+    """The service's metrics on ``registry`` (a fresh one per app, so tests can read them)."""
+
+    def __init__(self, registry: CollectorRegistry, buckets: tuple[float, ...]) -> None:
+        self.registry = registry
+        self.decisions = Counter(
+            "uaq_decisions_total", "Guard decisions by outcome.", ["outcome"], registry=registry
+        )
+        self.fallbacks = Counter(
+            "uaq_fallbacks_total", "OOD decisions that executed the fallback.", registry=registry
+        )
+        self.energy = Histogram(
+            "uaq_energy", "OOD score (energy) of scored observations; higher = ID.",
+            buckets=buckets, registry=registry,
+        )  # fmt: skip
+        self.threshold = Gauge(
+            "uaq_threshold", "Calibrated OOD threshold.", registry=registry,
+            multiprocess_mode="mostrecent",
+        )  # fmt: skip
+        self.tpr_target = Gauge(
+            "uaq_calibration_tpr_target", "Calibrated TPR on ID states (1 - false-alarm rate).",
+            registry=registry, multiprocess_mode="mostrecent",
+        )  # fmt: skip
+        self.request_seconds = Histogram(
+            "uaq_request_duration_seconds", "HTTP request latency.", ["endpoint"],
+            buckets=LATENCY_BUCKETS, registry=registry,
+        )  # fmt: skip
+        self.inference_seconds = Histogram(
+            "uaq_inference_duration_seconds", "Guard call latency.", buckets=LATENCY_BUCKETS,
+            registry=registry,
+        )  # fmt: skip
+        self.model_info = Gauge(
+            "uaq_model_info", "The served model (value 1).", ["name", "sha256", "algorithm"],
+            registry=registry, multiprocess_mode="mostrecent",
+        )  # fmt: skip
+        for outcome in OUTCOMES:
+            self.decisions.labels(outcome)
+
+    def set_model(self, summary: dict, threshold: float, tpr_target: float | None) -> None:
+        self.model_info.clear()
+        self.model_info.labels(summary["name"], summary["sha256"], summary["algorithm"]).set(1)
+        self.threshold.set(threshold)
+        if tpr_target is not None:
+            self.tpr_target.set(tpr_target)
+
+    def observe(self, reasons, energies, fallback_used) -> None:
+        for r in reasons:
+            self.decisions.labels(OUTCOME_OF.get(str(r), "error")).inc()
+        n_fb = int(np.count_nonzero(fallback_used))
+        if n_fb:
+            self.fallbacks.inc(n_fb)
+        for e in np.asarray(energies, dtype=np.float64):
+            if np.isfinite(e):
+                self.energy.observe(float(e))
+
+
+def multiprocess_dir() -> str | None:
+    return os.environ.get("PROMETHEUS_MULTIPROC_DIR") or None
+
+
+def render(registry: CollectorRegistry) -> bytes:
+    """The exposition text: this registry, or every worker's values in multiprocess mode."""
+    if multiprocess_dir():
+        merged = CollectorRegistry()
+        multiprocess.MultiProcessCollector(merged)
+        return generate_latest(merged)
+    return generate_latest(registry)

@@ -1,0 +1,39 @@
+"""Service settings: ``UAQ_*`` environment variables, overridable by ``uaq serve`` flags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Settings of one service process. Nothing is read from a request: no request can name a
+    file to load."""
+
+    model_config = SettingsConfigDict(env_prefix="UAQ_", extra="ignore")
+
+    model: str = Field("cartpole-energy-dqn", description="ONNX file or bundled model name")
+    calibration: Path | None = Field(None, description="calibration JSON (bundled: its own)")
+    threshold: float | None = Field(None, description="explicit threshold, overrides calibration")
+    on_ood: Literal["fallback", "abstain"] = "abstain"
+    fallback_action: int | None = Field(None, description="action taken on OOD states")
+    max_batch: int = Field(1024, ge=1, description="observations per request at most")
+    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="request body limit")
+    api_key: str | None = Field(None, description="bearer token required on /v1 and /v2")
+    api_key_file: Path | None = Field(None, description="file holding the bearer token")
+    admin_reload: bool = Field(False, description="enable POST /admin/reload (needs api_key)")
+    intra_op_threads: int = Field(1, ge=1)
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    workers: int = Field(1, ge=1)
+    drain_seconds: float = Field(5.0, ge=0, description="grace for in-flight requests")
+
+    def resolved_api_key(self) -> str | None:
+        if self.api_key:
+            return self.api_key
+        if self.api_key_file is not None:
+            return self.api_key_file.read_text(encoding="utf-8").strip() or None
+        return None
