@@ -1,0 +1,111 @@
+"""A real `uaq serve` process on a free loopback port (bounded requests, bounded time)."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+
+import pytest
+
+ID = [0.0, 0.1, 0.0, 0.0]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def request(url, body=None, timeout=5.0):
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(url, data=data, headers={"content-type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return r.status, r.read().decode()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read().decode()
+
+
+def start(tmp_path, *args, env=None):
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uaq_monitor.cli", "serve", "--port", str(port), *args],
+        env={**os.environ, **(env or {})},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            if request(base + "/readyz", timeout=1)[0] == 200:
+                return proc, base
+        except OSError:
+            pass
+        if proc.poll() is not None:
+            raise AssertionError(proc.stdout.read().decode())
+        time.sleep(0.2)
+    proc.kill()
+    raise AssertionError("server did not become ready in 30 s")
+
+
+def stop(proc):
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def test_uaq_serve_alone_serves_the_bundled_model(tmp_path):
+    proc, base = start(tmp_path)
+    try:
+        status, body = request(base + "/v1/act", {"observation": ID})
+        assert status == 200 and json.loads(body)["model"]["name"] == "cartpole-energy-dqn"
+        status, body = request(base + "/v1/act", {"observation": [1, 2]})
+        assert status == 422
+        assert "uaq_decisions_total" in request(base + "/metrics")[1]
+    finally:
+        stop(proc)
+
+
+def test_sigterm_drains_before_stopping(tmp_path):
+    proc, base = start(tmp_path, env={"UAQ_DRAIN_SECONDS": "2"})
+    try:
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(0.5)
+        assert request(base + "/readyz")[0] == 503  # not ready, still answering
+        assert request(base + "/v1/act", {"observation": ID})[0] == 200
+        # uvicorn re-raises the captured SIGTERM once it has shut down cleanly
+        assert proc.wait(timeout=20) in (0, -signal.SIGTERM)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.mark.slow
+def test_two_workers_merge_their_metrics(tmp_path):
+    prom = tmp_path / "prom"
+    prom.mkdir()
+    proc, base = start(tmp_path, "--workers", "2", env={"PROMETHEUS_MULTIPROC_DIR": str(prom)})
+    try:
+        n = 60
+        for _ in range(n):  # new connections: the kernel spreads them over both workers
+            assert request(base + "/v1/act", {"observation": ID})[0] == 200
+        time.sleep(0.2)
+        text = request(base + "/metrics")[1]
+        total = sum(
+            float(line.split()[-1])
+            for line in text.splitlines()
+            if line.startswith("uaq_decisions_total{")
+        )
+        assert total == n
+        pids = {p.name.split("_")[-1] for p in prom.glob("*.db")}
+        assert len(pids) >= 2  # both workers wrote metrics
+    finally:
+        stop(proc)
