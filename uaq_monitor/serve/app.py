@@ -92,9 +92,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         state.guard = guard  # one reference assignment: requests see the old or the new pair
 
+    # Load before serving: a bad model or calibration fails the start, not every request.
+    install(load_guard(settings))
+
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        install(await asyncio.to_thread(load_guard, settings))
         loop = asyncio.get_running_loop()
 
         async def on_sighup() -> None:
@@ -107,7 +109,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(on_sighup()))
         yield
-        state.draining = True
 
     async def reload(new: Settings | None = None) -> dict:
         cfg = new or Settings(**settings.model_dump())
