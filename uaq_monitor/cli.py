@@ -232,6 +232,34 @@ def evaluate(
 
 
 @app.command()
+def demo(
+    model: Annotated[str, typer.Option(help="CartPole model: file or bundled name")] = (
+        "cartpole-energy-dqn"
+    ),
+    episodes: Annotated[int, typer.Option(help="episodes per scenario")] = 10,
+    onset: Annotated[int, typer.Option(help="step at which the shift starts")] = 100,
+    seed: Annotated[int, typer.Option(help="first episode seed")] = 0,
+    png: Annotated[Path, typer.Option(help="energy-over-time plot")] = Path("uaq-demo.png"),
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> None:
+    """The bundled CartPole agent under the Guard, with shifts injected partway through
+    episodes: detection rate, delay, false alarms and return, per scenario."""
+    from uaq_monitor.errors import DependencyNotInstalled, UAQError
+
+    try:
+        from uaq_monitor.evaluation.demo import run_demo
+
+        _, table = run_demo(model, episodes=episodes, onset=onset, seed=seed, out_png=png,
+                            progress=progress)  # fmt: skip
+    except (UAQError, ValueError) as exc:
+        raise _fail(exc) from exc
+    except ImportError as exc:
+        raise _fail(DependencyNotInstalled(exc.name or "gymnasium", "train")) from exc
+    typer.echo(table)
+    typer.echo(f"wrote {png}")
+
+
+@app.command()
 def serve(
     model: Annotated[str | None, typer.Option(help="ONNX file or bundled model name")] = None,
     calibration: Annotated[Path | None, typer.Option(help="calibration JSON")] = None,

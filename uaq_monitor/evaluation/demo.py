@@ -1,0 +1,194 @@
+"""The guarded demo: the bundled CartPole agent under the Guard, with shifts injected partway
+through each episode, and a table of what the monitor caught.
+
+Per scenario and episode (seed s): the episode is played twice from the same seed, once by the
+agent alone and once under the Guard, whose fallback is a simple balancing controller
+(push towards where the pole falls). Reported per scenario:
+
+* detection rate: episodes with an alarm at or after the onset, among those still running at
+  the onset; * delay: median steps from the onset to that first alarm;
+* false alarms per 1,000 in-distribution steps: alarms before the onset;
+* the return with and without the guard.
+
+Alarms are given two ways: per state (the Guard's own decision: calibrated to flag 5% of ID
+states) and windowed (``WindowAlarm``: at least 3 of the last 5 states OOD).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from uaq_monitor.envs.shifts import SCENARIOS, ShiftedCartPole
+from uaq_monitor.runtime.alarm import WindowAlarm
+from uaq_monitor.runtime.guard import Guard
+
+
+def balance_controller(obs: np.ndarray) -> int:
+    """A fallback that needs no model: push the cart towards where the pole is falling."""
+    return int(obs[2] + 0.5 * obs[3] > 0.0)
+
+
+@dataclass
+class EpisodeTrace:
+    energy: list[float] = field(default_factory=list)
+    ood: list[bool] = field(default_factory=list)
+    window: list[bool] = field(default_factory=list)
+    guarded_return: float = 0.0
+    plain_return: float = 0.0
+
+
+def _first_alarm(flags: list[bool], onset: int) -> int | None:
+    hits = np.flatnonzero(np.asarray(flags[onset:], dtype=bool))
+    return int(hits[0]) if hits.size else None
+
+
+def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 500) -> EpisodeTrace:
+    import gymnasium as gym
+
+    tr = EpisodeTrace()
+    for guarded in (False, True):
+        env = ShiftedCartPole(gym.make("CartPole-v1", max_episode_steps=max_steps), scenario,
+                              onset, seed=seed)  # fmt: skip
+        obs, _ = env.reset(seed=seed)
+        alarm, total, done = WindowAlarm(), 0.0, False
+        while not done:
+            d = guard.decide(obs)
+            policy_action = d.requested_action
+            if policy_action is None:  # the model could not act on this observation
+                policy_action = balance_controller(np.nan_to_num(obs))
+            if guarded:
+                tr.energy.append(d.energy)
+                tr.ood.append(not d.in_distribution)
+                tr.window.append(alarm.update(not d.in_distribution))
+                action = (
+                    policy_action if d.in_distribution else balance_controller(np.nan_to_num(obs))
+                )
+            else:
+                action = policy_action
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        env.close()
+        if guarded:
+            tr.guarded_return = total
+        else:
+            tr.plain_return = total
+    return tr
+
+
+def summarise(traces: list[EpisodeTrace], onset: int, flags: str) -> dict[str, float]:
+    running = [t for t in traces if len(t.ood) > onset]
+    firsts = [_first_alarm(getattr(t, flags), onset) for t in running]
+    detected = [f for f in firsts if f is not None]
+    pre_steps = sum(min(len(t.ood), onset) for t in traces)
+    pre_alarms = sum(int(np.sum(getattr(t, flags)[:onset])) for t in traces)
+    return {
+        "detection_rate": len(detected) / len(running) if running else float("nan"),
+        "delay": float(np.median(detected)) if detected else float("nan"),
+        "false_alarms_per_1000": 1000.0 * pre_alarms / pre_steps if pre_steps else float("nan"),
+    }
+
+
+def run_demo(
+    model: str = "cartpole-energy-dqn",
+    *,
+    scenarios: tuple[str, ...] = SCENARIOS,
+    episodes: int = 10,
+    onset: int = 100,
+    seed: int = 0,
+    out_png: str | Path | None = "uaq-demo.png",
+    progress: bool = True,
+) -> tuple[list[dict], str]:
+    """Run the demo; returns the rows and the table (markdown) and writes the PNG."""
+    guard = Guard.load(model, on_ood="abstain")
+    if guard.artifact.metadata["env_id"] not in ("CartPole-v0", "CartPole-v1"):
+        raise ValueError(f"the demo drives CartPole; {model} was trained on "
+                         f"{guard.artifact.metadata['env_id']}")  # fmt: skip
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(scenarios) * episodes, unit="episode", desc="uaq demo")
+    rows, examples = [], {}
+    for sc in scenarios:
+        traces = []
+        for i in range(episodes):
+            traces.append(play(guard, sc, seed + i, onset))
+            if bar is not None:
+                bar.update()
+        examples[sc] = traces[0]
+        per_state = summarise(traces, onset, "ood")
+        windowed = summarise(traces, onset, "window")
+        rows.append({
+            "scenario": sc,
+            "episodes": episodes,
+            **{f"state_{k}": v for k, v in per_state.items()},
+            **{f"window_{k}": v for k, v in windowed.items()},
+            "return_plain": float(np.mean([t.plain_return for t in traces])),
+            "return_guarded": float(np.mean([t.guarded_return for t in traces])),
+        })  # fmt: skip
+    if bar is not None:
+        bar.close()
+    table = format_table(rows, guard, episodes, onset, seed)
+    if out_png is not None:
+        plot(examples, guard.threshold, onset, out_png)
+    return rows, table
+
+
+def format_table(rows: list[dict], guard: Guard, episodes: int, onset: int, seed: int) -> str:
+    def f(v: float, fmt: str) -> str:
+        return "-" if v != v else format(v, fmt)
+
+    lines = [
+        f"Model {guard.artifact.name} (threshold {guard.threshold:.2f}), CartPole-v1, "
+        f"{episodes} episodes per scenario (seeds {seed}..{seed + episodes - 1}), "
+        f"shift from step {onset}.",
+        "",
+        "| scenario | detected (state / 3-of-5) | delay, steps | false alarms per 1k ID steps"
+        " | return: agent alone | return: guarded |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['scenario']} | {f(r['state_detection_rate'], '.0%')} / "
+            f"{f(r['window_detection_rate'], '.0%')} | {f(r['state_delay'], '.0f')} / "
+            f"{f(r['window_delay'], '.0f')} | {f(r['state_false_alarms_per_1000'], '.1f')} / "
+            f"{f(r['window_false_alarms_per_1000'], '.1f')} | {r['return_plain']:.1f} | "
+            f"{r['return_guarded']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: str | Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(examples)
+    cols = min(4, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    for ax, (sc, tr) in zip(axes.flat, examples.items(), strict=False):
+        e = np.asarray(tr.energy, dtype=float)
+        ax.plot(np.arange(len(e)), e, lw=0.9, label="energy")
+        ax.axhline(threshold, color="tab:red", ls="--", lw=1, label="threshold")
+        ax.axvline(onset, color="k", ls=":", lw=1, label="shift onset")
+        finite = e[np.isfinite(e)]
+        if finite.size:  # keep the threshold in view; clip the far-OOD plunge
+            span = max(abs(threshold), 1.0)
+            lo = min(max(finite.min(), threshold - 4 * span), threshold - 0.05 * span)
+            hi = max(finite.max(), threshold) + 0.05 * span
+            ax.set_ylim(lo, hi)
+        ax.set_title(sc, fontsize=10)
+        ax.set_xlabel("step")
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("Energy over time (higher = in-distribution), first episode of each scenario")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
