@@ -10,7 +10,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import json
 import logging
+import math
 import signal
 import threading
 import time
@@ -22,6 +24,7 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
+from pydantic import ValidationError
 
 from uaq_monitor import __version__
 from uaq_monitor.errors import ArtifactError, CalibrationError, ConfigError, ObservationError
@@ -42,6 +45,52 @@ ERROR_STATUS: dict[type[Exception], int] = {
 }
 
 
+class BodyLimit:
+    """Reject bodies over ``max_bytes`` with 413, by Content-Length or while streaming."""
+
+    def __init__(self, app, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                if not value.isdigit():
+                    return await _problem(send, 400, "invalid Content-Length")
+                if int(value) > self.max_bytes:
+                    return await _problem(
+                        send, 413, f"body of {int(value)} bytes exceeds {self.max_bytes}"
+                    )
+        seen = 0
+
+        async def limited():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge
+            return msg
+
+        try:
+            return await self.app(scope, limited, send)
+        except _TooLarge:
+            return await _problem(send, 413, f"body exceeds {self.max_bytes} bytes")
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _problem(send, status: int, detail: str) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
 def load_guard(settings: Settings) -> Guard:
     return Guard.load(
         settings.model,
@@ -59,8 +108,8 @@ class State:
 
     settings: Settings
     guard: Guard | None = None
+    model_ref: dict | None = None
     draining: bool = False
-    inflight: int = 0
     reload_lock: threading.Lock = threading.Lock()
 
 
@@ -90,7 +139,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state.metrics.set_model(
             guard.artifact.summary(), guard.threshold, cal.tpr_target if cal else None
         )
-        state.guard = guard  # one reference assignment: requests see the old or the new pair
+        # One assignment of a (guard, model_ref) pair: a request sees the old or the new one.
+        state.model_ref = _model_ref(guard).model_dump()
+        state.guard = guard
 
     # Load before serving: a bad model or calibration fails the start, not every request.
     install(load_guard(settings))
@@ -141,34 +192,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             msgs.append(f"{loc or 'body'}: {e.get('msg')}")
         return JSONResponse({"detail": "; ".join(msgs)}, status_code=422)
 
-    # --- middleware: body limit, drain accounting, latency ------------------------------
+    # --- body limit: a pure ASGI middleware (BaseHTTPMiddleware costs a task per request) --
 
-    @app.middleware("http")
-    async def guard_requests(request: Request, call_next):
-        length = request.headers.get("content-length")
-        if length is not None:
-            if not length.isdigit():
-                return JSONResponse({"detail": "invalid Content-Length"}, status_code=400)
-            if int(length) > settings.max_body_bytes:
-                return JSONResponse(
-                    {"detail": f"body of {length} bytes exceeds {settings.max_body_bytes}"},
-                    status_code=413,
-                )
-        elif request.method in ("POST", "PUT", "PATCH"):
-            body = await request.body()  # chunked: bounded read
-            if len(body) > settings.max_body_bytes:
-                return JSONResponse(
-                    {"detail": f"body exceeds {settings.max_body_bytes} bytes"}, status_code=413
-                )
-        state.inflight += 1
-        t0 = time.perf_counter()
-        try:
-            return await call_next(request)
-        finally:
-            state.inflight -= 1
-            route = request.scope.get("route")
-            if hasattr(state, "metrics") and route is not None:
-                state.metrics.request_seconds.labels(route.path).observe(time.perf_counter() - t0)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
 
     # --- auth ---------------------------------------------------------------------------
 
@@ -188,7 +214,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     # --- /v1 ----------------------------------------------------------------------------
 
-    v1 = APIRouter(prefix="/v1", dependencies=[Depends(authorize)], tags=["v1"])
+    v1 = APIRouter(prefix="/v1", tags=["v1"])
 
     def _decide(guard: Guard, body: S.ActRequest):
         shape = guard.artifact.obs_shape
@@ -206,42 +232,116 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state.metrics.observe(b.reason, b.energy, b.fallback_used)
         return b
 
-    @v1.post("/act", response_model=S.ActResponse, responses={422: {"model": S.Problem}})
-    def act(body: S.ActRequest) -> S.ActResponse:
-        """Guarded actions for one observation or a batch."""
-        guard = current_guard()
-        b = _decide(guard, body)
-        decisions = [
-            S.DecisionOut(
-                action=None if b.action[i] < 0 else int(b.action[i]),
-                requested_action=None if b.requested_action[i] < 0 else int(b.requested_action[i]),
-                energy=_finite_or_none(b.energy[i]),
-                in_distribution=bool(b.in_distribution[i]),
-                fallback_used=bool(b.fallback_used[i]),
-                reason=str(b.reason[i]),
-            )
-            for i in range(len(b))
-        ]
-        return S.ActResponse(decisions=decisions, threshold=b.threshold, model=_model_ref(guard))
+    def _timed(endpoint: str, t0: float) -> None:
+        state.metrics.request_seconds.labels(endpoint).observe(time.perf_counter() - t0)
 
-    @v1.post("/score", response_model=S.ScoreResponse, responses={422: {"model": S.Problem}})
-    def score(body: S.ActRequest) -> S.ScoreResponse:
-        """OOD scores (energies) only; higher = in-distribution."""
-        guard = current_guard()
-        b = _decide(guard, body)
-        return S.ScoreResponse(
-            energies=[_finite_or_none(e) for e in b.energy],
-            threshold=b.threshold,
-            model=_model_ref(guard),
+    async def _parse(request: Request) -> S.ActRequest:
+        # Parsed by hand: FastAPI's typed-body machinery costs more than the model call.
+        # The request schema is still published (``openapi_extra`` below).
+        raw = await request.body()
+        try:
+            obj = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RequestValidationError(
+                [{"loc": ("body",), "msg": f"malformed JSON: {exc}", "type": "json_invalid"}]
+            ) from exc
+        try:
+            return S.ActRequest.model_validate(obj)
+        except ValidationError as exc:
+            raise RequestValidationError(exc.errors()) from exc
+
+    def _decision_dict(d) -> dict:
+        return {
+            "action": d.action,
+            "requested_action": d.requested_action,
+            "energy": d.energy if math.isfinite(d.energy) else None,
+            "in_distribution": d.in_distribution,
+            "fallback_used": d.fallback_used,
+            "reason": d.reason,
+        }
+
+    def _batch_dicts(b) -> list[dict]:
+        cols = zip(
+            b.action.tolist(),
+            b.requested_action.tolist(),
+            b.energy.tolist(),
+            b.in_distribution.tolist(),
+            b.fallback_used.tolist(),
+            b.reason.tolist(),
+            strict=True,
         )
+        return [
+            {
+                "action": None if a < 0 else a,
+                "requested_action": None if r < 0 else r,
+                "energy": e if math.isfinite(e) else None,
+                "in_distribution": i,
+                "fallback_used": f,
+                "reason": why,
+            }
+            for a, r, e, i, f, why in cols
+        ]
 
-    @v1.get("/models")
+    def _decide_one(guard: Guard, body: S.ActRequest):
+        x = S.to_array(body.observation, guard.artifact.obs_shape, batched=False)
+        t0 = time.perf_counter()
+        d = guard.decide(x)
+        state.metrics.inference_seconds.observe(time.perf_counter() - t0)
+        state.metrics.observe_one(d.reason, d.energy, d.fallback_used)
+        return d
+
+    body_doc = {
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": S.ActRequest.model_json_schema()}},
+        }
+    }
+    problems = {401: {"model": S.Problem}, 413: {"model": S.Problem}, 422: {"model": S.Problem}}
+
+    # Handlers are async (a model call takes microseconds: no thread hop) and write their JSON
+    # directly; the response models document the bodies in the OpenAPI schema.
+    @v1.post("/act", response_model=S.ActResponse, openapi_extra=body_doc, responses=problems)
+    async def act(request: Request) -> Response:
+        """Guarded actions for one observation or a batch."""
+        t0 = time.perf_counter()
+        authorize(request)
+        body = await _parse(request)
+        guard = current_guard()
+        if body.observation is not None:
+            decisions = [_decision_dict(_decide_one(guard, body))]
+        else:
+            decisions = _batch_dicts(_decide(guard, body))
+        out = {"decisions": decisions, "threshold": guard.threshold, "model": state.model_ref}
+        _timed("/v1/act", t0)
+        return Response(json.dumps(out), media_type="application/json")
+
+    @v1.post("/score", response_model=S.ScoreResponse, openapi_extra=body_doc,
+             responses=problems)  # fmt: skip
+    async def score(request: Request) -> Response:
+        """OOD scores (energies) only; higher = in-distribution."""
+        t0 = time.perf_counter()
+        authorize(request)
+        body = await _parse(request)
+        guard = current_guard()
+        if body.observation is not None:
+            energies = [_decide_one(guard, body).energy]
+        else:
+            energies = _decide(guard, body).energy.tolist()
+        out = {
+            "energies": [e if math.isfinite(e) else None for e in energies],
+            "threshold": guard.threshold,
+            "model": state.model_ref,
+        }
+        _timed("/v1/score", t0)
+        return Response(json.dumps(out), media_type="application/json")
+
+    @v1.get("/models", dependencies=[Depends(authorize)])
     def models() -> dict:
         """The served model's metadata and calibration summary."""
         guard = current_guard()
         cal = guard.calibration
         return {
-            "model": _model_ref(guard).model_dump(),
+            "model": state.model_ref,
             "metadata": guard.artifact.metadata,
             "threshold": guard.threshold,
             "on_ood": guard.on_ood,

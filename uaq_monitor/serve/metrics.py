@@ -7,6 +7,7 @@ all worker processes at scrape time.
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -90,9 +91,19 @@ class Metrics:
         if tpr_target is not None:
             self.tpr_target.set(tpr_target)
 
+    def observe_one(self, reason: str, energy: float, fallback_used: bool) -> None:
+        self.decisions.labels(OUTCOME_OF.get(reason, "error")).inc()
+        if fallback_used:
+            self.fallbacks.inc()
+        if math.isfinite(energy):
+            self.energy.observe(energy)
+
     def observe(self, reasons, energies, fallback_used) -> None:
-        for r in reasons:
-            self.decisions.labels(OUTCOME_OF.get(str(r), "error")).inc()
+        outcomes = [OUTCOME_OF.get(str(r), "error") for r in reasons]
+        for outcome in OUTCOMES:
+            n = outcomes.count(outcome)
+            if n:
+                self.decisions.labels(outcome).inc(n)
         n_fb = int(np.count_nonzero(fallback_used))
         if n_fb:
             self.fallbacks.inc(n_fb)
