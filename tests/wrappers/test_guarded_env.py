@@ -107,3 +107,22 @@ def test_vector_variant_decides_per_sub_env(guard):
     _, _, _, _, info = env.step(np.ones(3, np.int64))
     assert info["uaq"]["in_distribution"].tolist() == [True, False, True]
     assert info["uaq"]["executed_action"].tolist() == [1, 0, 1]
+
+
+def test_in_process_metrics_use_the_service_names(guard):
+    pytest.importorskip("prometheus_client")
+    from uaq_monitor.serve.metrics import Metrics
+
+    m = Metrics.for_guard(guard)
+    env = GuardedEnv(SensorFault(gym.make("CartPole-v1"), onset=5), guard, metrics=m)
+    obs, _ = env.reset(seed=0)
+    for _ in range(8):
+        obs, *_ = env.step(guard.decide(obs).requested_action)
+    get = m.registry.get_sample_value
+    ind = get("uaq_decisions_total", {"outcome": "in_distribution"})
+    ood = get("uaq_decisions_total", {"outcome": "ood"})
+    assert ind + ood == 8 and ood >= 1
+    assert get("uaq_fallbacks_total") == ood
+    assert get("uaq_threshold") == guard.threshold
+    assert get("uaq_model_info", {"name": "cartpole-energy-dqn", "sha256": guard.artifact.sha256,
+                                  "algorithm": "energy-dqn"}) == 1.0  # fmt: skip

@@ -84,6 +84,17 @@ class Metrics:
         for outcome in OUTCOMES:
             self.decisions.labels(outcome)
 
+    @classmethod
+    def for_guard(cls, guard, registry: CollectorRegistry | None = None) -> Metrics:
+        """Metrics for an in-process Guard (wrappers): the service's names, on ``registry``
+        (default: a fresh one; pass prometheus_client.REGISTRY to expose them with
+        ``prometheus_client.start_http_server``)."""
+        cal = guard.calibration
+        m = cls(registry or CollectorRegistry(),
+                energy_buckets(cal.id_quantiles if cal else None, guard.threshold))  # fmt: skip
+        m.set_model(guard.artifact.summary(), guard.threshold, cal.tpr_target if cal else None)
+        return m
+
     def set_model(self, summary: dict, threshold: float, tpr_target: float | None) -> None:
         self.model_info.clear()
         self.model_info.labels(summary["name"], summary["sha256"], summary["algorithm"]).set(1)

@@ -7,6 +7,9 @@
 * :class:`GuardedPolicy` is the same decision as a callable ``obs -> action`` for code that
   runs its own loop.
 * :class:`GuardedVectorEnv` is the vector-env variant, one batched Guard call per step.
+
+Each takes an optional ``metrics`` (``uaq_monitor.serve.metrics.Metrics.for_guard(guard)``,
+extra ``serve``): the service's Prometheus metrics, counted in-process.
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         *,
         on_ood: str = "fallback",
         noop_action: int | None = None,
+        metrics=None,
     ) -> None:
         if not isinstance(env.action_space, gym.spaces.Discrete):
             raise ConfigError(f"GuardedEnv needs a Discrete action space, got {env.action_space}")
@@ -85,6 +89,7 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
         gym.Wrapper.__init__(self, env)
         self.guard = guard
+        self.metrics = metrics
         self.on_ood = on_ood
         self.noop_action = None if noop_action is None else int(noop_action)
         self._obs: Any = None
@@ -102,6 +107,9 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise gym.error.ResetNeeded("call reset() before step()")
         requested = int(action)
         d = self.guard.decide(self._obs)
+        if self.metrics is not None:
+            fb = self.on_ood == "fallback" and d.fallback_used
+            self.metrics.observe_one(d.reason, d.energy, fb)
         if d.in_distribution:
             executed = requested
         elif self.on_ood == "fallback":
@@ -135,6 +143,7 @@ class GuardedPolicy:
         *,
         on_ood: str = "fallback",
         noop_action: int | None = None,
+        metrics=None,
     ) -> None:
         if on_ood == "terminate":
             raise ConfigError("a policy cannot end the episode; use 'fallback' or 'noop'")
@@ -143,10 +152,14 @@ class GuardedPolicy:
         self.policy = policy
         self.on_ood = on_ood
         self.noop_action = noop_action
+        self.metrics = metrics
         self.last: dict[str, Any] | None = None
 
     def __call__(self, obs) -> int:
         d = self.guard.decide(obs)
+        if self.metrics is not None:
+            fb = self.on_ood == "fallback" and d.fallback_used
+            self.metrics.observe_one(d.reason, d.energy, fb)
         requested = d.requested_action
         if self.policy is not None:
             requested = int(self.policy(obs))
@@ -171,6 +184,7 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         *,
         on_ood: str = "fallback",
         noop_action: int | None = None,
+        metrics=None,
     ) -> None:
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Discrete):
@@ -185,6 +199,7 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         self.guard = guard
         self.on_ood = on_ood
         self.noop_action = noop_action
+        self.metrics = metrics
         self._obs: np.ndarray | None = None
 
     def reset(self, *, seed=None, options=None):
@@ -197,6 +212,9 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
             raise gym.error.ResetNeeded("call reset() before step()")
         requested = np.asarray(actions, dtype=np.int64)
         b = self.guard.decide_batch(self._obs)
+        if self.metrics is not None:
+            fb = b.fallback_used if self.on_ood == "fallback" else np.zeros(len(b), bool)
+            self.metrics.observe(b.reason, b.energy, fb)
         executed = requested.copy()
         ood = ~b.in_distribution
         if self.on_ood == "noop":
