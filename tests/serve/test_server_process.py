@@ -109,3 +109,33 @@ def test_two_workers_merge_their_metrics(tmp_path):
         assert len(pids) >= 2  # both workers wrote metrics
     finally:
         stop(proc)
+
+
+def test_sighup_reloads_and_a_bad_pair_keeps_the_old_one(tmp_path):
+    from uaq_monitor.artifact import bundled_dir
+
+    model, cal = tmp_path / "model.onnx", tmp_path / "calibration.json"
+
+    def put(name):
+        model.write_bytes((bundled_dir() / name / "model.onnx").read_bytes())
+        cal.write_text((bundled_dir() / name / "calibration.json").read_text())
+
+    def served_sha(base):
+        return json.loads(request(base + "/v1/act", {"observation": ID})[1])["model"]["sha256"]
+
+    put("cartpole-energy-dqn")
+    proc, base = start(tmp_path, "--model", str(model), "--calibration", str(cal))
+    try:
+        first = served_sha(base)
+        model.write_bytes(b"garbage")
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(1.0)
+        assert served_sha(base) == first  # rejected: the old pair serves on
+        put("cartpole-dqn")
+        proc.send_signal(signal.SIGHUP)
+        deadline = time.monotonic() + 10
+        while served_sha(base) == first and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert served_sha(base) != first
+    finally:
+        stop(proc)
