@@ -121,10 +121,6 @@ def _model_ref(guard: Guard) -> S.ModelRef:
     )
 
 
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
-
-
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     state = State(settings=settings)
@@ -216,16 +212,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     v1 = APIRouter(prefix="/v1", tags=["v1"])
 
-    def _decide(guard: Guard, body: S.ActRequest):
-        shape = guard.artifact.obs_shape
-        if body.observations is not None:
-            if len(body.observations) > settings.max_batch:
-                raise HTTPException(
-                    413, f"batch of {len(body.observations)} exceeds max_batch {settings.max_batch}"
-                )
-            x = S.to_array(body.observations, shape, batched=True)
-        else:
-            x = S.to_array(body.observation, shape, batched=False)[None]
+    def _decide_batch(guard: Guard, body: S.ActRequest):
+        if len(body.observations) > settings.max_batch:
+            raise HTTPException(
+                413, f"batch of {len(body.observations)} exceeds max_batch {settings.max_batch}"
+            )
+        x = S.to_array(body.observations, guard.artifact.obs_shape, batched=True)
         t0 = time.perf_counter()
         b = guard.decide_batch(x)
         state.metrics.inference_seconds.observe(time.perf_counter() - t0)
@@ -310,7 +302,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if body.observation is not None:
             decisions = [_decision_dict(_decide_one(guard, body))]
         else:
-            decisions = _batch_dicts(_decide(guard, body))
+            decisions = _batch_dicts(_decide_batch(guard, body))
         out = {"decisions": decisions, "threshold": guard.threshold, "model": state.model_ref}
         _timed("/v1/act", t0)
         return Response(json.dumps(out), media_type="application/json")
@@ -326,7 +318,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if body.observation is not None:
             energies = [_decide_one(guard, body).energy]
         else:
-            energies = _decide(guard, body).energy.tolist()
+            energies = _decide_batch(guard, body).energy.tolist()
         out = {
             "energies": [e if math.isfinite(e) else None for e in energies],
             "threshold": guard.threshold,
