@@ -14,6 +14,16 @@ def test_serving_side_modules_import_no_torch():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+def test_service_and_wrappers_import_no_torch():
+    code = (
+        "import sys, uaq_monitor.serve, uaq_monitor.artifact, uaq_monitor.runtime.guard\n"
+        "assert 'torch' not in sys.modules and 'gymnasium' not in sys.modules\n"
+        "import uaq_monitor.wrappers\n"
+        "assert 'torch' not in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
 def test_missing_extra_names_the_pip_extra():
     try:
         require("surely_not_a_module_xyz", "train")

@@ -1,1 +1,2 @@
-"""The serving-side core: numpy (and, from the Guard on, onnxruntime) only. Imports no torch."""
+"""The serving-side core: numpy and onnxruntime only (never torch): the Guard, calibration,
+scoring, alarms and detection metrics."""
