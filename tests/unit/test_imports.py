@@ -15,6 +15,10 @@ def test_serving_side_modules_import_no_torch():
 
 
 def test_service_and_wrappers_import_no_torch():
+    import pytest
+
+    pytest.importorskip("fastapi")
+    pytest.importorskip("gymnasium")
     code = (
         "import sys, uaq_monitor.serve, uaq_monitor.artifact, uaq_monitor.runtime.guard\n"
         "assert 'torch' not in sys.modules and 'gymnasium' not in sys.modules\n"
