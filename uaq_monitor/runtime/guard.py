@@ -39,6 +39,7 @@ REASONS = (
     "inference_error",
 )
 ON_OOD = ("fallback", "abstain")
+_REASON_DTYPE = f"<U{max(map(len, REASONS))}"
 
 
 class Decision(NamedTuple):
@@ -276,13 +277,13 @@ class Guard:
         action = np.full(b, -1, np.int64)
         requested = np.full(b, -1, np.int64)
         energy = np.full(b, np.nan)
-        reason = np.full(b, "in_distribution", dtype=object)
+        reason = np.full(b, "in_distribution", dtype=_REASON_DTYPE)
         finite_obs = np.isfinite(x).reshape(b, -1).all(axis=1) if b else np.zeros(0, bool)
         reason[~finite_obs] = "non_finite_observation"
         rows = np.flatnonzero(finite_obs)
         if rows.size:
             try:
-                a, e = self._run(self._outputs, {"obs": x[rows]})
+                a, e = self._run(self._outputs, {"obs": x if rows.size == b else x[rows]})
             except Exception as exc:
                 if self.strict:
                     raise UAQError(f"inference failed: {exc}") from exc
@@ -299,14 +300,21 @@ class Guard:
         action[in_dist] = requested[in_dist]
         fallback_used = np.zeros(b, bool)
         if self.on_ood == "fallback":
-            for i in np.flatnonzero(~in_dist):
-                fb = self._fallback(x[i])
-                if fb is not None:
-                    action[i], fallback_used[i] = fb, True
+            ood_rows = np.flatnonzero(~in_dist)
+            if self.fallback_policy is None:  # one assignment for the whole batch
+                if self.fallback_action is not None:
+                    action[ood_rows] = self.fallback_action
+                    fallback_used[ood_rows] = True
+            else:
+                for i in ood_rows:
+                    fb = self._fallback(x[i])
+                    if fb is not None:
+                        action[i], fallback_used[i] = fb, True
+        names, counts = np.unique(reason, return_counts=True)
         with self._lock:
-            self._counts.update(reason.tolist())
+            self._counts.update(dict(zip(names.tolist(), counts.tolist(), strict=True)))
         return BatchDecision(
-            action, requested, energy, self.threshold, in_dist, fallback_used, reason.astype(str)
+            action, requested, energy, self.threshold, in_dist, fallback_used, reason
         )
 
     def __call__(self, obs) -> int | None:
