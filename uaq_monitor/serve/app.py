@@ -23,6 +23,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
 from pydantic import ValidationError
 
@@ -43,6 +44,23 @@ ERROR_STATUS: dict[type[Exception], int] = {
     CalibrationError: 409,
     ConfigError: 409,
 }
+
+
+class RequestOnlyRoute(APIRoute):
+    """A route whose endpoint takes the Request and returns a Response, called directly.
+
+    FastAPI's parameter and dependency resolution costs more than a model call; the hot
+    endpoints parse and authorise by hand. The route keeps its OpenAPI description
+    (``openapi_extra``, ``response_model``), and its exceptions reach the app's handlers.
+    """
+
+    def get_route_handler(self):
+        endpoint = self.endpoint
+
+        async def handler(request: Request) -> Response:
+            return await endpoint(request)
+
+        return handler
 
 
 class BodyLimit:
@@ -292,7 +310,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     # Handlers are async (a model call takes microseconds: no thread hop) and write their JSON
     # directly; the response models document the bodies in the OpenAPI schema.
-    @v1.post("/act", response_model=S.ActResponse, openapi_extra=body_doc, responses=problems)
     async def act(request: Request) -> Response:
         """Guarded actions for one observation or a batch."""
         t0 = time.perf_counter()
@@ -307,8 +324,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         _timed("/v1/act", t0)
         return Response(json.dumps(out), media_type="application/json")
 
-    @v1.post("/score", response_model=S.ScoreResponse, openapi_extra=body_doc,
-             responses=problems)  # fmt: skip
     async def score(request: Request) -> Response:
         """OOD scores (energies) only; higher = in-distribution."""
         t0 = time.perf_counter()
@@ -326,6 +341,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         }
         _timed("/v1/score", t0)
         return Response(json.dumps(out), media_type="application/json")
+
+    for path, endpoint, model in (("/act", act, S.ActResponse), ("/score", score, S.ScoreResponse)):
+        v1.add_api_route(
+            path, endpoint, methods=["POST"], response_model=model, openapi_extra=body_doc,
+            responses=problems, route_class_override=RequestOnlyRoute,
+        )  # fmt: skip
 
     @v1.get("/models", dependencies=[Depends(authorize)])
     def models() -> dict:
