@@ -243,7 +243,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return b
 
     def _timed(endpoint: str, t0: float) -> None:
-        state.metrics.request_seconds.labels(endpoint).observe(time.perf_counter() - t0)
+        state.metrics.request_timer(endpoint).observe(time.perf_counter() - t0)
 
     async def _parse(request: Request) -> S.ActRequest:
         # Parsed by hand: FastAPI's typed-body machinery costs more than the model call.

@@ -81,8 +81,15 @@ class Metrics:
             "uaq_model_info", "The served model (value 1).", ["name", "sha256", "algorithm"],
             registry=registry, multiprocess_mode="mostrecent",
         )  # fmt: skip
-        for outcome in OUTCOMES:
-            self.decisions.labels(outcome)
+        # Children bound once: labels() takes a lock and a dict lookup on every call.
+        self._decision = {o: self.decisions.labels(o) for o in OUTCOMES}
+        self._request: dict[str, Histogram] = {}
+
+    def request_timer(self, endpoint: str) -> Histogram:
+        child = self._request.get(endpoint)
+        if child is None:
+            child = self._request[endpoint] = self.request_seconds.labels(endpoint)
+        return child
 
     @classmethod
     def for_guard(cls, guard, registry: CollectorRegistry | None = None) -> Metrics:
@@ -103,7 +110,7 @@ class Metrics:
             self.tpr_target.set(tpr_target)
 
     def observe_one(self, reason: str, energy: float, fallback_used: bool) -> None:
-        self.decisions.labels(OUTCOME_OF.get(reason, "error")).inc()
+        self._decision[OUTCOME_OF.get(reason, "error")].inc()
         if fallback_used:
             self.fallbacks.inc()
         if math.isfinite(energy):
@@ -114,7 +121,7 @@ class Metrics:
         for outcome in OUTCOMES:
             n = outcomes.count(outcome)
             if n:
-                self.decisions.labels(outcome).inc(n)
+                self._decision[outcome].inc(n)
         n_fb = int(np.count_nonzero(fallback_used))
         if n_fb:
             self.fallbacks.inc(n_fb)
