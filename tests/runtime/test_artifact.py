@@ -1,7 +1,7 @@
 import json
 
 import pytest
-from conftest import linear_model, metadata
+from tiny_onnx import linear_model, metadata
 
 from uaq_monitor.artifact import load_artifact
 from uaq_monitor.errors import ArtifactError

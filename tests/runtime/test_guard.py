@@ -4,7 +4,7 @@ import threading
 
 import numpy as np
 import pytest
-from conftest import energy_of, linear_model
+from tiny_onnx import energy_of, linear_model
 
 from uaq_monitor import Guard
 from uaq_monitor.errors import CalibrationError, ConfigError, ObservationError, UAQError

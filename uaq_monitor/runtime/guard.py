@@ -39,7 +39,8 @@ REASONS = (
     "inference_error",
 )
 ON_OOD = ("fallback", "abstain")
-_REASON_DTYPE = f"<U{max(map(len, REASONS))}"
+_CODE = {r: i for i, r in enumerate(REASONS)}
+_REASON_ARRAY = np.array(REASONS)
 
 
 class Decision(NamedTuple):
@@ -277,9 +278,11 @@ class Guard:
         action = np.full(b, -1, np.int64)
         requested = np.full(b, -1, np.int64)
         energy = np.full(b, np.nan)
-        reason = np.full(b, "in_distribution", dtype=_REASON_DTYPE)
+        # Reasons as small integer codes (indices into REASONS) until the end: comparing and
+        # counting strings costs more than the model call on large batches.
+        code = np.zeros(b, np.int8)
         finite_obs = np.isfinite(x).reshape(b, -1).all(axis=1) if b else np.zeros(0, bool)
-        reason[~finite_obs] = "non_finite_observation"
+        code[~finite_obs] = _CODE["non_finite_observation"]
         rows = np.flatnonzero(finite_obs)
         if rows.size:
             try:
@@ -287,16 +290,16 @@ class Guard:
             except Exception as exc:
                 if self.strict:
                     raise UAQError(f"inference failed: {exc}") from exc
-                reason[rows] = "inference_error"
+                code[rows] = _CODE["inference_error"]
             else:
                 requested[rows] = a
                 energy[rows] = e
                 bad = ~np.isfinite(e)
                 if bad.any() and self.strict:
                     raise UAQError("model returned non-finite scores")
-                reason[rows[bad]] = "non_finite_output"
-                reason[rows[~bad & (e < self.threshold)]] = "below_threshold"
-        in_dist = reason == "in_distribution"
+                code[rows[bad]] = _CODE["non_finite_output"]
+                code[rows[~bad & (e < self.threshold)]] = _CODE["below_threshold"]
+        in_dist = code == 0
         action[in_dist] = requested[in_dist]
         fallback_used = np.zeros(b, bool)
         if self.on_ood == "fallback":
@@ -310,9 +313,10 @@ class Guard:
                     fb = self._fallback(x[i])
                     if fb is not None:
                         action[i], fallback_used[i] = fb, True
-        names, counts = np.unique(reason, return_counts=True)
+        counts = np.bincount(code, minlength=len(REASONS)).tolist()
         with self._lock:
-            self._counts.update(dict(zip(names.tolist(), counts.tolist(), strict=True)))
+            self._counts.update({r: n for r, n in zip(REASONS, counts, strict=True) if n})
+        reason = _REASON_ARRAY[code]
         return BatchDecision(
             action, requested, energy, self.threshold, in_dist, fallback_used, reason
         )
