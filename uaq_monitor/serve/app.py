@@ -17,7 +17,7 @@ import signal
 import threading
 import time
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
@@ -126,7 +126,7 @@ class State:
 
     settings: Settings
     guard: Guard | None = None
-    model_ref: dict | None = None
+    refs: dict = field(default_factory=dict)  # model sha256 -> the "model" object of responses
     draining: bool = False
     reload_lock: threading.Lock = threading.Lock()
 
@@ -153,8 +153,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state.metrics.set_model(
             guard.artifact.summary(), guard.threshold, cal.tpr_target if cal else None
         )
-        # One assignment of a (guard, model_ref) pair: a request sees the old or the new one.
-        state.model_ref = _model_ref(guard).model_dump()
+        # One assignment swaps the pair: a request that took the old guard answers with the
+        # old guard's threshold and model reference throughout.
+        state.refs[guard.artifact.sha256] = _model_ref(guard).model_dump()
         state.guard = guard
 
     # Load before serving: a bad model or calibration fails the start, not every request.
@@ -320,7 +321,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             decisions = [_decision_dict(_decide_one(guard, body))]
         else:
             decisions = _batch_dicts(_decide_batch(guard, body))
-        out = {"decisions": decisions, "threshold": guard.threshold, "model": state.model_ref}
+        out = {
+            "decisions": decisions,
+            "threshold": guard.threshold,
+            "model": state.refs[guard.artifact.sha256],
+        }
         _timed("/v1/act", t0)
         return Response(json.dumps(out), media_type="application/json")
 
@@ -337,7 +342,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         out = {
             "energies": [e if math.isfinite(e) else None for e in energies],
             "threshold": guard.threshold,
-            "model": state.model_ref,
+            "model": state.refs[guard.artifact.sha256],
         }
         _timed("/v1/score", t0)
         return Response(json.dumps(out), media_type="application/json")
@@ -354,7 +359,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         guard = current_guard()
         cal = guard.calibration
         return {
-            "model": state.model_ref,
+            "model": state.refs[guard.artifact.sha256],
             "metadata": guard.artifact.metadata,
             "threshold": guard.threshold,
             "on_ood": guard.on_ood,
