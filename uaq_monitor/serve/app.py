@@ -126,6 +126,7 @@ class State:
 
     settings: Settings
     guard: Guard | None = None
+    metrics: Metrics | None = None
     refs: dict = field(default_factory=dict)  # model sha256 -> the "model" object of responses
     draining: bool = False
     reload_lock: threading.Lock = threading.Lock()
@@ -147,7 +148,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     def install(guard: Guard) -> None:
         cal = guard.calibration
-        if not hasattr(state, "metrics"):
+        if state.metrics is None:
             buckets = energy_buckets(cal.id_quantiles if cal else None, guard.threshold)
             state.metrics = Metrics(registry, buckets)
         state.metrics.set_model(
