@@ -61,3 +61,25 @@ def test_numpy_actor_matches_torch_greedy():
         want = net.q_values(torch.from_numpy(obs)).argmax(1).numpy()
         assert [act(o) for o in obs] == want.tolist()
     assert numpy_actor(QNetwork((4, 36, 36), np.uint8, 3)) is None
+
+
+def test_clip_grad_norm_equals_torch():
+    from uaq_monitor.train.trainer import clip_grad_norm
+
+    torch.manual_seed(0)
+    for scale in (0.01, 100.0):  # below and above the clip
+        a = [torch.randn(5, 3, requires_grad=True), torch.randn(7, requires_grad=True)]
+        b = [t.detach().clone().requires_grad_() for t in a]
+        for x, y in zip(a, b, strict=True):
+            x.grad = torch.randn_like(x) * scale
+            y.grad = x.grad.clone()
+        clip_grad_norm(a, 10.0)
+        torch.nn.utils.clip_grad_norm_(b, 10.0)
+        assert all(torch.equal(x.grad, y.grad) for x, y in zip(a, b, strict=True))
+
+
+def test_direct_mlp_path_equals_the_modules():
+    torch.manual_seed(0)
+    net = QNetwork((4,), np.float32, 2)
+    x = torch.randn(9, 4)
+    assert torch.equal(net(x), net.head(net.torso(x)))

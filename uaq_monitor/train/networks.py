@@ -100,9 +100,25 @@ class QNetwork(nn.Module):
         self.n_quantiles = int(n_quantiles)
         self.torso, width = make_torso(tuple(obs_shape), obs_dtype, net, hidden_sizes)
         self.head = nn.Linear(width, self.n_actions * self.n_quantiles)
+        # A float vector MLP runs its layers directly (F.linear / relu on the same weights):
+        # the training step is small enough that module-call overhead shows.
+        self._plain_mlp = len(obs_shape) == 1 and all(
+            isinstance(m, (nn.Flatten, nn.Linear, nn.ReLU)) for m in self.torso
+        )
+
+    def _features(self, obs: torch.Tensor) -> torch.Tensor:
+        if not self._plain_mlp or obs.dim() != 2:
+            return self.torso(obs)
+        h = obs
+        for m in self.torso:
+            if isinstance(m, nn.Linear):
+                h = torch.nn.functional.linear(h, m.weight, m.bias)
+            elif isinstance(m, nn.ReLU):
+                h = torch.relu(h)
+        return h
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        out = self.head(self.torso(obs))
+        out = self.head(self._features(obs))
         if self.n_quantiles == 1:
             return out  # [B, A]
         return out.view(-1, self.n_quantiles, self.n_actions)  # [B, N, A]

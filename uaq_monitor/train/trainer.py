@@ -157,7 +157,7 @@ class _Learner:
             self.params, lr=config.learning_rate, eps=config.adam_eps, fused=True
         )
         # Per-step losses, read once per log row (a .item() per step would sync every step).
-        self.losses: list[torch.Tensor] = []  # [td, reg]
+        self.losses: list[tuple[torch.Tensor, torch.Tensor | None]] = []  # (td, reg)
         self.last_energy = (float("nan"), float("nan"))  # mean energy of the last ID/OOD batch
         self._last_out: tuple[torch.Tensor, torch.Tensor | None] | None = None
 
@@ -240,26 +240,37 @@ class _Learner:
             reg = energy_regularizer(q_from_output(out_ood), c.e_out)
             loss = td + c.reg_weight * reg
         else:
-            reg = torch.zeros(())
+            reg = None
             loss = td
-        self.optimizer.zero_grad(set_to_none=True)
+        for p in self.params:
+            p.grad = None
         loss.backward()
         if c.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(self.params, c.max_grad_norm, foreach=True)
+            clip_grad_norm(self.params, c.max_grad_norm)
         self.optimizer.step()
-        self.losses.append(torch.stack([td.detach(), reg.detach()]))
+        self.losses.append((td.detach(), reg))
         self._last_out = (out.detach(), None if out_ood is None else out_ood.detach())
 
     def pop_stats(self) -> dict[str, float]:
         """Mean losses since the last call, and the mean energies of the last ID / OOD batch."""
         if not self.losses:
             return {}
-        td, reg = torch.stack(self.losses).mean(dim=0).tolist()
+        td = torch.stack([t for t, _ in self.losses]).mean().item()
+        regs = [r.detach() for _, r in self.losses if r is not None]
+        reg = torch.stack(regs).mean().item() if regs else 0.0
         self.losses.clear()
         out, out_ood = self._last_out
         e_id = energy(q_from_output(out)).mean().item()
         e_ood = float("nan") if out_ood is None else energy(q_from_output(out_ood)).mean().item()
         return {"td_loss": td, "reg_loss": reg, "energy_id": e_id, "energy_ood": e_ood}
+
+
+def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> None:
+    """``torch.nn.utils.clip_grad_norm_`` for CPU float32 parameters (the same operations, in
+    the same order), without its per-call grouping of tensors by device and dtype."""
+    grads = [p.grad for p in params if p.grad is not None]
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2.0)), 2.0)
+    torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
 
 
 def _rows(batch: ReplayBatch, lo: int, hi: int) -> ReplayBatch:
