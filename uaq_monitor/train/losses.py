@@ -36,7 +36,8 @@ def energy_regularizer(q_ood: torch.Tensor, e_out: float) -> torch.Tensor:
     Its gradient w.r.t. ``Q(s~, a)`` is ``2 * max(E_neg - E_out, 0) * softmax(Q(s~))_a / B_ood``
     (eq. 10 with P{s~ in U} = 1 / B_ood): zero once every OOD energy is at or below E_out.
     """
-    excess = torch.relu(energy(q_ood) - e_out)  # [B_ood]
+    e = energy(q_ood)  # [B_ood]
+    excess = torch.relu(e - e_out if e_out != 0.0 else e)  # x - 0 is exact: skip the op
     return (excess * excess).mean()
 
 
