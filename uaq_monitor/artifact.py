@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -113,11 +114,11 @@ class ModelArtifact:
             raise ArtifactError(f"{state['path']} changed since it was loaded")
         self.__dict__.update(state, session=fresh.session)
 
-    @property
+    @cached_property
     def obs_shape(self) -> tuple[int, ...]:
         return tuple(int(d) for d in self.metadata["observation"]["shape"])
 
-    @property
+    @cached_property
     def n_actions(self) -> int:
         return int(self.metadata["n_actions"])
 
