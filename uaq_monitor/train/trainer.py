@@ -158,7 +158,6 @@ class _Learner:
         )
         # Per-step losses, read once per log row (a .item() per step would sync every step).
         self.losses: list[tuple[torch.Tensor, torch.Tensor | None]] = []  # (td, reg)
-        self.last_energy = (float("nan"), float("nan"))  # mean energy of the last ID/OOD batch
         self._last_out: tuple[torch.Tensor, torch.Tensor | None] | None = None
 
     def _targets(self, b: ReplayBatch, next_a: torch.Tensor | None = None) -> torch.Tensor:
