@@ -129,7 +129,7 @@ class State:
     metrics: Metrics | None = None
     refs: dict = field(default_factory=dict)  # model sha256 -> the "model" object of responses
     draining: bool = False
-    reload_lock: threading.Lock = threading.Lock()
+    reload_lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 def _model_ref(guard: Guard) -> S.ModelRef:
