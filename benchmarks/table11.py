@@ -75,7 +75,7 @@ def table(rows: list[dict], env_id: str, steps: int, seeds: list[int]) -> str:
         "(ensemble: -Var_k Q_k(s, a_max)); higher = in-distribution. Mean ± std over seeds.",
         "",
         "| Method | FPR95 ↓ | AUROC ↑ | AUPR-In ↑ | Return "
-        "| Paper FPR95 / AUROC / return | steps/s |",
+        "| Paper (CartPole-v0) FPR95 / AUROC / return | steps/s |",
         "|---|---|---|---|---|---|---|",
     ]
     for algo in METHODS:
