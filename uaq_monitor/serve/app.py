@@ -262,6 +262,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         except ValidationError as exc:
             raise RequestValidationError(exc.errors()) from exc
 
+    async def _begin(request: Request) -> tuple[float, S.ActRequest, Guard]:
+        """Start of every hot request: the clock, the token, the body, the serving guard."""
+        t0 = time.perf_counter()
+        authorize(request)
+        return t0, await _parse(request), current_guard()
+
     def _decision_dict(d) -> dict:
         return {
             "action": d.action,
@@ -314,10 +320,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # directly; the response models document the bodies in the OpenAPI schema.
     async def act(request: Request) -> Response:
         """Guarded actions for one observation or a batch."""
-        t0 = time.perf_counter()
-        authorize(request)
-        body = await _parse(request)
-        guard = current_guard()
+        t0, body, guard = await _begin(request)
         if body.observation is not None:
             decisions = [_decision_dict(_decide_one(guard, body))]
         else:
@@ -332,10 +335,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     async def score(request: Request) -> Response:
         """OOD scores (energies) only; higher = in-distribution."""
-        t0 = time.perf_counter()
-        authorize(request)
-        body = await _parse(request)
-        guard = current_guard()
+        t0, body, guard = await _begin(request)
         if body.observation is not None:
             energies = [_decide_one(guard, body).energy]
         else:
