@@ -103,6 +103,9 @@ def test_open_inference_protocol(client):
     bad = {"inputs": [{"name": "obs", "shape": [1, 3], "datatype": "FP32", "data": [0, 0, 0]}]}
     r = client.post("/v2/models/cartpole-energy-dqn/infer", json=bad)
     assert r.status_code == 422 and "[B, 4]" in r.json()["detail"]
+    twice = {"inputs": [req["inputs"][0], req["inputs"][0]]}
+    r = client.post("/v2/models/cartpole-energy-dqn/infer", json=twice)
+    assert r.status_code == 422 and "exactly one input" in r.json()["detail"]
     wrong = {"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "INT8", "data": ID}]}
     assert client.post("/v2/models/cartpole-energy-dqn/infer", json=wrong).status_code == 422
 

@@ -421,9 +421,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
              dependencies=[Depends(authorize)])  # fmt: skip
     def infer(name: str, body: S.InferRequest) -> S.InferResponse:
         guard = _named(name)
-        (tensor,) = [t for t in body.inputs if t.name == "obs"] or [None]
-        if tensor is None:
-            raise HTTPException(422, "input 'obs' is required")
+        named = [t for t in body.inputs if t.name == "obs"]
+        if len(named) != 1:
+            raise HTTPException(422, f"exactly one input 'obs' is required, got {len(named)}")
+        tensor = named[0]
         if tensor.datatype != "FP32":
             raise HTTPException(422, f"input 'obs' must be FP32, got {tensor.datatype}")
         shape = guard.artifact.obs_shape
