@@ -5,8 +5,9 @@
 Needs Debian's ``wrk``. Starts, on free loopback ports and one worker each: (a) a bare async
 FastAPI app whose POST endpoint returns a constant, (b) ``uaq serve`` with the bundled model.
 Each is loaded by wrk (2 threads, bounded duration) with single-observation requests, then
-(b) also with 256 observations per request. Prints requests/s and p50 / p99 latency (medians
-over repeats) and the ratio act / bare (target >= 0.8x).
+(b) also with 256 observations per request; and (c) a framework-free ASGI app returning the
+same constant, the floor under both. Prints requests/s and p50 / p99 latency (medians over
+repeats) and the ratio act / bare FastAPI (target >= 0.8x).
 """
 
 from __future__ import annotations
@@ -36,6 +37,23 @@ BARE = textwrap.dedent(
     @app.get("/readyz")
     async def ready():
         return {"ready": True}
+    """
+)
+# The floor under both: uvicorn with no framework at all (uaq's /v1/act and /v1/score are
+# answered ahead of FastAPI's middleware and router, so this shows what is left to gain).
+RAW = textwrap.dedent(
+    """
+    import json
+    BODY = json.dumps({"action": 0}).encode()
+    HEADERS = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(BODY))]
+    async def app(scope, receive, send):
+        if scope["type"] != "http":
+            return
+        more = True
+        while more:
+            more = (await receive()).get("more_body", False)
+        await send({"type": "http.response.start", "status": 200, "headers": HEADERS})
+        await send({"type": "http.response.body", "body": BODY})
     """
 )
 
@@ -104,19 +122,24 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp())
     (tmp / "bare_app.py").write_text(BARE)
-    p_bare, p_act = free_port(), free_port()
+    (tmp / "raw_app.py").write_text(RAW)
+    p_bare, p_raw, p_act = free_port(), free_port(), free_port()
     uv = ["--host", "127.0.0.1", "--log-level", "warning", "--workers", "1"]
     bare = subprocess.Popen([sys.executable, "-m", "uvicorn", "bare_app:app", "--port",
                              str(p_bare), *uv], cwd=tmp)  # fmt: skip
+    raw = subprocess.Popen([sys.executable, "-m", "uvicorn", "raw_app:app", "--port",
+                            str(p_raw), *uv], cwd=tmp)  # fmt: skip
     act = subprocess.Popen([sys.executable, "-m", "uaq_monitor.cli", "serve", "--port",
                             str(p_act)])  # fmt: skip
     try:
         wait_ready(f"http://127.0.0.1:{p_bare}/readyz", bare)
         wait_ready(f"http://127.0.0.1:{p_act}/readyz", act)
+        wait_ready(f"http://127.0.0.1:{p_raw}/", raw)
         one = lua({"observation": [0.0, 0.1, 0.0, 0.0]}, tmp, "one")
         many = lua({"observations": [[0.0, 0.1, 0.0, 0.0]] * 256}, tmp, "many")
         runs = {
             "bare FastAPI (constant)": (f"http://127.0.0.1:{p_bare}/v1/act", one),
+            "bare ASGI, no framework (constant)": (f"http://127.0.0.1:{p_raw}/v1/act", one),
             "uaq /v1/act, 1 obs": (f"http://127.0.0.1:{p_act}/v1/act", one),
             "uaq /v1/act, 256 obs": (f"http://127.0.0.1:{p_act}/v1/act", many),
         }
@@ -125,7 +148,7 @@ def main() -> None:
             for k, (url, script) in runs.items():
                 res[k].append(run_wrk(url, script, a.seconds, a.connections))
     finally:
-        for p in (bare, act):
+        for p in (bare, raw, act):
             p.terminate()
             p.wait(timeout=20)
     med = {k: {m: statistics.median(r[m] for r in v) for m in v[0]} for k, v in res.items()}
@@ -142,7 +165,12 @@ def main() -> None:
         lines.append(f"| {k} | {m['rps']:,.0f} | {m['rps'] * n_obs:,.0f} | {m['p50_ms']:.2f} | "
                      f"{m['p99_ms']:.2f} | {m['non2xx']:.0f} |")  # fmt: skip
     ratio = med["uaq /v1/act, 1 obs"]["rps"] / med["bare FastAPI (constant)"]["rps"]
-    lines += ["", f"- /v1/act / bare endpoint: {ratio:.2f}x requests/s (target >= 0.8x)"]
+    floor = med["uaq /v1/act, 1 obs"]["rps"] / med["bare ASGI, no framework (constant)"]["rps"]
+    lines += [
+        "",
+        f"- /v1/act / bare FastAPI endpoint: {ratio:.2f}x requests/s (target >= 0.8x)",
+        f"- /v1/act / bare ASGI app: {floor:.2f}x requests/s",
+    ]
     md = "\n".join(lines) + "\n"
     print(md)
     if a.out:

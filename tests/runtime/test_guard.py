@@ -108,6 +108,20 @@ def test_batch_equals_single_decisions_and_empty_batch(model_path):
     assert b[5].reason == "non_finite_observation"
     empty = g.decide_batch(np.zeros((0, 4), np.float32))
     assert len(empty) == 0 and empty.action.dtype == np.int64
+    assert b.q_values is None
+
+
+def test_batch_q_values_come_from_the_same_model_call(model_path):
+    g = Guard.load(model_path, threshold=1.0, fallback_action=0)
+    x = np.stack([ID, LOW, ID])
+    x[1, 0] = np.nan
+    b = g.decide_batch(x, q_values=True)
+    (q,) = g.artifact.session.run(["q_values"], {"obs": x[[0, 2]]})
+    assert b.q_values.shape == (3, g.artifact.n_actions) and b.q_values.dtype == np.float32
+    np.testing.assert_array_equal(b.q_values[[0, 2]], q)
+    assert np.isnan(b.q_values[1]).all()  # the model did not run on the NaN row
+    assert list(b.reason) == ["in_distribution", "non_finite_observation", "in_distribution"]
+    assert b.q_values[0].argmax() == b.action[0]
 
 
 def test_no_threshold_no_guard(model_path):

@@ -71,6 +71,8 @@ class BatchDecision:
     in_distribution: np.ndarray  #: bool [B]
     fallback_used: np.ndarray  #: bool [B]
     reason: np.ndarray  #: str [B]
+    #: float32 [B, A] with ``q_values=True``, NaN rows where the model was not run; else None
+    q_values: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.action)
@@ -271,8 +273,9 @@ class Guard:
             self._count("fallback_error")
             return self.fallback_action
 
-    def decide_batch(self, obs) -> BatchDecision:
-        """Decide for a batch [B, *obs_shape] in one model call (B may be 0)."""
+    def decide_batch(self, obs, *, q_values: bool = False) -> BatchDecision:
+        """Decide for a batch [B, *obs_shape] in one model call (B may be 0); with
+        ``q_values=True`` the same call also returns the Q-values."""
         x = self._check(obs, batched=True)
         b = x.shape[0]
         action = np.full(b, -1, np.int64)
@@ -284,9 +287,14 @@ class Guard:
         finite_obs = np.isfinite(x).reshape(b, -1).all(axis=1) if b else np.zeros(0, bool)
         code[~finite_obs] = _CODE["non_finite_observation"]
         rows = np.flatnonzero(finite_obs)
+        q = np.full((b, self.artifact.n_actions), np.nan, np.float32) if q_values else None
         if rows.size:
             try:
-                a, e = self._run(self._outputs, {"obs": x if rows.size == b else x[rows]})
+                out = self._run(
+                    self._outputs + ["q_values"] if q_values else self._outputs,
+                    {"obs": x if rows.size == b else x[rows]},
+                )
+                a, e = out[0], out[1]
             except Exception as exc:
                 if self.strict:
                     raise UAQError(f"inference failed: {exc}") from exc
@@ -294,6 +302,8 @@ class Guard:
             else:
                 requested[rows] = a
                 energy[rows] = e
+                if q is not None:
+                    q[rows] = out[2]
                 bad = ~np.isfinite(e)
                 if bad.any() and self.strict:
                     raise UAQError("model returned non-finite scores")
@@ -318,7 +328,7 @@ class Guard:
             self._counts.update({r: n for r, n in zip(REASONS, counts, strict=True) if n})
         reason = _REASON_ARRAY[code]
         return BatchDecision(
-            action, requested, energy, self.threshold, in_dist, fallback_used, reason
+            action, requested, energy, self.threshold, in_dist, fallback_used, reason, q
         )
 
     def __call__(self, obs) -> int | None:

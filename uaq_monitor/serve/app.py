@@ -1,7 +1,8 @@
 """``create_app(settings)``: the FastAPI application. Nothing is built at import time.
 
 Routers: /v1 (act, score, models), /v2 (the Open Inference Protocol subset), health
-(/healthz, /readyz), /metrics, and /admin/reload (off unless enabled). One table maps the
+(/healthz, /readyz), /metrics, and /admin/reload (off unless enabled). ``POST /v1/act`` and
+``/v1/score`` are answered ahead of FastAPI's stack (``asgi.ServiceApp``). One table maps the
 package's exceptions to HTTP responses; client input never produces a 5xx.
 """
 
@@ -23,90 +24,17 @@ import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from fastapi.routing import APIRoute
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
-from pydantic import ValidationError
 
 from uaq_monitor import __version__
-from uaq_monitor.errors import ArtifactError, CalibrationError, ConfigError, ObservationError
+from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.guard import Guard
 from uaq_monitor.serve import schemas as S
+from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp
 from uaq_monitor.serve.metrics import Metrics, energy_buckets, render
 from uaq_monitor.serve.settings import Settings
 
 log = logging.getLogger("uaq_monitor.serve")
-
-#: Exceptions -> HTTP status. Anything else is a server fault (500), never client input.
-ERROR_STATUS: dict[type[Exception], int] = {
-    S.ObservationInputError: 422,
-    ObservationError: 422,
-    ArtifactError: 409,
-    CalibrationError: 409,
-    ConfigError: 409,
-}
-
-
-class RequestOnlyRoute(APIRoute):
-    """A route whose endpoint takes the Request and returns a Response, called directly.
-
-    FastAPI's parameter and dependency resolution costs more than a model call; the hot
-    endpoints parse and authorise by hand. The route keeps its OpenAPI description
-    (``openapi_extra``, ``response_model``), and its exceptions reach the app's handlers.
-    """
-
-    def get_route_handler(self):
-        endpoint = self.endpoint
-
-        async def handler(request: Request) -> Response:
-            return await endpoint(request)
-
-        return handler
-
-
-class BodyLimit:
-    """Reject bodies over ``max_bytes`` with 413, by Content-Length or while streaming."""
-
-    def __init__(self, app, max_bytes: int) -> None:
-        self.app = app
-        self.max_bytes = max_bytes
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        for name, value in scope.get("headers", ()):
-            if name == b"content-length":
-                if not value.isdigit():
-                    return await _problem(send, 400, "invalid Content-Length")
-                if int(value) > self.max_bytes:
-                    return await _problem(
-                        send, 413, f"body of {int(value)} bytes exceeds {self.max_bytes}"
-                    )
-        seen = 0
-
-        async def limited():
-            nonlocal seen
-            msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.max_bytes:
-                    raise _TooLarge
-            return msg
-
-        try:
-            return await self.app(scope, limited, send)
-        except _TooLarge:
-            return await _problem(send, 413, f"body exceeds {self.max_bytes} bytes")
-
-
-class _TooLarge(Exception):
-    pass
-
-
-async def _problem(send, status: int, detail: str) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": status, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
 
 
 def load_guard(settings: Settings) -> Guard:
@@ -128,6 +56,7 @@ class State:
     guard: Guard | None = None
     metrics: Metrics | None = None
     refs: dict = field(default_factory=dict)  # model sha256 -> the "model" object of responses
+    tails: dict = field(default_factory=dict)  # model sha256 -> the JSON end of /v1 responses
     draining: bool = False
     reload_lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -140,7 +69,7 @@ def _model_ref(guard: Guard) -> S.ModelRef:
     )
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None) -> ServiceApp:
     settings = settings or Settings()
     state = State(settings=settings)
     registry = CollectorRegistry()
@@ -156,7 +85,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         # One assignment swaps the pair: a request that took the old guard answers with the
         # old guard's threshold and model reference throughout.
-        state.refs[guard.artifact.sha256] = _model_ref(guard).model_dump()
+        ref = state.refs[guard.artifact.sha256] = _model_ref(guard).model_dump()
+        tail = f', "threshold": {json.dumps(guard.threshold)}, "model": {json.dumps(ref)}}}'
+        state.tails[guard.artifact.sha256] = tail.encode()
         state.guard = guard
 
     # Load before serving: a bad model or calibration fails the start, not every request.
@@ -188,7 +119,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         install(guard)
         return {"model": _model_ref(guard).model_dump(), "threshold": guard.threshold}
 
-    app = FastAPI(title="uaq-monitor", version=__version__, lifespan=lifespan)
+    app = ServiceApp(title="uaq-monitor", version=__version__, lifespan=lifespan)
+    app.max_body_bytes = settings.max_body_bytes
     app.state.uaq = state
 
     # --- errors ------------------------------------------------------------------------
@@ -214,14 +146,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     # --- auth ---------------------------------------------------------------------------
 
-    def authorize(request: Request) -> None:
+    def authorize_header(header: str | None) -> None:
         if api_key is None:
             return
-        header = request.headers.get("authorization", "")
-        scheme, _, token = header.partition(" ")
+        scheme, _, token = (header or "").partition(" ")
         if scheme.lower() != "bearer" or not hmac.compare_digest(token.encode(), api_key.encode()):
             raise HTTPException(401, "missing or wrong bearer token",
                                 headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
+
+    def authorize(request: Request) -> None:
+        authorize_header(request.headers.get("authorization"))
 
     def current_guard() -> Guard:
         if state.guard is None:
@@ -232,47 +166,43 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     v1 = APIRouter(prefix="/v1", tags=["v1"])
 
-    def _decide_batch(guard: Guard, body: S.ActRequest):
-        if len(body.observations) > settings.max_batch:
-            raise HTTPException(
-                413, f"batch of {len(body.observations)} exceeds max_batch {settings.max_batch}"
-            )
-        x = S.to_array(body.observations, guard.artifact.obs_shape, batched=True)
+    def _guarded(body: bytes, authorization: str | None, batched_answer, one_answer):
+        """The hot requests: token, body, the serving guard, the decision(s), the metrics.
+        Returns ``*_answer(decision(s))``, the serving guard's pre-encoded JSON tail
+        (threshold and model) and the start time."""
         t0 = time.perf_counter()
-        b = guard.decide_batch(x)
-        state.metrics.inference_seconds.observe(time.perf_counter() - t0)
-        state.metrics.observe(b.reason, b.energy, b.fallback_used)
-        return b
+        authorize_header(authorization)
+        value, batched = S.parse_act(body)
+        guard = current_guard()
+        m = state.metrics
+        if batched:
+            if isinstance(value, list) and len(value) > settings.max_batch:
+                raise HTTPException(
+                    413, f"batch of {len(value)} exceeds max_batch {settings.max_batch}"
+                )
+            x = S.to_array(value, guard.artifact.obs_shape, batched=True)
+            t1 = time.perf_counter()
+            b = guard.decide_batch(x)
+            m.inference_seconds.observe(time.perf_counter() - t1)
+            m.observe(b.reason, b.energy, b.fallback_used)
+            head = batched_answer(b)
+        else:
+            x = S.to_array(value, guard.artifact.obs_shape, batched=False)
+            t1 = time.perf_counter()
+            d = guard.decide(x)
+            m.inference_seconds.observe(time.perf_counter() - t1)
+            m.observe_one(d.reason, d.energy, d.fallback_used)
+            head = one_answer(d)
+        return head, state.tails[guard.artifact.sha256], t0
 
-    def _timed(endpoint: str, t0: float) -> None:
-        state.metrics.request_timer(endpoint).observe(time.perf_counter() - t0)
-
-    async def _parse(request: Request) -> S.ActRequest:
-        # Parsed by hand: FastAPI's typed-body machinery costs more than the model call.
-        # The request schema is still published (``openapi_extra`` below).
-        raw = await request.body()
-        try:
-            obj = json.loads(raw)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise RequestValidationError(
-                [{"loc": ("body",), "msg": f"malformed JSON: {exc}", "type": "json_invalid"}]
-            ) from exc
-        try:
-            return S.ActRequest.model_validate(obj)
-        except ValidationError as exc:
-            raise RequestValidationError(exc.errors()) from exc
-
-    async def _begin(request: Request) -> tuple[float, S.ActRequest, Guard]:
-        """Start of every hot request: the clock, the token, the body, the serving guard."""
-        t0 = time.perf_counter()
-        authorize(request)
-        return t0, await _parse(request), current_guard()
+    def _finite(e: float) -> float | None:
+        return e if math.isfinite(e) else None
 
     def _decision_dict(d) -> dict:
         return {
             "action": d.action,
             "requested_action": d.requested_action,
-            "energy": d.energy if math.isfinite(d.energy) else None,
+            "energy": _finite(d.energy),
             "in_distribution": d.in_distribution,
             "fallback_used": d.fallback_used,
             "reason": d.reason,
@@ -292,7 +222,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             {
                 "action": None if a < 0 else a,
                 "requested_action": None if r < 0 else r,
-                "energy": e if math.isfinite(e) else None,
+                "energy": _finite(e),
                 "in_distribution": i,
                 "fallback_used": f,
                 "reason": why,
@@ -300,14 +230,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             for a, r, e, i, f, why in cols
         ]
 
-    def _decide_one(guard: Guard, body: S.ActRequest):
-        x = S.to_array(body.observation, guard.artifact.obs_shape, batched=False)
-        t0 = time.perf_counter()
-        d = guard.decide(x)
-        state.metrics.inference_seconds.observe(time.perf_counter() - t0)
-        state.metrics.observe_one(d.reason, d.energy, d.fallback_used)
-        return d
+    def hot_act(body: bytes, authorization: str | None) -> bytes:
+        decisions, tail, t0 = _guarded(
+            body, authorization, _batch_dicts, lambda d: [_decision_dict(d)]
+        )
+        out = b'{"decisions": ' + json.dumps(decisions).encode() + tail
+        state.metrics.request_timer("/v1/act").observe(time.perf_counter() - t0)
+        return out
 
+    def hot_score(body: bytes, authorization: str | None) -> bytes:
+        energies, tail, t0 = _guarded(
+            body, authorization, lambda b: [_finite(e) for e in b.energy.tolist()],
+            lambda d: [_finite(d.energy)],
+        )  # fmt: skip
+        out = b'{"energies": ' + json.dumps(energies).encode() + tail
+        state.metrics.request_timer("/v1/score").observe(time.perf_counter() - t0)
+        return out
+
+    hot = app.hot_routes = {"/v1/act": hot_act, "/v1/score": hot_score}
+
+    # The same handlers as FastAPI routes: what the OpenAPI schema documents. ServiceApp
+    # answers these paths before its router, so requests do not reach these routes.
     body_doc = {
         "requestBody": {
             "required": True,
@@ -315,43 +258,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         }
     }
     problems = {401: {"model": S.Problem}, 413: {"model": S.Problem}, 422: {"model": S.Problem}}
+    docs = {
+        "/act": (S.ActResponse, "Guarded actions for one observation or a batch."),
+        "/score": (S.ScoreResponse, "OOD scores (energies) only; higher = in-distribution."),
+    }
 
-    # Handlers are async (a model call takes microseconds: no thread hop) and write their JSON
-    # directly; the response models document the bodies in the OpenAPI schema.
-    async def act(request: Request) -> Response:
-        """Guarded actions for one observation or a batch."""
-        t0, body, guard = await _begin(request)
-        if body.observation is not None:
-            decisions = [_decision_dict(_decide_one(guard, body))]
-        else:
-            decisions = _batch_dicts(_decide_batch(guard, body))
-        out = {
-            "decisions": decisions,
-            "threshold": guard.threshold,
-            "model": state.refs[guard.artifact.sha256],
-        }
-        _timed("/v1/act", t0)
-        return Response(json.dumps(out), media_type="application/json")
+    def as_route(handle):
+        async def endpoint(request: Request) -> Response:
+            raw = handle(await request.body(), request.headers.get("authorization"))
+            return Response(raw, media_type="application/json")
 
-    async def score(request: Request) -> Response:
-        """OOD scores (energies) only; higher = in-distribution."""
-        t0, body, guard = await _begin(request)
-        if body.observation is not None:
-            energies = [_decide_one(guard, body).energy]
-        else:
-            energies = _decide_batch(guard, body).energy.tolist()
-        out = {
-            "energies": [e if math.isfinite(e) else None for e in energies],
-            "threshold": guard.threshold,
-            "model": state.refs[guard.artifact.sha256],
-        }
-        _timed("/v1/score", t0)
-        return Response(json.dumps(out), media_type="application/json")
+        return endpoint
 
-    for path, endpoint, model in (("/act", act, S.ActResponse), ("/score", score, S.ScoreResponse)):
+    for path, (model, summary) in docs.items():
         v1.add_api_route(
-            path, endpoint, methods=["POST"], response_model=model, openapi_extra=body_doc,
-            responses=problems, route_class_override=RequestOnlyRoute,
+            path, as_route(hot["/v1" + path]), methods=["POST"], response_model=model,
+            openapi_extra=body_doc, responses=problems, description=summary,
+            name=path.strip("/"),
         )  # fmt: skip
 
     @v1.get("/models", dependencies=[Depends(authorize)])
@@ -438,11 +361,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         flat = S.to_array(tensor.data, (int(np.prod(tensor.shape)),), batched=False)
         x = flat.reshape(tensor.shape)
         t0 = time.perf_counter()
-        b = guard.decide_batch(x)
-        q = np.full((b_rows, guard.artifact.n_actions), np.nan, np.float32)
-        finite = b.reason != "non_finite_observation"
-        if finite.any():
-            (q[finite],) = guard.artifact.session.run(["q_values"], {"obs": x[finite]})
+        b = guard.decide_batch(x, q_values=True)
         state.metrics.inference_seconds.observe(time.perf_counter() - t0)
         state.metrics.observe(b.reason, b.energy, b.fallback_used)
 
@@ -456,7 +375,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             model_version=guard.artifact.sha256[:12],
             id=body.id,
             outputs=[
-                t("q_values", "FP32", q),
+                t("q_values", "FP32", b.q_values),
                 t("energy", "FP32", b.energy.astype(np.float32)),
                 t("action", "INT64", b.action),
                 t("in_distribution", "BOOL", b.in_distribution),

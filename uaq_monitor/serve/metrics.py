@@ -125,9 +125,30 @@ class Metrics:
         n_fb = int(np.count_nonzero(fallback_used))
         if n_fb:
             self.fallbacks.inc(n_fb)
-        for e in np.asarray(energies, dtype=np.float64):
-            if np.isfinite(e):
-                self.energy.observe(float(e))
+        e = np.asarray(energies, dtype=np.float64)
+        observe_many(self.energy, e[np.isfinite(e)])
+
+
+def observe_many(hist: Histogram, values: np.ndarray) -> None:
+    """``hist.observe(v)`` for every (finite) ``v``, in one pass: numpy counts the values per
+    bucket, then each bucket is incremented once. prometheus-client stores a histogram as
+    per-bucket (non-cumulative) counts and a sum; where those attributes are missing, this
+    falls back to one ``observe`` per value."""
+    if not values.size:
+        return
+    bounds = getattr(hist, "_upper_bounds", None)
+    buckets = getattr(hist, "_buckets", None)
+    total = getattr(hist, "_sum", None)
+    if bounds is None or buckets is None or total is None:
+        for v in values.tolist():
+            hist.observe(v)
+        return
+    # The first bucket whose upper bound is >= v, as Histogram.observe picks it.
+    counts = np.bincount(np.searchsorted(bounds, values, side="left"), minlength=len(bounds))
+    for bucket, n in zip(buckets, counts.tolist(), strict=True):
+        if n:
+            bucket.inc(n)
+    total.inc(float(values.sum()))
 
 
 def multiprocess_dir() -> str | None:

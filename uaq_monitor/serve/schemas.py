@@ -4,6 +4,7 @@ reach the Guard (a ``non_finite_observation`` decision) instead of failing valid
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -22,7 +23,10 @@ def _flatten(value: Any, depth: int, out: list[float]) -> tuple[int, ...]:
             return ()
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ObservationInputError(f"components must be numbers or null, got {value!r:.40}")
-        out.append(float(value))
+        try:
+            out.append(float(value))
+        except OverflowError:  # an int beyond float64
+            out.append(math.inf if value > 0 else -math.inf)
         return ()
     if not isinstance(value, list):
         raise ObservationInputError(f"expected a nested list of depth {depth}, got {value!r:.40}")
@@ -32,8 +36,38 @@ def _flatten(value: Any, depth: int, out: list[float]) -> tuple[int, ...]:
     return (len(value), *(shapes.pop() if shapes else ()))
 
 
+_NUMBER = frozenset({float, int})
+
+
+def _to_array_fast(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray | None:
+    """The common case in C: a nested list of the right shape holding only numbers.
+    None where anything else (null, strings, bools, ragged lists, huge ints) is present."""
+    if not isinstance(value, list):
+        return None
+    try:
+        obj = np.array(value, dtype=object)
+    except (ValueError, TypeError, RecursionError):
+        return None
+    if obj.ndim != len(shape) + int(batched) or obj.shape[int(batched) :] != shape:
+        return None
+    if not _NUMBER.issuperset(map(type, obj.reshape(-1))):
+        return None
+    try:
+        with np.errstate(over="ignore"):  # beyond float32 -> inf, as on the exact path
+            return obj.astype(np.float32)
+    except OverflowError:  # an int beyond float64
+        return None
+
+
 def to_array(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
-    """JSON value -> float32 array [*shape] or [B, *shape]; null -> NaN."""
+    """JSON value -> float32 array [*shape] or [B, *shape]; null -> NaN; numbers beyond
+    float32's range -> +-inf (a ``non_finite_observation`` decision, like NaN)."""
+    fast = _to_array_fast(value, shape, batched)
+    return fast if fast is not None else _to_array_exact(value, shape, batched)
+
+
+def _to_array_exact(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
+    """Element by element: any JSON value, and the error that names what is wrong."""
     out: list[float] = []
     depth = len(shape) + int(batched)
     got = _flatten(value, depth, out)
@@ -46,7 +80,33 @@ def to_array(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
             f"{what} must have shape {list(want if not batched else ['B', *shape])}, "
             f"got {list(got)}"
         )
-    return np.asarray(out, dtype=np.float32).reshape(want)
+    with np.errstate(over="ignore"):
+        return np.asarray(out, dtype=np.float32).reshape(want)
+
+
+ACT_FIELDS = frozenset({"observation", "observations"})
+
+
+def parse_act(raw: bytes) -> tuple[Any, bool]:
+    """The body of /v1/act and /v1/score (``ActRequest``) -> (observation(s), batched).
+
+    By hand: pydantic's validation of this two-field body costs more than the model call.
+    """
+    try:
+        obj = json.loads(raw)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ObservationInputError(f"malformed JSON: {exc}") from exc
+    if not isinstance(obj, dict):
+        raise ObservationInputError('body must be a JSON object: {"observation": [...]}')
+    if not ACT_FIELDS.issuperset(obj):
+        extra = sorted(set(obj) - ACT_FIELDS)
+        raise ObservationInputError(
+            f"unknown field(s) {extra}; give exactly one of 'observation' or 'observations'"
+        )
+    one, many = obj.get("observation"), obj.get("observations")
+    if (one is None) == (many is None):
+        raise ObservationInputError("give exactly one of 'observation' or 'observations'")
+    return (one, False) if many is None else (many, True)
 
 
 class ActRequest(BaseModel):

@@ -1,0 +1,133 @@
+"""The hot routes (/v1/act, /v1/score) answered ahead of FastAPI's stack: body parsing, the
+fast observation conversion, bulk histogram updates, and problem responses."""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from prometheus_client import CollectorRegistry, Histogram
+
+from uaq_monitor.serve import Settings, create_app
+from uaq_monitor.serve.metrics import observe_many
+from uaq_monitor.serve.schemas import ObservationInputError, _to_array_exact, to_array
+
+ID = [0.0, 0.1, 0.0, 0.0]
+JSON_ATOMS = st.one_of(
+    st.none(), st.booleans(), st.integers(-(10**400), 10**400), st.text(max_size=2),
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+)  # fmt: skip
+JSON_VALUES = st.recursive(JSON_ATOMS, lambda kids: st.lists(kids, max_size=5), max_leaves=30)
+
+
+def _outcome(f, value, shape, batched):
+    try:
+        return f(value, shape, batched)
+    except ObservationInputError as exc:
+        return exc
+
+
+@given(value=JSON_VALUES, batched=st.booleans(), width=st.integers(0, 4))
+@settings(max_examples=400, deadline=None)
+def test_fast_conversion_agrees_with_the_exact_one(value, batched, width):
+    """Same array (NaN where null, inf beyond float32) or the same error, for any value."""
+    shape = (width,)
+    fast, exact = _outcome(to_array, value, shape, batched), _outcome(_to_array_exact, value,
+                                                                      shape, batched)  # fmt: skip
+    if isinstance(exact, Exception):
+        assert isinstance(fast, ObservationInputError) and str(fast) == str(exact)
+    else:
+        assert fast.dtype == np.float32 and fast.shape == exact.shape
+        np.testing.assert_array_equal(fast, exact)  # NaN == NaN here
+
+
+def test_numbers_beyond_float32_are_non_finite_observations():
+    with TestClient(create_app(Settings(fallback_action=0, on_ood="fallback"))) as c:
+        raw = b'{"observations": [[1e39, 0, 0, 0], [%d, 0, 0, 0]]}' % 10**400
+        r = c.post("/v1/act", content=raw, headers={"content-type": "application/json"})
+        assert r.status_code == 200
+        assert [d["reason"] for d in r.json()["decisions"]] == ["non_finite_observation"] * 2
+
+
+@pytest.mark.parametrize(
+    ("raw", "message"),
+    [
+        (b"[1, 2]", "JSON object"),
+        (b"[" * 100_000, "malformed JSON"),
+        (b"\xff\xfe\x00", "malformed JSON"),
+        (b'{"observation": 5}', "nested list"),
+        (b'{"observations": {"a": 1}}', "nested list"),
+    ],
+)
+def test_bodies_that_are_not_act_requests_are_422(raw, message):
+    with TestClient(create_app(Settings())) as c:
+        for path in ("/v1/act", "/v1/score"):
+            r = c.post(path, content=raw, headers={"content-type": "application/json"})
+            assert r.status_code == 422 and message in r.json()["detail"], r.text
+
+
+def test_an_unexpected_error_is_a_logged_json_500_and_the_app_keeps_serving(caplog):
+    app = create_app(Settings())
+
+    def broken(body, authorization):
+        raise RuntimeError("boom")
+
+    act = app.hot_routes["/v1/act"]
+    app.hot_routes["/v1/act"] = broken
+    with TestClient(app, raise_server_exceptions=False) as c, caplog.at_level(logging.ERROR):
+        r = c.post("/v1/act", json={"observation": ID})
+        assert r.status_code == 500 and r.json() == {"detail": "internal server error"}
+        assert "boom" in caplog.text
+        app.hot_routes["/v1/act"] = act
+        assert c.post("/v1/act", json={"observation": ID}).status_code == 200
+
+
+def test_other_methods_and_paths_still_reach_fastapi():
+    with TestClient(create_app(Settings())) as c:
+        assert c.get("/v1/act").status_code == 405
+        r = c.post("/v1/act/", json={"observation": ID}, follow_redirects=False)
+        assert r.status_code == 307  # FastAPI's slash redirect
+        assert c.post("/v1/score", json={"observation": ID}).status_code == 200
+
+
+def test_hot_routes_under_a_root_path():
+    with TestClient(create_app(Settings()), root_path="/monitor") as c:
+        r = c.post("/monitor/v1/act", json={"observation": ID})
+        assert r.status_code == 200 and r.json()["decisions"][0]["in_distribution"]
+
+
+def test_bulk_histogram_update_equals_one_observe_per_value():
+    edges = (-3.0, -1.0, 0.0, 0.5, 2.0)
+    values = np.array([-5.0, -3.0, -2.9, -1.0, 0.0, 0.25, 0.5, 0.5001, 2.0, 7.0, 1e9])
+    reg_a, reg_b = CollectorRegistry(), CollectorRegistry()
+    a = Histogram("e", "e", buckets=edges, registry=reg_a)
+    b = Histogram("e", "e", buckets=edges, registry=reg_b)
+    for v in values:
+        a.observe(float(v))
+    observe_many(b, values)
+    observe_many(b, values[:0])
+
+    def samples(reg):
+        return [(s.name, s.labels, s.value) for m in reg.collect() for s in m.samples
+                if not s.name.endswith("_created")]  # fmt: skip
+
+    assert samples(reg_a) == samples(reg_b)
+
+
+def test_batch_decisions_match_single_ones():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(64, 4)) * rng.choice([0.01, 5.0], (64, 1))
+    with TestClient(create_app(Settings(fallback_action=0, on_ood="fallback"))) as c:
+        batch = c.post("/v1/act", json={"observations": obs.tolist()}).json()["decisions"]
+        singles = [c.post("/v1/act", json={"observation": o}).json()["decisions"][0]
+                   for o in obs.tolist()]  # fmt: skip
+        assert {d["in_distribution"] for d in batch} == {True, False}  # both kinds present
+        for d, s in zip(batch, singles, strict=True):
+            assert d.keys() == s.keys() and d["reason"] == s["reason"]
+            assert d["action"] == s["action"] and d["energy"] == pytest.approx(s["energy"], 1e-5)
+        scores = c.post("/v1/score", json={"observations": obs.tolist()}).json()["energies"]
+        assert scores == pytest.approx([d["energy"] for d in batch], rel=1e-6)
+        assert json.loads(json.dumps(batch)) == batch
