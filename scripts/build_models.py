@@ -61,6 +61,7 @@ states: 10,000 of `{ood}` with seed 20000.
 def build(name: str, spec: dict, root: Path) -> dict:
     from uaq_monitor import __version__
     from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.envs.ood_states import draw_ood_states
     from uaq_monitor.evaluation import calibrate as lib
     from uaq_monitor.train import train
     from uaq_monitor.train.config import preset
@@ -77,7 +78,7 @@ def build(name: str, spec: dict, root: Path) -> dict:
     export_onnx(ck, out / "model.onnx")
     art = load_artifact(out / "model.onnx")
     id_states, source = lib.rollout_states(art, spec["env"], spec["episodes"], 0)
-    ood = lib.ood_scenario_states(spec["ood"], 10_000, 20_000)
+    ood = draw_ood_states(spec["ood"], 10_000, 20_000)
     cal = lib.calibrate_model(
         art,
         id_states,

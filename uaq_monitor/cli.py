@@ -178,6 +178,7 @@ def _id_states(artifact, lib, env, episodes, seed, states):
 
 
 def _ood_states(lib, ood, scenario, seed):
+    from uaq_monitor.envs.ood_states import draw_ood_states
     from uaq_monitor.errors import CalibrationError
 
     if ood is not None and scenario is not None:
@@ -186,7 +187,7 @@ def _ood_states(lib, ood, scenario, seed):
         return lib.load_states(ood), str(ood)
     if scenario is not None:
         try:
-            return lib.ood_scenario_states(scenario, 10_000, seed), scenario
+            return draw_ood_states(scenario, 10_000, seed), scenario
         except ValueError as exc:
             raise CalibrationError(str(exc)) from exc
     return None, ""

@@ -8,7 +8,6 @@ from typing import Any
 import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
-from uaq_monitor.envs.ood_states import draw_ood_states
 from uaq_monitor.errors import CalibrationError
 from uaq_monitor.runtime.calibration import Calibration, calibrate_scores
 from uaq_monitor.runtime.metrics import detection_metrics
@@ -101,7 +100,3 @@ def evaluate_model(
         "tpr_at_threshold": float(np.mean(id_s >= cal.threshold)),
         "fpr_at_threshold": float(np.mean(ood_s >= cal.threshold)),
     }
-
-
-def ood_scenario_states(name: str, n: int, seed: int) -> np.ndarray:
-    return draw_ood_states(name, n, seed)
