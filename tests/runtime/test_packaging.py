@@ -21,3 +21,6 @@ def test_wheel_ships_the_bundled_models(tmp_path):
         for f in ("model.onnx", "calibration.json", "card.md"):
             assert f"uaq_monitor/bundled/{model}/{f}" in names
     assert not any(n.startswith(("tests/", "benchmarks/", "runs/")) for n in names)
+    # Every module of the source tree is in the wheel (the package list is explicit).
+    for src in (ROOT / "uaq_monitor").rglob("*.py"):
+        assert src.relative_to(ROOT).as_posix() in names
