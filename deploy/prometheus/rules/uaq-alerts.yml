@@ -1,0 +1,54 @@
+# Alerts for uaq-monitor. Unit tests: promtool test rules tests/uaq-rules.test.yml
+groups:
+  - name: uaq-monitor.alerts
+    rules:
+      # The shift alarm: the agent's inputs no longer look like its training states.
+      - alert: UAQDistributionShift
+        expr: |
+          uaq:ood_ratio:rate5m > 3 * uaq:false_alarm_rate
+          and on (job)
+          sum by (job) (uaq:decisions:rate5m) > 0.1
+        for: 2m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.job }}: {{ $value | humanizePercentage }} of decisions are OOD"
+          description: >-
+            Over 5 minutes the OOD ratio is more than 3x the calibrated false-alarm rate
+            (1 - TPR). The agent is seeing states unlike its training states: a sensor fault,
+            a changed environment, or a new operating regime. Check the energy panels, then the
+            agent's inputs; the guard is taking the fallback on these states.
+      - alert: UAQNoTraffic
+        expr: sum by (job) (uaq:decisions:rate5m) == 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.job }}: no guard decisions for 10 minutes"
+          description: The monitor is up but no agent is asking it for decisions.
+      - alert: UAQMonitorDown
+        expr: up{job="uaq-monitor"} == 0
+        for: 2m
+        labels:
+          severity: critical
+        annotations:
+          summary: "{{ $labels.instance }}: uaq-monitor is not scraped"
+          description: Prometheus cannot scrape the monitor; agents may be running unguarded.
+      - alert: UAQErrorDecisions
+        expr: sum by (job) (uaq:decisions:rate5m{outcome="error"}) > 0
+        for: 5m
+        labels:
+          severity: critical
+        annotations:
+          summary: "{{ $labels.job }}: the model fails ({{ $value | humanize }} errors/s)"
+          description: >-
+            Decisions with reason non_finite_output or inference_error: the model produced NaN
+            or failed. These decisions took the fallback; check the model file and its logs.
+      - alert: UAQHighLatency
+        expr: uaq:request_duration_seconds:p99_5m > 0.05
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.job }}: p99 request latency {{ $value | humanizeDuration }}"
+          description: The p99 of /v1 request handling is above 50 ms; scale out or check load.

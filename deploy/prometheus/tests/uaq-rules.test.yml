@@ -1,0 +1,129 @@
+# promtool test rules tests/uaq-rules.test.yml   (from deploy/prometheus)
+rule_files:
+  - ../rules/uaq-recording.yml
+  - ../rules/uaq-alerts.yml
+
+evaluation_interval: 1m
+
+tests:
+  # In-distribution traffic at the calibrated false-alarm rate (5% OOD), then a shift.
+  - interval: 1m
+    input_series:
+      - series: 'uaq_decisions_total{job="uaq-monitor", instance="a", outcome="in_distribution"}'
+        values: "0+95x40"
+      - series: 'uaq_decisions_total{job="uaq-monitor", instance="a", outcome="ood"}'
+        values: "0+5x20 160+60x19"
+      - series: 'uaq_decisions_total{job="uaq-monitor", instance="a", outcome="error"}'
+        values: "0x40"
+      - series: 'uaq_calibration_tpr_target{job="uaq-monitor", instance="a"}'
+        values: "0.95x40"
+      - series: 'up{job="uaq-monitor", instance="a"}'
+        values: "1x40"
+    promql_expr_test:
+      - expr: uaq:ood_ratio:rate5m
+        eval_time: 15m
+        exp_samples:
+          - labels: 'uaq:ood_ratio:rate5m{job="uaq-monitor"}'
+            value: 0.05
+      - expr: round(uaq:false_alarm_rate, 0.0001)  # 1 - 0.95 is not 0.05 in binary
+        eval_time: 15m
+        exp_samples:
+          - labels: '{job="uaq-monitor"}'
+            value: 0.05
+    alert_rule_test:
+      - alertname: UAQDistributionShift
+        eval_time: 15m
+        exp_alerts: []
+      - alertname: UAQNoTraffic
+        eval_time: 15m
+        exp_alerts: []
+      - alertname: UAQErrorDecisions
+        eval_time: 15m
+        exp_alerts: []
+      - alertname: UAQDistributionShift
+        eval_time: 35m
+        exp_alerts:
+          - exp_labels:
+              job: uaq-monitor
+              severity: warning
+            exp_annotations:
+              summary: "uaq-monitor: 38.71% of decisions are OOD"
+              description: >-
+                Over 5 minutes the OOD ratio is more than 3x the calibrated false-alarm rate
+                (1 - TPR). The agent is seeing states unlike its training states: a sensor fault,
+                a changed environment, or a new operating regime. Check the energy panels, then the
+                agent's inputs; the guard is taking the fallback on these states.
+
+  # A monitor that is up but gets no requests; the shift alert stays quiet (no ratio).
+  - interval: 1m
+    input_series:
+      - series: 'uaq_decisions_total{job="uaq-monitor", instance="a", outcome="in_distribution"}'
+        values: "0x20"
+      - series: 'uaq_decisions_total{job="uaq-monitor", instance="a", outcome="ood"}'
+        values: "0x20"
+      - series: 'uaq_calibration_tpr_target{job="uaq-monitor", instance="a"}'
+        values: "0.95x20"
+    alert_rule_test:
+      - alertname: UAQNoTraffic
+        eval_time: 8m
+        exp_alerts: []
+      - alertname: UAQNoTraffic
+        eval_time: 15m
+        exp_alerts:
+          - exp_labels:
+              job: uaq-monitor
+              severity: warning
+            exp_annotations:
+              summary: "uaq-monitor: no guard decisions for 10 minutes"
+              description: The monitor is up but no agent is asking it for decisions.
+      - alertname: UAQDistributionShift
+        eval_time: 15m
+        exp_alerts: []
+
+  # Error decisions (the model returned NaN or failed), a scrape target down, slow requests.
+  - interval: 1m
+    input_series:
+      - series: 'uaq_decisions_total{job="uaq-monitor", instance="a", outcome="in_distribution"}'
+        values: "0+100x30"
+      - series: 'uaq_decisions_total{job="uaq-monitor", instance="a", outcome="error"}'
+        values: "0+3x30"
+      - series: 'up{job="uaq-monitor", instance="b"}'
+        values: "1x5 0x25"
+      - series: 'uaq_request_duration_seconds_bucket{job="uaq-monitor", instance="a", le="0.01"}'
+        values: "0+900x30"
+      - series: 'uaq_request_duration_seconds_bucket{job="uaq-monitor", instance="a", le="0.1"}'
+        values: "0+950x30"
+      - series: 'uaq_request_duration_seconds_bucket{job="uaq-monitor", instance="a", le="+Inf"}'
+        values: "0+1000x30"
+    alert_rule_test:
+      - alertname: UAQErrorDecisions
+        eval_time: 10m
+        exp_alerts:
+          - exp_labels:
+              job: uaq-monitor
+              severity: critical
+            exp_annotations:
+              summary: "uaq-monitor: the model fails (50m errors/s)"
+              description: >-
+                Decisions with reason non_finite_output or inference_error: the model produced
+                NaN or failed. These decisions took the fallback; check the model file and its
+                logs.
+      - alertname: UAQMonitorDown
+        eval_time: 10m
+        exp_alerts:
+          - exp_labels:
+              job: uaq-monitor
+              instance: b
+              severity: critical
+            exp_annotations:
+              summary: "b: uaq-monitor is not scraped"
+              description: Prometheus cannot scrape the monitor; agents may be running unguarded.
+      - alertname: UAQHighLatency
+        eval_time: 25m
+        exp_alerts:
+          - exp_labels:
+              job: uaq-monitor
+              severity: warning
+            exp_annotations:
+              summary: "uaq-monitor: p99 request latency 100ms"
+              description: The p99 of /v1 request handling is above 50 ms; scale out or check load.
