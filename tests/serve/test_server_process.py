@@ -1,65 +1,13 @@
 """A real `uaq serve` process on a free loopback port (bounded requests, bounded time)."""
 
 import json
-import os
 import signal
-import socket
-import subprocess
-import sys
 import time
-import urllib.error
-import urllib.request
 
 import pytest
+from live_server import request, start, stop
 
 ID = [0.0, 0.1, 0.0, 0.0]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def request(url, body=None, timeout=5.0):
-    data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(url, data=data, headers={"content-type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as r:
-            return r.status, r.read().decode()
-    except urllib.error.HTTPError as e:
-        return e.code, e.read().decode()
-
-
-def start(tmp_path, *args, env=None):
-    port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uaq_monitor.cli", "serve", "--port", str(port), *args],
-        env={**os.environ, **(env or {})},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            if request(base + "/readyz", timeout=1)[0] == 200:
-                return proc, base
-        except OSError:
-            pass
-        if proc.poll() is not None:
-            raise AssertionError(proc.stdout.read().decode())
-        time.sleep(0.2)
-    proc.kill()
-    raise AssertionError("server did not become ready in 30 s")
-
-
-def stop(proc):
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
 
 
 def test_uaq_serve_alone_serves_the_bundled_model(tmp_path):

@@ -44,7 +44,20 @@ class _DrainingServer(uvicorn.Server):
         super().handle_exit(sig, frame)
 
 
+def fresh_multiprocess_dir() -> None:
+    """Empty ``PROMETHEUS_MULTIPROC_DIR`` of a previous run's files before any worker writes:
+    prometheus-client requires it, and a restarted container keeps its emptyDir / volume. The
+    directory belongs to this server alone."""
+    path = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
+    if path:
+        os.makedirs(path, exist_ok=True)
+        for name in os.listdir(path):
+            if name.endswith(".db"):
+                os.unlink(os.path.join(path, name))
+
+
 def run_server(settings: Settings) -> None:
+    fresh_multiprocess_dir()
     common = dict(host=settings.host, port=settings.port, log_level="warning",
                   timeout_graceful_shutdown=max(1, int(settings.drain_seconds) + 5))  # fmt: skip
     if settings.workers > 1:
