@@ -44,6 +44,12 @@ class _DrainingServer(uvicorn.Server):
         super().handle_exit(sig, frame)
 
 
+def graceful_timeout(settings: Settings) -> int:
+    """Seconds uvicorn waits for in-flight requests after the drain (SIGTERM: the drain, then
+    this; an orchestrator's grace period must be longer than both)."""
+    return max(1, int(settings.drain_seconds) + 5)
+
+
 def fresh_multiprocess_dir() -> None:
     """Empty ``PROMETHEUS_MULTIPROC_DIR`` of a previous run's files before any worker writes:
     prometheus-client requires it, and a restarted container keeps its emptyDir / volume. The
@@ -59,7 +65,7 @@ def fresh_multiprocess_dir() -> None:
 def run_server(settings: Settings) -> None:
     fresh_multiprocess_dir()
     common = dict(host=settings.host, port=settings.port, log_level="warning",
-                  timeout_graceful_shutdown=max(1, int(settings.drain_seconds) + 5))  # fmt: skip
+                  timeout_graceful_shutdown=graceful_timeout(settings))  # fmt: skip
     if settings.workers > 1:
         os.environ["UAQ_SETTINGS_JSON"] = settings.model_dump_json()
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
