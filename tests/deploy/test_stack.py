@@ -76,9 +76,13 @@ def alerts(base: str) -> dict[str, str]:
     return {r["metric"]["alertname"]: r["metric"]["alertstate"] for r in query(base, "ALERTS")}
 
 
-@pytest.fixture
-def stack(tmp_path, prometheus):
-    monitor, uaq = start(tmp_path, "--on-ood", "fallback", "--fallback-action", "0")
+@pytest.fixture(params=[1, 2], ids=["1-worker (k8s)", "2-workers (compose)"])
+def stack(request, tmp_path, prometheus):
+    env = {}
+    if request.param > 1:  # multiprocess metrics, as in deploy/compose.yaml
+        env["PROMETHEUS_MULTIPROC_DIR"] = str(tmp_path / "metrics")
+    monitor, uaq = start(tmp_path, "--on-ood", "fallback", "--fallback-action", "0",
+                         "--workers", str(request.param), env=env)  # fmt: skip
     cfg = yaml.safe_load((PROM / "prometheus.yml").read_text())
     cfg["global"].update(scrape_interval="1s", evaluation_interval="1s")
     cfg["rule_files"] = [str(PROM / f) for f in cfg["rule_files"]]

@@ -131,3 +131,17 @@ def test_batch_decisions_match_single_ones():
         scores = c.post("/v1/score", json={"observations": obs.tolist()}).json()["energies"]
         assert scores == pytest.approx([d["energy"] for d in batch], rel=1e-6)
         assert json.loads(json.dumps(batch)) == batch
+
+
+def test_a_chunked_body_over_the_limit_is_413_while_streaming():
+    with TestClient(create_app(Settings(max_body_bytes=4096))) as c:
+
+        def chunks():  # no Content-Length: the limit applies while reading
+            yield b'{"observations": ['
+            for _ in range(400):
+                yield b"[0.0, 0.1, 0.0, 0.0],"
+            yield b"[0, 0, 0, 0]]}"
+
+        r = c.post("/v1/act", content=chunks(), headers={"content-type": "application/json"})
+        assert r.status_code == 413 and r.json()["detail"] == "body exceeds 4096 bytes"
+        assert c.post("/v1/act", json={"observation": ID}).status_code == 200
