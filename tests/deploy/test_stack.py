@@ -154,3 +154,20 @@ def test_every_dashboard_panel_reads_the_provisioned_datasource():
                    "fallback", "model"):  # fmt: skip
         assert needed in titles
     assert any(p["type"] == "heatmap" for p in dash["panels"])
+
+
+def test_dashboard_layout_is_well_formed():
+    dash = json.loads(DASHBOARD.read_text())
+    ids = [p["id"] for p in dash["panels"]]
+    assert len(ids) == len(set(ids)) and dash["uid"] == "uaq-monitor"
+    cells = set()
+    for p in dash["panels"]:
+        g = p["gridPos"]
+        assert 0 <= g["x"] and g["x"] + g["w"] <= 24 and g["h"] > 0  # Grafana's 24 columns
+        area = {
+            (x, y) for x in range(g["x"], g["x"] + g["w"]) for y in range(g["y"], g["y"] + g["h"])
+        }
+        assert not cells & area, f"panel {p['title']!r} overlaps another"
+        cells |= area
+        refs = [t["refId"] for t in p["targets"]]
+        assert len(refs) == len(set(refs)) and p["description"]
