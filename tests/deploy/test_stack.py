@@ -163,7 +163,7 @@ def test_dashboard_layout_is_well_formed():
     cells = set()
     for p in dash["panels"]:
         g = p["gridPos"]
-        assert 0 <= g["x"] and g["x"] + g["w"] <= 24 and g["h"] > 0  # Grafana's 24 columns
+        assert g["x"] >= 0 and g["x"] + g["w"] <= 24 and g["h"] > 0  # Grafana's 24 columns
         area = {
             (x, y) for x in range(g["x"], g["x"] + g["w"]) for y in range(g["y"], g["y"] + g["h"])
         }
