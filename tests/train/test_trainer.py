@@ -190,3 +190,37 @@ def test_float64_envs_and_the_box_default_source(tmp_path):
 def test_non_box_observations_are_refused():
     with pytest.raises(ValueError, match="need a Box"):
         train(preset("dqn", "FrozenLake-v1", **FAST))
+
+
+@pytest.mark.parametrize("algo", ["dqn", "qrdqn", "ensemble"])
+def test_double_dqn_targets_take_the_online_argmax(algo):
+    """r + gamma (1 - d) Q_target(s', argmax_a Q_online(s', a)); the ensemble per member."""
+    from uaq_monitor.train.replay import ReplayBatch
+    from uaq_monitor.train.trainer import _Learner, build_q_network
+
+    c = preset(algo, "CartPole-v1", double_dqn=True, hidden_sizes=(16,))
+    torch.manual_seed(0)
+    online = build_q_network(c, (4,), np.float32, 2)
+    target = build_q_network(c, (4,), np.float32, 2)  # different weights
+    learner = _Learner(c, online, target, None)
+    n = 64
+    b = ReplayBatch(
+        obs=torch.randn(n, 4), actions=torch.randint(0, 2, (n,)), rewards=torch.rand(n),
+        terminated=(torch.rand(n) < 0.2).float(), next_obs=torch.randn(n, 4) * 3, masks=None,
+    )  # fmt: skip
+    got = learner._targets(b, learner._online_next(b.next_obs))
+    with torch.no_grad():
+        on, tg = online(b.next_obs), target(b.next_obs)
+    keep = (1 - b.terminated) * c.gamma
+    if algo == "ensemble":  # [B, K, A]: each member's own online argmax
+        a = on.argmax(dim=2, keepdim=True)
+        want = b.rewards[:, None] + keep[:, None] * tg.gather(2, a).squeeze(2)
+    elif algo == "qrdqn":  # [B, N, A]: argmax of the online mean, all target quantiles
+        a = on.mean(dim=1).argmax(dim=1)
+        want = b.rewards[:, None] + keep[:, None] * tg[torch.arange(n), :, a]
+    else:
+        a = on.argmax(dim=1)
+        want = b.rewards + keep * tg[torch.arange(n), a]
+    torch.testing.assert_close(got, want)
+    plain = learner._targets(b)  # the target network's own argmax: a different target
+    assert not torch.allclose(got, plain)

@@ -164,7 +164,8 @@ class _Learner:
         """TD targets of batch ``b`` from the target network (no grad).
 
         Returns [B] (DQN), [B, N] target quantiles (QR-DQN) or [B, K] per member (ensemble).
-        ``next_a`` [B] is the online network's greedy next action (double DQN) or None.
+        ``next_a`` is the online network's greedy next action (double DQN: ``_online_next``),
+        [B], or [B, K] per member for the ensemble; None = the target network's own argmax.
         """
         c = self.c
         not_done = 1.0 - b.terminated  # [B]
@@ -182,8 +183,19 @@ class _Learner:
                 next_z = next_out.gather(2, idx).squeeze(2)  # [B, N]
                 return b.rewards.unsqueeze(1) + (not_done * c.gamma).unsqueeze(1) * next_z
             # ensemble, next_out [B, K, A]: each member bootstraps from its own target
-            next_q = next_out.max(dim=2).values  # [B, K]
+            if next_a is None:
+                next_q = next_out.max(dim=2).values  # [B, K]
+            else:
+                next_q = next_out.gather(2, next_a.unsqueeze(2)).squeeze(2)  # [B, K]
             return b.rewards.unsqueeze(1) + (not_done * c.gamma).unsqueeze(1) * next_q
+
+    def _online_next(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """Double DQN's next actions from the online network: [B] (the ensemble: [B, K], each
+        member's own argmax)."""
+        with torch.no_grad():
+            if self.c.q_kind == "ensemble":
+                return self.q_net(next_obs).argmax(dim=2)
+            return self.q_net.q_values(next_obs).argmax(dim=1)
 
     def _td_loss(self, out: torch.Tensor, b: ReplayBatch, target: torch.Tensor) -> torch.Tensor:
         c = self.c
@@ -220,8 +232,7 @@ class _Learner:
                 lo, hi = i * bs, (i + 1) * bs
                 b = _rows(phase, lo, hi)
                 if targets is None:
-                    with torch.no_grad():
-                        target = self._targets(b, self.q_net.q_values(b.next_obs).argmax(dim=1))
+                    target = self._targets(b, self._online_next(b.next_obs))
                 else:
                     target = targets[lo - start * bs : hi - start * bs]
                 self._step(b, target, None if ood_all is None else ood_all[lo:hi])
