@@ -224,3 +224,12 @@ def test_double_dqn_targets_take_the_online_argmax(algo):
     torch.testing.assert_close(got, want)
     plain = learner._targets(b)  # the target network's own argmax: a different target
     assert not torch.allclose(got, plain)
+
+
+def test_train_puts_torch_process_settings_back(tmp_path):
+    before = torch.get_num_threads()
+    cfg = preset("dqn", "CartPole-v1", **{**FAST, "total_steps": 300}, torch_threads=1)
+    train(cfg, tmp_path)
+    assert torch.get_num_threads() == before
+    tiny = torch.tensor([1e-42])  # a float32 denormal survives with flushing off
+    assert (tiny * 1.0).item() != 0.0

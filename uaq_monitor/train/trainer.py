@@ -299,14 +299,27 @@ def train(
     *,
     progress: bool = False,
 ) -> TrainResult:
-    """Train one agent; write a checkpoint and ``metrics.jsonl`` to ``out_dir`` if given."""
+    """Train one agent; write a checkpoint and ``metrics.jsonl`` to ``out_dir`` if given.
+
+    While it runs, torch uses ``config.torch_threads`` threads and flushes denormals (Adam's
+    second moments underflow into denormals, ~50x slower on x86); both process-wide settings
+    are put back afterwards (flush-denormal to torch's default, off: torch has no getter).
+    """
+    config.validate()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
+    torch.set_flush_denormal(True)
+    try:
+        return _train(config, out_dir, progress)
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_flush_denormal(False)
+
+
+def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> TrainResult:
     import gymnasium as gym
 
-    config.validate()
     register_envs()
-    torch.set_num_threads(config.torch_threads)
-    # Adam's second moments underflow into denormals, which are ~50x slower on x86.
-    torch.set_flush_denormal(True)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
 
