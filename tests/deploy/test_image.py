@@ -4,51 +4,70 @@ image's HEALTHCHECK command from it."""
 
 import json
 import os
-import re
+import shutil
 import subprocess
 import sys
 
+import dockerfile
 import pytest
-from deploy_env import ROOT
+from deploy_env import ROOT, require
 from live_server import request, start, stop
 
-DOCKERFILE = (ROOT / "Dockerfile").read_text()
+DOCKERFILE = ROOT / "Dockerfile"
 
 
-def runtime_stage() -> str:
-    stages = re.split(r"^FROM ", DOCKERFILE, flags=re.M)[1:]
+def runtime_stage() -> dict[str, list]:
+    """The last stage's instructions, by the official (BuildKit) parser: name -> [command]."""
+    stages: list[dict[str, list]] = []
+    for c in dockerfile.parse_file(str(DOCKERFILE)):
+        if c.cmd == "FROM":
+            stages.append({})
+        stages[-1].setdefault(c.cmd, []).append(c)
     assert len(stages) >= 2, "multi-stage: a build stage and a runtime stage"
     return stages[-1]
 
 
-def instruction(stage: str, name: str) -> str:
-    """The instruction's text, with line continuations joined."""
-    text = stage.replace("\\\n", " ")
-    (line,) = [x for x in text.splitlines() if x.startswith(name + " ")]
-    return line[len(name) + 1 :].strip()
+def test_dockerfile_passes_hadolint():
+    hadolint = shutil.which("hadolint", path=os.path.dirname(sys.executable)) or require("hadolint")
+    r = subprocess.run([hadolint, str(DOCKERFILE)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_shell_scripts_pass_shellcheck():
+    shellcheck = shutil.which("shellcheck", path=os.path.dirname(sys.executable)) or require(
+        "shellcheck"
+    )
+    scripts = [ROOT / "deploy/docker/install-serve.sh", ROOT / ".ci/run"]
+    r = subprocess.run([shellcheck, *map(str, scripts)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_dockerfile_runtime_stage():
     stage = runtime_stage()
-    assert "install-serve.sh" in instruction(stage, "RUN")
-    assert int(instruction(stage, "USER")) > 0  # not root
-    assert json.loads(instruction(stage, "CMD")) == ["uaq", "serve"]
-    health = instruction(stage, "HEALTHCHECK")
-    assert "/readyz" in health and "--interval" in health
-    assert "torch" not in stage and "[train]" not in DOCKERFILE
-    # .dockerignore is an allow-list: everything out, then what the build stage copies.
+    assert any("install-serve.sh" in run.value[0] for run in stage["RUN"])
+    (user,) = stage["USER"]
+    assert int(user.value[0]) > 0  # not root
+    (cmd,) = stage["CMD"]
+    assert cmd.json and list(cmd.value) == ["uaq", "serve"]
+    (health,) = stage["HEALTHCHECK"]
+    assert health.value[0] == "CMD" and "/readyz" in health.value[-1]
+    assert any(f.startswith("--interval=") for f in health.flags)
+    text = " ".join(c.original for c in dockerfile.parse_file(str(DOCKERFILE)))
+    assert "torch" not in text and "[train]" not in text and "[all]" not in text
+    # .dockerignore is an allow-list: everything out, then what the build copies in.
     rules = [x for x in (ROOT / ".dockerignore").read_text().splitlines() if x and x[0] != "#"]
     assert rules[0] == "*"
     allowed = {r[1:].rstrip("/") for r in rules if r.startswith("!")}
-    for copied in re.findall(r"^COPY (?!--)(.+) \S+$", DOCKERFILE, flags=re.M):
-        for path in copied.split():
-            assert any(path == a or path.startswith(a + "/") for a in allowed), path
+    for c in dockerfile.parse_file(str(DOCKERFILE)):
+        if c.cmd == "COPY" and not c.flags:  # from the build context
+            for path in c.value[:-1]:
+                assert any(path == a or path.startswith(a + "/") for a in allowed), path
 
 
 def image_env() -> dict[str, str]:
     env = {}
-    for part in re.findall(r"(\w+)=(\S+)", instruction(runtime_stage(), "ENV")):
-        env[part[0]] = part[1]
+    for c in runtime_stage()["ENV"]:
+        env.update(zip(c.value[::2], c.value[1::2], strict=True))
     return env
 
 
@@ -83,7 +102,8 @@ def test_serve_only_install_runs_the_server_and_its_healthcheck(tmp_path):
     try:
         status, body = request(base + "/v1/act", {"observation": [0.0, 0.1, 0.0, 0.0]})
         assert status == 200 and json.loads(body)["model"]["name"] == "cartpole-energy-dqn"
-        cmd = json.loads(instruction(runtime_stage(), "HEALTHCHECK").split("CMD", 1)[1])
+        (health,) = runtime_stage()["HEALTHCHECK"]
+        cmd = list(health.value[1:])  # after "CMD"
         assert cmd[0] == "python"
         port = base.rsplit(":", 1)[1]
         check = subprocess.run([python, *cmd[1:]], env={**env, "UAQ_PORT": port}, timeout=30,
