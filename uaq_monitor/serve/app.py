@@ -174,25 +174,17 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         authorize_header(authorization)
         value, batched = S.parse_act(body)
         guard = current_guard()
+        if batched and isinstance(value, list) and len(value) > settings.max_batch:
+            raise HTTPException(
+                413, f"batch of {len(value)} exceeds max_batch {settings.max_batch}"
+            )
+        x = S.to_array(value, guard.artifact.obs_shape, batched=batched)
         m = state.metrics
-        if batched:
-            if isinstance(value, list) and len(value) > settings.max_batch:
-                raise HTTPException(
-                    413, f"batch of {len(value)} exceeds max_batch {settings.max_batch}"
-                )
-            x = S.to_array(value, guard.artifact.obs_shape, batched=True)
-            t1 = time.perf_counter()
-            b = guard.decide_batch(x)
-            m.inference_seconds.observe(time.perf_counter() - t1)
-            m.observe(b.reason, b.energy, b.fallback_used)
-            head = batched_answer(b)
-        else:
-            x = S.to_array(value, guard.artifact.obs_shape, batched=False)
-            t1 = time.perf_counter()
-            d = guard.decide(x)
-            m.inference_seconds.observe(time.perf_counter() - t1)
-            m.observe_one(d.reason, d.energy, d.fallback_used)
-            head = one_answer(d)
+        t1 = time.perf_counter()
+        d = guard.decide_batch(x) if batched else guard.decide(x)
+        m.inference_seconds.observe(time.perf_counter() - t1)
+        (m.observe if batched else m.observe_one)(d.reason, d.energy, d.fallback_used)
+        head = (batched_answer if batched else one_answer)(d)
         return head, state.tails[guard.artifact.sha256], t0
 
     def _finite(e: float) -> float | None:
