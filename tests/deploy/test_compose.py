@@ -1,10 +1,12 @@
 """deploy/compose.yaml: what it builds, mounts and points at exists and fits together (no
 Docker engine here: the containers' own configs are checked by the other deploy tests)."""
 
+import subprocess
+import sys
 from urllib.parse import urlparse
 
 import yaml
-from deploy_env import DEPLOY
+from deploy_env import DEPLOY, ROOT
 
 from uaq_monitor.serve.settings import Settings
 
@@ -58,3 +60,12 @@ def test_services_point_at_each_other():
     assert (DEPLOY / g[folder] / "uaq-monitor.json").is_file()
     home = SERVICES["grafana"]["environment"]["GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH"]
     assert home == f"{folder}/uaq-monitor.json"
+
+
+def test_deploy_yaml_passes_yamllint():
+    r = subprocess.run(
+        [sys.executable, "-m", "yamllint", "--strict", "-c", str(ROOT / ".yamllint.yaml"),
+         str(DEPLOY)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
