@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from report import emit
 
 
 def latencies(fn, x, n: int) -> np.ndarray:
@@ -120,11 +121,7 @@ def main() -> None:
             f"{med(tput['guard']) / med(tput['ensemble guard']):.1f}x"
         )
     md = "\n".join(lines) + "\n"
-    print(md)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(md)
-        print(f"wrote {a.out}")
+    emit(md, a.out)
 
 
 if __name__ == "__main__":

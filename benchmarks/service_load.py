@@ -26,6 +26,8 @@ import time
 import urllib.request
 from pathlib import Path
 
+from report import emit
+
 BARE = textwrap.dedent(
     """
     from fastapi import FastAPI, Request
@@ -172,10 +174,7 @@ def main() -> None:
         f"- /v1/act / bare ASGI app: {floor:.2f}x requests/s",
     ]
     md = "\n".join(lines) + "\n"
-    print(md)
-    if a.out:
-        Path(a.out).write_text(md)
-        print(f"wrote {a.out}")
+    emit(md, a.out)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,8 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from pathlib import Path
+
+from report import emit
 
 TABLE3 = dict(
     learning_rate=2.3e-3,
@@ -120,11 +121,8 @@ def main() -> None:
             f"{med['ours energy-qrdqn'] / med['ours qrdqn']:.3f}x",
         ]
     md = "\n".join(lines) + "\n"
-    print("\n" + md)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(md)
-        print(f"wrote {a.out}")
+    print()
+    emit(md, a.out)
 
 
 if __name__ == "__main__":

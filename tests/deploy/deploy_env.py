@@ -6,6 +6,7 @@ a missing tool is a failure: CI must not go green without having run them.
 
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,8 @@ DEPLOY = ROOT / "deploy"
 
 
 def require(tool: str) -> str:
-    path = shutil.which(tool)
+    """The tool's path: this virtualenv's bin first (pip-installed tools), then PATH."""
+    path = shutil.which(tool, path=os.path.dirname(sys.executable)) or shutil.which(tool)
     if path is None:
         msg = f"{tool} is not installed (Debian: apt-get install prometheus)"
         if os.environ.get("UAQ_REQUIRE_DEPLOY_TOOLS") == "1":

@@ -4,7 +4,6 @@ image's HEALTHCHECK command from it."""
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 
@@ -28,15 +27,13 @@ def runtime_stage() -> dict[str, list]:
 
 
 def test_dockerfile_passes_hadolint():
-    hadolint = shutil.which("hadolint", path=os.path.dirname(sys.executable)) or require("hadolint")
+    hadolint = require("hadolint")
     r = subprocess.run([hadolint, str(DOCKERFILE)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_shell_scripts_pass_shellcheck():
-    shellcheck = shutil.which("shellcheck", path=os.path.dirname(sys.executable)) or require(
-        "shellcheck"
-    )
+    shellcheck = require("shellcheck")
     scripts = [ROOT / "deploy/docker/install-serve.sh", ROOT / ".ci/run"]
     r = subprocess.run([shellcheck, *map(str, scripts)], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr

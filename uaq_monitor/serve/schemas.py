@@ -9,7 +9,7 @@ import math
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 
 class ObservationInputError(ValueError):
@@ -110,17 +110,12 @@ def parse_act(raw: bytes) -> tuple[Any, bool]:
 
 
 class ActRequest(BaseModel):
-    """Exactly one of ``observation`` (one state) or ``observations`` (a batch)."""
+    """Exactly one of ``observation`` (one state) or ``observations`` (a batch): the request
+    schema of /v1/act and /v1/score, published in OpenAPI; ``parse_act`` validates bodies."""
 
     model_config = ConfigDict(extra="forbid")
     observation: list[Any] | None = Field(None, description="one observation; null = missing")
     observations: list[Any] | None = Field(None, description="a batch of observations")
-
-    @model_validator(mode="after")
-    def _exactly_one(self) -> ActRequest:
-        if (self.observation is None) == (self.observations is None):
-            raise ValueError("give exactly one of 'observation' or 'observations'")
-        return self
 
 
 class ModelRef(BaseModel):
