@@ -3,8 +3,9 @@
 Metadata: one JSON document under the ONNX metadata key ``uaq_monitor``:
 
     schema_version   1
-    algorithm        'energy-dqn', 'dqn', 'qrdqn', 'energy-qrdqn', 'ensemble'
-    q_kind           'dqn' | 'qrdqn' | 'ensemble'
+    algorithm        'energy-dqn', 'dqn', 'qrdqn', 'energy-qrdqn', 'ensemble'; imported
+                     models: 'sb3-dqn', 'sb3-qrdqn', 'sb3-a2c', 'sb3-ppo', or the caller's name
+    q_kind           'dqn' | 'qrdqn' | 'ensemble' | 'actor_critic'
     env_id           gymnasium id of the training env
     observation      {shape, dtype: 'float32', stored_dtype, low, high} (None = unbounded)
     n_actions        int
@@ -12,8 +13,18 @@ Metadata: one JSON document under the ONNX metadata key ``uaq_monitor``:
     e_out            energy margin E_out
     training_steps, seed, eval_return, package_version
     weights_sha256   SHA-256 of the checkpoint's weights file
-    score_output     'energy' or 'ensemble_score': the graph output to threshold
+    score_output     the default graph output to threshold: 'energy', 'ensemble_score', or
+                     for actor-critic models 'value' (the paper's A2C / PPO baseline)
+    score_outputs    optional: every output that may be thresholded (default [score_output]);
+                     actor-critic models offer 'value' and 'neg_entropy'
     score_direction  'higher_is_in_distribution'
+    source           optional: where an imported model came from ({kind, file, sha256, ...})
+
+Graph outputs (B = batch): Q-models (q_kind 'dqn', 'qrdqn', 'ensemble') have ``q_values``
+[B, A], ``energy`` [B] and ``action`` [B]; actor-critic models have ``logits`` [B, A] (the
+policy's unnormalised log-probabilities), ``action`` [B] (the most probable action),
+``value`` [B] (V(s)) and ``neg_entropy`` [B] (minus the policy's entropy). Every score is
+higher = in-distribution.
 
 A model's identity (what a calibration is paired with) is the SHA-256 of the ONNX file.
 """
@@ -35,6 +46,13 @@ REQUIRED = (
     "schema_version", "algorithm", "env_id", "observation", "n_actions",
     "score_output", "score_direction",
 )  # fmt: skip
+#: The per-action output each kind of model has, and the outputs its graph must carry.
+ACTOR_CRITIC = "actor_critic"
+ACTION_VALUES = {ACTOR_CRITIC: "logits"}
+GRAPH_OUTPUTS = {ACTOR_CRITIC: ("logits", "action", "value", "neg_entropy")}
+Q_GRAPH_OUTPUTS = ("q_values", "energy", "action")
+#: The direction of every score in this project.
+SCORE_DIRECTION = "higher_is_in_distribution"
 MODEL_FILE = "model.onnx"
 CALIBRATION_FILE = "calibration.json"
 
@@ -100,6 +118,11 @@ class ModelArtifact:
     sha256: str
     session: Any = field(repr=False)
     options: dict[str, Any] = field(default_factory=dict, repr=False)
+    #: The output this artifact thresholds: the metadata's default unless ``score=`` chose one.
+    score_output: str = ""
+
+    def __post_init__(self) -> None:
+        self.score_output = self.score_output or str(self.metadata["score_output"])
 
     def __getstate__(self) -> dict[str, Any]:
         # A session cannot be pickled: keep where the model is and reload it on unpickling
@@ -123,8 +146,14 @@ class ModelArtifact:
         return int(self.metadata["n_actions"])
 
     @property
-    def score_output(self) -> str:
-        return str(self.metadata["score_output"])
+    def score_outputs(self) -> list[str]:
+        """Every output that may be thresholded (higher = in-distribution)."""
+        return score_outputs(self.metadata)
+
+    @property
+    def action_values_output(self) -> str:
+        """The per-action output [B, A]: ``q_values``, or ``logits`` for actor-critic models."""
+        return ACTION_VALUES.get(str(self.metadata.get("q_kind")), "q_values")
 
     @property
     def output_names(self) -> list[str]:
@@ -147,8 +176,13 @@ def load_artifact(
     intra_op_threads: int = 1,
     inter_op_threads: int = 1,
     spinning: bool = False,
+    score: str | None = None,
 ) -> ModelArtifact:
-    """Load and validate a model; raises :class:`ArtifactError` on anything but a good one."""
+    """Load and validate a model; raises :class:`ArtifactError` on anything but a good one.
+
+    ``score`` picks the output to threshold among the model's ``score_outputs`` (default:
+    its ``score_output``).
+    """
     import onnxruntime as ort
 
     path, name = resolve_model(model)
@@ -183,12 +217,25 @@ def load_artifact(
             f"this version reads {SCHEMA_VERSION}"
         )
     _check_graph(path, sess, meta)
+    if score is not None and score not in score_outputs(meta):
+        raise ArtifactError(
+            f"{path}: no score output {score!r}; this model offers {score_outputs(meta)}"
+        )
     options = {
         "intra_op_threads": intra_op_threads,
         "inter_op_threads": inter_op_threads,
         "spinning": spinning,
+        "score": score,
     }
-    return ModelArtifact(path, name, meta, hashlib.sha256(data).hexdigest(), sess, options)
+    digest = hashlib.sha256(data).hexdigest()
+    return ModelArtifact(path, name, meta, digest, sess, options, score or "")
+
+
+def score_outputs(meta: dict[str, Any]) -> list[str]:
+    """The outputs of a model's metadata that may be thresholded, default first."""
+    default = str(meta["score_output"])
+    extra = meta.get("score_outputs") or []
+    return [default, *(str(o) for o in extra if o != default)]
 
 
 def _check_graph(path: Path, sess, meta: dict[str, Any]) -> None:
@@ -200,6 +247,6 @@ def _check_graph(path: Path, sess, meta: dict[str, Any]) -> None:
     if list(inputs[0].shape[1:]) != shape:
         raise ArtifactError(f"{path}: input shape {inputs[0].shape[1:]} != metadata shape {shape}")
     outputs = {o.name for o in sess.get_outputs()}
-    need = {"q_values", "energy", "action", meta["score_output"]}
+    need = {*GRAPH_OUTPUTS.get(str(meta.get("q_kind")), Q_GRAPH_OUTPUTS), *score_outputs(meta)}
     if not need <= outputs:
         raise ArtifactError(f"{path}: outputs {sorted(outputs)} lack {sorted(need - outputs)}")

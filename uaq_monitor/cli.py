@@ -118,6 +118,93 @@ def export(
     )
 
 
+import_app = typer.Typer(
+    help="Bring your own agent: import a trained agent into the ONNX contract."
+)
+app.add_typer(import_app, name="import")
+
+
+@import_app.command("sb3")
+def import_sb3(
+    model: Annotated[Path, typer.Argument(help="Stable-Baselines3 / sb3-contrib .zip")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="ONNX file to write")] = Path(
+        "model.onnx"
+    ),
+    env: Annotated[
+        str | None, typer.Option(help="gymnasium env id: exact bounds and parity states")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="first seed of the parity episodes")] = 0,
+) -> None:
+    """Import an SB3 DQN, QR-DQN, A2C or PPO zip (MlpPolicy) without unpickling it, check
+    parity with SB3's own policy, and write an ONNX model that `uaq calibrate` and
+    `Guard.load` take. Example: uaq import sb3 dqn-cartpole.zip -o model.onnx --env CartPole-v1
+    """
+    from uaq_monitor.errors import UAQError
+
+    try:
+        from uaq_monitor.train.sb3 import import_sb3 as run_import
+
+        meta = run_import(model, out, env_id=env, seed=seed)
+    except UAQError as exc:
+        raise _fail(exc) from exc
+    parity = meta["source"]["sb3_parity"]
+    typer.echo(
+        f"wrote {out}: {meta['algorithm']} ({meta['n_actions']} actions, observation "
+        f"{meta['observation']['shape']}), scores {', '.join(meta['score_outputs'])} "
+        f"(default {meta['score_output']}; higher = in-distribution)"
+    )
+    if parity is None:
+        typer.echo("parity with SB3's own policy: skipped (stable-baselines3 not installed)")
+    else:
+        errs = ", ".join(f"{k} {v:.2g}" for k, v in parity["max_abs_error"].items())
+        typer.echo(
+            f"parity with SB3's own policy on {parity['n_states']} states: actions identical, "
+            f"max abs error {errs}"
+        )
+    if "score_note" in meta:
+        typer.echo(f"note: {meta['score_note']}")
+
+
+@app.command()
+def finetune(
+    model: Annotated[Path, typer.Argument(help="Stable-Baselines3 DQN / QR-DQN .zip")],
+    env: Annotated[str, typer.Option(help="gymnasium env id to train in")],
+    steps: Annotated[int, typer.Option(help="env steps of finetuning")] = 20_000,
+    reg_weight: Annotated[float | None, typer.Option(help="lambda of eq. 7")] = None,
+    e_out: Annotated[float | None, typer.Option(help="energy margin E_out of eq. 7")] = None,
+    seed: Annotated[int, typer.Option(help="seed of torch, numpy and the env")] = 0,
+    out: Annotated[Path, typer.Option("-o", "--out", help="ONNX file to write")] = Path(
+        "model.onnx"
+    ),
+    checkpoint: Annotated[Path | None, typer.Option(help="checkpoint directory")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="any TrainConfig field, e.g. --set gamma=0.98")
+    ] = None,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> None:
+    """Continue training an imported SB3 DQN / QR-DQN with eq. 7 (the zip's hyperparameters
+    where it records them), then export it. Example:
+    uaq finetune dqn-cartpole.zip --env CartPole-v1 --steps 20000 -o model.onnx"""
+    from uaq_monitor.errors import UAQError
+
+    overrides = _parse_overrides(set_ or [])
+    try:
+        from uaq_monitor.train.finetune import finetune_sb3
+
+        result, meta = finetune_sb3(
+            model, env, steps, out, checkpoint=checkpoint, seed=seed, reg_weight=reg_weight,
+            e_out=e_out, overrides=overrides, progress=progress,
+        )  # fmt: skip
+    except UAQError as exc:
+        raise _fail(exc) from exc
+    cfg = result.config
+    typer.echo(
+        f"finetuned {cfg.total_steps} steps with lambda {cfg.reg_weight}, E_out {cfg.e_out}: "
+        f"return {result.eval_return:.2f} over {cfg.eval_episodes} greedy episodes"
+    )
+    typer.echo(f"wrote {out}: {meta['algorithm']} on {meta['env_id']}")
+
+
 @app.command()
 def calibrate(
     model: Annotated[str, typer.Argument(help="ONNX file or bundled model name")],
@@ -134,6 +221,10 @@ def calibrate(
     ood: Annotated[Path | None, typer.Option(help="OOD states (.npy/.npz) to report on")] = None,
     ood_scenario: Annotated[str | None, typer.Option(help="named test OOD set")] = None,
     ood_seed: Annotated[int, typer.Option(help="seed of the named OOD set")] = 20_000,
+    score: Annotated[
+        str | None,
+        typer.Option(help="score output to threshold (A2C / PPO: value or neg_entropy)"),
+    ] = None,
 ) -> None:
     """Calibrate the OOD threshold at a target TPR on in-distribution states."""
     from uaq_monitor.artifact import load_artifact
@@ -141,7 +232,7 @@ def calibrate(
     from uaq_monitor.evaluation import calibrate as lib
 
     try:
-        artifact = load_artifact(model)
+        artifact = load_artifact(model, score=score)
         id_states, source = _id_states(artifact, lib, env, episodes, seed, states)
         ood_states, label = _ood_states(lib, ood, ood_scenario, ood_seed)
         cal = lib.calibrate_model(
@@ -213,8 +304,8 @@ def evaluate(
     from uaq_monitor.runtime.calibration import Calibration
 
     try:
-        artifact = load_artifact(model)
         cal = Calibration.load(calibration)
+        artifact = load_artifact(model, score=cal.score_output)
         ids, _ = _id_states(artifact, lib, env, episodes, seed, id_states)
         oods, _ = _ood_states(lib, ood_states, ood_scenario, ood_seed)
         if oods is None:

@@ -47,7 +47,9 @@ class Decision(NamedTuple):
     """One guarded decision (a NamedTuple: cheap to build on the per-step path).
 
     ``energy`` is the model's OOD score (the energy ``logsumexp_a Q``; for the ensemble
-    baseline its ``-Var`` score), higher = in-distribution; NaN where the model was not run.
+    baseline its ``-Var`` score; for an imported actor-critic model V(s) or the negative
+    entropy, whichever the guard thresholds), higher = in-distribution; NaN where the model
+    was not run.
     """
 
     action: int | None
@@ -71,7 +73,8 @@ class BatchDecision:
     in_distribution: np.ndarray  #: bool [B]
     fallback_used: np.ndarray  #: bool [B]
     reason: np.ndarray  #: str [B]
-    #: float32 [B, A] with ``q_values=True``, NaN rows where the model was not run; else None
+    #: float32 [B, A] with ``q_values=True`` (an actor-critic model's logits), NaN rows where
+    #: the model was not run; else None
     q_values: np.ndarray | None = None
 
     def __len__(self) -> int:
@@ -152,13 +155,16 @@ class Guard:
         strict: bool = False,
         intra_op_threads: int = 1,
         spinning: bool = False,
+        score: str | None = None,
     ) -> Guard:
         """Load ``model`` (a path or a bundled name) with its calibration or a threshold.
 
         A bundled model comes with its calibration, used when neither is given. An explicit
-        ``threshold`` overrides the calibration's.
+        ``threshold`` overrides the calibration's. ``score`` picks the output to threshold
+        among the model's ``score_outputs``; by default the calibration's, else the model's.
         """
-        artifact = load_artifact(model, intra_op_threads=intra_op_threads, spinning=spinning)
+        options = {"intra_op_threads": intra_op_threads, "spinning": spinning}
+        artifact = load_artifact(model, score=score, **options)
         if calibration is None and threshold is None:
             default = artifact.path.parent / "calibration.json"
             if artifact.path.name == "model.onnx" and default.is_file():
@@ -171,6 +177,12 @@ class Guard:
                 else Calibration.load(calibration)
             )
             cal.check_model(artifact.sha256, artifact.name)
+            if (
+                score is None
+                and cal.score_output != artifact.score_output
+                and cal.score_output in artifact.score_outputs
+            ):
+                artifact = load_artifact(model, score=cal.score_output, **options)
             if cal.score_output != artifact.score_output:
                 raise CalibrationError(
                     f"calibration thresholds {cal.score_output!r}, the model scores with "
@@ -291,7 +303,9 @@ class Guard:
         if rows.size:
             try:
                 out = self._run(
-                    self._outputs + ["q_values"] if q_values else self._outputs,
+                    [*self._outputs, self.artifact.action_values_output]
+                    if q_values
+                    else self._outputs,
                     {"obs": x if rows.size == b else x[rows]},
                 )
                 a, e = out[0], out[1]

@@ -319,7 +319,11 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             "platform": "onnxruntime",
             "inputs": [{"name": "obs", "datatype": "FP32", "shape": shape}],
             "outputs": [
-                {"name": "q_values", "datatype": "FP32", "shape": [-1, guard.artifact.n_actions]},
+                {
+                    "name": guard.artifact.action_values_output,
+                    "datatype": "FP32",
+                    "shape": [-1, guard.artifact.n_actions],
+                },
                 {"name": "energy", "datatype": "FP32", "shape": [-1]},
                 {"name": "action", "datatype": "INT64", "shape": [-1]},
                 {"name": "in_distribution", "datatype": "BOOL", "shape": [-1]},
@@ -367,7 +371,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             model_version=guard.artifact.sha256[:12],
             id=body.id,
             outputs=[
-                t("q_values", "FP32", b.q_values),
+                t(guard.artifact.action_values_output, "FP32", b.q_values),
                 t("energy", "FP32", b.energy.astype(np.float32)),
                 t("action", "INT64", b.action),
                 t("in_distribution", "BOOL", b.in_distribution),

@@ -15,6 +15,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from uaq_monitor import __version__
+from uaq_monitor.artifact import SCORE_DIRECTION
 from uaq_monitor.errors import ArtifactError
 from uaq_monitor.train.config import TrainConfig
 from uaq_monitor.train.networks import input_dtype
@@ -25,13 +27,7 @@ WEIGHTS = "weights.safetensors"
 CONFIG = "config.json"
 
 
-def package_version() -> str:
-    from uaq_monitor import __version__
-
-    return __version__
-
-
-def _bounds(x) -> list | None:
+def bounds(x) -> list | None:
     if x is None:
         return None
     # JSON has no infinity: write None for unbounded dimensions.
@@ -48,14 +44,14 @@ def save_checkpoint(result, out_dir: Path, *, space, n_actions: int) -> None:
     meta: dict[str, Any] = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "package_version": package_version(),
+        "package_version": __version__,
         "torch_version": torch.__version__,
         "config": result.config.to_dict(),
         "observation": {
             "shape": list(space.shape),
             "dtype": str(input_dtype(space.dtype)),
-            "low": _bounds(getattr(space, "low", None)),
-            "high": _bounds(getattr(space, "high", None)),
+            "low": bounds(getattr(space, "low", None)),
+            "high": bounds(getattr(space, "high", None)),
         },
         "n_actions": int(n_actions),
         "training_steps": result.config.total_steps,
@@ -64,7 +60,7 @@ def save_checkpoint(result, out_dir: Path, *, space, n_actions: int) -> None:
         "eval_returns": result.evaluation.returns,
         "eval_seeds": result.evaluation.seeds,
         "weights_sha256": digest,
-        "score_direction": "higher_is_in_distribution",
+        "score_direction": SCORE_DIRECTION,
     }
     (out_dir / CONFIG).write_text(json.dumps(meta, indent=2, sort_keys=True), encoding="utf-8")
 

@@ -74,6 +74,9 @@ class TrainConfig:
     """MLP hidden layer widths (Table 3 footnotes 5 and 6)."""
     n_quantiles: int = 25
     """Quantiles of the QR-DQN head (Table 3 footnote 6)."""
+    init_weights: str | None = None
+    """safetensors file of the online network's starting weights (finetuning an imported
+    agent, see ``uaq finetune``); None = torch's initialisation from ``seed``."""
 
     # --- energy regularisation (eq. 7) ---
     reg_weight: float = 0.0

@@ -15,6 +15,7 @@ on in-distribution and random inputs; any output off by more than ``tolerance`` 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import warnings
 from pathlib import Path
@@ -24,10 +25,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from uaq_monitor.artifact import METADATA_KEY, SCHEMA_VERSION, score_output_for
-from uaq_monitor.errors import ArtifactError, require
-from uaq_monitor.train.checkpoint import load_checkpoint, package_version
-from uaq_monitor.train.networks import EnsembleQNetwork, ensemble_score, q_from_output
+from uaq_monitor import __version__
+from uaq_monitor.artifact import METADATA_KEY, SCHEMA_VERSION, SCORE_DIRECTION, score_output_for
+from uaq_monitor.errors import ArtifactError, ConfigError, require
+from uaq_monitor.train.checkpoint import bounds, load_checkpoint
+from uaq_monitor.train.networks import (
+    EnsembleQNetwork,
+    ensemble_score,
+    input_dtype,
+    q_from_output,
+)
 
 PARITY_TOLERANCE = 1e-4
 
@@ -74,10 +81,11 @@ def build_metadata(config, meta: dict[str, Any], ensemble: bool) -> dict[str, An
         "training_steps": meta["training_steps"],
         "seed": config.seed,
         "eval_return": meta["eval_return"],
-        "package_version": package_version(),
+        "package_version": __version__,
         "weights_sha256": meta["weights_sha256"],
         "score_output": score_output_for(ensemble),
-        "score_direction": "higher_is_in_distribution",
+        "score_direction": SCORE_DIRECTION,
+        **({"source": config.extra["source"]} if "source" in config.extra else {}),
     }
 
 
@@ -94,13 +102,48 @@ def export_onnx(
     ``id_states`` [n, *obs_shape] are used for the parity check; by default 5 greedy episodes
     of the checkpoint's env. Random inputs are drawn from N(0, 3^2) (images: U[0, 255]).
     """
-    onnx = require("onnx", "train")
-    ort = require("onnxruntime", "train")
     config, q_net, meta = load_checkpoint(checkpoint)
     ensemble = isinstance(q_net, EnsembleQNetwork)
-    shape = tuple(meta["observation"]["shape"])
-    graph = ExportGraph(q_net).eval()
-    names = output_names(ensemble)
+    if id_states is None:
+        from uaq_monitor.evaluation.rollouts import rollout
+        from uaq_monitor.train.trainer import greedy_policy
+
+        id_states = rollout(greedy_policy(q_net), config.env_id, 5, seed=seed).states
+    write_onnx(
+        ExportGraph(q_net),
+        output_names(ensemble),
+        build_metadata(config, meta, ensemble),
+        out,
+        id_states=id_states,
+        image=meta["observation"]["dtype"] == "uint8",
+        tolerance=tolerance,
+        seed=seed,
+    )
+    return build_metadata(config, meta, ensemble)
+
+
+def write_onnx(
+    graph: nn.Module,
+    names: list[str],
+    metadata: dict[str, Any],
+    out: str | Path,
+    *,
+    id_states: np.ndarray,
+    image: bool = False,
+    tolerance: float = PARITY_TOLERANCE,
+    seed: int = 0,
+) -> None:
+    """Trace ``graph`` (input ``obs`` [B, *shape] -> ``names``) into ``out`` with ``metadata``.
+
+    Runs ``onnx.checker`` and compares onnxruntime with torch on ``id_states`` and on 512
+    random inputs (N(0, 3^2); images U[0, 255]); any output off by more than ``tolerance``
+    (the action: any argmax not explained by a tie within the tolerance) removes the file and
+    raises :class:`ArtifactError`.
+    """
+    onnx = require("onnx", "train")
+    ort = require("onnxruntime", "train")
+    shape = tuple(metadata["observation"]["shape"])
+    graph = graph.eval()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     example = torch.zeros((1, *shape), dtype=torch.float32)
@@ -120,20 +163,13 @@ def export_onnx(
             opset_version=17,
         )
     model = onnx.load(str(out))
-    metadata = build_metadata(config, meta, ensemble)
     entry = model.metadata_props.add()
     entry.key, entry.value = METADATA_KEY, json.dumps(metadata, sort_keys=True)
     model.doc_string = f"uaq-monitor {metadata['algorithm']} on {metadata['env_id']}"
     onnx.checker.check_model(model, full_check=True)
     onnx.save(model, str(out))
 
-    if id_states is None:
-        from uaq_monitor.evaluation.rollouts import rollout
-        from uaq_monitor.train.trainer import greedy_policy
-
-        id_states = rollout(greedy_policy(q_net), config.env_id, 5, seed=seed).states
     rng = np.random.default_rng(seed)
-    image = meta["observation"]["dtype"] == "uint8"
     random = rng.uniform(0, 255, (512, *shape)) if image else rng.normal(0.0, 3.0, (512, *shape))
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     for label, x in (("in-distribution", id_states), ("random", random)):
@@ -143,12 +179,10 @@ def export_onnx(
             want = [t.numpy() for t in graph(torch.from_numpy(x))]
         for name, g, w in zip(names, got, want, strict=True):
             if name == "action":
-                # argmax may differ only where two Q-values tie within the tolerance
-                q = want[0]
-                top2 = np.sort(q, axis=1)[:, -2:]
+                # argmax may differ only where the two best per-action values tie
+                top2 = np.sort(want[0], axis=1)[:, -2:]
                 close = (top2[:, 1] - top2[:, 0]) <= tolerance
-                bad = (g != w) & ~close
-                if bad.any():
+                if ((g != w) & ~close).any():
                     out.unlink(missing_ok=True)
                     raise ArtifactError(f"export parity failed: action differs on {label} input")
                 continue
@@ -159,4 +193,94 @@ def export_onnx(
                     f"export parity failed: {name} differs by {err:.3g} > {tolerance} "
                     f"on {label} input"
                 )
+
+
+def observation_metadata(space) -> dict[str, Any]:
+    """The metadata's ``observation`` entry for a gymnasium Box space."""
+    return {
+        "shape": [int(d) for d in space.shape],
+        "dtype": "float32",
+        "stored_dtype": str(input_dtype(space.dtype)),
+        "low": bounds(getattr(space, "low", None)),
+        "high": bounds(getattr(space, "high", None)),
+    }
+
+
+def weights_sha256(module: nn.Module) -> str:
+    """SHA-256 over a module's tensors (names, shapes and float32 bytes, in state-dict order)."""
+    h = hashlib.sha256()
+    for key, t in module.state_dict().items():
+        h.update(key.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().to(torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def export_q_network(
+    module: nn.Module,
+    observation_space,
+    out: str | Path,
+    *,
+    env_id: str,
+    algorithm: str = "custom-dqn",
+    id_states: np.ndarray | None = None,
+    reg_weight: float = 0.0,
+    e_out: float | None = None,
+    source: dict[str, Any] | None = None,
+    tolerance: float = PARITY_TOLERANCE,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Export any PyTorch module that maps observations to Q-values, with our ONNX contract.
+
+    ``module(obs)`` takes float32 ``obs`` [B, *observation_space.shape] and returns
+    Q-values [B, A] (DQN) or quantiles [B, N, A] (QR-DQN: the mean over N is taken). The
+    graph adds ``energy = logsumexp_a Q`` (higher = in-distribution) and ``action = argmax_a
+    Q``. ``id_states`` (default: 5 greedy episodes of ``env_id``) and random inputs are used
+    for the parity check. Returns the metadata written into ``out``.
+    """
+    gym = require("gymnasium", "train")
+    if not isinstance(observation_space, gym.spaces.Box):
+        raise ConfigError(
+            f"export_q_network needs a Box observation space, got {observation_space}"
+        )
+    shape = tuple(int(d) for d in observation_space.shape)
+    module = module.eval()
+    with torch.no_grad():
+        probe = module(torch.zeros((2, *shape), dtype=torch.float32))
+    if not isinstance(probe, torch.Tensor) or probe.dim() not in (2, 3) or probe.shape[0] != 2:
+        got = list(probe.shape) if isinstance(probe, torch.Tensor) else type(probe).__name__
+        raise ConfigError(
+            f"the module must map obs [B, {', '.join(map(str, shape))}] to Q-values [B, A] "
+            f"or quantiles [B, N, A]; got {got}"
+        )
+    q_kind = "qrdqn" if probe.dim() == 3 else "dqn"
+    graph = ExportGraph(module)
+    if id_states is None:
+        from uaq_monitor.evaluation.rollouts import rollout
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                return graph(torch.as_tensor(obs, dtype=torch.float32))[2].numpy()
+
+        id_states = rollout(act, env_id, 5, seed=seed).states
+    metadata = {
+        "schema_version": SCHEMA_VERSION,
+        "algorithm": algorithm,
+        "q_kind": q_kind,
+        "env_id": env_id,
+        "observation": observation_metadata(observation_space),
+        "n_actions": int(probe.shape[-1]),
+        "reg_weight": float(reg_weight),
+        "e_out": e_out,
+        "training_steps": None,
+        "seed": None,
+        "eval_return": None,
+        "package_version": __version__,
+        "weights_sha256": weights_sha256(module),
+        "score_output": score_output_for(False),
+        "score_direction": SCORE_DIRECTION,
+        **({"source": source} if source else {}),
+    }
+    write_onnx(graph, output_names(False), metadata, out, id_states=id_states,
+               tolerance=tolerance, seed=seed)  # fmt: skip
     return metadata

@@ -336,6 +336,10 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
     high = getattr(space, "high", None)
 
     q_net = build_q_network(config, obs_shape, obs_dtype, n_actions)
+    if config.init_weights is not None:
+        from safetensors.torch import load_file
+
+        q_net.load_state_dict(load_file(config.init_weights), strict=True)
     target_net = copy.deepcopy(q_net)
     for p in target_net.parameters():
         p.requires_grad_(False)
