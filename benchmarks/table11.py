@@ -2,6 +2,11 @@
 
     python benchmarks/table11.py --env CartPole-v0 --seeds 0 1 2 3 4 --jobs 2
 
+A2C and PPO (``--methods a2c ppo``) are Stable-Baselines3 agents with the RL Zoo's CartPole
+settings and budgets (``sb3_zoo.py``; --steps does not apply to them), imported with
+``uaq import sb3`` and scored with V(s) (the paper's Table 11 rows) and with the negative
+policy entropy (its Table 12 layout).
+
 Each (method, seed) run trains the paper's configuration for --steps env steps, evaluates 10
 greedy episodes (their visited states are the ID states) and scores 10,000 test OOD states
 (c ~ U[-5, 5] in all four dimensions, seed 20000 + run seed). Runs are cached as JSON under
@@ -19,8 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-METHODS = ["dqn", "energy-dqn", "qrdqn", "energy-qrdqn", "ensemble"]
+METHODS = ["a2c", "ppo", "dqn", "energy-dqn", "qrdqn", "energy-qrdqn", "ensemble"]
+ACTOR_CRITIC = ("a2c", "ppo")
 LABELS = {
+    "a2c": "A2C",
+    "ppo": "PPO",
     "dqn": "DQN",
     "energy-dqn": "Ours (DQN)",
     "qrdqn": "QR-DQN",
@@ -29,6 +37,8 @@ LABELS = {
 }
 #: The paper's Table 11 (CartPole-v0): FPR95, AUROC, evaluation return.
 PAPER = {
+    "a2c": (0.5063, 0.5108, 200),
+    "ppo": (0.5544, 0.8448, 200),
     "dqn": (0.1128, 0.9655, 200),
     "energy-dqn": (0.0312, 0.9801, 200),
     "qrdqn": (0.3141, 0.8912, 200),
@@ -42,12 +52,15 @@ def run_one(args: tuple[str, str, int, int, str]) -> dict:
     path = Path(cache)
     if path.is_file():
         return json.loads(path.read_text())
-    from uaq_monitor.evaluation.detection import evaluate_detection
-    from uaq_monitor.train import train
-    from uaq_monitor.train.config import preset
+    if algo in ACTOR_CRITIC:
+        row = run_actor_critic(algo, env_id, seed, path)
+    else:
+        from uaq_monitor.evaluation.detection import evaluate_detection
+        from uaq_monitor.train import train
+        from uaq_monitor.train.config import preset
 
-    result = train(preset(algo, env_id, seed=seed, total_steps=steps))
-    row = evaluate_detection(result)
+        result = train(preset(algo, env_id, seed=seed, total_steps=steps))
+        row = evaluate_detection(result)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(row, indent=2))
     print(
@@ -56,6 +69,46 @@ def run_one(args: tuple[str, str, int, int, str]) -> dict:
         flush=True,
     )
     return row
+
+
+def run_actor_critic(algo: str, env_id: str, seed: int, cache: Path) -> dict:
+    """An SB3 agent (Zoo settings) imported to ONNX; ID / OOD states as for the Q-methods."""
+    from sb3_zoo import ZOO, train_sb3
+
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.envs.ood_states import DEFAULT_TEST_OOD, draw_ood_states
+    from uaq_monitor.evaluation.detection import N_TEST_OOD, OOD_SEED_OFFSET
+    from uaq_monitor.evaluation.rollouts import EVAL_SEED_OFFSET, rollout
+    from uaq_monitor.runtime.metrics import detection_metrics
+    from uaq_monitor.runtime.scoring import greedy_policy, score_states
+    from uaq_monitor.train.sb3 import import_sb3
+
+    zip_path = cache.with_suffix(".zip")
+    seconds = train_sb3(algo, env_id, seed, zip_path)
+    onnx_path = cache.with_suffix(".onnx")
+    import_sb3(zip_path, onnx_path, env_id=env_id, seed=seed)
+    r = rollout(greedy_policy(load_artifact(onnx_path)), env_id, 10, EVAL_SEED_OFFSET + seed)
+    ood_set = DEFAULT_TEST_OOD[env_id]
+    ood = draw_ood_states(ood_set, N_TEST_OOD, OOD_SEED_OFFSET + seed)
+    scores = {}
+    for score in ("value", "neg_entropy"):
+        art = load_artifact(onnx_path, score=score)
+        scores[score] = detection_metrics(score_states(art, r.states), score_states(art, ood))
+    steps = ZOO[algo][2]
+    return {
+        "algo": algo,
+        "env_id": env_id,
+        "seed": seed,
+        "total_steps": steps,
+        "ood_set": ood_set,
+        "ood_seed": OOD_SEED_OFFSET + seed,
+        **scores["value"].to_dict(),
+        "entropy": scores["neg_entropy"].to_dict(),
+        "eval_return": r.mean_return,
+        "eval_return_std": r.std_return,
+        "steps_per_second": steps / seconds if seconds else float("nan"),
+        "train_time_s": seconds,
+    }
 
 
 def ms(values) -> str:
@@ -72,7 +125,8 @@ def table(rows: list[dict], env_id: str, steps: int, seeds: list[int]) -> str:
         "ID states: states visited by the greedy policy in 10 evaluation episodes (seeds "
         "1000000 + run seed). Test OOD: 10,000 states c ~ U[-5, 5] repeated in all four "
         "dimensions (seed 20000 + run seed). Score: energy logsumexp_a Q(s, a) "
-        "(ensemble: -Var_k Q_k(s, a_max)); higher = in-distribution. Mean ± std over seeds.",
+        "(ensemble: -Var_k Q_k(s, a_max); A2C / PPO: V(s)); higher = in-distribution. "
+        "Mean ± std over seeds.",
         "",
         "| Method | FPR95 ↓ | AUROC ↑ | AUPR-In ↑ | Return "
         "| Paper (CartPole-v0) FPR95 / AUROC / return | steps/s |",
@@ -103,7 +157,32 @@ def table(rows: list[dict], env_id: str, steps: int, seeds: list[int]) -> str:
             f"| {LABELS[r['algo']]} | {r['seed']} | {r['fpr95']:.4f} | "
             f"{r['auroc']:.4f} | {r['eval_return']:.1f} |"
         )
+    ac = [r for r in rows if r["algo"] in ACTOR_CRITIC]
+    present = [a for a in ACTOR_CRITIC if any(r["algo"] == a for r in ac)]
+    if ac:
+        lines += [
+            "",
+            "A2C / PPO: Stable-Baselines3 with the RL Zoo's CartPole settings and budgets "
+            f"({', '.join(f'{LABELS[a]} {r_steps(ac, a):,} steps' for a in present)}), "
+            "imported with `uaq import sb3`; their score above is V(s).",
+            "",
+            "Entropy score (the paper's Table 12 layout): -H(pi(.|s)), higher = "
+            "in-distribution. Mean ± std over seeds.",
+            "",
+            "| Method | FPR95 ↓ | AUROC ↑ |",
+            "|---|---|---|",
+        ]
+        for algo in present:
+            sel = [r["entropy"] for r in ac if r["algo"] == algo]
+            lines.append(
+                f"| {LABELS[algo]} | {ms([e['fpr95'] for e in sel])} | "
+                f"{ms([e['auroc'] for e in sel])} |"
+            )
     return "\n".join(lines) + "\n"
+
+
+def r_steps(rows: list[dict], algo: str) -> int:
+    return next((r["total_steps"] for r in rows if r["algo"] == algo), 0)
 
 
 def main() -> None:
@@ -117,19 +196,15 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="markdown output (default docs/results/...)")
     a = ap.parse_args()
 
+    def cache(algo: str, seed: int) -> str:
+        budget = "zoo" if algo in ACTOR_CRITIC else a.steps
+        return str(Path(a.runs_dir) / a.env.replace("/", "_") / f"{algo}-s{seed}-{budget}.json")
+
     jobs = [
-        (
-            algo,
-            a.env,
-            seed,
-            a.steps,
-            str(Path(a.runs_dir) / a.env.replace("/", "_") / f"{algo}-s{seed}-{a.steps}.json"),
-        )
-        for algo in a.methods
-        for seed in a.seeds
+        (algo, a.env, seed, a.steps, cache(algo, seed)) for algo in a.methods for seed in a.seeds
     ]
     # Longest runs first, so the pool stays busy to the end.
-    jobs.sort(key=lambda j: j[0] != "ensemble")
+    jobs.sort(key=lambda j: j[0] not in ("ensemble", "a2c"))
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         rows = list(pool.map(run_one, jobs))

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 Policy = Callable[[np.ndarray], np.ndarray]
+#: Evaluation episodes of run seed s start at seed EVAL_SEED_OFFSET + s, apart from training.
+EVAL_SEED_OFFSET = 1_000_000
 
 
 @dataclass

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from uaq_monitor.envs import register_envs
-from uaq_monitor.evaluation.rollouts import RolloutResult, rollout
+from uaq_monitor.evaluation.rollouts import EVAL_SEED_OFFSET, RolloutResult, rollout
 from uaq_monitor.train.config import TrainConfig
 from uaq_monitor.train.losses import (
     dqn_td_loss,
@@ -455,7 +455,10 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
 
     q_net.eval()
     evaluation = rollout(
-        greedy_policy(q_net), config.env_id, config.eval_episodes, seed=1_000_000 + config.seed
+        greedy_policy(q_net),
+        config.env_id,
+        config.eval_episodes,
+        seed=EVAL_SEED_OFFSET + config.seed,
     )
     result = TrainResult(
         config=config,
