@@ -174,3 +174,16 @@ def test_guard_imports_neither_torch_nor_gymnasium(model_path):
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_single_and_batch_decisions_agree_on_a_threshold_float32_cannot_hold(model_path):
+    # a threshold just above the state's float32 energy, closer than float32 resolves: the
+    # float64 rule rejects the state; rounding the threshold to float32 would accept it
+    e32 = np.float32(Guard.load(model_path, threshold=0.0, on_ood="abstain").decide(ID).energy)
+    threshold = float(e32) + float(np.spacing(e32)) / 4
+    assert np.float32(threshold) == e32  # float32 cannot represent it
+    g = Guard.load(model_path, threshold=threshold, on_ood="abstain")
+    single = g.decide(ID)
+    batch = g.decide_batch(np.stack([ID, ID]))
+    assert not single.in_distribution and single.reason == "below_threshold"
+    assert not batch.in_distribution.any() and list(batch.reason) == ["below_threshold"] * 2

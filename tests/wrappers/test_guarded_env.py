@@ -126,3 +126,20 @@ def test_in_process_metrics_use_the_service_names(guard):
     assert get("uaq_threshold") == guard.threshold
     assert get("uaq_model_info", {"name": "cartpole-energy-dqn", "sha256": guard.artifact.sha256,
                                   "algorithm": "energy-dqn"}) == 1.0  # fmt: skip
+
+
+def test_each_observation_is_decided_once(guard):
+    from uaq_monitor.serve.metrics import Metrics
+
+    pytest.importorskip("prometheus_client")
+    metrics = Metrics.for_guard(guard)
+    env = GuardedEnv(gym.make("CartPole-v1"), guard, metrics=metrics)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(0)
+    assert sum(guard.counts.values()) == 3
+    decided = sum(
+        metrics.registry.get_sample_value("uaq_decisions_total", {"outcome": r}) or 0.0
+        for r in guard.counts
+    )
+    assert decided == 3

@@ -9,7 +9,7 @@ import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
 from uaq_monitor.errors import CalibrationError
-from uaq_monitor.runtime.calibration import Calibration, calibrate_scores
+from uaq_monitor.runtime.calibration import Calibration, accepts, calibrate_scores
 from uaq_monitor.runtime.metrics import detection_metrics
 from uaq_monitor.runtime.scoring import greedy_policy, score_states
 
@@ -80,7 +80,7 @@ def calibrate_model(
             "n": int(ood.size),
             "fpr95": m.fpr95,
             "auroc": m.auroc,
-            "fpr_at_threshold": float(np.mean(ood >= cal.threshold)),
+            "fpr_at_threshold": float(np.mean(accepts(ood, cal.threshold))),
         }
     return cal
 
@@ -97,6 +97,6 @@ def evaluate_model(
         "model_sha256": artifact.sha256,
         **m.to_dict(),
         "threshold": cal.threshold,
-        "tpr_at_threshold": float(np.mean(id_s >= cal.threshold)),
-        "fpr_at_threshold": float(np.mean(ood_s >= cal.threshold)),
+        "tpr_at_threshold": float(np.mean(accepts(id_s, cal.threshold))),
+        "fpr_at_threshold": float(np.mean(accepts(ood_s, cal.threshold))),
     }

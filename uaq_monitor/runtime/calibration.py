@@ -28,6 +28,18 @@ from uaq_monitor.errors import CalibrationError
 
 FORMAT = "uaq-calibration"
 FORMAT_VERSION = 1
+
+
+def accepts(score, threshold: float):
+    """The acceptance rule, the one place it is written: ``score >= threshold`` in float64.
+
+    ``score`` is a Python float (-> bool) or an array of any float dtype (-> bool array);
+    comparing a float32 array with the threshold would round the threshold to float32 under
+    NumPy 2. NaN is never accepted.
+    """
+    if isinstance(score, float):
+        return score >= threshold
+    return np.asarray(score, dtype=np.float64) >= float(threshold)
 QUANTILE_LEVELS = (0.001, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99, 0.999)
 
 
@@ -166,7 +178,7 @@ def calibrate_scores(
     k = order_statistic_rank(n, tpr, confidence)
     threshold = float(np.sort(s)[k - 1])
     if heldout_fraction > 0:
-        heldout = {"n": int(held.size), "realised_tpr": float(np.mean(held >= threshold))}
+        heldout = {"n": int(held.size), "realised_tpr": float(np.mean(accepts(held, threshold)))}
     return Calibration(
         threshold=threshold,
         tpr_target=float(tpr),

@@ -29,7 +29,7 @@ import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact, load_artifact
 from uaq_monitor.errors import CalibrationError, ConfigError, ObservationError, UAQError
-from uaq_monitor.runtime.calibration import Calibration
+from uaq_monitor.runtime.calibration import Calibration, accepts
 
 REASONS = (
     "in_distribution",
@@ -253,7 +253,7 @@ class Guard:
             if self.strict:
                 raise UAQError(f"model returned a non-finite score {e!r}")
             return self._ood(x, a, e, "non_finite_output")
-        if e >= self.threshold:
+        if accepts(e, self.threshold):
             self._count("in_distribution")
             return Decision(a, a, e, self.threshold, True, False, "in_distribution")
         return self._ood(x, a, e, "below_threshold")
@@ -322,7 +322,7 @@ class Guard:
                 if bad.any() and self.strict:
                     raise UAQError("model returned non-finite scores")
                 code[rows[bad]] = _CODE["non_finite_output"]
-                code[rows[~bad & (e < self.threshold)]] = _CODE["below_threshold"]
+                code[rows[~bad & ~accepts(e, self.threshold)]] = _CODE["below_threshold"]
         in_dist = code == 0
         action[in_dist] = requested[in_dist]
         fallback_used = np.zeros(b, bool)

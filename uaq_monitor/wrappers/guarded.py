@@ -93,11 +93,14 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.on_ood = on_ood
         self.noop_action = None if noop_action is None else int(noop_action)
         self._obs: Any = None
+        # reset's decision on the first observation, reused by the first step: one
+        # observation, one decision (the Guard's counts and the metrics agree)
+        self._reset_decision = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs = obs
-        d = self.guard.decide(obs)
+        d = self._reset_decision = self.guard.decide(obs)
         info = dict(info)
         info["uaq"] = _uaq_info(d, d.requested_action, None)
         return obs, info
@@ -106,7 +109,9 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self._obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         requested = int(action)
-        d = self.guard.decide(self._obs)
+        d, self._reset_decision = self._reset_decision, None
+        if d is None:
+            d = self.guard.decide(self._obs)
         if self.metrics is not None:
             fb = self.on_ood == "fallback" and d.fallback_used
             self.metrics.observe_one(d.reason, d.energy, fb)
