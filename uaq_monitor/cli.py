@@ -11,13 +11,27 @@ import typer
 app = typer.Typer(
     help="uaq-monitor: energy-based OOD monitoring for deep Q-learning agents.",
     no_args_is_help=True,
-    add_completion=False,
     pretty_exceptions_enable=False,
+    # Markdown: a docstring's wrapped lines join into one paragraph in --help.
+    rich_markup_mode="markdown",
 )
 
 
+def _version(value: bool) -> None:
+    if value:
+        from uaq_monitor import __version__
+
+        typer.echo(f"uaq-monitor {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="print the version"),
+    ] = False,
+) -> None:
     """uaq-monitor: energy-based OOD monitoring for deep Q-learning agents."""
 
 
@@ -53,8 +67,11 @@ def train(
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> None:
     """Train an agent (default: energy-regularised DQN on the chain world, seconds), save a
-    checkpoint, and report its return and OOD detection on the env's test OOD states."""
-    from uaq_monitor.errors import ConfigError, DependencyNotInstalled
+    checkpoint, and report its return and OOD detection on the env's test OOD states.
+
+    Example: `uaq train --algo energy-dqn --env CartPole-v1 --steps 100000 --out runs/cp`
+    """
+    from uaq_monitor.errors import ConfigError, DependencyNotInstalled, UAQError
 
     try:
         from uaq_monitor.evaluation.detection import evaluate_detection
@@ -74,7 +91,10 @@ def train(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     out_dir = out or Path("runs") / f"{algo}-{env.replace('/', '_')}-s{seed}"
-    result = run_training(config, out_dir, progress=progress)
+    try:
+        result = run_training(config, out_dir, progress=progress)
+    except UAQError as exc:
+        raise _fail(exc) from exc
     typer.echo(f"checkpoint: {out_dir}")
     typer.echo(
         f"return over {config.eval_episodes} greedy episodes: "
@@ -104,7 +124,10 @@ def export(
     ),
 ) -> None:
     """Export a checkpoint to ONNX (q_values, energy and action computed in the graph), after
-    checking the graph and its parity with torch."""
+    checking the graph and its parity with torch.
+
+    Example: `uaq export runs/cp -o model.onnx`
+    """
     from uaq_monitor.errors import UAQError
 
     try:
@@ -135,9 +158,11 @@ def import_sb3(
     ] = None,
     seed: Annotated[int, typer.Option(help="first seed of the parity episodes")] = 0,
 ) -> None:
-    """Import an SB3 DQN, QR-DQN, A2C or PPO zip (MlpPolicy) without unpickling it, check
-    parity with SB3's own policy, and write an ONNX model that `uaq calibrate` and
-    `Guard.load` take. Example: uaq import sb3 dqn-cartpole.zip -o model.onnx --env CartPole-v1
+    """Import a Stable-Baselines3 DQN, QR-DQN, A2C or PPO zip (MlpPolicy) without unpickling
+    it, check parity with SB3's own policy, and write an ONNX model that `uaq calibrate` and
+    `Guard.load` take.
+
+    Example: `uaq import sb3 dqn-cartpole.zip -o model.onnx --env CartPole-v1`
     """
     from uaq_monitor.errors import UAQError
 
@@ -183,8 +208,10 @@ def finetune(
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> None:
     """Continue training an imported SB3 DQN / QR-DQN with eq. 7 (the zip's hyperparameters
-    where it records them), then export it. Example:
-    uaq finetune dqn-cartpole.zip --env CartPole-v1 --steps 20000 -o model.onnx"""
+    where it records them), then export it.
+
+    Example: `uaq finetune dqn-cartpole.zip --env CartPole-v1 --steps 20000 -o model.onnx`
+    """
     from uaq_monitor.errors import UAQError
 
     overrides = _parse_overrides(set_ or [])
@@ -226,7 +253,10 @@ def calibrate(
         typer.Option(help="score output to threshold (A2C / PPO: value or neg_entropy)"),
     ] = None,
 ) -> None:
-    """Calibrate the OOD threshold at a target TPR on in-distribution states."""
+    """Calibrate the OOD threshold at a target TPR on in-distribution states.
+
+    Example: `uaq calibrate model.onnx --env CartPole-v1 --episodes 20 -o calibration.json`
+    """
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.errors import UAQError
     from uaq_monitor.evaluation import calibrate as lib
@@ -247,6 +277,9 @@ def calibrate(
         f"probability {cal.guaranteed_probability:.3f}); plain {1 - tpr:.2f} quantile "
         f"{cal.empirical_quantile:.4f}"
     )
+    warning = lib.few_episodes_warning(cal.source["episodes"]) if env is not None else None
+    if warning:
+        typer.echo(warning, err=True)
     if cal.heldout:
         typer.echo(f"held-out TPR: {cal.heldout['realised_tpr']:.4f} on {cal.heldout['n']} states")
     if cal.ood:
@@ -297,7 +330,11 @@ def evaluate(
     ood_seed: Annotated[int, typer.Option(help="seed of the named OOD set")] = 20_000,
     as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ) -> None:
-    """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold."""
+    """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold.
+
+    Example: `uaq evaluate model.onnx --calibration calibration.json --env CartPole-v1
+    --ood-scenario cartpole-diagonal`
+    """
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.errors import CalibrationError, UAQError
     from uaq_monitor.evaluation import calibrate as lib
@@ -333,16 +370,22 @@ def demo(
     seed: Annotated[int, typer.Option(help="first episode seed")] = 0,
     png: Annotated[Path, typer.Option(help="energy-over-time plot")] = Path("uaq-demo.png"),
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    calibration: Annotated[
+        Path | None, typer.Option(help="calibration JSON (a bundled model brings its own)")
+    ] = None,
 ) -> None:
     """The bundled CartPole agent under the Guard, with shifts injected partway through
-    episodes: detection rate, delay, false alarms and return, per scenario."""
+    episodes: detection rate, delay, false alarms and return, per scenario.
+
+    Example: `uaq demo --episodes 10 --png uaq-demo.png`
+    """
     from uaq_monitor.errors import DependencyNotInstalled, UAQError
 
     try:
         from uaq_monitor.evaluation.demo import run_demo
 
         _, table = run_demo(model, episodes=episodes, onset=onset, seed=seed, out_png=png,
-                            progress=progress)  # fmt: skip
+                            progress=progress, calibration=calibration)  # fmt: skip
     except (UAQError, ValueError) as exc:
         raise _fail(exc) from exc
     except ImportError as exc:
@@ -361,9 +404,11 @@ def serve(
     on_ood: Annotated[str | None, typer.Option(help="fallback | abstain")] = None,
     fallback_action: Annotated[int | None, typer.Option(help="action on OOD states")] = None,
 ) -> None:
-    """Serve the guarded model over HTTP (default: the bundled cartpole-energy-dqn).
+    """Serve the guarded model over HTTP (default: the bundled cartpole-energy-dqn). Settings
+    come from UAQ_* environment variables; flags override them.
 
-    Settings come from UAQ_* environment variables; flags override them."""
+    Example: `uaq serve --model model.onnx --calibration calibration.json --port 8000`
+    """
     from uaq_monitor.errors import DependencyNotInstalled
 
     try:

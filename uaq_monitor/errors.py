@@ -30,10 +30,10 @@ class ConfigError(UAQError, ValueError):
 class DependencyNotInstalled(UAQError, ImportError):
     """An optional dependency is missing; the message names the pip extra that installs it."""
 
-    def __init__(self, module: str, extra: str) -> None:
+    def __init__(self, module: str, extra: str, *, package: str = "uaq-monitor") -> None:
         super().__init__(
-            f"{module!r} is not installed; it comes with the {extra!r} extra: "
-            f"pip install 'uaq-monitor[{extra}]'"
+            f"{module!r} is not installed; it comes with {package}'s {extra!r} extra: "
+            f"pip install '{package}[{extra}]'"
         )
         self.module = module
         self.extra = extra

@@ -45,3 +45,11 @@ def test_round_trip_and_validation():
         preset("ensemble", reg_weight=0.01)
     with pytest.raises(ConfigError, match="unknown algorithm"):
         preset("ppo")
+
+
+def test_qrdqn_adam_eps_follows_the_batch_size_it_trains_with():
+    assert preset("qrdqn", "CartPole-v1").adam_eps == pytest.approx(0.01 / 64)
+    assert preset("qrdqn", "CartPole-v1", batch_size=32).adam_eps == pytest.approx(0.01 / 32)
+    assert preset("energy-qrdqn", "ALE/Pong-v5").adam_eps == pytest.approx(0.01 / 32)
+    assert preset("qrdqn", "CartPole-v1", batch_size=32, adam_eps=1e-3).adam_eps == 1e-3
+    assert preset("dqn", "CartPole-v1", batch_size=32).adam_eps == 1e-8

@@ -2,6 +2,8 @@
 
 ``register_envs()`` registers the chain world with gymnasium (imported lazily, so the numpy-only
 OOD state sets in :mod:`uaq_monitor.envs.ood_states` stay usable without gymnasium).
+``make_env()`` is the one place an env is built from an id: an unknown id or a missing
+gymnasium extra becomes a one-line error.
 """
 
 from __future__ import annotations
@@ -20,3 +22,37 @@ def register_envs() -> None:
             entry_point="uaq_monitor.envs.chain:ChainEnv",
             max_episode_steps=50,
         )
+
+
+def make_env(env_id: str, **kwargs):
+    """``gymnasium.make(env_id, **kwargs)`` with the package's envs registered.
+
+    Raises :class:`~uaq_monitor.errors.ConfigError` for an id gymnasium does not know, and
+    :class:`~uaq_monitor.errors.DependencyNotInstalled` naming the gymnasium extra when the env
+    needs one that is not installed (Box2D, MuJoCo, ...).
+    """
+    from uaq_monitor.errors import ConfigError, DependencyNotInstalled, require
+
+    gym = require("gymnasium", "train")
+    register_envs()
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.DependencyNotInstalled as exc:
+        module = getattr(exc, "name", None) or str(exc).split(" ")[0]
+        raise DependencyNotInstalled(
+            f"{module} (needed by {env_id})", _gymnasium_extra(env_id), package="gymnasium"
+        ) from exc
+    except gym.error.Error as exc:  # NameNotFound, VersionNotFound, NamespaceNotFound, ...
+        raise ConfigError(f"unknown env id {env_id!r}: {exc}") from exc
+
+
+def _gymnasium_extra(env_id: str) -> str:
+    """The pip extra that installs an env's dependencies, as gymnasium names them."""
+    from gymnasium.envs.registration import registry
+
+    spec = registry.get(env_id)
+    entry = str(getattr(spec, "entry_point", "") or "")
+    for family, extra in (("box2d", "box2d"), ("mujoco", "mujoco"), ("toy_text", "toy-text")):
+        if f".{family}" in entry:
+            return extra
+    return "all"

@@ -30,11 +30,30 @@ def load_states(path: str | Path) -> np.ndarray:
         raise CalibrationError(f"cannot read states from {p}: {exc}") from exc
 
 
+#: Fewer calibration episodes than this get a warning: the states of one episode are
+#: correlated, so the order-statistic guarantee (which assumes exchangeable states) is
+#: optimistic when a few episodes supply all of them.
+MIN_EPISODES = 10
+
+
+def few_episodes_warning(episodes: int) -> str | None:
+    """A one-line warning for calibrations on fewer than :data:`MIN_EPISODES` episodes."""
+    if episodes >= MIN_EPISODES:
+        return None
+    return (
+        f"warning: states of {episodes} episode(s) are correlated, so the TPR guarantee "
+        f"above is optimistic; calibrate on --episodes {MIN_EPISODES * 2} or more"
+    )
+
+
 def rollout_states(
     artifact: ModelArtifact, env_id: str, episodes: int, seed: int
 ) -> tuple[np.ndarray, dict]:
     """States visited by the model's greedy policy, and a record of how they were made."""
     from uaq_monitor.evaluation.rollouts import rollout
+
+    if episodes < 1:
+        raise CalibrationError(f"--episodes must be at least 1, got {episodes}")
 
     r = rollout(greedy_policy(artifact), env_id, episodes, seed)
     return r.states, {

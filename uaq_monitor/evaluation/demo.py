@@ -101,9 +101,12 @@ def run_demo(
     seed: int = 0,
     out_png: str | Path | None = "uaq-demo.png",
     progress: bool = True,
+    calibration: str | Path | None = None,
 ) -> tuple[list[dict], str]:
-    """Run the demo; returns the rows and the table (markdown) and writes the PNG."""
-    guard = Guard.load(model, on_ood="abstain")
+    """Run the demo; returns the rows and the table (markdown) and writes the PNG.
+
+    ``calibration`` is the model's calibration file (a bundled model brings its own)."""
+    guard = Guard.load(model, calibration, on_ood="abstain")
     if guard.artifact.metadata["env_id"] not in ("CartPole-v0", "CartPole-v1"):
         raise ValueError(f"the demo drives CartPole; {model} was trained on "
                          f"{guard.artifact.metadata['env_id']}")  # fmt: skip

@@ -36,12 +36,9 @@ class RolloutResult:
 
 def rollout(policy: Policy, env_id: str, episodes: int, seed: int) -> RolloutResult:
     """Run ``episodes`` greedy episodes; episode i is reset with seed ``seed + i``."""
-    from uaq_monitor.envs import register_envs
-    from uaq_monitor.errors import require
+    from uaq_monitor.envs import make_env
 
-    gym = require("gymnasium", "train")
-    register_envs()
-    env = gym.make(env_id)
+    env = make_env(env_id)
     returns: list[float] = []
     lengths: list[int] = []
     states: list[np.ndarray] = []

@@ -40,6 +40,8 @@ def accepts(score, threshold: float):
     if isinstance(score, float):
         return score >= threshold
     return np.asarray(score, dtype=np.float64) >= float(threshold)
+
+
 QUANTILE_LEVELS = (0.001, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99, 0.999)
 
 

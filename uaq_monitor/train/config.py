@@ -204,8 +204,9 @@ ALGORITHMS: dict[str, dict[str, Any]] = {
     "ensemble": {"q_kind": "ensemble", "reg_weight": 0.0},
 }
 
-# sb3-contrib's QR-DQN differs from SB3's DQN in two optimiser details.
-_QRDQN_OPTIM = {"max_grad_norm": None, "adam_eps": 0.01 / 64}
+# sb3-contrib's QR-DQN differs from SB3's DQN in two optimiser details: no gradient clip, and
+# Adam's eps = 0.01 / batch_size (set in preset(), after the overrides).
+_QRDQN_OPTIM = {"max_grad_norm": None}
 
 #: Per-env settings on top of the Table 3 defaults.
 ENV_PRESETS: dict[str, dict[str, Any]] = {
@@ -245,6 +246,10 @@ def preset(algo: str, env_id: str = "uaq/Chain-v0", **overrides: Any) -> TrainCo
     """
     if algo not in ALGORITHMS:
         raise ConfigError(f"unknown algorithm {algo!r}; known: {sorted(ALGORITHMS)}")
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ConfigError(f"unknown config fields {unknown}; known: {', '.join(sorted(known))}")
     values: dict[str, Any] = {"env_id": env_id, "algo": algo}
     if is_atari(env_id):
         values.update(ATARI_PRESET)
@@ -252,8 +257,10 @@ def preset(algo: str, env_id: str = "uaq/Chain-v0", **overrides: Any) -> TrainCo
     values.update(ALGORITHMS[algo])
     if values["q_kind"] == "qrdqn":
         values.update(_QRDQN_OPTIM)
-        values["adam_eps"] = 0.01 / values.get("batch_size", 64)
         if is_atari(env_id):
             values.update({"n_quantiles": 200, "exploration_fraction": 0.025})
     values.update(overrides)
+    if values["q_kind"] == "qrdqn" and "adam_eps" not in overrides:
+        # sb3-contrib's rule, on the batch size the run uses
+        values["adam_eps"] = 0.01 / values.get("batch_size", TrainConfig.batch_size)
     return TrainConfig(**values)

@@ -166,7 +166,9 @@ def _spaces(data: dict, path: Path, env_id: str | None):
     if start != 0:
         raise ArtifactError(f"{path}: Discrete action spaces must start at 0, got start={start}")
     if env_id is not None:
-        env = gym.make(env_id)
+        from uaq_monitor.envs import make_env
+
+        env = make_env(env_id)
         try:
             o_space, a_space = env.observation_space, env.action_space
         finally:

@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uaq_monitor.envs import register_envs
+from uaq_monitor.envs import make_env
+from uaq_monitor.errors import ConfigError
 from uaq_monitor.evaluation.rollouts import EVAL_SEED_OFFSET, RolloutResult, rollout
 from uaq_monitor.train.config import TrainConfig
 from uaq_monitor.train.losses import (
@@ -319,16 +320,19 @@ def train(
 def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> TrainResult:
     import gymnasium as gym
 
-    register_envs()
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
 
-    env = gym.make(config.env_id)
+    env = make_env(config.env_id)
     if not isinstance(env.action_space, gym.spaces.Discrete):
-        raise ValueError(f"{config.env_id} has a {env.action_space} action space; need Discrete")
+        env.close()
+        raise ConfigError(
+            f"{config.env_id} has a {env.action_space} action space; DQN needs a Discrete one"
+        )
     space = env.observation_space
     if not isinstance(space, gym.spaces.Box):
-        raise ValueError(f"{config.env_id} has a {space} observation space; need a Box")
+        env.close()
+        raise ConfigError(f"{config.env_id} has a {space} observation space; need a Box")
     obs_shape, obs_dtype = tuple(space.shape), input_dtype(space.dtype)
     n_actions = int(env.action_space.n)
     image = is_image_space(obs_shape, obs_dtype)
