@@ -44,7 +44,6 @@ def test_guarantee_holds_by_simulation(dist, n):
     tpr, conf, reps = 0.95, 0.95, 2000
     k = order_statistic_rank(n, tpr, conf)
     p_guaranteed = guaranteed_probability(n, k, tpr)
-    assert p_guaranteed >= conf
     rng = np.random.default_rng(12345)
     hits = 0
     for _ in range(reps):

@@ -60,7 +60,9 @@ def test_quantile_huber_by_hand():
 
 def test_quantile_huber_shapes_and_zero_at_target():
     c = torch.randn(5, 7)
-    assert quantile_huber_loss(c, c.clone()).item() >= 0.0
+    # moving the target distribution away from the quantiles raises the loss
+    near, far = quantile_huber_loss(c, c.clone()), quantile_huber_loss(c, c + 5.0)
+    assert far.item() > near.item() + 1.0
     same = torch.full((4, 3), 2.0)
     assert quantile_huber_loss(same, same).item() == 0.0
     assert quantile_huber_loss(torch.randn(4, 3), torch.randn(4, 9)).dim() == 0  # N != N'

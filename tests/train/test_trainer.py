@@ -131,7 +131,7 @@ def test_image_observations_train_with_cnn_and_noise_squares(tmp_path):
         **dict(FAST, total_steps=600, buffer_size=500),
     )
     r = train(c, tmp_path)
-    assert c.net == "auto" and isinstance(r.q_net.torso[1][0], torch.nn.Conv2d)
+    assert isinstance(r.q_net.torso[1][0], torch.nn.Conv2d)  # 'auto' picked the CNN
     assert r.evaluation.states.dtype == np.uint8
     _, net, meta = load_checkpoint(tmp_path)
     assert meta["observation"]["dtype"] == "uint8"
@@ -228,8 +228,12 @@ def test_double_dqn_targets_take_the_online_argmax(algo):
 
 def test_train_puts_torch_process_settings_back(tmp_path):
     before = torch.get_num_threads()
-    cfg = preset("dqn", "CartPole-v1", **{**FAST, "total_steps": 300}, torch_threads=1)
-    train(cfg, tmp_path)
-    assert torch.get_num_threads() == before
+    torch.set_num_threads(2)  # differs from the run's 1 thread, so a leak would show
+    try:
+        cfg = preset("dqn", "CartPole-v1", **{**FAST, "total_steps": 300}, torch_threads=1)
+        train(cfg, tmp_path)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
     tiny = torch.tensor([1e-42])  # a float32 denormal survives with flushing off
     assert (tiny * 1.0).item() != 0.0

@@ -48,6 +48,7 @@ def test_physics_changes_are_real_and_reset():
 
 
 def test_demo_detects_the_paper_states_and_writes_the_plot(tmp_path):
+    pytest.importorskip("matplotlib")
     png = tmp_path / "demo.png"
     rows, table = run_demo(scenarios=("paper-ood", "sensor-noise"), episodes=2, onset=50,
                            out_png=png, progress=False)  # fmt: skip
@@ -59,6 +60,7 @@ def test_demo_detects_the_paper_states_and_writes_the_plot(tmp_path):
 
 
 def test_demo_cli(tmp_path):
+    pytest.importorskip("matplotlib")
     r = CliRunner().invoke(app, ["demo", "--episodes", "1", "--no-progress", "--png",
                                  str(tmp_path / "d.png")])  # fmt: skip
     assert r.exit_code == 0, r.output
