@@ -155,10 +155,6 @@ class ModelArtifact:
         """The per-action output [B, A]: ``q_values``, or ``logits`` for actor-critic models."""
         return ACTION_VALUES.get(str(self.metadata.get("q_kind")), "q_values")
 
-    @property
-    def output_names(self) -> list[str]:
-        return [o.name for o in self.session.get_outputs()]
-
     def summary(self) -> dict[str, Any]:
         m = self.metadata
         return {

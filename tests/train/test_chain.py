@@ -7,7 +7,7 @@ from uaq_monitor.envs import CHAIN_ENV_ID, register_envs
 from uaq_monitor.envs.chain import optimal_q
 from uaq_monitor.train import train
 from uaq_monitor.train.config import preset
-from uaq_monitor.train.trainer import ood_score
+from uaq_monitor.train.networks import ood_score
 
 
 def test_chain_dynamics():

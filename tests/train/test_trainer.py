@@ -12,7 +12,8 @@ from uaq_monitor.errors import ArtifactError
 from uaq_monitor.train import train
 from uaq_monitor.train.checkpoint import load_checkpoint
 from uaq_monitor.train.config import preset
-from uaq_monitor.train.trainer import linear_epsilon, ood_score
+from uaq_monitor.train.networks import ood_score
+from uaq_monitor.train.trainer import linear_epsilon
 
 FAST = dict(
     total_steps=1500,
@@ -195,8 +196,9 @@ def test_non_box_observations_are_refused():
 @pytest.mark.parametrize("algo", ["dqn", "qrdqn", "ensemble"])
 def test_double_dqn_targets_take_the_online_argmax(algo):
     """r + gamma (1 - d) Q_target(s', argmax_a Q_online(s', a)); the ensemble per member."""
+    from uaq_monitor.train.networks import build_q_network
     from uaq_monitor.train.replay import ReplayBatch
-    from uaq_monitor.train.trainer import _Learner, build_q_network
+    from uaq_monitor.train.trainer import _Learner
 
     c = preset(algo, "CartPole-v1", double_dqn=True, hidden_sizes=(16,))
     torch.manual_seed(0)

@@ -105,11 +105,6 @@ class Calibration:
     created: str = ""
     package_version: str = ""
 
-    @property
-    def false_alarm_rate(self) -> float:
-        """The calibrated rate of ID states flagged OOD, at most 1 - tpr_target."""
-        return 1.0 - self.tpr_target
-
     def to_dict(self) -> dict[str, Any]:
         return {"format": FORMAT, "format_version": FORMAT_VERSION, **asdict(self)}
 

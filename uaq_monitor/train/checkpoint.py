@@ -19,7 +19,7 @@ from uaq_monitor import __version__
 from uaq_monitor.artifact import SCORE_DIRECTION
 from uaq_monitor.errors import ArtifactError
 from uaq_monitor.train.config import TrainConfig
-from uaq_monitor.train.networks import input_dtype
+from uaq_monitor.train.networks import build_q_network, input_dtype
 
 FORMAT = "uaq-checkpoint"
 FORMAT_VERSION = 1
@@ -70,8 +70,6 @@ def load_checkpoint(path: str | Path) -> tuple[TrainConfig, torch.nn.Module, dic
 
     Raises :class:`ArtifactError` for a missing, corrupt or foreign checkpoint.
     """
-    from uaq_monitor.train.trainer import build_q_network
-
     d = Path(path)
     cfg_file, w_file = d / CONFIG, d / WEIGHTS
     if not cfg_file.is_file() or not w_file.is_file():

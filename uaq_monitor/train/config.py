@@ -8,7 +8,6 @@ configuration of Stable-Baselines3; steps are counted the way SB3 counts them (s
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -164,26 +163,16 @@ class TrainConfig:
         if self.q_kind == "ensemble" and self.reg_weight > 0:
             raise ConfigError("the ensemble baseline is trained without energy regularisation")
 
-    @property
-    def energy_regularised(self) -> bool:
-        return self.reg_weight > 0
-
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["hidden_sizes"] = list(self.hidden_sizes)
         d["ood_std"] = None if self.ood_std is None else list(self.ood_std)
         return d
 
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """Build from a dict (e.g. a checkpoint's config.json); unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ConfigError(f"unknown config fields {unknown}; known: {sorted(names)}")
+        check_fields(data)
         kwargs = dict(data)
         if kwargs.get("hidden_sizes") is not None:
             kwargs["hidden_sizes"] = tuple(kwargs["hidden_sizes"])
@@ -191,8 +180,13 @@ class TrainConfig:
             kwargs["ood_std"] = tuple(kwargs["ood_std"])
         return cls(**kwargs)
 
-    def replace(self, **changes: Any) -> TrainConfig:
-        return dataclasses.replace(self, **changes)
+
+def check_fields(names) -> None:
+    """Raise :class:`ConfigError` naming the valid fields if ``names`` holds an unknown one."""
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(names) - known)
+    if unknown:
+        raise ConfigError(f"unknown config fields {unknown}; known: {', '.join(sorted(known))}")
 
 
 #: The paper's methods. Ours = energy regularisation, lambda 0.01 (DQN) / 0.001 (QR-DQN), E_out 0.
@@ -246,10 +240,7 @@ def preset(algo: str, env_id: str = "uaq/Chain-v0", **overrides: Any) -> TrainCo
     """
     if algo not in ALGORITHMS:
         raise ConfigError(f"unknown algorithm {algo!r}; known: {sorted(ALGORITHMS)}")
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ConfigError(f"unknown config fields {unknown}; known: {', '.join(sorted(known))}")
+    check_fields(overrides)
     values: dict[str, Any] = {"env_id": env_id, "algo": algo}
     if is_atari(env_id):
         values.update(ATARI_PRESET)

@@ -29,6 +29,7 @@ from uaq_monitor import __version__
 from uaq_monitor.artifact import METADATA_KEY, SCHEMA_VERSION, SCORE_DIRECTION, score_output_for
 from uaq_monitor.errors import ArtifactError, ConfigError, require
 from uaq_monitor.train.checkpoint import bounds, load_checkpoint
+from uaq_monitor.train.losses import energy
 from uaq_monitor.train.networks import (
     EnsembleQNetwork,
     ensemble_score,
@@ -49,8 +50,8 @@ class ExportGraph(nn.Module):
 
     def forward(self, obs: torch.Tensor):
         raw = self.q_net(obs)
-        q = raw.mean(dim=1) if self.ensemble else q_from_output(raw)
-        outs = (q, torch.logsumexp(q, dim=1), q.argmax(dim=1))
+        q = q_from_output(raw)  # [B, A]: the mean over quantiles or members
+        outs = (q, energy(q), q.argmax(dim=1))
         if self.ensemble:
             outs = (*outs, ensemble_score(raw))
         return outs
@@ -106,7 +107,7 @@ def export_onnx(
     ensemble = isinstance(q_net, EnsembleQNetwork)
     if id_states is None:
         from uaq_monitor.evaluation.rollouts import rollout
-        from uaq_monitor.train.trainer import greedy_policy
+        from uaq_monitor.train.networks import greedy_policy
 
         id_states = rollout(greedy_policy(q_net), config.env_id, 5, seed=seed).states
     write_onnx(

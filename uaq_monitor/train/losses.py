@@ -41,6 +41,29 @@ def energy_regularizer(q_ood: torch.Tensor, e_out: float) -> torch.Tensor:
     return (excess * excess).mean()
 
 
+def unknown_aware_loss(
+    td: torch.Tensor, q_ood: torch.Tensor | None, reg_weight: float, e_out: float
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Eq. 7, the whole objective of one gradient step:
+
+        L = TD  +  lambda * mean_s~ max(logsumexp_a Q(s~, a) - E_out, 0)^2
+
+    Args:
+        td: the head's TD loss on the replay batch (scalar; eq. 6, or its Huber / quantile
+            Huber form).
+        q_ood: Q-values of the batch's OOD training states [B_ood, A]; None without the
+            regulariser (vanilla DQN / QR-DQN, the ensemble).
+        reg_weight: lambda. e_out: the energy margin E_out.
+
+    Returns ``(L, regulariser)``; the regulariser (without lambda) is None without OOD states.
+    """
+    _check_rank("td", td, 0)
+    if q_ood is None:
+        return td, None
+    reg = energy_regularizer(q_ood, e_out)
+    return td + reg_weight * reg, reg
+
+
 def dqn_td_loss(q_sa: torch.Tensor, target: torch.Tensor, kind: str = "huber") -> torch.Tensor:
     """TD loss of the expected-value head. q_sa [B], target [B] (no grad) -> scalar.
 

@@ -16,10 +16,16 @@ from __future__ import annotations
 
 import math
 from itertools import pairwise
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import nn
+
+from uaq_monitor.train.losses import energy
+
+if TYPE_CHECKING:
+    from uaq_monitor.train.config import TrainConfig
 
 
 def input_dtype(space_dtype) -> np.dtype:
@@ -255,5 +261,61 @@ def numpy_actor(q_net: nn.Module):
                 np.maximum(x, 0.0, out=x)
         q = x.reshape(n_q, n_a).mean(axis=0)
         return int(q.argmax())
+
+    return act
+
+
+def build_q_network(config: TrainConfig, obs_shape, obs_dtype, n_actions: int) -> torch.nn.Module:
+    """The network the config describes (weights from torch's global RNG)."""
+    if config.q_kind == "ensemble":
+        return EnsembleQNetwork(
+            obs_shape,
+            obs_dtype,
+            n_actions,
+            n_heads=config.n_heads,
+            prior_scale=config.prior_scale,
+            net=config.net,
+            hidden_sizes=config.hidden_sizes,
+        )
+    return QNetwork(
+        obs_shape,
+        obs_dtype,
+        n_actions,
+        net=config.net,
+        hidden_sizes=config.hidden_sizes,
+        n_quantiles=config.n_quantiles if config.q_kind == "qrdqn" else 1,
+    )
+
+
+def to_input(obs) -> torch.Tensor:
+    """Observations as the network's input tensor (uint8 frames stay uint8, else float32)."""
+    arr = np.asarray(obs)
+    return torch.from_numpy(np.ascontiguousarray(arr, dtype=input_dtype(arr.dtype)))
+
+
+def ood_score(q_net: torch.nn.Module, states: np.ndarray, batch_size: int = 4096) -> np.ndarray:
+    """The OOD score of each state, higher = in-distribution, float64 [n].
+
+    Energy-based networks (DQN, QR-DQN, ours): ``logsumexp_a Q(s, a)``. The ensemble:
+    ``-Var_k[Q_k(s, a_max)]``.
+    """
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(states), batch_size):
+            x = to_input(states[i : i + batch_size])
+            raw = q_net(x)
+            if isinstance(q_net, EnsembleQNetwork):
+                out.append(ensemble_score(raw))
+            else:
+                out.append(energy(q_from_output(raw)))
+    return torch.cat(out).double().numpy()
+
+
+def greedy_policy(q_net: torch.nn.Module):
+    """obs [B, *obs_shape] -> greedy actions [B] (ensemble: argmax of the mean over members)."""
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return q_net.q_values(to_input(obs)).argmax(dim=1).numpy()
 
     return act

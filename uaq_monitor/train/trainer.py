@@ -34,79 +34,20 @@ from uaq_monitor.envs import make_env
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.evaluation.rollouts import EVAL_SEED_OFFSET, RolloutResult, rollout
 from uaq_monitor.train.config import TrainConfig
-from uaq_monitor.train.losses import (
-    dqn_td_loss,
-    energy,
-    energy_regularizer,
-    masked_ensemble_td_loss,
-    quantile_huber_loss,
-)
+from uaq_monitor.train.heads import make_head
+from uaq_monitor.train.losses import energy, unknown_aware_loss
 from uaq_monitor.train.networks import (
-    EnsembleQNetwork,
-    QNetwork,
-    ensemble_score,
+    build_q_network,
+    greedy_policy,
     input_dtype,
     is_image_space,
     numpy_actor,
+    ood_score,
     q_from_output,
+    to_input,
 )
 from uaq_monitor.train.ood import make_ood_source
 from uaq_monitor.train.replay import ReplayBatch, ReplayBuffer
-
-
-def build_q_network(config: TrainConfig, obs_shape, obs_dtype, n_actions: int) -> torch.nn.Module:
-    """The network the config describes (weights from torch's global RNG)."""
-    if config.q_kind == "ensemble":
-        return EnsembleQNetwork(
-            obs_shape,
-            obs_dtype,
-            n_actions,
-            n_heads=config.n_heads,
-            prior_scale=config.prior_scale,
-            net=config.net,
-            hidden_sizes=config.hidden_sizes,
-        )
-    return QNetwork(
-        obs_shape,
-        obs_dtype,
-        n_actions,
-        net=config.net,
-        hidden_sizes=config.hidden_sizes,
-        n_quantiles=config.n_quantiles if config.q_kind == "qrdqn" else 1,
-    )
-
-
-def _to_input(obs) -> torch.Tensor:
-    arr = np.asarray(obs)
-    return torch.from_numpy(np.ascontiguousarray(arr, dtype=input_dtype(arr.dtype)))
-
-
-def ood_score(q_net: torch.nn.Module, states: np.ndarray, batch_size: int = 4096) -> np.ndarray:
-    """The OOD score of each state, higher = in-distribution, float64 [n].
-
-    Energy-based networks (DQN, QR-DQN, ours): ``logsumexp_a Q(s, a)``. The ensemble:
-    ``-Var_k[Q_k(s, a_max)]``.
-    """
-    out = []
-    with torch.inference_mode():
-        for i in range(0, len(states), batch_size):
-            x = _to_input(states[i : i + batch_size])
-            raw = q_net(x)
-            if isinstance(q_net, EnsembleQNetwork):
-                out.append(ensemble_score(raw))
-            else:
-                out.append(energy(q_from_output(raw)))
-    return torch.cat(out).double().numpy()
-
-
-def greedy_policy(q_net: torch.nn.Module):
-    """obs [B, *obs_shape] -> greedy actions [B] (ensemble: argmax of the mean over members)."""
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return q_net.q_values(_to_input(obs)).argmax(dim=1).numpy()
-
-    return act
 
 
 def linear_epsilon(config: TrainConfig, step: int) -> float:
@@ -153,6 +94,7 @@ class _Learner:
         self.q_net = q_net
         self.target_net = target_net
         self.ood_source = ood_source
+        self.head = make_head(config.q_kind, config.td_loss)
         self.params = [p for p in q_net.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(
             self.params, lr=config.learning_rate, eps=config.adam_eps, fused=True
@@ -162,52 +104,16 @@ class _Learner:
         self._last_out: tuple[torch.Tensor, torch.Tensor | None] | None = None
 
     def _targets(self, b: ReplayBatch, next_a: torch.Tensor | None = None) -> torch.Tensor:
-        """TD targets of batch ``b`` from the target network (no grad).
-
-        Returns [B] (DQN), [B, N] target quantiles (QR-DQN) or [B, K] per member (ensemble).
-        ``next_a`` is the online network's greedy next action (double DQN: ``_online_next``),
-        [B], or [B, K] per member for the ensemble; None = the target network's own argmax.
-        """
-        c = self.c
-        not_done = 1.0 - b.terminated  # [B]
+        """TD targets of batch ``b`` from the target network (no grad): [B] (DQN), [B, N]
+        (QR-DQN) or [B, K] (ensemble). ``next_a`` is double DQN's next action from the online
+        network (``_online_next``); None = the target network's own argmax."""
         with torch.no_grad():
-            next_out = self.target_net(b.next_obs)
-            if c.q_kind == "dqn":  # next_out [B, A]
-                if next_a is None:
-                    next_a = next_out.argmax(dim=1)
-                next_q = next_out.gather(1, next_a.unsqueeze(1)).squeeze(1)  # [B]
-                return b.rewards + not_done * c.gamma * next_q
-            if c.q_kind == "qrdqn":  # next_out [B, N, A]
-                if next_a is None:
-                    next_a = next_out.mean(dim=1).argmax(dim=1)
-                idx = next_a.view(-1, 1, 1).expand(-1, next_out.shape[1], 1)
-                next_z = next_out.gather(2, idx).squeeze(2)  # [B, N]
-                return b.rewards.unsqueeze(1) + (not_done * c.gamma).unsqueeze(1) * next_z
-            # ensemble, next_out [B, K, A]: each member bootstraps from its own target
-            if next_a is None:
-                next_q = next_out.max(dim=2).values  # [B, K]
-            else:
-                next_q = next_out.gather(2, next_a.unsqueeze(2)).squeeze(2)  # [B, K]
-            return b.rewards.unsqueeze(1) + (not_done * c.gamma).unsqueeze(1) * next_q
+            return self.head.targets(self.target_net(b.next_obs), b, self.c.gamma, next_a)
 
     def _online_next(self, next_obs: torch.Tensor) -> torch.Tensor:
-        """Double DQN's next actions from the online network: [B] (the ensemble: [B, K], each
-        member's own argmax)."""
+        """Double DQN's next actions from the online network ([B]; the ensemble [B, K])."""
         with torch.no_grad():
-            if self.c.q_kind == "ensemble":
-                return self.q_net(next_obs).argmax(dim=2)
-            return self.q_net.q_values(next_obs).argmax(dim=1)
-
-    def _td_loss(self, out: torch.Tensor, b: ReplayBatch, target: torch.Tensor) -> torch.Tensor:
-        c = self.c
-        if c.q_kind == "dqn":
-            q_sa = out.gather(1, b.actions.unsqueeze(1)).squeeze(1)  # [B]
-            return dqn_td_loss(q_sa, target, c.td_loss)
-        idx = b.actions.view(-1, 1, 1).expand(-1, out.shape[1], 1)
-        chosen = out.gather(2, idx).squeeze(2)  # [B, N] quantiles or [B, K] members
-        if c.q_kind == "qrdqn":
-            return quantile_huber_loss(chosen, target)
-        return masked_ensemble_td_loss(chosen, target, b.masks, c.td_loss)
+            return self.head.next_actions(self.q_net(next_obs))
 
     def train_phase(self, buffer: ReplayBuffer, rng: np.random.Generator) -> None:
         """``gradient_steps`` gradient steps on fresh batches.
@@ -246,13 +152,9 @@ class _Learner:
             out, out_ood = out_all[: b.obs.shape[0]], out_all[b.obs.shape[0] :]
         else:
             out, out_ood = self.q_net(b.obs), None
-        td = self._td_loss(out, b, target)
-        if out_ood is not None:
-            reg = energy_regularizer(q_from_output(out_ood), c.e_out)
-            loss = td + c.reg_weight * reg
-        else:
-            reg = None
-            loss = td
+        td = self.head.td_loss(out, b, target)
+        q_ood = None if out_ood is None else self.head.q_values(out_ood)
+        loss, reg = unknown_aware_loss(td, q_ood, c.reg_weight, c.e_out)
         for p in self.params:
             p.grad = None
         loss.backward()
@@ -404,7 +306,7 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
                 action = actor(obs)
             else:
                 with torch.inference_mode():
-                    raw = q_net(_to_input(obs).unsqueeze(0))
+                    raw = q_net(to_input(obs).unsqueeze(0))
                     q = raw[:, head] if ensemble else q_from_output(raw)
                     action = int(q.argmax(dim=1))
             next_obs, reward, terminated, truncated, _ = env.step(action)
