@@ -28,8 +28,8 @@ from sb3_zoo import train_sb3
 def evaluate(onnx_path: Path, env_id: str, seed: int) -> dict:
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs.ood_states import draw_ood_states
+    from uaq_monitor.envs.rollouts import EVAL_SEED_OFFSET, rollout
     from uaq_monitor.evaluation.detection import N_TEST_OOD, OOD_SEED_OFFSET
-    from uaq_monitor.evaluation.rollouts import EVAL_SEED_OFFSET, rollout
     from uaq_monitor.runtime.metrics import detection_metrics
     from uaq_monitor.runtime.scoring import greedy_policy, score_states
 

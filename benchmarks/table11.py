@@ -77,8 +77,8 @@ def run_actor_critic(algo: str, env_id: str, seed: int, cache: Path) -> dict:
 
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs.ood_states import DEFAULT_TEST_OOD, draw_ood_states
+    from uaq_monitor.envs.rollouts import EVAL_SEED_OFFSET, rollout
     from uaq_monitor.evaluation.detection import N_TEST_OOD, OOD_SEED_OFFSET
-    from uaq_monitor.evaluation.rollouts import EVAL_SEED_OFFSET, rollout
     from uaq_monitor.runtime.metrics import detection_metrics
     from uaq_monitor.runtime.scoring import greedy_policy, score_states
     from uaq_monitor.train.sb3 import import_sb3

@@ -32,13 +32,13 @@ A model's identity (what a calibration is paired with) is the SHA-256 of the ONN
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 from uaq_monitor.errors import ArtifactError
+from uaq_monitor.versioned import parse_versioned
 
 METADATA_KEY = "uaq_monitor"
 SCHEMA_VERSION = 1
@@ -200,18 +200,13 @@ def load_artifact(
             f"{path} is an ONNX model but not a uaq-monitor model "
             f"(no {METADATA_KEY!r} metadata; export one with `uaq export`)"
         )
-    try:
-        meta = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise ArtifactError(f"{path}: the {METADATA_KEY!r} metadata is not JSON: {exc}") from exc
-    missing = [k for k in REQUIRED if not isinstance(meta, dict) or k not in meta]
+    meta = parse_versioned(
+        raw, f"{path}: the {METADATA_KEY!r} metadata", version=SCHEMA_VERSION,
+        error=ArtifactError, version_key="schema_version",
+    )  # fmt: skip
+    missing = [k for k in REQUIRED if k not in meta]
     if missing:
         raise ArtifactError(f"{path}: metadata lacks {missing}")
-    if meta["schema_version"] != SCHEMA_VERSION:
-        raise ArtifactError(
-            f"{path}: metadata schema_version {meta['schema_version']!r}; "
-            f"this version reads {SCHEMA_VERSION}"
-        )
     _check_graph(path, sess, meta)
     if score is not None and score not in score_outputs(meta):
         raise ArtifactError(

@@ -80,7 +80,7 @@ def test_round_trip_and_model_pairing(tmp_path):
     with pytest.raises(CalibrationError, match="recalibrate"):
         back.check_model("b" * 64, "other")
     p.write_text("{broken")
-    with pytest.raises(CalibrationError, match="cannot read"):
+    with pytest.raises(CalibrationError, match="not valid JSON"):
         Calibration.load(p)
     p.write_text('{"format": "uaq-calibration", "format_version": 1, "threshold": 1}')
     with pytest.raises(CalibrationError, match="malformed"):

@@ -36,3 +36,19 @@ def test_missing_extra_names_the_pip_extra():
         assert "uaq-monitor[train]" in str(exc)
     else:  # pragma: no cover
         raise AssertionError("require() did not raise")
+
+
+def test_train_does_not_reach_up_into_evaluation():
+    import ast
+    from pathlib import Path
+
+    import uaq_monitor
+
+    train_dir = Path(uaq_monitor.__file__).parent / "train"
+    for path in sorted(train_dir.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                assert not node.module.startswith("uaq_monitor.evaluation"), (
+                    path.name,
+                    node.module,
+                )

@@ -50,7 +50,7 @@ def rollout_states(
     artifact: ModelArtifact, env_id: str, episodes: int, seed: int
 ) -> tuple[np.ndarray, dict]:
     """States visited by the model's greedy policy, and a record of how they were made."""
-    from uaq_monitor.evaluation.rollouts import rollout
+    from uaq_monitor.envs.rollouts import rollout
 
     if episodes < 1:
         raise CalibrationError(f"--episodes must be at least 1, got {episodes}")

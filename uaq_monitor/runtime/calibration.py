@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from uaq_monitor.errors import CalibrationError
+from uaq_monitor.versioned import read_versioned
 
 FORMAT = "uaq-calibration"
 FORMAT_VERSION = 1
@@ -114,16 +115,7 @@ class Calibration:
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
         p = Path(path)
-        try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise CalibrationError(f"cannot read calibration {p}: {exc}") from exc
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
-            raise CalibrationError(f"{p} is not a {FORMAT} file")
-        if data.get("format_version") != FORMAT_VERSION:
-            raise CalibrationError(
-                f"{p}: format_version {data.get('format_version')!r}, expected {FORMAT_VERSION}"
-            )
+        data = read_versioned(p, format=FORMAT, version=FORMAT_VERSION, error=CalibrationError)
         fields = {k: v for k, v in data.items() if k not in ("format", "format_version")}
         try:
             cal = cls(**fields)

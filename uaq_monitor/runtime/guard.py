@@ -28,8 +28,9 @@ from typing import NamedTuple
 import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact, load_artifact
-from uaq_monitor.errors import CalibrationError, ConfigError, ObservationError, UAQError
+from uaq_monitor.errors import CalibrationError, ConfigError, UAQError
 from uaq_monitor.runtime.calibration import Calibration, accepts
+from uaq_monitor.runtime.scoring import check_observations
 
 REASONS = (
     "in_distribution",
@@ -220,20 +221,7 @@ class Guard:
     # --- observations -------------------------------------------------------------------
 
     def _check(self, obs, batched: bool) -> np.ndarray:
-        try:
-            x = np.asarray(obs, dtype=np.float32)
-        except (TypeError, ValueError) as exc:
-            raise ObservationError(f"observation is not numeric: {exc}") from exc
-        want = self._obs_shape
-        if batched:
-            if x.ndim != len(want) + 1 or x.shape[1:] != want:
-                raise ObservationError(
-                    f"expected a batch of shape [B, {', '.join(map(str, want))}], "
-                    f"got {list(x.shape)}"
-                )
-        elif x.shape != want:
-            raise ObservationError(f"expected observation shape {list(want)}, got {list(x.shape)}")
-        return x
+        return check_observations(obs, self._obs_shape, batched=batched)
 
     # --- decisions ----------------------------------------------------------------------
 

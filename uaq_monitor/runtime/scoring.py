@@ -8,14 +8,27 @@ from uaq_monitor.artifact import ModelArtifact
 from uaq_monitor.errors import ObservationError
 
 
-def as_batch(artifact: ModelArtifact, states) -> np.ndarray:
-    x = np.asarray(states, dtype=np.float32)
-    if x.ndim != len(artifact.obs_shape) + 1 or x.shape[1:] != artifact.obs_shape:
-        raise ObservationError(
-            f"expected states of shape [n, {', '.join(map(str, artifact.obs_shape))}], "
-            f"got {list(x.shape)}"
-        )
+def check_observations(obs, shape: tuple[int, ...], *, batched: bool) -> np.ndarray:
+    """``obs`` as float32 of shape ``shape`` (one observation) or ``[B, *shape]``
+    (``batched``); the one shape check of the runtime. Raises :class:`ObservationError`
+    naming the expected and the received shape."""
+    try:
+        x = np.asarray(obs, dtype=np.float32)
+    except (TypeError, ValueError) as exc:
+        raise ObservationError(f"observation is not numeric: {exc}") from exc
+    if batched:
+        if x.ndim != len(shape) + 1 or x.shape[1:] != shape:
+            raise ObservationError(
+                f"expected a batch of shape [B, {', '.join(map(str, shape))}], got {list(x.shape)}"
+            )
+    elif x.shape != shape:
+        raise ObservationError(f"expected observation shape {list(shape)}, got {list(x.shape)}")
     return x
+
+
+def as_batch(artifact: ModelArtifact, states) -> np.ndarray:
+    """States [n, *obs_shape] as float32 for ``artifact``."""
+    return check_observations(states, artifact.obs_shape, batched=True)
 
 
 def score_states(artifact: ModelArtifact, states, batch_size: int = 4096) -> np.ndarray:

@@ -20,6 +20,7 @@ from uaq_monitor.artifact import SCORE_DIRECTION
 from uaq_monitor.errors import ArtifactError
 from uaq_monitor.train.config import TrainConfig
 from uaq_monitor.train.networks import build_q_network, input_dtype
+from uaq_monitor.versioned import read_versioned
 
 FORMAT = "uaq-checkpoint"
 FORMAT_VERSION = 1
@@ -74,17 +75,7 @@ def load_checkpoint(path: str | Path) -> tuple[TrainConfig, torch.nn.Module, dic
     cfg_file, w_file = d / CONFIG, d / WEIGHTS
     if not cfg_file.is_file() or not w_file.is_file():
         raise ArtifactError(f"{d} is not a checkpoint: expected {CONFIG} and {WEIGHTS} in it")
-    try:
-        meta = json.loads(cfg_file.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{cfg_file} is not valid JSON: {exc}") from exc
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ArtifactError(f"{cfg_file} is not a {FORMAT} file")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ArtifactError(
-            f"{cfg_file} has format_version {meta.get('format_version')!r}; "
-            f"this version reads {FORMAT_VERSION}"
-        )
+    meta = read_versioned(cfg_file, format=FORMAT, version=FORMAT_VERSION, error=ArtifactError)
     digest = hashlib.sha256(w_file.read_bytes()).hexdigest()
     if digest != meta.get("weights_sha256"):
         raise ArtifactError(f"{w_file} does not match the SHA-256 recorded in {cfg_file}")

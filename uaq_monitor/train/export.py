@@ -106,7 +106,7 @@ def export_onnx(
     config, q_net, meta = load_checkpoint(checkpoint)
     ensemble = isinstance(q_net, EnsembleQNetwork)
     if id_states is None:
-        from uaq_monitor.evaluation.rollouts import rollout
+        from uaq_monitor.envs.rollouts import rollout
         from uaq_monitor.train.networks import greedy_policy
 
         id_states = rollout(greedy_policy(q_net), config.env_id, 5, seed=seed).states
@@ -257,7 +257,7 @@ def export_q_network(
     q_kind = "qrdqn" if probe.dim() == 3 else "dqn"
     graph = ExportGraph(module)
     if id_states is None:
-        from uaq_monitor.evaluation.rollouts import rollout
+        from uaq_monitor.envs.rollouts import rollout
 
         def act(obs: np.ndarray) -> np.ndarray:
             with torch.no_grad():

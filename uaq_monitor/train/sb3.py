@@ -454,7 +454,7 @@ def import_sb3(
     net = build_network(agent)
     graph, names = _graph_and_names(agent, net)
     if env_id is not None:
-        from uaq_monitor.evaluation.rollouts import rollout
+        from uaq_monitor.envs.rollouts import rollout
 
         def act(obs: np.ndarray) -> np.ndarray:
             with torch.no_grad():

@@ -31,8 +31,8 @@ import numpy as np
 import torch
 
 from uaq_monitor.envs import make_env
+from uaq_monitor.envs.rollouts import EVAL_SEED_OFFSET, RolloutResult, rollout
 from uaq_monitor.errors import ConfigError
-from uaq_monitor.evaluation.rollouts import EVAL_SEED_OFFSET, RolloutResult, rollout
 from uaq_monitor.train.config import TrainConfig
 from uaq_monitor.train.heads import make_head
 from uaq_monitor.train.losses import energy, unknown_aware_loss
