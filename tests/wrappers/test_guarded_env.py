@@ -140,6 +140,6 @@ def test_each_observation_is_decided_once(guard):
     assert sum(guard.counts.values()) == 3
     decided = sum(
         metrics.registry.get_sample_value("uaq_decisions_total", {"outcome": r}) or 0.0
-        for r in guard.counts
+        for r in ("in_distribution", "ood", "error")
     )
     assert decided == 3
