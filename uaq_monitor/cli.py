@@ -74,7 +74,12 @@ def train(
     from uaq_monitor.errors import ConfigError, DependencyNotInstalled, UAQError
 
     try:
-        from uaq_monitor.evaluation.detection import evaluate_detection
+        from uaq_monitor.evaluation.detection import (
+            OOD_SEED_OFFSET,
+            evaluate_detection,
+            not_learned_warning,
+            sensor_fault_report,
+        )
         from uaq_monitor.train import train as run_training
         from uaq_monitor.train.config import preset
     except DependencyNotInstalled as exc:
@@ -101,14 +106,28 @@ def train(
         f"{result.eval_return:.2f} ± {result.evaluation.std_return:.2f}"
     )
     typer.echo(f"training: {result.steps_per_second:.0f} env steps/s")
-    try:
-        row = evaluate_detection(result)
-    except ValueError:
-        return  # no test OOD set known for this env
-    typer.echo(
-        f"OOD detection on {row['ood_set']} ({row['n_ood']} states) vs {row['n_id']} ID states: "
-        f"FPR95 {row['fpr95']:.4f}  AUROC {row['auroc']:.4f}  AUPR-In {row['aupr_in']:.4f}"
+    ev = result.evaluation
+    warning = not_learned_warning(
+        config.env_id, result.q_net.n_actions, ev.mean_return, len(ev.seeds), ev.seeds[0]
     )
+    if warning:
+        typer.echo(warning, err=True)
+    try:
+        rows = [evaluate_detection(result)]
+    except ValueError:
+        rows = []  # no test OOD set of the paper for this env: the generic sensor faults
+    rows += sensor_fault_report(result.scores, ev.states, seed=OOD_SEED_OFFSET + config.seed)
+    _print_detection(rows, len(ev.states))
+
+
+def _print_detection(rows: list[dict], n_id: int) -> None:
+    for row in rows:
+        at = row.get("fpr_at_threshold")
+        typer.echo(
+            f"OOD detection on {row['ood_set']} ({row['n_ood']} states) vs {n_id} ID states: "
+            f"FPR95 {row['fpr95']:.4f}  AUROC {row['auroc']:.4f}  AUPR-In {row['aupr_in']:.4f}"
+            + ("" if at is None else f"  FPR at threshold {at:.4f}")
+        )
 
 
 def _fail(exc: Exception) -> typer.Exit:
@@ -253,7 +272,8 @@ def calibrate(
         typer.Option(help="score output to threshold (A2C / PPO: value or neg_entropy)"),
     ] = None,
 ) -> None:
-    """Calibrate the OOD threshold at a target TPR on in-distribution states.
+    """Calibrate the OOD threshold at a target TPR on in-distribution states; report the OOD
+    set given and the generic sensor faults (vector observations).
 
     Example: `uaq calibrate model.onnx --env CartPole-v1 --episodes 20 -o calibration.json`
     """
@@ -277,8 +297,7 @@ def calibrate(
         f"probability {cal.guaranteed_probability:.3f}); plain {1 - tpr:.2f} quantile "
         f"{cal.empirical_quantile:.4f}"
     )
-    warning = lib.few_episodes_warning(cal.source["episodes"]) if env is not None else None
-    if warning:
+    for warning in _calibration_warnings(artifact, cal, env):
         typer.echo(warning, err=True)
     if cal.heldout:
         typer.echo(f"held-out TPR: {cal.heldout['realised_tpr']:.4f} on {cal.heldout['n']} states")
@@ -288,7 +307,35 @@ def calibrate(
             f"OOD ({o['source']}, {o['n']}): FPR95 {o['fpr95']:.4f}  AUROC {o['auroc']:.4f}  "
             f"FPR at threshold {o['fpr_at_threshold']:.4f}"
         )
+    _print_detection(_sensor_faults(artifact, id_states, seed, cal.threshold), len(id_states))
     typer.echo(f"wrote {out}")
+
+
+def _calibration_warnings(artifact, cal, env: str | None) -> list[str]:
+    from uaq_monitor.evaluation import calibrate as lib
+    from uaq_monitor.evaluation.detection import not_learned_warning
+
+    if env is None:
+        return []
+    src = cal.source
+    out = [
+        lib.few_episodes_warning(src["episodes"]),
+        not_learned_warning(
+            env, artifact.n_actions, src["mean_return"], src["episodes"], src["seeds"][0]
+        ),  # fmt: skip
+    ]
+    return [w for w in out if w]
+
+
+def _sensor_faults(artifact, id_states, seed: int, threshold: float | None) -> list[dict]:
+    """The generic sensor-fault report of a model on its ID states (vector observations)."""
+    from uaq_monitor.evaluation.detection import OOD_SEED_OFFSET, sensor_fault_report
+    from uaq_monitor.runtime.scoring import score_states
+
+    def score(states):
+        return score_states(artifact, states)
+
+    return sensor_fault_report(score, id_states, OOD_SEED_OFFSET + seed, threshold)
 
 
 def _id_states(artifact, lib, env, episodes, seed, states):
@@ -330,7 +377,8 @@ def evaluate(
     ood_seed: Annotated[int, typer.Option(help="seed of the named OOD set")] = 20_000,
     as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ) -> None:
-    """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold.
+    """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold, on a named or given
+    OOD set and on the generic sensor faults (vector observations).
 
     Example: `uaq evaluate model.onnx --calibration calibration.json --env CartPole-v1
     --ood-scenario cartpole-diagonal`
@@ -345,19 +393,24 @@ def evaluate(
         artifact = load_artifact(model, score=cal.score_output)
         ids, _ = _id_states(artifact, lib, env, episodes, seed, id_states)
         oods, _ = _ood_states(lib, ood_states, ood_scenario, ood_seed)
-        if oods is None:
+        faults = _sensor_faults(artifact, ids, seed, cal.threshold)
+        if oods is None and not faults:
             raise CalibrationError("give --ood-states FILE or --ood-scenario NAME")
-        res = lib.evaluate_model(artifact, cal, ids, oods)
+        res = lib.evaluate_model(artifact, cal, ids, oods) if oods is not None else {}
+        res["sensor_faults"] = faults
     except UAQError as exc:
         raise _fail(exc) from exc
     if as_json:
         typer.echo(json.dumps(res, indent=2))
         return
-    for key in ("fpr95", "auroc", "aupr_in", "aupr_out", "tpr_at_threshold", "fpr_at_threshold"):
-        typer.echo(f"{key:17s} {res[key]:.4f}")
-    typer.echo(
-        f"{'threshold':17s} {res['threshold']:.4f}  (n_id {res['n_id']}, n_ood {res['n_ood']})"
-    )
+    if oods is not None:
+        keys = ("fpr95", "auroc", "aupr_in", "aupr_out", "tpr_at_threshold", "fpr_at_threshold")
+        for key in keys:
+            typer.echo(f"{key:17s} {res[key]:.4f}")
+        typer.echo(
+            f"{'threshold':17s} {res['threshold']:.4f}  (n_id {res['n_id']}, n_ood {res['n_ood']})"
+        )
+    _print_detection(faults, len(ids))
 
 
 @app.command()

@@ -25,3 +25,23 @@ def test_named_sets_are_seeded():
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     with pytest.raises(ValueError, match="unknown OOD set"):
         draw_ood_states("nope", 10, seed=0)
+
+
+def test_sensor_faults_change_one_sensor_of_an_id_state():
+    from uaq_monitor.envs.ood_states import sensor_fault_states
+
+    rng = np.random.default_rng(0)
+    ids = rng.normal(5.0, [1.0, 2.0, 0.5], (200, 3)).astype(np.float32)
+    sets = sensor_fault_states(ids, 400, seed=7)
+    assert sorted(sets) == ["sensor-noise", "sensor-scaled", "sensor-stuck"]
+    stuck = sets["sensor-stuck"]
+    assert stuck.shape == (400, 3) and stuck.dtype == np.float32
+    assert ((stuck == 0).sum(axis=1) == 1).all()  # exactly one sensor reads 0
+    scaled = sets["sensor-scaled"]
+    # each scaled state is an ID state with one coordinate multiplied by 3
+    diff = np.array([np.abs(ids - s).min(axis=0) for s in scaled])
+    assert (np.isclose(diff, 0).sum(axis=1) >= 2).all()
+    again = sensor_fault_states(ids, 400, seed=7)
+    assert all(np.array_equal(sets[k], again[k]) for k in sets)
+    with pytest.raises(ValueError, match=r"\[m, d\]"):
+        sensor_fault_states(ids[:, :, None], 10, 0)

@@ -21,6 +21,7 @@ def register_envs() -> None:
             id=CHAIN_ENV_ID,
             entry_point="uaq_monitor.envs.chain:ChainEnv",
             max_episode_steps=50,
+            reward_threshold=1.0,  # every episode ends at an end of the chain with reward 1
         )
 
 

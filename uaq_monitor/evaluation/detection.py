@@ -9,7 +9,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from uaq_monitor.envs.ood_states import DEFAULT_TEST_OOD, draw_ood_states
+import numpy as np
+
+from uaq_monitor.envs.ood_states import DEFAULT_TEST_OOD, draw_ood_states, sensor_fault_states
 from uaq_monitor.runtime.metrics import detection_metrics
 
 #: Test OOD states per run.
@@ -41,3 +43,61 @@ def evaluate_detection(
         "steps_per_second": result.steps_per_second,
         "train_time_s": result.train_time_s,
     }
+
+
+#: States per sensor-fault set in a report.
+N_SENSOR_FAULT = 5_000
+
+
+def sensor_fault_report(
+    score, id_states: np.ndarray, seed: int, threshold: float | None = None
+) -> list[dict[str, Any]]:
+    """FPR95 / AUROC of ``score`` (states [n, d] -> scores [n], higher = ID) on the generic
+    sensor-fault sets of :func:`~uaq_monitor.envs.ood_states.sensor_fault_states` built
+    from ``id_states`` (and the FPR at ``threshold`` if given); [] for non-vector
+    observations."""
+    from uaq_monitor.runtime.calibration import accepts
+
+    if np.asarray(id_states).ndim != 2 or len(id_states) == 0:
+        return []
+    id_scores = score(id_states)
+    rows = []
+    for name, ood in sensor_fault_states(id_states, N_SENSOR_FAULT, seed).items():
+        ood_scores = score(ood)
+        row = {"ood_set": name, **detection_metrics(id_scores, ood_scores).to_dict()}
+        if threshold is not None:
+            row["fpr_at_threshold"] = float(np.mean(accepts(ood_scores, threshold)))
+        rows.append(row)
+    return rows
+
+
+def random_policy_return(env_id: str, n_actions: int, episodes: int, seed: int) -> float:
+    """Mean return of uniformly random actions over the same episode seeds."""
+    from uaq_monitor.envs.rollouts import rollout
+
+    rng = np.random.default_rng(seed)
+    return rollout(
+        lambda o: rng.integers(n_actions, size=len(o)), env_id, episodes, seed
+    ).mean_return
+
+
+def not_learned_warning(
+    env_id: str, n_actions: int, mean_return: float, episodes: int, seed: int
+) -> str | None:
+    """A one-line warning when ``mean_return`` is no better than a random policy's on the
+    same seeds: detection numbers of an agent that has not learned say little. None when the
+    return reaches the env's registered ``reward_threshold`` (solved)."""
+    from gymnasium.envs.registration import registry
+
+    spec = registry.get(env_id)
+    solved = getattr(spec, "reward_threshold", None)
+    if solved is not None and mean_return >= solved:
+        return None
+    rand = random_policy_return(env_id, n_actions, episodes, seed)
+    if mean_return > rand:
+        return None
+    return (
+        f"warning: the agent's return {mean_return:.1f} is no better than a random policy's "
+        f"{rand:.1f} on the same {episodes} episodes: it has not learned, and the detection "
+        "numbers describe an untrained network"
+    )

@@ -1,0 +1,72 @@
+"""A newcomer's mistakes end in one `error:` line and exit code 2, never a traceback."""
+
+import pytest
+from typer.testing import CliRunner
+
+from uaq_monitor import __version__
+from uaq_monitor.cli import app
+
+FAST = ["--set", "learning_starts=100", "--set", "train_freq=50", "--set", "gradient_steps=2",
+        "--set", "hidden_sizes=[16]", "--set", "eval_episodes=2", "--no-progress"]  # fmt: skip
+
+
+def run(*args):
+    return CliRunner().invoke(app, list(args))
+
+
+def one_line_error(r, needle):
+    assert r.exit_code == 2, r.output
+    lines = [x for x in r.output.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit)
+
+
+def test_unknown_env_id(tmp_path):
+    one_line_error(run("train", "--env", "NoSuchEnv-v3", "--out", str(tmp_path)), "NoSuchEnv-v3")
+    one_line_error(run("calibrate", "cartpole-energy-dqn", "--env", "Nope-v0"), "unknown env id")
+
+
+def test_unknown_set_field_lists_the_valid_ones(tmp_path):
+    r = run("train", "--env", "CartPole-v1", "--set", "learning_rat=0.1", "--out", str(tmp_path))
+    one_line_error(r, "unknown config fields ['learning_rat']")
+    assert "learning_rate" in r.output
+
+
+def test_continuous_actions(tmp_path):
+    r = run("train", "--env", "MountainCarContinuous-v0", "--steps", "10", "--out", str(tmp_path))
+    one_line_error(r, "needs a Discrete one")
+
+
+def test_missing_gymnasium_extra_names_it(tmp_path):
+    try:
+        import Box2D  # noqa: F401
+    except ImportError:
+        r = run("train", "--env", "LunarLander-v3", "--steps", "10", "--out", str(tmp_path))
+        one_line_error(r, "pip install 'gymnasium[box2d]'")
+    else:
+        pytest.skip("Box2D is installed")
+
+
+def test_calibrate_episodes(tmp_path):
+    one_line_error(run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
+                       "--episodes", "0"), "--episodes must be at least 1")  # fmt: skip
+    r = run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "1",
+            "-o", str(tmp_path / "c.json"))  # fmt: skip
+    assert r.exit_code == 0 and "correlated" in r.output and "optimistic" in r.output
+    r = run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "20",
+            "-o", str(tmp_path / "c.json"))  # fmt: skip
+    assert r.exit_code == 0 and "correlated" not in r.output
+    assert "sensor-scaled" in r.output and "FPR at threshold" in r.output
+
+
+def test_version():
+    r = run("--version")
+    assert r.exit_code == 0 and r.output.strip() == f"uaq-monitor {__version__}"
+
+
+def test_any_box_env_gets_a_report_and_a_warning_when_not_learned(tmp_path):
+    r = run("train", "--env", "Acrobot-v1", "--steps", "300", "--out", str(tmp_path), *FAST)
+    assert r.exit_code == 0, r.output
+    assert "has not learned" in r.output
+    for fault in ("sensor-noise", "sensor-stuck", "sensor-scaled"):
+        assert f"OOD detection on {fault}" in r.output
