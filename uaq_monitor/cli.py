@@ -271,6 +271,9 @@ def calibrate(
         str | None,
         typer.Option(help="score output to threshold (A2C / PPO: value or neg_entropy)"),
     ] = None,
+    plot: Annotated[
+        Path | None, typer.Option(help="PNG: score histograms with the threshold")
+    ] = None,
 ) -> None:
     """Calibrate the OOD threshold at a target TPR on in-distribution states; report the OOD
     set given and the generic sensor faults (vector observations).
@@ -309,6 +312,16 @@ def calibrate(
         )
     _print_detection(_sensor_faults(artifact, id_states, seed, cal.threshold), len(id_states))
     typer.echo(f"wrote {out}")
+    if plot is not None:
+        from uaq_monitor.runtime.scoring import score_states
+
+        try:
+            oods = {label: score_states(artifact, ood_states)} if ood_states is not None else {}
+            lib.plot_calibration(score_states(artifact, id_states), cal.threshold, plot, oods,
+                                 title=f"{artifact.name}: {artifact.score_output}")  # fmt: skip
+        except UAQError as exc:
+            raise _fail(exc) from exc
+        typer.echo(f"wrote {plot}")
 
 
 def _calibration_warnings(artifact, cal, env: str | None) -> list[str]:

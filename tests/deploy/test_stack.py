@@ -8,8 +8,10 @@ pending (or firing) once OOD traffic dominates, while the other alerts stay quie
 import json
 import re
 import subprocess
+import sys
 import time
 import urllib.parse
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,11 +85,16 @@ def stack(request, tmp_path, prometheus):
         env["PROMETHEUS_MULTIPROC_DIR"] = str(tmp_path / "metrics")
     monitor, uaq = start(tmp_path, "--on-ood", "fallback", "--fallback-action", "0",
                          "--workers", str(request.param), env=env)  # fmt: skip
-    cfg = yaml.safe_load((PROM / "prometheus.yml").read_text())
+    # the README's live look without Docker: the same config generator, faster intervals
+    out = subprocess.run([sys.executable, str(PROM / "local_config.py"),
+                          uaq.removeprefix("http://")], capture_output=True, text=True,
+                         check=True).stdout  # fmt: skip
+    cfg = yaml.safe_load(out)
+    assert cfg["scrape_configs"][0]["static_configs"] == [
+        {"targets": [uaq.removeprefix("http://")]}
+    ]
+    assert all(Path(f).is_file() for f in cfg["rule_files"])
     cfg["global"].update(scrape_interval="1s", evaluation_interval="1s")
-    cfg["rule_files"] = [str(PROM / f) for f in cfg["rule_files"]]
-    (job,) = cfg["scrape_configs"]
-    job["static_configs"] = [{"targets": [uaq.removeprefix("http://")]}]
     (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(cfg))
     port = free_port()
     prom = subprocess.Popen(

@@ -29,6 +29,9 @@ SKIPPED = {
         "needs a Docker daemon; tests/deploy checks the Dockerfile and the serve-only install",
     "docker compose -f deploy/compose.yaml up --build":
         "needs a Docker daemon; tests/deploy checks the compose file and runs its Prometheus",
+    "uaq serve --port 8000 &":
+        "starts long-running servers; tests/deploy/test_stack.py runs local_config.py and a "
+        "real Prometheus against `uaq serve`",
     "python deploy/k8s/render.py models/cartpole-energy-dqn | kubectl apply -f -":
         "needs a cluster; tests/deploy validates the manifests strictly",
 }  # fmt: skip

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
-from uaq_monitor.errors import CalibrationError
+from uaq_monitor.errors import CalibrationError, require
 from uaq_monitor.runtime.calibration import Calibration, accepts, calibrate_scores
 from uaq_monitor.runtime.metrics import detection_metrics
 from uaq_monitor.runtime.scoring import greedy_policy, score_states
@@ -119,3 +119,43 @@ def evaluate_model(
         "tpr_at_threshold": float(np.mean(accepts(id_s, cal.threshold))),
         "fpr_at_threshold": float(np.mean(accepts(ood_s, cal.threshold))),
     }
+
+
+def plot_calibration(
+    id_scores: np.ndarray,
+    threshold: float,
+    out: str | Path,
+    ood: dict[str, np.ndarray] | None = None,
+    title: str = "",
+) -> None:
+    """Histograms of the ID scores (and of each OOD set in ``ood``) with the threshold: the
+    whole range on the left (log counts), the ID band around the threshold on the right."""
+    require("matplotlib", "train")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sets = {"in-distribution": np.asarray(id_scores, dtype=float)}
+    sets.update({f"OOD: {k}": np.asarray(v, dtype=float) for k, v in (ood or {}).items()})
+    sets = {k: v[np.isfinite(v)] for k, v in sets.items()}
+    ids = sets["in-distribution"]
+    band = max(float(ids.max()) - threshold, 1e-6)
+    zoom = (threshold - 2.0 * band, float(ids.max()) + 0.25 * band)
+    fig, (whole, near) = plt.subplots(1, 2, figsize=(11, 3.6))
+    allv = np.concatenate(list(sets.values()))
+    edges = np.linspace(allv.min(), allv.max(), 80)
+    for name, v in sets.items():
+        whole.hist(v, bins=edges, alpha=0.5, label=f"{name} ({v.size})", log=True)
+        near.hist(v[(v >= zoom[0]) & (v <= zoom[1])], bins=np.linspace(*zoom, 60), alpha=0.5)
+    for ax, label in ((whole, "all scores"), (near, "near the threshold")):
+        ax.axvline(threshold, color="tab:red", ls="--", lw=1)
+        ax.set_xlabel("score (higher = in-distribution)")
+        ax.set_title(label, fontsize=10)
+    whole.legend(fontsize=7)
+    near.text(threshold, near.get_ylim()[1] * 0.95, f" threshold {threshold:.4g}",
+              color="tab:red", fontsize=8, va="top")  # fmt: skip
+    fig.suptitle(title or "Calibration")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)

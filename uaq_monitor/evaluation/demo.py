@@ -166,6 +166,10 @@ def format_table(rows: list[dict], guard: Guard, episodes: int, onset: int, seed
 
 
 def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: str | Path) -> None:
+    """Energy over time of each scenario's first guarded episode: the threshold, the onset,
+    the steps the Guard flagged (red ticks) and the 3-of-5 window alarm (shaded). The y axis
+    is sized to the in-distribution band above the threshold so that the margin shows;
+    energies far below it are drawn at the bottom edge."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -177,20 +181,26 @@ def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: s
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
     for ax, (sc, tr) in zip(axes.flat, examples.items(), strict=False):
         e = np.asarray(tr.energy, dtype=float)
-        ax.plot(np.arange(len(e)), e, lw=0.9, label="energy")
+        t = np.arange(len(e))
+        pre = e[:onset][np.isfinite(e[:onset])]
+        top = float(pre.max()) if pre.size else threshold
+        band = max(top - threshold, 1e-3 * max(abs(threshold), 1.0))
+        lo, hi = threshold - 3.0 * band, top + 0.5 * band
+        ax.plot(t, np.clip(e, lo, hi), lw=0.9, label="energy (clipped to the axis)")
         ax.axhline(threshold, color="tab:red", ls="--", lw=1, label="threshold")
         ax.axvline(onset, color="k", ls=":", lw=1, label="shift onset")
-        finite = e[np.isfinite(e)]
-        if finite.size:  # keep the threshold in view; clip the far-OOD plunge
-            span = max(abs(threshold), 1.0)
-            lo = min(max(finite.min(), threshold - 4 * span), threshold - 0.05 * span)
-            hi = max(finite.max(), threshold) + 0.05 * span
-            ax.set_ylim(lo, hi)
-        ax.set_title(sc, fontsize=10)
+        flagged = np.flatnonzero(np.asarray(tr.ood, dtype=bool))
+        ax.plot(flagged, np.full(flagged.size, lo), "|", color="tab:red", ms=8,
+                label="flagged OOD")  # fmt: skip
+        window = np.asarray(tr.window, dtype=bool)
+        ax.fill_between(t, lo, hi, where=window, color="tab:orange", alpha=0.2, lw=0,
+                        label="3-of-5 alarm")  # fmt: skip
+        ax.set_ylim(lo, hi)
+        ax.set_title(f"{sc} (guarded run)", fontsize=10)
         ax.set_xlabel("step")
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
-    axes[0][0].legend(fontsize=7)
+    axes[0][0].legend(fontsize=6, loc="lower left")
     fig.suptitle("Energy over time (higher = in-distribution), first episode of each scenario")
     fig.tight_layout()
     fig.savefig(out, dpi=100)

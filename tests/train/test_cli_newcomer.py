@@ -1,4 +1,5 @@
-"""A newcomer's mistakes end in one `error:` line and exit code 2, never a traceback."""
+"""A newcomer's journey through the CLI: mistakes end in one `error:` line and exit code 2,
+never a traceback; every Box env gets a detection report; the calibration plot."""
 
 import pytest
 from typer.testing import CliRunner
@@ -70,3 +71,13 @@ def test_any_box_env_gets_a_report_and_a_warning_when_not_learned(tmp_path):
     assert "has not learned" in r.output
     for fault in ("sensor-noise", "sensor-stuck", "sensor-scaled"):
         assert f"OOD detection on {fault}" in r.output
+
+
+def test_calibrate_plot(tmp_path):
+    pytest.importorskip("matplotlib")
+    png = tmp_path / "cal.png"
+    r = run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "10",
+            "--ood-scenario", "cartpole-diagonal", "--plot", str(png),
+            "-o", str(tmp_path / "c.json"))  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
