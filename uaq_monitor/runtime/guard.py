@@ -195,7 +195,8 @@ class Guard:
                     f"no threshold for {artifact.name}: calibrate it first, e.g. "
                     f"`uaq calibrate {artifact.path} --env {artifact.metadata['env_id']} "
                     f"-o calibration.json`, then pass calibration='calibration.json' "
-                    "(or pass an explicit threshold=)"
+                    "(on the command line: --calibration calibration.json), or an explicit "
+                    "threshold="
                 )
             threshold = cal.threshold
         return cls(
