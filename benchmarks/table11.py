@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -116,12 +117,11 @@ def ms(values) -> str:
     return f"{a.mean():.4f} ± {a.std():.4f}"
 
 
-def table(rows: list[dict], env_id: str, steps: int, seeds: list[int]) -> str:
+def table(rows: list[dict], env_id: str, steps: int, seeds: list[int], command: str) -> str:
     lines = [
         f"# Table 11 reproduction: {env_id}, {steps:,} steps, seeds {seeds}",
         "",
-        "Produced by `python benchmarks/table11.py --env "
-        f"{env_id} --steps {steps} --seeds {' '.join(map(str, seeds))}`.",
+        f"Produced by `{command}`.",
         "ID states: states visited by the greedy policy in 10 evaluation episodes (seeds "
         "1000000 + run seed). Test OOD: 10,000 states c ~ U[-5, 5] repeated in all four "
         "dimensions (seed 20000 + run seed). Score: energy logsumexp_a Q(s, a) "
@@ -192,7 +192,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
     ap.add_argument("--jobs", type=int, default=2, help="parallel runs (one torch thread each)")
-    ap.add_argument("--runs-dir", default="runs/table11")
+    ap.add_argument("--runs-dir", default=str(Path.home() / ".cache/uaq-monitor/table11"))
     ap.add_argument("--out", default=None, help="markdown output (default docs/results/...)")
     a = ap.parse_args()
 
@@ -208,7 +208,8 @@ def main() -> None:
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         rows = list(pool.map(run_one, jobs))
-    md = table(rows, a.env, a.steps, a.seeds)
+    command = "python benchmarks/table11.py " + " ".join(sys.argv[1:])
+    md = table(rows, a.env, a.steps, a.seeds, command)
     out = Path(a.out or f"docs/results/table11-{a.env.replace('/', '_')}.md")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(md)
