@@ -274,6 +274,10 @@ def calibrate(
     plot: Annotated[
         Path | None, typer.Option(help="PNG: score histograms with the threshold")
     ] = None,
+    method: Annotated[
+        str,
+        typer.Option(help="auto | episode (episodes exchangeable) | state (states exchangeable)"),
+    ] = "auto",
 ) -> None:
     """Calibrate the OOD threshold at a target TPR on in-distribution states; report the OOD
     set given and the generic sensor faults (vector observations).
@@ -291,13 +295,19 @@ def calibrate(
         cal = lib.calibrate_model(
             artifact, id_states, source=source, tpr=tpr, confidence=confidence,
             heldout_fraction=heldout, seed=seed, ood_states=ood_states, ood_label=label,
+            method=method,
         )  # fmt: skip
     except UAQError as exc:
         raise _fail(exc) from exc
     cal.save(out)
+    if cal.method == "episode":
+        rule = (f"episode-level: TPR >= {tpr} on fresh episodes with confidence {confidence}, "
+                f"from {cal.n_episodes} episodes, {cal.n} states")  # fmt: skip
+    else:
+        rule = (f"rank {cal.rank} of {cal.n} states; TPR >= {tpr} with probability "
+                f"{cal.guaranteed_probability:.3f} if states are exchangeable")  # fmt: skip
     typer.echo(
-        f"threshold {cal.threshold:.4f} (rank {cal.rank} of {cal.n}; TPR >= {tpr} with "
-        f"probability {cal.guaranteed_probability:.3f}); plain {1 - tpr:.2f} quantile "
+        f"threshold {cal.threshold:.4f} ({rule}); plain {1 - tpr:.2f} quantile "
         f"{cal.empirical_quantile:.4f}"
     )
     for warning in _calibration_warnings(artifact, cal, env):

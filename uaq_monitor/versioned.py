@@ -16,13 +16,14 @@ def parse_versioned(
     text: str | bytes,
     where: str,
     *,
-    version: int,
+    version: int | tuple[int, ...],
     error: type[UAQError],
     format: str | None = None,
     version_key: str = "format_version",
 ) -> dict[str, Any]:
     """Parse ``text`` as a JSON object of ``format`` (its ``"format"`` key; None = no such key)
-    whose ``version_key`` equals ``version``; raise ``error`` naming ``where`` otherwise."""
+    whose ``version_key`` is ``version`` (or one of a tuple of versions); raise ``error``
+    naming ``where`` otherwise."""
     try:
         data = json.loads(text)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -31,10 +32,10 @@ def parse_versioned(
         raise error(f"{where} is not a {format} file")
     if not isinstance(data, dict):
         raise error(f"{where}: expected a JSON object, got {type(data).__name__}")
-    if data.get(version_key) != version:
-        raise error(
-            f"{where}: {version_key} {data.get(version_key)!r}; this version reads {version}"
-        )
+    versions = version if isinstance(version, tuple) else (version,)
+    if data.get(version_key) not in versions:
+        got, reads = data.get(version_key), " or ".join(map(str, versions))
+        raise error(f"{where}: {version_key} {got!r}; this version reads {reads}")
     return data
 
 

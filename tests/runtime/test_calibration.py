@@ -1,3 +1,4 @@
+import json
 import math
 
 import numpy as np
@@ -87,3 +88,57 @@ def test_round_trip_and_model_pairing(tmp_path):
         Calibration.load(p)
     with pytest.raises(CalibrationError, match="finite"):
         calibrate_scores([1.0, np.nan], model_sha256="x")
+
+
+def _dips(rng, m, length=200):
+    # one episode in five drops by 4 sigma for its second half: low scores come in episodes
+    x = rng.normal(0.0, 1.0, (m, length))
+    x[rng.random(m) < 0.2, length // 2 :] -= 4.0
+    return x
+
+
+def test_episode_level_threshold_holds_on_fresh_episodes_of_a_correlated_sequence():
+    rng = np.random.default_rng(1)
+    fresh = _dips(rng, 4000).reshape(-1)
+    reps, hits = 200, {"state": 0, "episode": 0}
+    for _ in range(reps):
+        x = _dips(rng, 50)
+        labels = np.repeat(np.arange(50), x.shape[1])
+        for method, eps in (("state", None), ("episode", labels)):
+            cal = calibrate_scores(x.reshape(-1), model_sha256="x", episodes=eps)
+            assert cal.method == method
+            hits[method] += np.mean(fresh >= cal.threshold) >= 0.95
+    # the state-level rule trusts 10,000 correlated states and misses the target often; the
+    # episode-level one reaches it about as often as promised (Monte Carlo sd ~0.016)
+    assert hits["state"] / reps < 0.8
+    assert hits["episode"] / reps >= 0.9
+
+
+def test_episode_level_calibration_records_and_splits_by_episode(tmp_path):
+    rng = np.random.default_rng(0)
+    x = rng.normal(0, 1, (20, 100))
+    labels = np.repeat(np.arange(20), 100)
+    cal = calibrate_scores(x.reshape(-1), model_sha256="a" * 64, episodes=labels,
+                           heldout_fraction=0.25, seed=3)  # fmt: skip
+    assert (cal.method, cal.n_episodes, cal.n) == ("episode", 15, 1500)
+    assert cal.heldout["n"] == 500  # 5 whole episodes held out
+    cal.save(tmp_path / "c.json")
+    assert Calibration.load(tmp_path / "c.json") == cal
+    with pytest.raises(CalibrationError, match="at least 5 episodes"):
+        calibrate_scores(x[:3].reshape(-1), model_sha256="x", episodes=labels[:300])
+    with pytest.raises(CalibrationError, match="episode labels"):
+        calibrate_scores(x.reshape(-1), model_sha256="x", episodes=labels[:10])
+
+
+def test_version_1_calibration_files_still_load(tmp_path):
+    cal = calibrate_scores(np.arange(100.0), model_sha256="a" * 64)
+    d = cal.to_dict()
+    d["format_version"] = 1
+    del d["method"], d["n_episodes"]
+    (tmp_path / "v1.json").write_text(json.dumps(d))
+    old = Calibration.load(tmp_path / "v1.json")
+    assert old.method == "state" and old.threshold == cal.threshold
+    d["format_version"] = 3
+    (tmp_path / "v3.json").write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="reads 1 or 2"):
+        Calibration.load(tmp_path / "v3.json")

@@ -57,6 +57,7 @@ def test_calibrate_episodes(tmp_path):
     r = run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "20",
             "-o", str(tmp_path / "c.json"))  # fmt: skip
     assert r.exit_code == 0 and "correlated" not in r.output
+    assert "episode-level: TPR >= 0.95 on fresh episodes" in r.output
     assert "sensor-scaled" in r.output and "FPR at threshold" in r.output
 
 

@@ -61,7 +61,20 @@ def rollout_states(
         "episodes": episodes,
         "seeds": r.seeds,
         "mean_return": r.mean_return,
+        "lengths": r.lengths,
     }
+
+
+#: How ``uaq calibrate`` picks the threshold rule.
+METHODS = ("auto", "episode", "state")
+
+
+def episode_labels(source: dict[str, Any]) -> np.ndarray | None:
+    """The episode of each rolled-out state, from the rollout record's ``lengths``."""
+    lengths = source.get("lengths")
+    if not lengths:
+        return None
+    return np.repeat(np.arange(len(lengths)), lengths)
 
 
 def calibrate_model(
@@ -75,9 +88,22 @@ def calibrate_model(
     seed: int = 0,
     ood_states: np.ndarray | None = None,
     ood_label: str = "",
+    method: str = "auto",
 ) -> Calibration:
+    """Calibrate ``artifact`` on ``id_states``. ``method``: 'episode' (episodes are the
+    exchangeable unit; needs the rollout's episode lengths in ``source``), 'state' (the
+    order statistic over states), or 'auto' (episode where the lengths of at least
+    :data:`~uaq_monitor.runtime.calibration.MIN_EPISODES` episodes are known)."""
     from uaq_monitor import __version__
+    from uaq_monitor.runtime.calibration import MIN_EPISODES
 
+    if method not in METHODS:
+        raise CalibrationError(f"method must be one of {METHODS}, got {method!r}")
+    labels = episode_labels(source)
+    if method == "episode" and labels is None:
+        raise CalibrationError("the episode method needs rolled-out episodes (--env), not states")
+    if method == "state" or (method == "auto" and len(source.get("lengths") or []) < MIN_EPISODES):
+        labels = None
     scores = score_states(artifact, id_states)
     cal = calibrate_scores(
         scores,
@@ -90,6 +116,7 @@ def calibrate_model(
         model_name=artifact.name,
         source=source,
         package_version=__version__,
+        episodes=labels,
     )
     if ood_states is not None:
         ood = score_states(artifact, ood_states)

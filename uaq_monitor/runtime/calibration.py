@@ -20,6 +20,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -28,7 +29,11 @@ from uaq_monitor.errors import CalibrationError
 from uaq_monitor.versioned import read_versioned
 
 FORMAT = "uaq-calibration"
-FORMAT_VERSION = 1
+#: 2 adds ``method`` and ``n_episodes``; version 1 files still load (state-level method).
+FORMAT_VERSION = 2
+READS_VERSIONS = (1, 2)
+#: The episode-level bound needs this many episodes at least.
+MIN_EPISODES = 5
 
 
 def accepts(score, threshold: float):
@@ -85,6 +90,85 @@ def guaranteed_probability(n: int, k: int, tpr: float) -> float:
     return float(binomial_sf(n, 1.0 - tpr)[k])
 
 
+def _t_quantile(p: float, dof: int) -> float:
+    """Student's t quantile by the Cornish-Fisher expansion around the normal (numpy-free,
+    error below 1e-3 for dof >= 4 at the levels used here)."""
+    z = NormalDist().inv_cdf(p)
+    g1 = (z**3 + z) / 4
+    g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
+    g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
+    return z + g1 / dof + g2 / dof**2 + g3 / dof**3
+
+
+def episode_threshold(scores, episodes, tpr: float, confidence: float) -> float:
+    """The highest threshold whose pooled TPR on fresh episodes is >= ``tpr`` with
+    ``confidence``, treating *episodes*, not states, as the exchangeable unit.
+
+    States of one rollout are correlated, so the order-statistic bound (which assumes
+    exchangeable states) is optimistic on fresh episodes. Here the m calibration episodes are
+    the i.i.d. draws: for a threshold t, episode i accepts ``a_i(t)`` of its ``n_i`` states,
+    the pooled TPR estimate is ``p(t) = sum a_i / sum n_i`` (a ratio estimator over
+    clusters), with the cluster-robust variance
+
+        se^2(t) = m / (m - 1) * sum_i (a_i(t) - n_i p(t))^2 / (sum_i n_i)^2,
+
+    and t is the highest candidate (a calibration score) whose upper Wilson bound on the
+    rejected fraction ``1 - p(t)``, at level ``confidence`` with Student's t on m - 1 degrees
+    of freedom and the design's effective sample size ``p (1 - p) / se^2``, keeps the TPR at
+    or above ``tpr``. Assumption: the calibration episodes and the fresh ones are i.i.d.
+    draws of the same episode distribution (same env, policy and start states). The bound
+    is asymptotic in m; its coverage on fresh episodes is checked by simulation in
+    ``benchmarks/calibration_coverage.py`` and falls short when a few episodes hold most of
+    the low scores (see there).
+
+    Args:
+        scores: ID scores [n], higher = in-distribution.
+        episodes: the episode of each score [n] (any hashable labels).
+    """
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    _, ep = np.unique(np.asarray(episodes).reshape(-1), return_inverse=True)
+    if ep.size != s.size:
+        raise CalibrationError(f"{s.size} scores but {ep.size} episode labels")
+    m = int(ep.max()) + 1 if ep.size else 0
+    if m < MIN_EPISODES:
+        raise CalibrationError(
+            f"the episode-level threshold needs at least {MIN_EPISODES} episodes, got {m}"
+        )
+    order = np.argsort(s, kind="stable")
+    s_sorted, ep_sorted = s[order], ep[order]
+    n = np.bincount(ep, minlength=m).astype(np.float64)  # [m] states per episode
+    total = float(s.size)
+    # Candidate j accepts the states at sorted positions >= j (j: the first of equal
+    # scores). Only candidates whose pooled TPR can reach the target are evaluated.
+    j_max = int(math.floor((1.0 - tpr) * total)) + 1
+    starts = np.flatnonzero(np.r_[True, s_sorted[1:j_max] != s_sorted[: j_max - 1]])
+    onehot = np.zeros((j_max, m))
+    onehot[np.arange(j_max), ep_sorted[:j_max]] = 1.0
+    below_incl = np.cumsum(onehot, axis=0)  # [j_max, m] states of episode i at positions <= j
+    below = np.vstack([np.zeros((1, m)), below_incl])[starts]  # [J, m] strictly below j
+    accepted = n[None, :] - below  # [J, m]
+    p = accepted.sum(axis=1) / total  # [J]
+    se = np.sqrt(m / (m - 1) * ((accepted - n[None, :] * p[:, None]) ** 2).sum(axis=1)) / total
+    # Wilson's score bound on the rejected fraction q = 1 - p with the effective sample size
+    # of the clustered design, n_eff = q (1 - q) / se^2 (at most the number of states): it
+    # keeps the skew of a small proportion that a symmetric (Wald) bound ignores.
+    q = 1.0 - p
+    z = _t_quantile(confidence, m - 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n_eff = np.where(se > 0, q * (1.0 - q) / se**2, total)
+    n_eff = np.clip(n_eff, 1.0, total)
+    upper_q = (
+        q + z * z / (2 * n_eff) + z * np.sqrt(q * (1 - q) / n_eff + z * z / (4 * n_eff**2))
+    ) / (1 + z * z / n_eff)
+    ok = np.flatnonzero(1.0 - upper_q >= tpr)
+    if ok.size == 0:
+        raise CalibrationError(
+            f"{m} episodes ({int(total)} states) cannot bound the TPR at {tpr} with confidence "
+            f"{confidence}; calibrate on more episodes"
+        )
+    return float(s_sorted[starts[ok[-1]]])
+
+
 @dataclass
 class Calibration:
     """A calibrated threshold for one model (paired by the ONNX file's SHA-256)."""
@@ -105,6 +189,10 @@ class Calibration:
     ood: dict[str, Any] | None = None
     created: str = ""
     package_version: str = ""
+    #: 'state' (order statistic over exchangeable states) or 'episode' (episodes are the
+    #: exchangeable unit; see :func:`episode_threshold`)
+    method: str = "state"
+    n_episodes: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": FORMAT, "format_version": FORMAT_VERSION, **asdict(self)}
@@ -115,7 +203,7 @@ class Calibration:
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
         p = Path(path)
-        data = read_versioned(p, format=FORMAT, version=FORMAT_VERSION, error=CalibrationError)
+        data = read_versioned(p, format=FORMAT, version=READS_VERSIONS, error=CalibrationError)
         fields = {k: v for k, v in data.items() if k not in ("format", "format_version")}
         try:
             cal = cls(**fields)
@@ -147,25 +235,46 @@ def calibrate_scores(
     model_name: str = "",
     source: dict[str, Any] | None = None,
     package_version: str = "",
+    episodes=None,
 ) -> Calibration:
     """Calibrate a threshold on ID ``scores`` [n] (higher = in-distribution).
 
-    With ``heldout_fraction > 0`` a random split of the scores is kept out of the threshold
-    and used to report the realised TPR.
+    Without ``episodes`` the states are taken as exchangeable: the order-statistic threshold
+    (method 'state'). With ``episodes`` [n] (the episode of each score) the episodes are the
+    exchangeable unit: :func:`episode_threshold` (method 'episode'), which holds on states of
+    fresh episodes. With ``heldout_fraction > 0`` a random split (of states, or of episodes)
+    is kept out of the threshold and used to report the realised TPR.
     """
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     if s.size == 0 or not np.all(np.isfinite(s)):
         raise CalibrationError("calibration scores must be a non-empty array of finite values")
     if not 0.0 <= heldout_fraction < 1.0:
         raise CalibrationError(f"heldout_fraction must be in [0, 1), got {heldout_fraction}")
+    ep = None if episodes is None else np.unique(np.asarray(episodes).reshape(-1),
+                                                 return_inverse=True)[1]  # fmt: skip
+    if ep is not None and ep.size != s.size:
+        raise CalibrationError(f"{s.size} scores but {ep.size} episode labels")
     heldout = None
     if heldout_fraction > 0:
-        perm = np.random.default_rng(seed).permutation(s.size)
-        n_held = int(round(heldout_fraction * s.size))
-        held, s = s[perm[:n_held]], s[perm[n_held:]]
+        rng = np.random.default_rng(seed)
+        if ep is None:
+            perm = rng.permutation(s.size)
+            n_held = int(round(heldout_fraction * s.size))
+            held, s = s[perm[:n_held]], s[perm[n_held:]]
+        else:
+            m = int(ep.max()) + 1
+            held_eps = rng.permutation(m)[: int(round(heldout_fraction * m))]
+            is_held = np.isin(ep, held_eps)
+            held, s, ep = s[is_held], s[~is_held], ep[~is_held]
     n = int(s.size)
-    k = order_statistic_rank(n, tpr, confidence)
-    threshold = float(np.sort(s)[k - 1])
+    if ep is None:
+        k = order_statistic_rank(n, tpr, confidence)
+        threshold = float(np.sort(s)[k - 1])
+        probability = guaranteed_probability(n, k, tpr)
+    else:
+        threshold = episode_threshold(s, ep, tpr, confidence)
+        k = int(np.sum(s < threshold)) + 1  # the threshold's rank among the pooled scores
+        probability = float(confidence)  # the bound's nominal level (asymptotic in episodes)
     if heldout_fraction > 0:
         heldout = {"n": int(held.size), "realised_tpr": float(np.mean(accepts(held, threshold)))}
     return Calibration(
@@ -175,7 +284,7 @@ def calibrate_scores(
         n=n,
         rank=k,
         empirical_quantile=float(np.quantile(s, 1.0 - tpr)),
-        guaranteed_probability=guaranteed_probability(n, k, tpr),
+        guaranteed_probability=probability,
         id_quantiles={str(q): float(np.quantile(s, q)) for q in QUANTILE_LEVELS},
         model_sha256=model_sha256,
         score_output=score_output,
@@ -184,4 +293,6 @@ def calibrate_scores(
         heldout=heldout,
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         package_version=package_version,
+        method="state" if ep is None else "episode",
+        n_episodes=None if ep is None else int(np.unique(ep).size),
     )
