@@ -1,14 +1,19 @@
-"""Episode-level alarms from per-state decisions.
+"""Episode-level alarms from per-state decisions and scores.
 
 A per-state detector calibrated at 95% TPR flags about 5% of in-distribution states; over a
 long episode that is many false alarms, and temporally correlated shifts are easy to miss
 state by state (Nasvytis et al., 2024). ``WindowAlarm`` raises an alarm when at least
-``min_ood`` of the last ``window`` decisions were OOD.
+``min_ood`` of the last ``window`` decisions were OOD; ``CusumAlarm`` accumulates how far a
+score runs below its nominal level (Page's CUSUM) and is calibrated on nominal episodes for a
+false-alarm rate.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
+
+import numpy as np
 
 
 class WindowAlarm:
@@ -32,3 +37,75 @@ class WindowAlarm:
         self._recent.append(bool(is_ood))
         self._n += bool(is_ood)
         return self._n >= self.min_ood
+
+
+class CusumAlarm:
+    """``update(score) -> alarm``: a one-sided CUSUM (Page, 1954) on a score that is higher
+    for in-distribution (energy, transition score), latched once it fires:
+
+        z_t = (mu - score_t) / sigma,   S_t = max(0, S_{t-1} + z_t - k),   alarm: S_t > h
+
+    ``mu`` and ``sigma`` standardise the nominal score (its median and a robust scale); ``k``
+    is the drift allowed per step, in nominal scales; ``h`` is calibrated by
+    :meth:`calibrate` for a false-alarm rate on nominal episodes. A non-finite score counts
+    as ``z = max_z`` (the largest step, so a NaN cannot hide a shift or reset the sum).
+    """
+
+    def __init__(self, mu: float, sigma: float, h: float, k: float = 0.5, max_z: float = 50.0):
+        if not (np.isfinite(mu) and np.isfinite(sigma) and sigma > 0):
+            raise ValueError(f"need a finite mu and sigma > 0, got mu={mu}, sigma={sigma}")
+        if not (np.isfinite(h) and h > 0 and k >= 0 and max_z > 0):
+            raise ValueError(f"need h > 0, k >= 0, max_z > 0; got h={h}, k={k}, max_z={max_z}")
+        self.mu, self.sigma, self.h, self.k, self.max_z = (
+            float(mu), float(sigma), float(h), float(k), float(max_z))  # fmt: skip
+        self.s = 0.0
+        self.fired = False
+
+    def reset(self) -> None:
+        self.s, self.fired = 0.0, False
+
+    def update(self, score: float) -> bool:
+        z = (self.mu - score) / self.sigma if math.isfinite(score) else self.max_z
+        self.s = max(0.0, self.s + min(z, self.max_z) - self.k)
+        self.fired = self.fired or self.s > self.h
+        return self.fired
+
+    def to_dict(self) -> dict[str, float]:
+        return {"mu": self.mu, "sigma": self.sigma, "h": self.h, "k": self.k,
+                "max_z": self.max_z}  # fmt: skip
+
+    @staticmethod
+    def statistic(scores: np.ndarray, mu: float, sigma: float, k: float, max_z: float = 50.0):
+        """The CUSUM path S_t of one episode's scores [T] (float64 [T])."""
+        z = np.where(np.isfinite(scores), (mu - np.asarray(scores, float)) / sigma, max_z)
+        z = np.minimum(z, max_z) - k
+        out = np.empty(len(z))
+        s = 0.0
+        for t, v in enumerate(z):
+            s = max(0.0, s + v)
+            out[t] = s
+        return out
+
+    @classmethod
+    def calibrate(
+        cls, episodes: list[np.ndarray], rate_per_1000: float, k: float = 0.5
+    ) -> CusumAlarm:
+        """Fit ``mu``, ``sigma`` and ``h`` on nominal episodes (each an array of scores).
+
+        The alarm latches, so a nominal episode false-alarms at most once: ``h`` is the
+        ``1 - p`` quantile of the episode maxima of S (DEXTER's calibration: Nasvytis et al.,
+        2024) with ``p = rate_per_1000 * mean episode length / 1000``, the share of nominal
+        episodes allowed to alarm. Its precision is that of a quantile of len(episodes)
+        maxima: ask for p >= 1 / len(episodes).
+        """
+        eps = [np.asarray(e, float) for e in episodes if len(e)]
+        if len(eps) < 2:
+            raise ValueError(f"need at least 2 nominal episodes, got {len(eps)}")
+        allv = np.concatenate(eps)
+        allv = allv[np.isfinite(allv)]
+        mu = float(np.median(allv))
+        sigma = float(1.4826 * np.median(np.abs(allv - mu))) or float(allv.std()) or 1.0
+        maxima = np.array([cls.statistic(e, mu, sigma, k).max() for e in eps])
+        p = float(np.clip(rate_per_1000 * np.mean([len(e) for e in eps]) / 1000.0, 0.0, 1.0))
+        h = float(np.quantile(maxima, 1.0 - p, method="higher")) if p > 0 else maxima.max()
+        return cls(mu, sigma, max(h, 1e-9), k)
