@@ -1,0 +1,345 @@
+"""Realistic shifts: which detector catches which shift, how fast, at what false-alarm rate.
+
+    python benchmarks/shifts.py --episodes 100 --variants deterministic obs-noise force-jitter
+
+The bundled `cartpole-energy-dqn` plays CartPole-v1 (greedy) under each shift scenario of
+`uaq_monitor.envs.shifts` (the demo's seven and the literature's others), switched on at a
+step drawn uniformly in [50, 150] per episode, on top of each nominal variant (deterministic,
+observation noise, force jitter). Everything is calibrated on nominal episodes of the same
+variant only, on seeds apart from the evaluation seeds:
+
+* the dynamics model (`uaq_monitor.train.dynamics`) is fit on --fit-episodes nominal episodes
+  played with 10% random actions (seeds FIT_SEED..), for coverage;
+* thresholds (episode-level rule, TPR 0.95) and CUSUM alarms (`CusumAlarm.calibrate`, target
+  --rate false alarms per 1,000 nominal steps) on --cal-episodes nominal episodes (CAL_SEED..);
+* evaluation: --episodes episodes per scenario (EVAL_SEED..), the nominal row included.
+
+Detectors: per-state energy (today's Guard), 3-of-5 window on it, CUSUM on the energy, the
+transition score per step and its CUSUM, the recommended combination (CUSUM on the energy OR
+on the transition score, each at half the false-alarm budget), and a reference from outside
+the method: the distance to the 5 nearest nominal training states (scikit-learn), per state
+and with a CUSUM. Per scenario and detector: episodes detected (an alarm at or after the
+onset), median and 90th-percentile delay in steps, false alarms per 1,000 nominal steps
+(alarm rising edges on the nominal row), and the per-step AUROC with the steps from the
+onset on as positives, sign-aware (the detector's own OOD direction, no max(AUROC, 1-AUROC)).
+Returns: the agent alone, and under the per-state Guard and the recommended alarm with a
+balancing controller as the fallback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from report import emit
+
+MODEL = "cartpole-energy-dqn"
+FIT_SEED, CAL_SEED, EVAL_SEED = 50_000, 60_000, 70_000
+ONSET = (50, 150)
+DETECTORS = (
+    "energy",
+    "energy 3-of-5",
+    "energy CUSUM",
+    "transition",
+    "transition CUSUM",
+    "recommended",
+    "kNN",
+    "kNN CUSUM",
+)
+
+
+@dataclass
+class Episode:
+    obs: list = field(default_factory=list)  # s_0..s_T (the agent's observations)
+    actions: list = field(default_factory=list)  # a_0..a_{T-1}
+    ret: float = 0.0
+    onset: int = 0
+
+
+def make_env(variant: str, scenario: str, onset: int, seed: int):
+    import gymnasium as gym
+
+    from uaq_monitor.envs.shifts import NominalVariant, ShiftedCartPole
+
+    return ShiftedCartPole(NominalVariant(gym.make("CartPole-v1"), variant, seed), scenario,
+                           onset, seed=seed)  # fmt: skip
+
+
+def play(act, variant: str, scenario: str, seed: int, onset: int, eps: float = 0.0) -> Episode:
+    """One unguarded episode of ``act`` (obs -> action), with ``eps`` random actions."""
+    rng = np.random.default_rng(seed)
+    env = make_env(variant, scenario, onset, seed)
+    obs, _ = env.reset(seed=seed)
+    ep, done = Episode(onset=onset), False
+    while not done:
+        ep.obs.append(np.asarray(obs, np.float32))
+        a = int(rng.integers(2)) if rng.random() < eps else act(obs)
+        obs, r, term, trunc, _ = env.step(a)
+        ep.actions.append(a)
+        ep.ret += float(r)
+        done = term or trunc
+    ep.obs.append(np.asarray(obs, np.float32))
+    return ep
+
+
+def play_guarded(guard, monitor, alarm_e, alarm_t, variant, scenario, seed, onset, mode) -> float:
+    """Return of one episode where the fallback (a balancing controller) takes over on the
+    per-state Guard's OOD decisions (mode 'state') or once the recommended alarm fired."""
+    from uaq_monitor.evaluation.demo import balance_controller
+
+    env = make_env(variant, scenario, onset, seed)
+    obs, _ = env.reset(seed=seed)
+    alarm_e.reset()
+    alarm_t.reset()
+    total, done, prev, prev_a, fired = 0.0, False, None, None, False
+    while not done:
+        d = guard.decide(obs)
+        if mode == "state":
+            use_fallback = not d.in_distribution
+        else:
+            fired = alarm_e.update(d.energy) or fired
+            if prev is not None:
+                fired = alarm_t.update(monitor.score(prev, prev_a, obs)) or fired
+            use_fallback = fired
+        a = balance_controller(np.nan_to_num(obs)) if use_fallback else d.requested_action
+        if a is None:
+            a = balance_controller(np.nan_to_num(obs))
+        prev, prev_a = np.asarray(obs, np.float32), int(a)
+        obs, r, term, trunc, _ = env.step(a)
+        total += float(r)
+        done = term or trunc
+    return total
+
+
+def onset_of(rng: np.random.Generator) -> int:
+    return int(rng.integers(ONSET[0], ONSET[1] + 1))
+
+
+def rising_edges(flags: np.ndarray) -> int:
+    f = np.asarray(flags, bool)
+    return int(f[0]) + int((f[1:] & ~f[:-1]).sum()) if f.size else 0
+
+
+def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(stat of a post-onset step > stat of a pre-onset step), ties count half (higher
+    stat = more OOD, in each detector's own direction)."""
+    from sklearn.metrics import roc_auc_score
+
+    pos, neg = pos[np.isfinite(pos)], neg[np.isfinite(neg)]
+    if not pos.size or not neg.size:
+        return float("nan")
+    y = np.r_[np.ones(pos.size), np.zeros(neg.size)]
+    return float(roc_auc_score(y, np.r_[pos, neg]))
+
+
+def run_variant(args: tuple) -> dict:
+    variant, scenarios, episodes, fit_eps, cal_eps, rate, cache = args
+    path = Path(cache) / f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    from sklearn.neighbors import NearestNeighbors
+
+    from uaq_monitor import Guard
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.runtime.alarm import CusumAlarm, WindowAlarm
+    from uaq_monitor.runtime.calibration import calibrate_scores
+    from uaq_monitor.runtime.scoring import greedy_policy, score_states
+    from uaq_monitor.runtime.transition import TransitionMonitor
+    from uaq_monitor.train.dynamics import export_dynamics, fit_dynamics
+
+    t0 = time.perf_counter()
+    art = load_artifact(MODEL)
+    policy = greedy_policy(art)
+
+    def act(obs):
+        return int(policy(np.asarray(obs, np.float32)[None])[0])
+
+    # --- fit on nominal transitions ---
+    fit = [play(act, variant, "none", FIT_SEED + i, 0, eps=0.1) for i in range(fit_eps)]
+    x = np.concatenate([np.stack(e.obs[:-1]) for e in fit])
+    a = np.concatenate([np.asarray(e.actions) for e in fit])
+    y = np.concatenate([np.stack(e.obs[1:]) for e in fit])
+    model, record = fit_dynamics(x, a, y, art.n_actions)
+    dyn_path = Path(cache) / f"dynamics-{variant}.onnx"
+    export_dynamics(model, dyn_path, env_id="CartPole-v1", fit=record)
+    monitor = TransitionMonitor.load(dyn_path)
+    knn = NearestNeighbors(n_neighbors=5).fit(x)
+
+    def scores(ep: Episode) -> dict[str, np.ndarray]:
+        s = np.stack(ep.obs[:-1])  # the states acted on, [T, 4]
+        nxt = np.stack(ep.obs[1:])
+        e = score_states(art, s)
+        # the transition into state t (t >= 1); t = 0 has none: neutral (NaN -> skipped)
+        tr = np.r_[np.nan, monitor.score_batch(s[:-1], ep.actions[:-1], nxt[:-1])]
+        kn = -knn.kneighbors(s)[0].mean(axis=1)
+        return {"energy": e, "transition": tr, "kNN": kn}
+
+    # --- calibrate on nominal episodes ---
+    cal = [scores(play(act, variant, "none", CAL_SEED + i, 0)) for i in range(cal_eps)]
+    thr, cusum = {}, {}
+    for key in ("energy", "transition", "kNN"):
+        per_ep = [c[key][np.isfinite(c[key])] for c in cal]
+        labels = np.concatenate([np.full(len(v), i) for i, v in enumerate(per_ep)])
+        thr[key] = calibrate_scores(np.concatenate(per_ep), model_sha256="-",
+                                    episodes=labels).threshold  # fmt: skip
+        cusum[key] = CusumAlarm.calibrate(per_ep, rate)
+    half = {k: CusumAlarm.calibrate([c[k][np.isfinite(c[k])] for c in cal], rate / 2)
+            for k in ("energy", "transition")}  # fmt: skip
+
+    def alarms(sc: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """detector -> (alarm flags [T], OOD statistic [T], higher = more OOD)."""
+        out = {}
+        for key in ("energy", "transition", "kNN"):
+            v = sc[key]
+            flags = np.where(np.isfinite(v), v < thr[key], False)
+            label = key if key != "energy" else "energy"
+            out[label] = (flags, -v)
+            c = cusum[key]
+            stat = CusumAlarm.statistic(np.where(np.isfinite(v), v, c.mu), c.mu, c.sigma, c.k)
+            out[f"{key} CUSUM"] = (np.maximum.accumulate(stat > c.h), stat)
+        w = WindowAlarm()
+        out["energy 3-of-5"] = (np.array([w.update(f) for f in out["energy"][0]]),
+                                -sc["energy"])  # fmt: skip
+        stats = []
+        for key in ("energy", "transition"):
+            c, v = half[key], sc[key]
+            s = CusumAlarm.statistic(np.where(np.isfinite(v), v, c.mu), c.mu, c.sigma, c.k)
+            stats.append((s > c.h, s / c.h))
+        fired = np.maximum.accumulate(stats[0][0] | stats[1][0])
+        out["recommended"] = (fired, np.maximum(stats[0][1], stats[1][1]))
+        return out
+
+    guard = Guard(art, thr["energy"], on_ood="abstain")
+    rows = {}
+    for sc_name in scenarios:
+        rng = np.random.default_rng(EVAL_SEED)
+        per = {d: {"detected": [], "delay": [], "pos": [], "neg": [], "edges": 0}
+               for d in DETECTORS}  # fmt: skip
+        rets, steps, g_state, g_rec = [], 0, [], []
+        for i in range(episodes):
+            seed = EVAL_SEED + i
+            onset = onset_of(rng) if sc_name != "none" else 10**9
+            ep = play(act, variant, sc_name, seed, min(onset, 10**6))
+            rets.append(ep.ret)
+            sc = scores(ep)
+            steps += len(ep.actions)
+            for det, (flags, stat) in alarms(sc).items():
+                p = per[det]
+                if sc_name == "none":
+                    p["edges"] += rising_edges(flags)
+                    continue
+                hit = np.flatnonzero(flags[onset:]) if onset < len(flags) else np.array([])
+                p["detected"].append(hit.size > 0)
+                if hit.size:
+                    p["delay"].append(int(hit[0]))
+                p["pos"].append(stat[onset:])
+                p["neg"].append(stat[:onset])
+            alarm_e = CusumAlarm(**half["energy"].to_dict())
+            alarm_t = CusumAlarm(**half["transition"].to_dict())
+            args_g = (variant, sc_name, seed, min(onset, 10**6))
+            g_state.append(play_guarded(guard, monitor, alarm_e, alarm_t, *args_g, "state"))
+            g_rec.append(play_guarded(guard, monitor, alarm_e, alarm_t, *args_g, "recommended"))
+        row = {"return": float(np.mean(rets)), "return_guarded_state": float(np.mean(g_state)),
+               "return_guarded_recommended": float(np.mean(g_rec)), "steps": steps,
+               "detectors": {}}  # fmt: skip
+        for det, p in per.items():
+            if sc_name == "none":
+                row["detectors"][det] = {"false_alarms_per_1000": 1000.0 * p["edges"] / steps}
+                continue
+            d = np.asarray(p["delay"], float)
+            pos = np.concatenate(p["pos"]) if p["pos"] else np.array([])
+            neg = np.concatenate(p["neg"]) if p["neg"] else np.array([])
+            row["detectors"][det] = {
+                "detected": float(np.mean(p["detected"])),
+                "delay_median": float(np.median(d)) if d.size else float("nan"),
+                "delay_p90": float(np.quantile(d, 0.9)) if d.size else float("nan"),
+                "auroc": auroc(pos, neg),
+            }
+        rows[sc_name] = row
+        print(f"  {variant:13s} {sc_name:18s} return {row['return']:6.1f} "
+              f"recommended: {row['detectors']['recommended']}", flush=True)  # fmt: skip
+    result = {"variant": variant, "rows": rows, "thresholds": thr,
+              "cusum": {k: c.to_dict() for k, c in cusum.items()},
+              "fit": record, "seconds": time.perf_counter() - t0}  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def f(v: float, fmt: str) -> str:
+    return "-" if v is None or v != v else format(v, fmt)
+
+
+def tables(results: list[dict], a) -> str:
+    lines = [
+        f"# Realistic shifts: {MODEL} on CartPole-v1, {a.episodes} episodes per scenario",
+        "",
+        f"Produced by `python benchmarks/shifts.py --episodes {a.episodes} --variants "
+        f"{' '.join(a.variants)} --rate {a.rate}`. Onset uniform in [{ONSET[0]}, {ONSET[1]}] "
+        f"per episode; evaluation seeds {EVAL_SEED}.., calibration seeds {CAL_SEED}.. "
+        f"({a.cal_episodes} nominal episodes), dynamics fit seeds {FIT_SEED}.. "
+        f"({a.fit_episodes} nominal episodes, 10% random actions). CUSUM alarms calibrated for "
+        f"{a.rate} false alarms per 1,000 nominal steps (the recommended alarm: half each). "
+        "Cells: episodes detected (median delay in steps); the nominal row: false alarms per "
+        "1,000 steps. Returns: the agent alone / under the per-state Guard / under the "
+        "recommended alarm (fallback: a balancing controller).",
+    ]
+    for res in results:
+        lines += ["", f"## Nominal variant: {res['variant']}", "",
+                  "| scenario | " + " | ".join(DETECTORS) + " | return alone / state / rec. |",
+                  "|---" * (len(DETECTORS) + 2) + "|"]  # fmt: skip
+        for sc, row in res["rows"].items():
+            cells = []
+            for det in DETECTORS:
+                d = row["detectors"][det]
+                if sc == "none":
+                    cells.append(f"{d['false_alarms_per_1000']:.2f} FA/1k")
+                else:
+                    cells.append(f"{d['detected']:.0%} ({f(d['delay_median'], '.0f')})")
+            lines.append(
+                f"| {sc} | " + " | ".join(cells) + f" | {row['return']:.0f} / "
+                f"{row['return_guarded_state']:.0f} / {row['return_guarded_recommended']:.0f} |"
+            )
+        lines += ["", "Per-step AUROC (post-onset steps positive; sign-aware) and the 90th "
+                  "percentile of the delay:", "",
+                  "| scenario | " + " | ".join(DETECTORS) + " |",
+                  "|---" * (len(DETECTORS) + 1) + "|"]  # fmt: skip
+        for sc, row in res["rows"].items():
+            if sc == "none":
+                continue
+            dets = row["detectors"]
+            cells = [f"{f(dets[d]['auroc'], '.3f')} (p90 {f(dets[d]['delay_p90'], '.0f')})"
+                     for d in DETECTORS]  # fmt: skip
+            lines.append(f"| {sc} | " + " | ".join(cells) + " |")
+        lines.append(f"\nRun time {res['seconds']:.0f} s.")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    from uaq_monitor.envs.shifts import MORE_SCENARIOS, SCENARIOS, NominalVariant
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--fit-episodes", type=int, default=50)
+    ap.add_argument("--cal-episodes", type=int, default=200)
+    ap.add_argument("--rate", type=float, default=0.1, help="CUSUM false alarms per 1,000 steps")
+    ap.add_argument("--variants", nargs="+", default=list(NominalVariant.VARIANTS))
+    ap.add_argument("--scenarios", nargs="+", default=["none", *SCENARIOS, *MORE_SCENARIOS])
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--runs-dir", default=str(Path.home() / ".cache/uaq-monitor/shifts"))
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.rate, a.runs_dir)
+            for v in a.variants]  # fmt: skip
+    with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+        results = list(pool.map(run_variant, jobs))
+    emit(tables(results, a), a.out)
+
+
+if __name__ == "__main__":
+    main()
