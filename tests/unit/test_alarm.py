@@ -13,3 +13,54 @@ def test_window_alarm_needs_min_ood_of_last_window():
     assert [a.update(True) for _ in range(3)] == [False, False, True]
     with pytest.raises(ValueError):
         WindowAlarm(window=3, min_ood=4)
+
+
+def _nominal(rng, m, length=300):
+    return [rng.normal(0.0, 1.0, length) for _ in range(m)]
+
+
+def test_cusum_alarms_after_a_mean_shift_not_before_at_the_calibrated_rate():
+    import numpy as np
+
+    from uaq_monitor.runtime.alarm import CusumAlarm
+
+    rng = np.random.default_rng(0)
+    # 0.5 false alarms per 1,000 steps on 300-step episodes: 15% of nominal episodes
+    alarm = CusumAlarm.calibrate(_nominal(rng, 400), rate_per_1000=0.5)
+    fresh = _nominal(rng, 1000)
+    fired = []
+    for ep in fresh:
+        alarm.reset()
+        fired.append(any([alarm.update(float(x)) for x in ep]))
+    assert 0.10 <= np.mean(fired) <= 0.20  # Monte Carlo sd ~0.011 around 0.15
+    # a drop of 2 nominal sds at step 150: caught soon after, rarely before
+    early, delays = 0, []
+    for ep in _nominal(rng, 200):
+        ep[150:] -= 2.0
+        alarm.reset()
+        flags = [alarm.update(float(x)) for x in ep]
+        first = flags.index(True) if True in flags else None
+        if first is not None and first < 150:
+            early += 1
+        elif first is not None:
+            delays.append(first - 150)
+    assert early / 200 <= 0.12 and len(delays) >= 0.85 * 200
+    assert np.median(delays) <= 15
+
+
+def test_cusum_latches_treats_nan_as_a_large_step_and_validates():
+    import math
+
+    import pytest
+
+    from uaq_monitor.runtime.alarm import CusumAlarm
+
+    a = CusumAlarm(mu=0.0, sigma=1.0, h=10.0, k=0.5, max_z=20.0)
+    assert a.update(math.nan) is True  # one NaN: z = max_z = 20 > h + k
+    assert a.update(5.0) is True  # latched until reset
+    a.reset()
+    assert a.update(0.0) is False and a.s == 0.0
+    with pytest.raises(ValueError, match="sigma > 0"):
+        CusumAlarm(mu=0.0, sigma=0.0, h=1.0)
+    with pytest.raises(ValueError, match="h > 0"):
+        CusumAlarm(mu=0.0, sigma=1.0, h=-1.0)
