@@ -278,6 +278,17 @@ def calibrate(
         str,
         typer.Option(help="auto | episode (episodes exchangeable) | state (states exchangeable)"),
     ] = "auto",
+    alarm: Annotated[
+        bool, typer.Option(help="with --env: also calibrate the episode-level shift alarm")
+    ] = True,
+    alarm_rate: Annotated[
+        float, typer.Option(help="the alarm's false alarms per 1,000 nominal steps")
+    ] = 0.1,
+    alarm_episodes: Annotated[int, typer.Option(help="nominal episodes for the alarm")] = 100,
+    transition_model: Annotated[
+        Path | None,
+        typer.Option(help="dynamics model ONNX for the alarm (default: fit one, extra train)"),
+    ] = None,
 ) -> None:
     """Calibrate the OOD threshold at a target TPR on in-distribution states; report the OOD
     set given and the generic sensor faults (vector observations).
@@ -297,6 +308,12 @@ def calibrate(
             heldout_fraction=heldout, seed=seed, ood_states=ood_states, ood_label=label,
             method=method,
         )  # fmt: skip
+        notes: list[str] = []
+        if alarm and env is not None:
+            cal.alarm, notes = lib.calibrate_alarm(
+                artifact, env, episodes=alarm_episodes, seed=seed, rate_per_1000=alarm_rate,
+                out_dir=out.resolve().parent, transition_model=transition_model,
+            )  # fmt: skip
     except UAQError as exc:
         raise _fail(exc) from exc
     cal.save(out)
@@ -312,6 +329,13 @@ def calibrate(
     )
     for warning in _calibration_warnings(artifact, cal, env):
         typer.echo(warning, err=True)
+    for note in notes:
+        typer.echo(note)
+    if cal.alarm:
+        a = cal.alarm
+        watches = "energy and transitions" if a["transition_model"] else "energy"
+        typer.echo(f"shift alarm: CUSUM on the {watches}, calibrated on {a['episodes']} nominal "
+                   f"episodes for {a['rate_per_1000']} false alarms per 1,000 steps")  # fmt: skip
     if cal.heldout:
         typer.echo(f"held-out TPR: {cal.heldout['realised_tpr']:.4f} on {cal.heldout['n']} states")
     if cal.ood:

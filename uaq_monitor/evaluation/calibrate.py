@@ -65,6 +65,85 @@ def rollout_states(
     }
 
 
+#: Nominal episodes of the alarm calibration start at seed + ALARM_SEED_OFFSET, those of the
+#: dynamics fit at seed + FIT_SEED_OFFSET: apart from the threshold's episodes.
+ALARM_SEED_OFFSET = 10_000
+FIT_SEED_OFFSET = 20_000
+#: Share of random actions in the dynamics fit's episodes (coverage of the transitions).
+FIT_EPSILON = 0.1
+DYNAMICS_FILE = "dynamics.onnx"
+
+
+def _per_episode(values: np.ndarray, lengths: list[int]) -> list[np.ndarray]:
+    return np.split(np.asarray(values, float), np.cumsum(lengths)[:-1])
+
+
+def calibrate_alarm(
+    artifact: ModelArtifact,
+    env_id: str,
+    *,
+    episodes: int,
+    seed: int,
+    rate_per_1000: float,
+    out_dir: str | Path,
+    transition_model: str | Path | None = None,
+    fit_episodes: int = 50,
+) -> tuple[dict[str, Any], list[str]]:
+    """Calibrate the episode-level shift alarm (:class:`~uaq_monitor.runtime.alarm.ShiftAlarm`)
+    on ``episodes`` nominal greedy episodes of ``env_id`` for ``rate_per_1000`` false alarms
+    per 1,000 steps. The transition part needs a dynamics model: ``transition_model`` (an ONNX
+    file from :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal
+    episodes with 10% random actions (extra ``train``) and written to ``out_dir``. Without
+    either (torch missing) the alarm watches the energy only, and a note says so.
+
+    Returns the calibration's ``alarm`` record and notes for the user.
+    """
+    from uaq_monitor.envs.rollouts import rollout
+    from uaq_monitor.errors import DependencyNotInstalled
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+    from uaq_monitor.runtime.transition import TransitionMonitor
+
+    if episodes < 2:
+        raise CalibrationError(f"the alarm needs at least 2 nominal episodes, got {episodes}")
+    if not rate_per_1000 > 0:
+        raise CalibrationError(f"--alarm-rate must be > 0, got {rate_per_1000}")
+    notes: list[str] = []
+    out_dir = Path(out_dir)
+    policy = greedy_policy(artifact)
+    monitor = None
+    if transition_model is None and len(artifact.obs_shape) == 1:
+        try:
+            from uaq_monitor.train.dynamics import export_dynamics, fit_dynamics
+        except DependencyNotInstalled as exc:
+            notes.append(f"note: the alarm watches the energy only ({exc})")
+        else:
+            fit = rollout(policy, env_id, fit_episodes, seed + FIT_SEED_OFFSET, FIT_EPSILON)
+            model, record = fit_dynamics(fit.states, fit.actions, fit.next_states,
+                                         artifact.n_actions, seed=seed)  # fmt: skip
+            transition_model = out_dir / DYNAMICS_FILE
+            export_dynamics(model, transition_model, env_id=env_id, fit=record)
+            notes.append(f"wrote {transition_model} (dynamics model, {record['n_transitions']} "
+                         "nominal transitions)")  # fmt: skip
+    if transition_model is not None:
+        monitor = TransitionMonitor.load(transition_model)
+    r = rollout(policy, env_id, episodes, seed + ALARM_SEED_OFFSET)
+    energy = _per_episode(score_states(artifact, r.states), r.lengths)
+    trans = None
+    if monitor is not None:
+        trans = _per_episode(monitor.score_batch(r.states, r.actions, r.next_states), r.lengths)
+    alarm = ShiftAlarm.calibrate(energy, trans, rate_per_1000)
+    tm = None
+    if monitor is not None:
+        path = Path(transition_model).resolve()
+        # relative to the calibration file where it lies beside it, else absolute
+        inside = path.is_relative_to(out_dir.resolve())
+        tm = {"file": str(path.relative_to(out_dir.resolve()) if inside else path),
+              "sha256": monitor.sha256}  # fmt: skip
+    record = {"settings": alarm.to_dict(), "rate_per_1000": float(rate_per_1000),
+              "episodes": episodes, "seeds": r.seeds, "transition_model": tm}  # fmt: skip
+    return record, notes
+
+
 #: How ``uaq calibrate`` picks the threshold rule.
 METHODS = ("auto", "episode", "state")
 

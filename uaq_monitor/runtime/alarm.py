@@ -109,3 +109,60 @@ class CusumAlarm:
         p = float(np.clip(rate_per_1000 * np.mean([len(e) for e in eps]) / 1000.0, 0.0, 1.0))
         h = float(np.quantile(maxima, 1.0 - p, method="higher")) if p > 0 else maxima.max()
         return cls(mu, sigma, max(h, 1e-9), k)
+
+
+class ShiftAlarm:
+    """The recommended episode-level alarm (``benchmarks/shifts.py``): a CUSUM on the energy
+    OR a CUSUM on the transition score, each calibrated for half the false-alarm budget.
+
+    ``update(energy, transition_score=None) -> alarm``; ``transition_score`` is None on the
+    first step of an episode (no transition yet) or without a transition model. Latched until
+    :meth:`reset`. One instance per stream (episode, robot, client): it holds that stream's
+    sums.
+    """
+
+    def __init__(self, energy: CusumAlarm, transition: CusumAlarm | None = None) -> None:
+        self.energy, self.transition = energy, transition
+
+    def reset(self) -> None:
+        self.energy.reset()
+        if self.transition is not None:
+            self.transition.reset()
+
+    def update(self, energy: float, transition_score: float | None = None) -> bool:
+        fired = self.energy.update(energy)
+        if self.transition is not None and transition_score is not None:
+            fired = self.transition.update(transition_score) or fired
+        return fired or self.fired
+
+    @property
+    def fired(self) -> bool:
+        return self.energy.fired or (self.transition is not None and self.transition.fired)
+
+    def to_dict(self) -> dict:
+        t = self.transition
+        return {"energy": self.energy.to_dict(), "transition": None if t is None else t.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ShiftAlarm:
+        try:
+            t = d.get("transition")
+            return cls(CusumAlarm(**d["energy"]), None if t is None else CusumAlarm(**t))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"malformed alarm settings: {exc}") from exc
+
+    @classmethod
+    def calibrate(
+        cls,
+        energy_episodes: list[np.ndarray],
+        transition_episodes: list[np.ndarray] | None,
+        rate_per_1000: float,
+        k: float = 0.5,
+    ) -> ShiftAlarm:
+        """Each CUSUM at half of ``rate_per_1000`` (the whole budget without transitions)."""
+        if transition_episodes is None:
+            return cls(CusumAlarm.calibrate(energy_episodes, rate_per_1000, k))
+        return cls(
+            CusumAlarm.calibrate(energy_episodes, rate_per_1000 / 2, k),
+            CusumAlarm.calibrate(transition_episodes, rate_per_1000 / 2, k),
+        )

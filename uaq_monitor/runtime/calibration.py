@@ -29,7 +29,8 @@ from uaq_monitor.errors import CalibrationError
 from uaq_monitor.versioned import read_versioned
 
 FORMAT = "uaq-calibration"
-#: 2 adds ``method`` and ``n_episodes``; version 1 files still load (state-level method).
+#: 2 adds ``method``, ``n_episodes`` and ``alarm``; version 1 files still load (state-level
+#: method, no alarm).
 FORMAT_VERSION = 2
 READS_VERSIONS = (1, 2)
 #: The episode-level bound needs this many episodes at least.
@@ -193,6 +194,10 @@ class Calibration:
     #: exchangeable unit; see :func:`episode_threshold`)
     method: str = "state"
     n_episodes: int | None = None
+    #: the episode-level shift alarm (format 2): ``settings`` (ShiftAlarm.to_dict()),
+    #: ``rate_per_1000``, ``episodes``, and ``transition_model`` ({file, sha256}: the dynamics
+    #: model's ONNX file, relative to the calibration file) or None; None = no alarm
+    alarm: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": FORMAT, "format_version": FORMAT_VERSION, **asdict(self)}

@@ -29,8 +29,10 @@ import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact, load_artifact
 from uaq_monitor.errors import CalibrationError, ConfigError, UAQError
+from uaq_monitor.runtime.alarm import ShiftAlarm
 from uaq_monitor.runtime.calibration import Calibration, accepts
 from uaq_monitor.runtime.scoring import check_observations
+from uaq_monitor.runtime.transition import TransitionMonitor
 
 REASONS = (
     "in_distribution",
@@ -142,6 +144,8 @@ class Guard:
         self._run = artifact.session.run
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
+        #: the dynamics model of the calibration's shift alarm (None: energy only, or none)
+        self.transition: TransitionMonitor | None = None
 
     @classmethod
     def load(
@@ -171,12 +175,12 @@ class Guard:
             if artifact.path.name == "model.onnx" and default.is_file():
                 calibration = default
         cal = None
+        cal_dir = Path.cwd()
         if calibration is not None:
-            cal = (
-                calibration
-                if isinstance(calibration, Calibration)
-                else Calibration.load(calibration)
-            )
+            if isinstance(calibration, Calibration):
+                cal = calibration
+            else:
+                cal, cal_dir = Calibration.load(calibration), Path(calibration).parent
             cal.check_model(artifact.sha256, artifact.name)
             if (
                 score is None
@@ -199,7 +203,7 @@ class Guard:
                     "threshold="
                 )
             threshold = cal.threshold
-        return cls(
+        guard = cls(
             artifact,
             float(threshold),
             calibration=cal,
@@ -208,6 +212,10 @@ class Guard:
             fallback_policy=fallback_policy,
             strict=strict,
         )
+        tm = (cal.alarm or {}).get("transition_model") if cal is not None else None
+        if tm:
+            guard.transition = _load_transition(cal_dir / tm["file"], tm["sha256"])
+        return guard
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -251,6 +259,10 @@ class Guard:
         self._count(reason)
         action = self._fallback(x) if self.on_ood == "fallback" else None
         return Decision(action, requested, e, self.threshold, False, action is not None, reason)
+
+    def fallback(self, obs) -> int | None:
+        """The fallback action for ``obs`` (None = abstain), as taken on an OOD decision."""
+        return self._fallback(self._check(obs, batched=False))
 
     def _fallback(self, x: np.ndarray) -> int | None:
         """The fallback action for ``x``: ``fallback_policy(x)``, else ``fallback_action``.
@@ -334,6 +346,28 @@ class Guard:
             action, requested, energy, self.threshold, in_dist, fallback_used, reason, q
         )
 
+    # --- the episode-level shift alarm -------------------------------------------------
+
+    def new_alarm(self) -> ShiftAlarm | None:
+        """A fresh :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` for one stream (episode,
+        robot, client) with the calibration's settings; None when it calibrated none."""
+        alarm = self.calibration.alarm if self.calibration is not None else None
+        if not alarm:
+            return None
+        a = ShiftAlarm.from_dict(alarm["settings"])
+        if self.transition is None:
+            a.transition = None  # its dynamics model is not loaded: the energy part only
+        return a
+
+    def transition_score(self, obs, action: int, next_obs) -> float | None:
+        """The transition score of ``obs --action--> next_obs`` (higher = nominal); None
+        without a dynamics model. Shapes are checked like observations."""
+        if self.transition is None:
+            return None
+        x = self._check(obs, batched=False)
+        y = self._check(next_obs, batched=False)
+        return self.transition.score(x.reshape(-1), int(action), y.reshape(-1))
+
     def __call__(self, obs) -> int | None:
         """Guarded policy: obs -> action (None when abstaining)."""
         return self.decide(obs).action
@@ -349,3 +383,19 @@ class Guard:
         """Decisions so far by reason, and ``fallback_error``: fallback-policy failures."""
         with self._lock:
             return {r: self._counts.get(r, 0) for r in (*REASONS, "fallback_error")}
+
+
+def _load_transition(path: Path, sha256: str) -> TransitionMonitor:
+    """The calibration's dynamics model, refused if it is not the file it was calibrated with."""
+    from uaq_monitor.errors import ArtifactError
+
+    try:
+        monitor = TransitionMonitor.load(path)
+    except ArtifactError as exc:
+        raise CalibrationError(f"the calibration's dynamics model: {exc}") from exc
+    if monitor.sha256 != sha256:
+        raise CalibrationError(
+            f"{path} is not the dynamics model this calibration was made with (sha256 "
+            f"{monitor.sha256[:12]}..., expected {sha256[:12]}...); recalibrate"
+        )
+    return monitor

@@ -49,6 +49,18 @@ class TransitionMonitor:
                                version_key="schema_version")  # fmt: skip
         return cls(p, meta, hashlib.sha256(data).hexdigest(), sess)
 
+    def __getstate__(self) -> dict[str, Any]:
+        # a session cannot be pickled: reload from the path, refusing a changed file
+        state = dict(self.__dict__)
+        state.pop("session")
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        fresh = TransitionMonitor.load(state["path"])
+        if fresh.sha256 != state["sha256"]:
+            raise ArtifactError(f"{state['path']} changed since it was loaded")
+        self.__dict__.update(state, session=fresh.session)
+
     @property
     def obs_dim(self) -> int:
         return int(self.metadata["obs_dim"])

@@ -29,6 +29,8 @@ OUTCOME_OF = {
     "non_finite_output": "error",
     "inference_error": "error",
 }
+#: Transition score edges: nominal transitions score near 0 to -2, changed dynamics below.
+TRANSITION_BUCKETS = (-50.0, -20.0, -10.0, -5.0, -3.0, -2.0, -1.0, -0.5, -0.25, 0.0)
 LATENCY_BUCKETS = (
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0,
 )  # fmt: skip
@@ -81,6 +83,15 @@ class Metrics:
             "uaq_model_info", "The served model (value 1).", ["name", "sha256", "algorithm"],
             registry=registry, multiprocess_mode="mostrecent",
         )  # fmt: skip
+        self.transition = Histogram(
+            "uaq_transition_score",
+            "Transition score of observed transitions (dynamics model); higher = nominal.",
+            buckets=TRANSITION_BUCKETS, registry=registry,
+        )  # fmt: skip
+        self.shift_alarms = Counter(
+            "uaq_shift_alarms_total", "Episode-level shift alarms raised (CUSUM, latched).",
+            registry=registry,
+        )  # fmt: skip
         # Children bound once: labels() takes a lock and a dict lookup on every call.
         self._decision = {o: self.decisions.labels(o) for o in OUTCOMES}
         self._request: dict[str, Histogram] = {}
@@ -115,6 +126,14 @@ class Metrics:
             self.fallbacks.inc()
         if math.isfinite(energy):
             self.energy.observe(energy)
+
+    def observe_transition(self, score: float | None, new_alarm: bool = False) -> None:
+        """One transition score (None: no transition, e.g. the first step) and whether the
+        shift alarm has just fired."""
+        if score is not None and math.isfinite(score):
+            self.transition.observe(score)
+        if new_alarm:
+            self.shift_alarms.inc()
 
     def observe(self, reasons, energies, fallback_used) -> None:
         outcomes = [OUTCOME_OF.get(str(r), "error") for r in reasons]

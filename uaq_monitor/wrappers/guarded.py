@@ -25,9 +25,14 @@ from uaq_monitor.runtime.guard import Guard
 
 #: What to do on an OOD observation.
 ON_OOD = ("fallback", "noop", "terminate")
+#: What to do once the episode-level shift alarm fires: only report it in ``info``, take the
+#: Guard's fallback from then on, or end the episode.
+ON_ALARM = ("report", "fallback", "terminate")
 
 
-def _uaq_info(d, requested: int, executed: int | None) -> dict[str, Any]:
+def _uaq_info(
+    d, requested: int, executed: int | None, transition: float | None = None, alarm=None
+) -> dict[str, Any]:
     return {
         "energy": d.energy,
         "threshold": d.threshold,
@@ -35,6 +40,8 @@ def _uaq_info(d, requested: int, executed: int | None) -> dict[str, Any]:
         "requested_action": requested,
         "executed_action": executed,
         "reason": d.reason,
+        "transition_score": transition,
+        "alarm": alarm,
     }
 
 
@@ -60,10 +67,15 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         on_ood: 'fallback' (execute the Guard's fallback), 'noop' (execute ``noop_action``) or
             'terminate' (end the episode: ``truncated=True``, the env is not stepped).
         noop_action: the no-op action for ``on_ood='noop'``.
+        on_alarm: with a calibration that carries the shift alarm: 'report' (``info`` only),
+            'fallback' (the Guard's fallback for the rest of the episode) or 'terminate'.
 
     ``info["uaq"]``: energy, threshold, in_distribution, requested_action, executed_action
-    (None when the episode was ended), reason. ``reset`` puts the decision for the first
-    observation (with the Guard's own greedy action as ``requested_action``) in its info.
+    (None when the episode was ended), reason, transition_score (of the transition into the
+    current observation; None on the first step or without a dynamics model) and alarm (the
+    episode-level shift alarm, latched; None without one). ``reset`` puts the decision for
+    the first observation (with the Guard's own greedy action as ``requested_action``) in its
+    info.
     """
 
     def __init__(
@@ -74,7 +86,12 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         on_ood: str = "fallback",
         noop_action: int | None = None,
         metrics=None,
+        on_alarm: str = "report",
     ) -> None:
+        if on_alarm not in ON_ALARM:
+            raise ConfigError(f"on_alarm must be one of {ON_ALARM}, got {on_alarm!r}")
+        if on_alarm == "fallback" and guard.on_ood != "fallback":
+            raise ConfigError("on_alarm='fallback' needs a Guard loaded with on_ood='fallback'")
         if not isinstance(env.action_space, gym.spaces.Discrete):
             raise ConfigError(f"GuardedEnv needs a Discrete action space, got {env.action_space}")
         shape = tuple(env.observation_space.shape or ())
@@ -85,7 +102,7 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         _check_mode(on_ood, guard, noop_action, int(env.action_space.n))
         gym.utils.RecordConstructorArgs.__init__(
-            self, guard=guard, on_ood=on_ood, noop_action=noop_action
+            self, guard=guard, on_ood=on_ood, noop_action=noop_action, on_alarm=on_alarm
         )
         gym.Wrapper.__init__(self, env)
         self.guard = guard
@@ -96,14 +113,23 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # reset's decision on the first observation, reused by the first step: one
         # observation, one decision (the Guard's counts and the metrics agree)
         self._reset_decision = None
+        self.on_alarm = on_alarm
+        self.alarm = guard.new_alarm()  # this env's own stream of the shift alarm
+        self._transition: float | None = None  # score of the transition into self._obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs = obs
+        self._transition = None
+        if self.alarm is not None:
+            self.alarm.reset()
         d = self._reset_decision = self.guard.decide(obs)
         info = dict(info)
-        info["uaq"] = _uaq_info(d, d.requested_action, None)
+        info["uaq"] = _uaq_info(d, d.requested_action, None, None, self._alarm_state())
         return obs, info
+
+    def _alarm_state(self) -> bool | None:
+        return None if self.alarm is None else self.alarm.fired
 
     def step(self, action):
         if self._obs is None:
@@ -112,10 +138,18 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         d, self._reset_decision = self._reset_decision, None
         if d is None:
             d = self.guard.decide(self._obs)
+        was_fired = self.alarm is not None and self.alarm.fired
+        alarm = None
+        if self.alarm is not None:
+            alarm = self.alarm.update(d.energy, self._transition)
         if self.metrics is not None:
             fb = self.on_ood == "fallback" and d.fallback_used
             self.metrics.observe_one(d.reason, d.energy, fb)
-        if d.in_distribution:
+            self.metrics.observe_transition(self._transition, alarm and not was_fired)
+        if alarm and self.on_alarm != "report":
+            # the alarm overrides the per-state decision: the world changed
+            executed = None if self.on_alarm == "terminate" else self.guard.fallback(self._obs)
+        elif d.in_distribution:
             executed = requested
         elif self.on_ood == "fallback":
             executed = d.action
@@ -124,12 +158,14 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         else:
             executed = None
         if executed is None:  # ended (or a Guard that abstains): do not step the env
-            info = {"uaq": _uaq_info(d, requested, None)}
+            info = {"uaq": _uaq_info(d, requested, None, self._transition, alarm)}
             return self._obs, 0.0, False, True, info
         obs, reward, terminated, truncated, info = self.env.step(executed)
+        transition_in = self._transition
+        self._transition = self.guard.transition_score(self._obs, executed, obs)
         self._obs = obs
         info = dict(info)
-        info["uaq"] = _uaq_info(d, requested, executed)
+        info["uaq"] = _uaq_info(d, requested, executed, transition_in, alarm)
         return obs, reward, terminated, truncated, info
 
 

@@ -1,0 +1,97 @@
+"""The episode-level shift alarm in the product: `uaq calibrate` calibrates it (with a fitted
+dynamics model next to the calibration), the Guard loads it, GuardedEnv runs it."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from uaq_monitor import Guard
+from uaq_monitor.cli import app
+from uaq_monitor.envs.shifts import ShiftedCartPole
+from uaq_monitor.errors import CalibrationError
+from uaq_monitor.runtime.calibration import Calibration
+from uaq_monitor.runtime.scoring import greedy_policy
+from uaq_monitor.wrappers import GuardedEnv
+
+pytest.importorskip("prometheus_client")
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cal")
+    r = CliRunner().invoke(app, ["calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
+                                 "--episodes", "10", "--alarm-episodes", "40",
+                                 "-o", str(d / "calibration.json")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "shift alarm: CUSUM on the energy and transitions" in r.output
+    return d / "calibration.json"
+
+
+def run(env, policy):
+    obs, info = env.reset(seed=3)
+    infos, done = [info["uaq"]], False
+    while not done:
+        obs, _, term, trunc, info = env.step(int(policy(np.asarray(obs)[None])[0]))
+        infos.append(info["uaq"])
+        done = term or trunc
+    return infos, trunc
+
+
+def test_calibration_carries_the_alarm_and_its_dynamics_model(calibrated):
+    cal = Calibration.load(calibrated)
+    assert cal.alarm["rate_per_1000"] == 0.1 and cal.alarm["episodes"] == 40
+    assert cal.alarm["transition_model"]["file"] == "dynamics.onnx"
+    assert (calibrated.parent / "dynamics.onnx").is_file()
+    guard = Guard.load("cartpole-energy-dqn", calibrated, fallback_action=0)
+    assert guard.transition is not None and guard.new_alarm().transition is not None
+
+
+def test_guarded_env_raises_the_alarm_after_a_physics_change_not_before(calibrated):
+    from uaq_monitor.serve.metrics import Metrics
+
+    guard = Guard.load("cartpole-energy-dqn", calibrated, fallback_action=0)
+    policy = greedy_policy(guard.artifact)
+    metrics = Metrics.for_guard(guard)
+    nominal, _ = run(GuardedEnv(gym.make("CartPole-v1"), guard, metrics=metrics), policy)
+    assert nominal[0]["alarm"] is False and nominal[0]["transition_score"] is None
+    assert not any(i["alarm"] for i in nominal)
+    assert all(i["transition_score"] is not None for i in nominal[2:])
+    env = GuardedEnv(ShiftedCartPole(gym.make("CartPole-v1"), "physics-length", 60, seed=3),
+                     guard, metrics=metrics)  # fmt: skip
+    shifted, _ = run(env, policy)
+    first = next(t for t, i in enumerate(shifted) if i["alarm"])
+    assert 60 <= first <= 60 + 40
+    assert all(i["alarm"] for i in shifted[first:])  # latched
+    assert metrics.registry.get_sample_value("uaq_shift_alarms_total") == 1.0
+    n = metrics.registry.get_sample_value("uaq_transition_score_count")
+    assert n == (len(nominal) - 2) + (len(shifted) - 2)  # every transition but the first
+
+
+def test_on_alarm_terminate_ends_the_episode(calibrated):
+    guard = Guard.load("cartpole-energy-dqn", calibrated, fallback_action=0)
+    env = GuardedEnv(ShiftedCartPole(gym.make("CartPole-v1"), "physics-length", 60, seed=3),
+                     guard, on_alarm="terminate")  # fmt: skip
+    infos, truncated = run(env, greedy_policy(guard.artifact))
+    assert truncated and infos[-1]["alarm"] and infos[-1]["executed_action"] is None
+    assert len(infos) < 200
+
+
+def test_a_changed_dynamics_model_is_refused(calibrated, tmp_path):
+    import shutil
+
+    shutil.copy(calibrated, tmp_path / "calibration.json")
+    (tmp_path / "dynamics.onnx").write_bytes((calibrated.parent / "dynamics.onnx").read_bytes()
+                                             + b"\0")  # fmt: skip
+    with pytest.raises(CalibrationError):
+        Guard.load("cartpole-energy-dqn", tmp_path / "calibration.json", fallback_action=0)
+
+
+def test_no_alarm_without_one_in_the_calibration():
+    guard = Guard.load("cartpole-energy-dqn", fallback_action=0)  # bundled: format 1
+    assert guard.new_alarm() is None
+    env = GuardedEnv(gym.make("CartPole-v1"), guard)
+    _, info = env.reset(seed=0)
+    assert info["uaq"]["alarm"] is None and info["uaq"]["transition_score"] is None
+    with pytest.raises(Exception, match="on_alarm"):
+        GuardedEnv(gym.make("CartPole-v1"), guard, on_alarm="panic")
