@@ -317,7 +317,48 @@ def tables(results: list[dict], a) -> str:
                      for d in DETECTORS]  # fmt: skip
             lines.append(f"| {sc} | " + " | ".join(cells) + " |")
         lines.append(f"\nRun time {res['seconds']:.0f} s.")
+    lines += ["", "## Targets", "", *target_lines(results)]
     return "\n".join(lines) + "\n"
+
+
+def target_lines(results: list[dict]) -> list[str]:
+    """The issue's targets for the recommended alarm, checked per nominal variant: >= 95% of
+    the episodes of every scenario whose shift lowers the unguarded return by more than 10%
+    detected, median delay <= 25 steps, <= 1 false alarm per 1,000 nominal steps; gravity x5
+    and wind caught; better detection than per-state energy on every scenario."""
+    out = []
+    for res in results:
+        rows = res["rows"]
+        base = rows["none"]["return"]
+        fa = rows["none"]["detectors"]["recommended"]["false_alarms_per_1000"]
+        harmful = [sc for sc, r in rows.items() if sc != "none" and r["return"] < 0.9 * base]
+        misses = []
+        for sc in harmful:
+            d = rows[sc]["detectors"]["recommended"]
+            if d["detected"] < 0.95 or not d["delay_median"] <= 25:
+                misses.append(f"{sc} ({d['detected']:.0%}, median delay "
+                              f"{f(d['delay_median'], '.0f')})")  # fmt: skip
+        must = {sc: rows[sc]["detectors"]["recommended"]["detected"]
+                for sc in ("physics-gravity", "wind") if sc in rows}  # fmt: skip
+        behind = [sc for sc, r in rows.items() if sc != "none"
+                  and r["detectors"]["recommended"]["detected"]
+                  < r["detectors"]["energy"]["detected"]]  # fmt: skip
+        out += [
+            f"- {res['variant']}: {fa:.2f} false alarms per 1,000 nominal steps "
+            f"({'met' if fa <= 1 else 'missed'}: <= 1; aim 0.1). Shifts that lower the return "
+            f"by more than 10% (from {base:.0f}): {', '.join(harmful) or 'none'}; "
+            + (
+                f"missed the 95% / 25-step target: {'; '.join(misses)}."
+                if misses
+                else "all detected in >= 95% of episodes with a median delay <= 25 steps."
+            )
+            + " Gravity x5 / wind detected in "
+            + " / ".join(f"{v:.0%}" for v in must.values())
+            + ". Detected less often than by per-state energy (which runs at "
+            f"{rows['none']['detectors']['energy']['false_alarms_per_1000']:.1f} false alarms "
+            f"per 1,000 steps): {', '.join(behind) or 'none'}."
+        ]
+    return out
 
 
 def main() -> None:
