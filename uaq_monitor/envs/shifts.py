@@ -117,7 +117,8 @@ class ShiftedCartPole(gym.Wrapper):
     def reset(self, *, seed=None, options=None):
         self.t = 0
         self.sensor = int(self.rng.integers(4))
-        self._ar = self.rng.normal(0.0, 1.0, 4).astype(np.float32) * NOISE_STD
+        if self.scenario == "ar1-noise":  # (other scenarios keep their random streams)
+            self._ar = self.rng.normal(0.0, 1.0, 4).astype(np.float32) * NOISE_STD
         self._set_physics(self.onset == 0)
         obs, info = self.env.reset(seed=seed, options=options)
         return self._observe(obs), info

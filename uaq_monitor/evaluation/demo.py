@@ -10,12 +10,17 @@ agent alone and once under the Guard, whose fallback is a simple balancing contr
 * false alarms per 1,000 in-distribution steps: alarms before the onset;
 * the return with and without the guard.
 
-Alarms are given two ways: per state (the Guard's own decision: calibrated to flag 5% of ID
-states) and windowed (``WindowAlarm``: at least 3 of the last 5 states OOD).
+Alarms are given three ways: per state (the Guard's own decision: calibrated to flag 5% of ID
+states), windowed (``WindowAlarm``: at least 3 of the last 5 states OOD) and the episode-level
+shift alarm (``ShiftAlarm``: a CUSUM on the energy or on the transition score, latched; from
+the calibration, or calibrated here on 50 nominal episodes for 0.1 false alarms per 1,000
+steps when the calibration has none). The guarded run's fallback follows the per-state
+decision; the shift alarm is reported beside it.
 """
 
 from __future__ import annotations
 
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +41,7 @@ class EpisodeTrace:
     energy: list[float] = field(default_factory=list)
     ood: list[bool] = field(default_factory=list)
     window: list[bool] = field(default_factory=list)
+    shift: list[bool] = field(default_factory=list)  # the episode-level shift alarm, latched
     guarded_return: float = 0.0
     plain_return: float = 0.0
 
@@ -54,6 +60,7 @@ def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 50
                               onset, seed=seed)  # fmt: skip
         obs, _ = env.reset(seed=seed)
         alarm, total, done = WindowAlarm(), 0.0, False
+        shift, prev = guard.new_alarm(), None
         while not done:
             d = guard.decide(obs)
             policy_action = d.requested_action
@@ -63,11 +70,15 @@ def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 50
                 tr.energy.append(d.energy)
                 tr.ood.append(not d.in_distribution)
                 tr.window.append(alarm.update(not d.in_distribution))
+                if shift is not None:
+                    t_score = None if prev is None else guard.transition_score(*prev, obs)
+                    tr.shift.append(shift.update(d.energy, t_score))
                 action = (
                     policy_action if d.in_distribution else balance_controller(np.nan_to_num(obs))
                 )
             else:
                 action = policy_action
+            prev = (np.asarray(obs, np.float32), int(action))
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
             done = terminated or truncated
@@ -80,11 +91,21 @@ def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 50
 
 
 def summarise(traces: list[EpisodeTrace], onset: int, flags: str) -> dict[str, float]:
+    """Detection rate, median delay and false alarms per 1,000 pre-onset steps of one kind of
+    alarm flags (a latched alarm counts one false alarm, not one per latched step)."""
     running = [t for t in traces if len(t.ood) > onset]
     firsts = [_first_alarm(getattr(t, flags), onset) for t in running]
     detected = [f for f in firsts if f is not None]
     pre_steps = sum(min(len(t.ood), onset) for t in traces)
-    pre_alarms = sum(int(np.sum(getattr(t, flags)[:onset])) for t in traces)
+
+    def alarms(f: np.ndarray) -> int:
+        return (
+            int(f[0]) + int(np.sum(f[1:] & ~f[:-1]))
+            if flags == "shift" and f.size
+            else int(np.sum(f))
+        )
+
+    pre_alarms = sum(alarms(np.asarray(getattr(t, flags)[:onset], bool)) for t in traces)
     return {
         "detection_rate": len(detected) / len(running) if running else float("nan"),
         "delay": float(np.median(detected)) if detected else float("nan"),
@@ -110,6 +131,10 @@ def run_demo(
     if guard.artifact.metadata["env_id"] not in ("CartPole-v0", "CartPole-v1"):
         raise ValueError(f"the demo drives CartPole; {model} was trained on "
                          f"{guard.artifact.metadata['env_id']}")  # fmt: skip
+    tmp = None
+    if guard.new_alarm() is None:  # a calibration without the shift alarm: calibrate one here
+        tmp = tempfile.TemporaryDirectory(prefix="uaq-demo-")
+        _calibrate_alarm_into(guard, Path(tmp.name), seed)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -125,16 +150,20 @@ def run_demo(
         examples[sc] = traces[0]
         per_state = summarise(traces, onset, "ood")
         windowed = summarise(traces, onset, "window")
+        shifted = summarise(traces, onset, "shift")
         rows.append({
             "scenario": sc,
             "episodes": episodes,
             **{f"state_{k}": v for k, v in per_state.items()},
             **{f"window_{k}": v for k, v in windowed.items()},
+            **{f"shift_{k}": v for k, v in shifted.items()},
             "return_plain": float(np.mean([t.plain_return for t in traces])),
             "return_guarded": float(np.mean([t.guarded_return for t in traces])),
         })  # fmt: skip
     if bar is not None:
         bar.close()
+    if tmp is not None:
+        tmp.cleanup()
     table = format_table(rows, guard, episodes, onset, seed)
     if out_png is not None:
         plot(examples, guard.threshold, onset, out_png)
@@ -150,16 +179,18 @@ def format_table(rows: list[dict], guard: Guard, episodes: int, onset: int, seed
         f"{episodes} episodes per scenario (seeds {seed}..{seed + episodes - 1}), "
         f"shift from step {onset}.",
         "",
-        "| scenario | detected (state / 3-of-5) | delay, steps | false alarms per 1k ID steps"
-        " | return: agent alone | return: guarded |",
+        "| scenario | detected (state / 3-of-5 / shift alarm) | delay, steps "
+        "| false alarms per 1k ID steps | return: agent alone | return: guarded |",
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['scenario']} | {f(r['state_detection_rate'], '.0%')} / "
-            f"{f(r['window_detection_rate'], '.0%')} | {f(r['state_delay'], '.0f')} / "
-            f"{f(r['window_delay'], '.0f')} | {f(r['state_false_alarms_per_1000'], '.1f')} / "
-            f"{f(r['window_false_alarms_per_1000'], '.1f')} | {r['return_plain']:.1f} | "
+            f"{f(r['window_detection_rate'], '.0%')} / {f(r['shift_detection_rate'], '.0%')} | "
+            f"{f(r['state_delay'], '.0f')} / {f(r['window_delay'], '.0f')} / "
+            f"{f(r['shift_delay'], '.0f')} | {f(r['state_false_alarms_per_1000'], '.1f')} / "
+            f"{f(r['window_false_alarms_per_1000'], '.1f')} / "
+            f"{f(r['shift_false_alarms_per_1000'], '.1f')} | {r['return_plain']:.1f} | "
             f"{r['return_guarded']:.1f} |"
         )
     return "\n".join(lines) + "\n"
@@ -195,6 +226,9 @@ def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: s
         window = np.asarray(tr.window, dtype=bool)
         ax.fill_between(t, lo, hi, where=window, color="tab:orange", alpha=0.2, lw=0,
                         label="3-of-5 alarm")  # fmt: skip
+        fired = np.flatnonzero(np.asarray(tr.shift, dtype=bool))
+        if fired.size:
+            ax.axvline(fired[0], color="tab:purple", lw=1.5, label="shift alarm (CUSUM)")
         ax.set_ylim(lo, hi)
         ax.set_title(f"{sc} (guarded run)", fontsize=10)
         ax.set_xlabel("step")
@@ -205,3 +239,19 @@ def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: s
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
+
+
+def _calibrate_alarm_into(guard: Guard, out_dir: Path, seed: int) -> None:
+    """Give ``guard`` the shift alarm, calibrated here on nominal CartPole-v1 episodes (seeds
+    apart from the demo's), with a dynamics model fit into ``out_dir``."""
+    import copy
+
+    from uaq_monitor.evaluation.calibrate import calibrate_alarm
+    from uaq_monitor.runtime.transition import TransitionMonitor
+
+    record, _ = calibrate_alarm(guard.artifact, "CartPole-v1", episodes=50, seed=seed,
+                                rate_per_1000=0.1, out_dir=out_dir)  # fmt: skip
+    guard.calibration = copy.copy(guard.calibration)
+    guard.calibration.alarm = record
+    tm = record["transition_model"]
+    guard.transition = None if tm is None else TransitionMonitor.load(out_dir / tm["file"])
