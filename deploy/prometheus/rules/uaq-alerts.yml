@@ -18,6 +18,19 @@ groups:
             (1 - TPR). The agent is seeing states unlike its training states: a sensor fault,
             a changed environment, or a new operating regime. Check the energy panels, then the
             agent's inputs; the guard is taking the fallback on these states.
+      # The episode-level alarm: the world the agent acts in changed (its dynamics, or a
+      # sustained drop of the energy), as calibrated CUSUMs on the clients' streams saw it.
+      - alert: UAQShiftAlarm
+        expr: uaq:shift_alarms:increase15m > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.job }}: {{ $value | humanize }} episode-level shift alarms in 15 min"
+          description: >-
+            A calibrated CUSUM on the energy or on the transition score crossed its threshold:
+            the dynamics or the inputs of at least one agent have moved away from nominal for
+            longer than noise explains (calibrated for a few false alarms per 10,000 steps).
+            Check the transition-score panel; physics or actuator changes show there first.
       - alert: UAQNoTraffic
         expr: sum by (job) (uaq:decisions:rate5m) == 0
         for: 10m

@@ -21,3 +21,6 @@ groups:
         expr: |
           histogram_quantile(0.99,
             sum by (job, le) (rate(uaq_request_duration_seconds_bucket[5m])))
+      # Episode-level shift alarms raised (CUSUM on the energy or the transition score).
+      - record: uaq:shift_alarms:increase15m
+        expr: sum by (job) (increase(uaq_shift_alarms_total[15m]))

@@ -127,3 +127,36 @@ tests:
             exp_annotations:
               summary: "uaq-monitor: p99 request latency 100ms"
               description: The p99 of /v1 request handling is above 50 ms; scale out or check load.
+
+  # Shift alarms: quiet while none are raised, firing in the 15 minutes after one.
+  - interval: 1m
+    input_series:
+      - series: 'uaq_shift_alarms_total{job="uaq-monitor", instance="a"}'
+        values: "0x20 1x30"
+    promql_expr_test:
+      - expr: uaq:shift_alarms:increase15m
+        eval_time: 30m
+        exp_samples:
+          - labels: 'uaq:shift_alarms:increase15m{job="uaq-monitor"}'
+            value: 1
+    alert_rule_test:
+      - alertname: UAQShiftAlarm
+        eval_time: 15m
+        exp_alerts: []
+      - alertname: UAQShiftAlarm
+        eval_time: 25m
+        exp_alerts:
+          - exp_labels:
+              job: uaq-monitor
+              severity: warning
+            exp_annotations:
+              summary: "uaq-monitor: 1 episode-level shift alarms in 15 min"
+              description: >-
+                A calibrated CUSUM on the energy or on the transition score crossed its
+                threshold: the dynamics or the inputs of at least one agent have moved away from
+                nominal for longer than noise explains (calibrated for a few false alarms per
+                10,000 steps). Check the transition-score panel; physics or actuator changes
+                show there first.
+      - alertname: UAQShiftAlarm
+        eval_time: 50m
+        exp_alerts: []
