@@ -37,6 +37,10 @@ from uaq_monitor.serve.settings import Settings
 log = logging.getLogger("uaq_monitor.serve")
 
 
+#: _guarded's transition score where the request had no 'previous'.
+_NO_PREVIOUS = object()
+
+
 def load_guard(settings: Settings) -> Guard:
     return Guard.load(
         settings.model,
@@ -166,13 +170,14 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     v1 = APIRouter(prefix="/v1", tags=["v1"])
 
-    def _guarded(body: bytes, authorization: str | None, batched_answer, one_answer):
+    def _guarded(body: bytes, authorization: str | None, batched_answer, one_answer,
+                 allow_previous: bool = False):  # fmt: skip
         """The hot requests: token, body, the serving guard, the decision(s), the metrics.
-        Returns ``*_answer(decision(s))``, the serving guard's pre-encoded JSON tail
-        (threshold and model) and the start time."""
+        Returns ``*_answer(decision(s), transition score or None)``, the serving guard's
+        pre-encoded JSON tail (threshold and model) and the start time."""
         t0 = time.perf_counter()
         authorize_header(authorization)
-        value, batched = S.parse_act(body)
+        value, batched, previous = S.parse_act(body, allow_previous)
         guard = current_guard()
         if batched and isinstance(value, list) and len(value) > settings.max_batch:
             raise HTTPException(
@@ -182,10 +187,30 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         m = state.metrics
         t1 = time.perf_counter()
         d = guard.decide_batch(x) if batched else guard.decide(x)
+        transition = _NO_PREVIOUS
+        if previous is not None:
+            transition = _transition(guard, previous, x)
+            m.observe_transition(transition)
         m.inference_seconds.observe(time.perf_counter() - t1)
         (m.observe if batched else m.observe_one)(d.reason, d.energy, d.fallback_used)
-        head = (batched_answer if batched else one_answer)(d)
+        head = batched_answer(d) if batched else one_answer(d, transition)
         return head, state.tails[guard.artifact.sha256], t0
+
+    def _transition(guard: Guard, previous: S.Previous, x: np.ndarray) -> float | None:
+        """The transition score of previous -> x; a 422 when the served calibration has no
+        dynamics model (a null would read as "nothing changed")."""
+        if guard.transition is None:
+            raise HTTPException(
+                422, "'previous' needs a calibration with a dynamics model (uaq calibrate "
+                "--env ... fits one); this model's calibration has none",
+            )  # fmt: skip
+        prev = S.to_array(previous.observation, guard.artifact.obs_shape, batched=False)
+        if not 0 <= previous.action < guard.artifact.n_actions:
+            raise HTTPException(
+                422, f"'previous.action' must be in 0..{guard.artifact.n_actions - 1}"
+            )
+        t = guard.transition_score(prev, previous.action, x)
+        return t if t is not None and math.isfinite(t) else None
 
     def _finite(e: float) -> float | None:
         return e if math.isfinite(e) else None
@@ -222,10 +247,14 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             for a, r, e, i, f, why in cols
         ]
 
+    def _one_act(d, transition) -> list[dict]:
+        out = _decision_dict(d)
+        if transition is not _NO_PREVIOUS:  # the key only where the client sent 'previous'
+            out["transition_score"] = transition
+        return [out]
+
     def hot_act(body: bytes, authorization: str | None) -> bytes:
-        decisions, tail, t0 = _guarded(
-            body, authorization, _batch_dicts, lambda d: [_decision_dict(d)]
-        )
+        decisions, tail, t0 = _guarded(body, authorization, _batch_dicts, _one_act, True)
         out = b'{"decisions": ' + json.dumps(decisions).encode() + tail
         state.metrics.request_timer("/v1/act").observe(time.perf_counter() - t0)
         return out
@@ -233,7 +262,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     def hot_score(body: bytes, authorization: str | None) -> bytes:
         energies, tail, t0 = _guarded(
             body, authorization, lambda b: [_finite(e) for e in b.energy.tolist()],
-            lambda d: [_finite(d.energy)],
+            lambda d, _: [_finite(d.energy)],
         )  # fmt: skip
         out = b'{"energies": ' + json.dumps(energies).encode() + tail
         state.metrics.request_timer("/v1/score").observe(time.perf_counter() - t0)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -85,12 +85,22 @@ def _to_array_exact(value: Any, shape: tuple[int, ...], batched: bool) -> np.nda
 
 
 ACT_FIELDS = frozenset({"observation", "observations"})
+#: /v1/act only: the transition into the observation, for the transition score.
+PREVIOUS = "previous"
 
 
-def parse_act(raw: bytes) -> tuple[Any, bool]:
-    """The body of /v1/act and /v1/score (``ActRequest``) -> (observation(s), batched).
+class Previous(NamedTuple):
+    """The previous observation and the action executed on it (``"previous"`` in /v1/act)."""
 
-    By hand: pydantic's validation of this two-field body costs more than the model call.
+    observation: Any
+    action: int
+
+
+def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Previous | None]:
+    """The body of /v1/act and /v1/score (``ActRequest``) -> (observation(s), batched,
+    previous transition or None). ``previous`` is accepted by /v1/act, with one observation.
+
+    By hand: pydantic's validation of this small body costs more than the model call.
     """
     try:
         obj = json.loads(raw)
@@ -98,15 +108,35 @@ def parse_act(raw: bytes) -> tuple[Any, bool]:
         raise ObservationInputError(f"malformed JSON: {exc}") from exc
     if not isinstance(obj, dict):
         raise ObservationInputError('body must be a JSON object: {"observation": [...]}')
-    if not ACT_FIELDS.issuperset(obj):
-        extra = sorted(set(obj) - ACT_FIELDS)
+    fields = ACT_FIELDS | {PREVIOUS} if allow_previous else ACT_FIELDS
+    if not fields.issuperset(obj):
+        extra = sorted(set(obj) - fields)
         raise ObservationInputError(
             f"unknown field(s) {extra}; give exactly one of 'observation' or 'observations'"
         )
     one, many = obj.get("observation"), obj.get("observations")
     if (one is None) == (many is None):
         raise ObservationInputError("give exactly one of 'observation' or 'observations'")
-    return (one, False) if many is None else (many, True)
+    prev = obj.get(PREVIOUS)
+    if prev is None:
+        return (one, False, None) if many is None else (many, True, None)
+    if many is not None:
+        raise ObservationInputError("'previous' goes with one 'observation', not a batch")
+    if not isinstance(prev, dict) or set(prev) != {"observation", "action"}:
+        raise ObservationInputError(
+            '\'previous\' must be {"observation": [...], "action": int}: the observation '
+            "before this one and the action executed on it"
+        )
+    action = prev["action"]
+    if not isinstance(action, int) or isinstance(action, bool):
+        raise ObservationInputError(f"'previous.action' must be an integer, got {action!r}")
+    return one, False, Previous(prev["observation"], action)
+
+
+class PreviousIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    observation: list[Any]
+    action: int
 
 
 class ActRequest(BaseModel):
@@ -116,6 +146,11 @@ class ActRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     observation: list[Any] | None = Field(None, description="one observation; null = missing")
     observations: list[Any] | None = Field(None, description="a batch of observations")
+    previous: PreviousIn | None = Field(
+        None,
+        description="/v1/act with one observation: the observation before it and the action "
+        "executed on it; the decision then carries the transition score",
+    )
 
 
 class ModelRef(BaseModel):
@@ -131,6 +166,9 @@ class DecisionOut(BaseModel):
     in_distribution: bool
     fallback_used: bool
     reason: str
+    transition_score: float | None = Field(
+        None, description="with 'previous': the transition score, higher = nominal dynamics"
+    )
 
 
 class ActResponse(BaseModel):

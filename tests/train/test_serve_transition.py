@@ -1,0 +1,76 @@
+"""/v1/act with the previous transition: a stateless client gets the transition score of the
+served calibration's dynamics model (the service keeps no per-stream state)."""
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from uaq_monitor import Guard
+from uaq_monitor.cli import app
+
+fastapi = pytest.importorskip("fastapi")
+from fastapi.testclient import TestClient  # noqa: E402
+
+from uaq_monitor.serve import Settings, create_app  # noqa: E402
+
+ID = [0.0, 0.1, 0.0, 0.0]
+
+
+@pytest.fixture(scope="module")
+def calibration(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cal")
+    r = CliRunner().invoke(app, ["calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
+                                 "--episodes", "10", "--alarm-episodes", "20",
+                                 "-o", str(d / "calibration.json")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    return d / "calibration.json"
+
+
+def test_act_with_previous_returns_the_transition_score(calibration):
+    settings = Settings(calibration=calibration, fallback_action=0, on_ood="fallback")
+    guard = Guard.load("cartpole-energy-dqn", calibration, fallback_action=0)
+    import gymnasium as gym
+
+    env = gym.make("CartPole-v1")
+    prev, _ = env.reset(seed=0)
+    for _ in range(20):  # into the agent's own nominal regime
+        a = guard.decide(prev).requested_action
+        prev, *_ = env.step(a)
+    a = guard.decide(prev).requested_action
+    obs, *_ = env.step(a)  # a real, nominal transition
+    with TestClient(create_app(settings)) as c:
+        body = {"observation": obs.tolist(),
+                "previous": {"observation": prev.tolist(), "action": a}}  # fmt: skip
+        r = c.post("/v1/act", json=body)
+        assert r.status_code == 200, r.text
+        (d,) = r.json()["decisions"]
+        want = guard.transition_score(prev, a, obs)
+        assert d["transition_score"] == pytest.approx(want, abs=1e-6)
+        # the same observation after the other action is not what the dynamics predict
+        body["previous"]["action"] = 1 - a
+        worse = c.post("/v1/act", json=body).json()["decisions"][0]["transition_score"]
+        assert worse < want - 1.0
+        assert "transition_score" not in c.post("/v1/act", json={"observation": ID}).json()[
+            "decisions"][0]  # fmt: skip
+        text = c.get("/metrics").text
+        assert "uaq_transition_score_count 2.0" in text
+        for bad, needle in (
+            ({"observations": [ID], "previous": {"observation": ID, "action": 0}}, "not a batch"),
+            ({"observation": ID, "previous": {"observation": ID}}, "'previous' must be"),
+            ({"observation": ID, "previous": {"observation": ID, "action": 7}}, "0..1"),
+            ({"observation": ID, "previous": {"observation": ID, "action": True}}, "integer"),
+            ({"observation": ID, "previous": {"observation": [1, 2], "action": 0}}, "shape"),
+        ):
+            r = c.post("/v1/act", json=bad)
+            assert r.status_code == 422 and needle in r.text, (bad, r.text)
+        r = c.post("/v1/score", json={"observation": ID, "previous": {"observation": ID,
+                                                                      "action": 0}})  # fmt: skip
+        assert r.status_code == 422 and "unknown field" in r.text
+
+
+def test_previous_without_a_dynamics_model_is_a_clear_422():
+    with TestClient(create_app(Settings(fallback_action=0, on_ood="fallback"))) as c:
+        r = c.post("/v1/act", json={"observation": ID,
+                                    "previous": {"observation": ID, "action": 0}})  # fmt: skip
+        assert r.status_code == 422 and "dynamics model" in r.text
+        assert np.isfinite(c.post("/v1/act", json={"observation": ID}).json()["threshold"])
