@@ -365,7 +365,14 @@ def _calibration_warnings(artifact, cal, env: str | None) -> list[str]:
     if env is None:
         return []
     src = cal.source
+    fallback = None
+    if "episode_bound" in src:
+        fallback = (
+            "warning: these episodes cannot bound the TPR episode by episode; the threshold "
+            "assumes exchangeable states (optimistic on fresh episodes)"
+        )
     out = [
+        fallback,
         lib.few_episodes_warning(src["episodes"]),
         not_learned_warning(
             env, artifact.n_actions, src["mean_return"], src["episodes"], src["seeds"][0]

@@ -184,19 +184,24 @@ def calibrate_model(
     if method == "state" or (method == "auto" and len(source.get("lengths") or []) < MIN_EPISODES):
         labels = None
     scores = score_states(artifact, id_states)
-    cal = calibrate_scores(
-        scores,
-        model_sha256=artifact.sha256,
-        tpr=tpr,
-        confidence=confidence,
-        heldout_fraction=heldout_fraction,
-        seed=seed,
-        score_output=artifact.score_output,
-        model_name=artifact.name,
-        source=source,
-        package_version=__version__,
-        episodes=labels,
-    )
+
+    def fit(episodes):
+        return calibrate_scores(
+            scores, model_sha256=artifact.sha256, tpr=tpr, confidence=confidence,
+            heldout_fraction=heldout_fraction, seed=seed, score_output=artifact.score_output,
+            model_name=artifact.name, source=source, package_version=__version__,
+            episodes=episodes,
+        )  # fmt: skip
+
+    try:
+        cal = fit(labels)
+    except CalibrationError:
+        if method != "auto" or labels is None:
+            raise
+        # 'auto': too few episodes to bound the TPR episode by episode -> the state-level
+        # rule, recorded (and warned about by the CLI) as the weaker guarantee it is
+        cal = fit(None)
+        cal.source = {**cal.source, "episode_bound": "not attainable with these episodes"}
     if ood_states is not None:
         ood = score_states(artifact, ood_states)
         m = detection_metrics(scores, ood)
