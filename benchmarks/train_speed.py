@@ -19,19 +19,11 @@ import statistics
 import time
 
 from report import emit
+from sb3_zoo import ZOO
 
-TABLE3 = dict(
-    learning_rate=2.3e-3,
-    batch_size=64,
-    buffer_size=100_000,
-    learning_starts=1000,
-    gamma=0.99,
-    target_update_interval=10,
-    train_freq=256,
-    gradient_steps=128,
-    exploration_fraction=0.16,
-    exploration_final_eps=0.04,
-)
+# The RL Zoo's CartPole DQN settings (the paper's Table 3), without the network size:
+# each run below sets its own policy_kwargs.
+TABLE3 = {k: v for k, v in ZOO["dqn"][0].items() if k != "policy_kwargs"}
 
 
 def sb3_run(kind: str, steps: int, seed: int) -> float:

@@ -3,10 +3,8 @@ served calibration's dynamics model (the service keeps no per-stream state)."""
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 from uaq_monitor import Guard
-from uaq_monitor.cli import app
 
 fastapi = pytest.importorskip("fastapi")
 from fastapi.testclient import TestClient  # noqa: E402
@@ -16,14 +14,9 @@ from uaq_monitor.serve import Settings, create_app  # noqa: E402
 ID = [0.0, 0.1, 0.0, 0.0]
 
 
-@pytest.fixture(scope="module")
-def calibration(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cal")
-    r = CliRunner().invoke(app, ["calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
-                                 "--episodes", "10", "--alarm-episodes", "20",
-                                 "-o", str(d / "calibration.json")])  # fmt: skip
-    assert r.exit_code == 0, r.output
-    return d / "calibration.json"
+@pytest.fixture
+def calibration(alarm_calibration):
+    return alarm_calibration
 
 
 def test_act_with_previous_returns_the_transition_score(calibration):

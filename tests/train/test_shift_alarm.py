@@ -4,10 +4,8 @@ dynamics model next to the calibration), the Guard loads it, GuardedEnv runs it.
 import gymnasium as gym
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 from uaq_monitor import Guard
-from uaq_monitor.cli import app
 from uaq_monitor.envs.shifts import ShiftedCartPole
 from uaq_monitor.errors import CalibrationError
 from uaq_monitor.runtime.calibration import Calibration
@@ -17,15 +15,9 @@ from uaq_monitor.wrappers import GuardedEnv
 pytest.importorskip("prometheus_client")
 
 
-@pytest.fixture(scope="module")
-def calibrated(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cal")
-    r = CliRunner().invoke(app, ["calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
-                                 "--episodes", "10", "--alarm-episodes", "40",
-                                 "-o", str(d / "calibration.json")])  # fmt: skip
-    assert r.exit_code == 0, r.output
-    assert "shift alarm: CUSUM on the energy and transitions" in r.output
-    return d / "calibration.json"
+@pytest.fixture
+def calibrated(alarm_calibration):
+    return alarm_calibration
 
 
 def run(env, policy):
