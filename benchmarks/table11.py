@@ -56,12 +56,17 @@ def run_one(args: tuple[str, str, int, int, str]) -> dict:
     if algo in ACTOR_CRITIC:
         row = run_actor_critic(algo, env_id, seed, path)
     else:
+        from uaq_monitor.envs.ood_states import draw_ood_states
         from uaq_monitor.evaluation.detection import evaluate_detection
         from uaq_monitor.train import train
         from uaq_monitor.train.config import preset
 
         result = train(preset(algo, env_id, seed=seed, total_steps=steps))
         row = evaluate_detection(result)
+        row["ood_inside_id_box"] = inside_box(
+            draw_ood_states(row["ood_set"], row["n_ood"], row["ood_seed"]),
+            result.evaluation.states,
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(row, indent=2))
     print(
@@ -112,6 +117,66 @@ def run_actor_critic(algo: str, env_id: str, seed: int, cache: Path) -> dict:
     }
 
 
+def inside_box(ood: np.ndarray, ids: np.ndarray) -> float:
+    """Share of the OOD states inside the per-dimension [min, max] box of the ID states: such
+    states can score like ID states, so this share bounds how low FPR95 can go."""
+    lo, hi = ids.min(axis=0), ids.max(axis=0)
+    return float(np.mean(np.all((ood >= lo) & (ood <= hi), axis=1)))
+
+
+def bootstrap_ci(values, reps: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile-bootstrap interval of the mean over seeds."""
+    a = np.asarray(values, dtype=float)
+    means = np.random.default_rng(seed).choice(a, (reps, a.size)).mean(axis=1)
+    return float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+#: Ours vs its vanilla counterpart, for the paired comparison.
+PAIRS = (("energy-dqn", "dqn"), ("energy-qrdqn", "qrdqn"))
+
+
+def uncertainty_lines(rows: list[dict]) -> list[str]:
+    from scipy.stats import wilcoxon
+
+    lines = ["", "Uncertainty over seeds (FPR95): mean with a 95% bootstrap interval, median; "
+             "then Ours against its vanilla counterpart seed by seed (lower FPR95 wins).", "",
+             "| Method | seeds | mean FPR95 [95% CI] | median | mean AUROC [95% CI] "
+             "| test states inside the ID box (mean) |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for algo in METHODS:
+        sel = [r for r in rows if r["algo"] == algo]
+        if not sel:
+            continue
+        f95 = [r["fpr95"] for r in sel]
+        au = [r["auroc"] for r in sel]
+        box = [r["ood_inside_id_box"] for r in sel if "ood_inside_id_box" in r]
+        lo, hi = bootstrap_ci(f95)
+        alo, ahi = bootstrap_ci(au)
+        lines.append(
+            f"| {LABELS[algo]} | {len(sel)} | {np.mean(f95):.4f} [{lo:.4f}, {hi:.4f}] | "
+            f"{np.median(f95):.4f} | {np.mean(au):.4f} [{alo:.4f}, {ahi:.4f}] | "
+            + (f"{np.mean(box):.4f} |" if box else "- |")
+        )
+    paired = []
+    for ours, vanilla in PAIRS:
+        a = {r["seed"]: r["fpr95"] for r in rows if r["algo"] == ours}
+        b = {r["seed"]: r["fpr95"] for r in rows if r["algo"] == vanilla}
+        common = sorted(set(a) & set(b))
+        if len(common) < 2:
+            continue
+        d = np.array([a[k] - b[k] for k in common])  # < 0: ours better
+        lo, hi = bootstrap_ci(d)
+        p = wilcoxon(d).pvalue if np.any(d != 0) else 1.0
+        paired.append(
+            f"| {LABELS[ours]} vs {LABELS[vanilla]} | {len(common)} | "
+            f"{int((d < 0).sum())} / {int((d > 0).sum())} | {d.mean():+.4f} [{lo:+.4f}, "
+            f"{hi:+.4f}] | {np.median(d):+.4f} | {p:.3g} |"
+        )
+    if paired:
+        lines += ["", "| Paired | seeds | wins / losses | mean difference [95% CI] | median "
+                  "| Wilcoxon p |", "|---|---|---|---|---|---|", *paired]  # fmt: skip
+    return lines
+
+
 def ms(values) -> str:
     a = np.asarray(values, dtype=float)
     return f"{a.mean():.4f} ± {a.std():.4f}"
@@ -145,6 +210,7 @@ def table(rows: list[dict], env_id: str, steps: int, seeds: list[int], command: 
             f"{p[0]:.4f} / {p[1]:.4f} / {p[2]} | "
             f"{np.median([r['steps_per_second'] for r in sel]):.0f} |"
         )
+    lines += uncertainty_lines([r for r in rows if r["algo"] not in ACTOR_CRITIC])
     lines += [
         "",
         "Per run:",
