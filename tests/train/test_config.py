@@ -53,3 +53,10 @@ def test_qrdqn_adam_eps_follows_the_batch_size_it_trains_with():
     assert preset("energy-qrdqn", "ALE/Pong-v5").adam_eps == pytest.approx(0.01 / 32)
     assert preset("qrdqn", "CartPole-v1", batch_size=32, adam_eps=1e-3).adam_eps == 1e-3
     assert preset("dqn", "CartPole-v1", batch_size=32).adam_eps == 1e-8
+
+
+def test_ood_fraction_is_validated():
+    assert preset("energy-dqn", "CartPole-v1", ood_fraction=0.25).ood_fraction == 0.25
+    for bad in (0.0, 1.5):
+        with pytest.raises(ConfigError, match="ood_fraction"):
+            preset("energy-dqn", "CartPole-v1", ood_fraction=bad)

@@ -62,3 +62,20 @@ def test_make_ood_source_auto():
         make_ood_source("gaussian", env_id="X", **kw)
     with pytest.raises(ConfigError, match="image"):
         make_ood_source("noise_square", env_id="X", **kw)
+
+
+def test_uniform_source_has_the_gaussians_std_and_the_bounds():
+    import numpy as np
+
+    from uaq_monitor.train.ood import make_ood_source
+
+    src = make_ood_source("uniform", env_id="CartPole-v1", obs_shape=(4,),
+                          low=np.array([-4.8, -np.inf, -0.418, -np.inf]),
+                          high=np.array([4.8, np.inf, 0.418, np.inf]),
+                          std=(2.0, 5.0, 0.2, 5.0))  # fmt: skip
+    x = src(np.zeros((20_000, 4), np.float32), np.random.default_rng(0))
+    assert x.dtype == np.float32 and x.shape == (20_000, 4)
+    assert np.abs(x[:, 1]).max() <= np.sqrt(3) * 5.0
+    np.testing.assert_allclose(x[:, [1, 3]].std(axis=0), [5.0, 5.0], rtol=0.03)
+    assert np.abs(x[:, 2]).max() <= 0.418 + 1e-6  # clamped to the pole-angle bound
+    assert abs(np.mean(np.abs(x[:, 2]) > 0.3)) > 0.05  # uniform mass near the bound

@@ -16,7 +16,7 @@ from uaq_monitor.errors import ConfigError
 Q_KINDS = ("dqn", "qrdqn", "ensemble")
 TD_LOSSES = ("huber", "squared")
 NETS = ("auto", "mlp", "nature_cnn")
-OOD_SOURCES = ("auto", "gaussian", "box", "noise_square", "chain", "none")
+OOD_SOURCES = ("auto", "gaussian", "uniform", "box", "noise_square", "chain", "none")
 
 
 @dataclass
@@ -83,7 +83,10 @@ class TrainConfig:
     e_out: float = 0.0
     """Energy margin E_out of eq. 7: OOD training energies are pushed below it."""
     ood_source: str = "auto"
-    """Training OOD states: 'gaussian', 'box', 'noise_square', 'chain', 'none' or 'auto'."""
+    """Training OOD states: 'gaussian', 'uniform' (same std), 'box', 'noise_square', 'chain',
+    'none' or 'auto'."""
+    ood_fraction: float = 1.0
+    """OOD states per gradient step as a fraction of the replay batch (1 = as many)."""
     ood_std: tuple[float, ...] | None = None
     """Per-dimension std of the 'gaussian' source (CartPole: the paper's 2, 5, 0.2, 5)."""
     noise_alpha: float = 0.25
@@ -158,6 +161,8 @@ class TrainConfig:
             raise ConfigError(f"bootstrap_prob must be in (0, 1], got {self.bootstrap_prob}")
         if not 0.0 < self.noise_alpha <= 1.0:
             raise ConfigError(f"noise_alpha must be in (0, 1], got {self.noise_alpha}")
+        if not 0.0 < self.ood_fraction <= 1.0:
+            raise ConfigError(f"ood_fraction must be in (0, 1], got {self.ood_fraction}")
         if not self.hidden_sizes or min(self.hidden_sizes) < 1:
             raise ConfigError(f"hidden_sizes must be positive widths, got {self.hidden_sizes}")
         if self.q_kind == "ensemble" and self.reg_weight > 0:

@@ -45,6 +45,17 @@ class GaussianStates:
         return np.clip(x, self.low, self.high).astype(id_obs.dtype, copy=False)
 
 
+class UniformStates(GaussianStates):
+    """Independent zero-mean uniforms per dimension with the same std as
+    :class:`GaussianStates` (U[-sqrt(3) std, sqrt(3) std]), clamped to the bounds: the vector
+    analogue of the paper's uniform-vs-Gaussian noise ablation (Table 8)."""
+
+    def __call__(self, id_obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        half = np.sqrt(3.0) * self.std
+        x = rng.uniform(-1.0, 1.0, (len(id_obs), *self.std.shape)) * half
+        return np.clip(x, self.low, self.high).astype(id_obs.dtype, copy=False)
+
+
 def box_default(low, high) -> GaussianStates:
     """Default for any Box space: zero-mean Gaussians whose std is the half-width of each
     dimension's bounds where they are finite, and ``BOX_DEFAULT_STD`` where they are not,
@@ -138,10 +149,10 @@ def make_ood_source(
         return NoiseSquareStates(alpha, noise)
     if low is None or high is None:
         raise ConfigError(f"ood source {name!r} needs a Box observation space")
-    if name == "gaussian":
+    if name in ("gaussian", "uniform"):
         if std is None:
-            raise ConfigError("the 'gaussian' OOD source needs ood_std (one std per dimension)")
-        return GaussianStates(std, low, high)
+            raise ConfigError(f"the {name!r} OOD source needs ood_std (one std per dimension)")
+        return (GaussianStates if name == "gaussian" else UniformStates)(std, low, high)
     if name == "box":
         return box_default(low, high)
     raise ConfigError(f"unknown OOD source {name!r}")

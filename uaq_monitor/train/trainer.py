@@ -130,6 +130,8 @@ class _Learner:
         if self.ood_source is not None and c.reg_weight > 0:
             ood_all = torch.from_numpy(self.ood_source(phase.obs.numpy(), rng))
         block = max(1, 1024 // bs)
+        # the first n_ood of each step's OOD states (all of them by default: the same draws)
+        n_ood = max(1, round(c.ood_fraction * bs))
         for start in range(0, n, block):
             stop = min(n, start + block)
             targets = None
@@ -142,7 +144,8 @@ class _Learner:
                     target = self._targets(b, self._online_next(b.next_obs))
                 else:
                     target = targets[lo - start * bs : hi - start * bs]
-                self._step(b, target, None if ood_all is None else ood_all[lo:hi])
+                ood = None if ood_all is None else ood_all[lo : lo + n_ood]
+                self._step(b, target, ood)
 
     def _step(self, b: ReplayBatch, target: torch.Tensor, ood: torch.Tensor | None) -> None:
         c = self.c
