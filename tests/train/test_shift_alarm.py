@@ -87,3 +87,25 @@ def test_no_alarm_without_one_in_the_calibration():
     assert info["uaq"]["alarm"] is None and info["uaq"]["transition_score"] is None
     with pytest.raises(Exception, match="on_alarm"):
         GuardedEnv(gym.make("CartPole-v1"), guard, on_alarm="panic")
+
+
+def test_guarded_policy_runs_the_alarm_across_calls_and_resets(calibrated):
+    from uaq_monitor.wrappers import GuardedPolicy
+
+    guard = Guard.load("cartpole-energy-dqn", calibrated, fallback_action=0)
+    pol = GuardedPolicy(guard)
+    env = ShiftedCartPole(gym.make("CartPole-v1"), "physics-length", 60, seed=3)
+    obs, _ = env.reset(seed=3)
+    pol.reset()
+    first, t, done = None, 0, False
+    while not done:
+        a = pol(obs)
+        if t == 0:
+            assert pol.last["transition_score"] is None and pol.last["alarm"] is False
+        if pol.last["alarm"] and first is None:
+            first = t
+        obs, _, term, trunc, _ = env.step(a)
+        t, done = t + 1, term or trunc
+    assert first is not None and 60 <= first <= 100
+    pol.reset()
+    assert pol.alarm.fired is False

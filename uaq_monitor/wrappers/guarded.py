@@ -174,7 +174,10 @@ class GuardedPolicy:
 
     ``policy`` defaults to the model's own greedy action. ``on_ood='noop'`` returns
     ``noop_action``; 'fallback' the Guard's fallback. The last decision is kept in
-    ``self.last`` (the same fields as ``info["uaq"]``).
+    ``self.last`` (the same fields as ``info["uaq"]``). With a calibration that carries the
+    shift alarm, consecutive calls are taken as one episode's consecutive observations (the
+    transition from the last observation, after the returned action, to this one is scored):
+    call :meth:`reset` when an episode starts. ``on_alarm``: 'report' or 'fallback'.
     """
 
     def __init__(
@@ -185,32 +188,58 @@ class GuardedPolicy:
         on_ood: str = "fallback",
         noop_action: int | None = None,
         metrics=None,
+        on_alarm: str = "report",
     ) -> None:
-        if on_ood == "terminate":
+        if on_ood == "terminate" or on_alarm == "terminate":
             raise ConfigError("a policy cannot end the episode; use 'fallback' or 'noop'")
+        if on_alarm not in ON_ALARM:
+            raise ConfigError(f"on_alarm must be one of {ON_ALARM[:2]}, got {on_alarm!r}")
+        if on_alarm == "fallback" and guard.on_ood != "fallback":
+            raise ConfigError("on_alarm='fallback' needs a Guard loaded with on_ood='fallback'")
         _check_mode(on_ood, guard, noop_action, guard.artifact.n_actions)
         self.guard = guard
         self.policy = policy
         self.on_ood = on_ood
         self.noop_action = noop_action
         self.metrics = metrics
+        self.on_alarm = on_alarm
+        self.alarm = guard.new_alarm()
         self.last: dict[str, Any] | None = None
+        self._prev: tuple[np.ndarray, int] | None = None
+
+    def reset(self) -> None:
+        """A new episode: forget the last observation, reset the shift alarm."""
+        self._prev = None
+        if self.alarm is not None:
+            self.alarm.reset()
 
     def __call__(self, obs) -> int:
         d = self.guard.decide(obs)
+        transition = None
+        if self._prev is not None and self.alarm is not None:
+            transition = self.guard.transition_score(*self._prev, obs)
+        was_fired = self.alarm is not None and self.alarm.fired
+        alarm = None if self.alarm is None else self.alarm.update(d.energy, transition)
         if self.metrics is not None:
             fb = self.on_ood == "fallback" and d.fallback_used
             self.metrics.observe_one(d.reason, d.energy, fb)
+            self.metrics.observe_transition(transition, bool(alarm) and not was_fired)
         requested = d.requested_action
         if self.policy is not None:
             requested = int(self.policy(obs))
-        if d.in_distribution:
+        if alarm and self.on_alarm == "fallback":
+            executed = self.guard.fallback(obs)
+        elif d.in_distribution:
             executed = requested
         elif self.on_ood == "noop":
             executed = self.noop_action
         else:
             executed = d.action
-        self.last = _uaq_info(d, requested, executed)
+        self.last = _uaq_info(d, requested, executed, transition, alarm)
+        if executed is not None and np.all(np.isfinite(np.asarray(obs, dtype=np.float64))):
+            self._prev = (np.asarray(obs, np.float32), int(executed))
+        else:
+            self._prev = None
         return executed
 
 
