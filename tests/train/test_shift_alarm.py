@@ -109,3 +109,27 @@ def test_guarded_policy_runs_the_alarm_across_calls_and_resets(calibrated):
     assert first is not None and 60 <= first <= 100
     pol.reset()
     assert pol.alarm.fired is False
+
+
+def test_vector_env_keeps_one_alarm_stream_per_sub_env(calibrated):
+    from uaq_monitor.wrappers import GuardedVectorEnv
+
+    guard = Guard.load("cartpole-energy-dqn", calibrated, fallback_action=0)
+    policy = greedy_policy(guard.artifact)
+    venv = gym.vector.SyncVectorEnv([
+        lambda: ShiftedCartPole(gym.make("CartPole-v1"), "physics-length", 60, seed=3),
+        lambda: gym.make("CartPole-v1"),
+    ])  # fmt: skip
+    env = GuardedVectorEnv(venv, guard)
+    obs, _ = env.reset(seed=3)
+    first = [None, None]
+    for t in range(150):
+        obs, _, term, trunc, info = env.step(policy(obs))
+        u = info["uaq"]
+        if t == 0:
+            assert np.isnan(u["transition_score"]).all() and not u["alarm"].any()
+        for i in range(2):
+            if u["alarm"][i] and first[i] is None:
+                first[i] = t
+    assert first[0] is not None and 60 <= first[0] <= 100  # the shifted sub-env
+    assert first[1] is None  # the nominal one stays quiet

@@ -245,7 +245,13 @@ class GuardedPolicy:
 
 class GuardedVectorEnv(gym.vector.VectorWrapper):
     """Vector-env variant of :class:`GuardedEnv` ('fallback' or 'noop'), one batched Guard call
-    per step. ``infos["uaq"]`` holds arrays over the sub-envs."""
+    per step. ``infos["uaq"]`` holds arrays over the sub-envs.
+
+    With a calibration that carries the shift alarm, each sub-env has its own alarm stream:
+    ``transition_score`` (NaN where there is no transition: the first observation of an
+    episode) and ``alarm`` (bool) are in ``infos["uaq"]``; ``on_alarm`` 'report' or 'fallback'.
+    Sub-env episodes end and restart by gymnasium's autoreset (next-step or same-step mode).
+    """
 
     def __init__(
         self,
@@ -255,7 +261,12 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         on_ood: str = "fallback",
         noop_action: int | None = None,
         metrics=None,
+        on_alarm: str = "report",
     ) -> None:
+        if on_alarm not in ON_ALARM[:2]:
+            raise ConfigError(f"on_alarm must be one of {ON_ALARM[:2]}, got {on_alarm!r}")
+        if on_alarm == "fallback" and guard.fallback_action is None:
+            raise ConfigError("on_alarm='fallback' needs a Guard with a fallback_action")
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Discrete):
             raise ConfigError(f"GuardedVectorEnv needs Discrete actions, got {space}")
@@ -270,12 +281,55 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         self.on_ood = on_ood
         self.noop_action = noop_action
         self.metrics = metrics
+        self.on_alarm = on_alarm
         self._obs: np.ndarray | None = None
+        n = self.num_envs
+        first = guard.new_alarm()
+        self.alarms = None if first is None else [first, *(guard.new_alarm() for _ in range(n - 1))]
+        self._transition = np.full(n, np.nan)  # score of the transition into each obs
+        self._done = np.zeros(n, bool)  # the last step ended the sub-env's episode
+        mode = getattr(env, "metadata", {}).get("autoreset_mode")
+        self._same_step = str(mode).endswith("SAME_STEP")
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs = obs
+        self._transition[:] = np.nan
+        self._done[:] = False
+        for a in self.alarms or []:
+            a.reset()
         return obs, info
+
+    def _update_alarms(self, energy: np.ndarray) -> np.ndarray | None:
+        if self.alarms is None:
+            return None
+        fired = np.zeros(self.num_envs, bool)
+        for i, a in enumerate(self.alarms):
+            t = self._transition[i]
+            was = a.fired
+            fired[i] = a.update(float(energy[i]), None if np.isnan(t) else float(t))
+            if self.metrics is not None:
+                self.metrics.observe_transition(None if np.isnan(t) else float(t),
+                                                fired[i] and not was)  # fmt: skip
+        return fired
+
+    def _after_step(self, prev: np.ndarray, executed, obs, terminated, truncated) -> None:
+        """Score the transitions; restart the streams of sub-envs that start an episode."""
+        done = np.asarray(terminated) | np.asarray(truncated)
+        # next-step autoreset: a sub-env done last step returns its reset observation now;
+        # same-step: a sub-env done now already returns the next episode's first observation
+        fresh = done if self._same_step else self._done
+        self._done = done
+        if self.alarms is None or self.guard.transition is None:
+            return
+        x = np.asarray(prev, np.float32).reshape(self.num_envs, -1)
+        y = np.asarray(obs, np.float32).reshape(self.num_envs, -1)
+        ok = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1) & ~fresh
+        self._transition[:] = np.nan
+        if ok.any():
+            self._transition[ok] = self.guard.transition.score_batch(x[ok], executed[ok], y[ok])
+        for i in np.flatnonzero(fresh):
+            self.alarms[i].reset()
 
     def step(self, actions):
         if self._obs is None:
@@ -291,8 +345,14 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
             executed[ood] = self.noop_action
         else:
             executed[ood] = b.action[ood]
+        fired = self._update_alarms(b.energy)
+        transition_in = self._transition.copy()
+        if fired is not None and self.on_alarm == "fallback":
+            executed[fired] = self.guard.fallback_action
+        prev = self._obs
         obs, reward, terminated, truncated, info = self.env.step(executed)
         self._obs = obs
+        self._after_step(prev, executed, obs, terminated, truncated)
         info = dict(info)
         info["uaq"] = {
             "energy": b.energy,
@@ -301,5 +361,7 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
             "requested_action": requested,
             "executed_action": executed,
             "reason": b.reason,
+            "transition_score": transition_in,
+            "alarm": fired,
         }
         return obs, reward, terminated, truncated, info
