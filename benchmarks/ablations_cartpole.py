@@ -74,8 +74,17 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--runs-dir", default=str(Path.home() / ".cache/uaq-monitor/ablations"))
     ap.add_argument("--out", default=None)
+    ap.add_argument(
+        "--tables",
+        nargs="+",
+        default=None,
+        choices=sorted({t for t, _, _ in SETTINGS}),
+        help="only these ablations (default: all)",
+    )
     a = ap.parse_args()
-    unique = {key(o): o for _, _, o in SETTINGS}
+    settings = [x for x in SETTINGS if a.tables is None or x[0] in a.tables]
+    unique = {key(o): o for _, _, o in settings}
+    unique.setdefault("default", {})
     jobs = [(o, a.env, s, a.steps, a.runs_dir) for o in unique.values() for s in a.seeds]
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         rows = list(pool.map(run_one, jobs))
@@ -93,7 +102,7 @@ def main() -> None:
         "higher, and the mean paired difference with a 95% bootstrap interval.",
     ]
     current = None
-    for table, label, overrides in SETTINGS:
+    for table, label, overrides in settings:
         if table != current:
             lines += ["", f"## {table}", "", "| setting | mean FPR95 [95% CI] | mean AUROC "
                       "| return | vs default: lower / higher | mean difference [95% CI] |",
