@@ -74,13 +74,9 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--runs-dir", default=str(Path.home() / ".cache/uaq-monitor/ablations"))
     ap.add_argument("--out", default=None)
-    ap.add_argument(
-        "--tables",
-        nargs="+",
-        default=None,
-        choices=sorted({t for t, _, _ in SETTINGS}),
-        help="only these ablations (default: all)",
-    )
+    tables = sorted({t for t, _, _ in SETTINGS})
+    ap.add_argument("--tables", nargs="+", default=None, choices=tables,
+                    help="only these ablations (default: all)")  # fmt: skip
     a = ap.parse_args()
     settings = [x for x in SETTINGS if a.tables is None or x[0] in a.tables]
     unique = {key(o): o for _, _, o in settings}
