@@ -197,8 +197,7 @@ def run_variant(args: tuple) -> dict:
         for key in ("energy", "transition", "kNN"):
             v = sc[key]
             flags = np.where(np.isfinite(v), v < thr[key], False)
-            label = key if key != "energy" else "energy"
-            out[label] = (flags, -v)
+            out[key] = (flags, -v)
             c = cusum[key]
             stat = CusumAlarm.statistic(np.where(np.isfinite(v), v, c.mu), c.mu, c.sigma, c.k)
             out[f"{key} CUSUM"] = (np.maximum.accumulate(stat > c.h), stat)

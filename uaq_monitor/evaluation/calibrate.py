@@ -33,16 +33,16 @@ def load_states(path: str | Path) -> np.ndarray:
 #: Fewer calibration episodes than this get a warning: the states of one episode are
 #: correlated, so the order-statistic guarantee (which assumes exchangeable states) is
 #: optimistic when a few episodes supply all of them.
-MIN_EPISODES = 10
+FEW_EPISODES = 10
 
 
 def few_episodes_warning(episodes: int) -> str | None:
-    """A one-line warning for calibrations on fewer than :data:`MIN_EPISODES` episodes."""
-    if episodes >= MIN_EPISODES:
+    """A one-line warning for calibrations on fewer than :data:`FEW_EPISODES` episodes."""
+    if episodes >= FEW_EPISODES:
         return None
     return (
         f"warning: states of {episodes} episode(s) are correlated, so the TPR guarantee "
-        f"above is optimistic; calibrate on --episodes {MIN_EPISODES * 2} or more"
+        f"above is optimistic; calibrate on --episodes {FEW_EPISODES * 2} or more"
     )
 
 

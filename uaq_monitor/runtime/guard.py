@@ -17,6 +17,7 @@ caller, not a state of the world.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from collections import Counter
@@ -187,7 +188,12 @@ class Guard:
                 and cal.score_output != artifact.score_output
                 and cal.score_output in artifact.score_outputs
             ):
-                artifact = load_artifact(model, score=cal.score_output, **options)
+                # the same session, thresholding another of its outputs: no second load
+                artifact = dataclasses.replace(
+                    artifact,
+                    score_output=cal.score_output,
+                    options={**artifact.options, "score": cal.score_output},
+                )
             if cal.score_output != artifact.score_output:
                 raise CalibrationError(
                     f"calibration thresholds {cal.score_output!r}, the model scores with "

@@ -275,20 +275,29 @@ def read_sb3_zip(path: str | Path, env_id: str | None = None) -> Sb3Agent:
 # --- the networks, rebuilt --------------------------------------------------------------
 
 
-def _mlp(state: dict[str, torch.Tensor], prefix: str, activation: str, path: Path) -> nn.Sequential:
-    """SB3's ``create_mlp`` layout under ``prefix``: Linear at indices 0, 2, 4, ... with the
-    activation between them (none after the last)."""
+def _linear_layers(state: dict[str, torch.Tensor], prefix: str, path: Path) -> list[nn.Linear]:
+    """The Linear layers SB3's ``create_mlp`` stores under ``prefix`` at indices 0, 2, 4, ...
+    (its activations, which have no weights, sit between them), sized from the weights."""
     idx = sorted({int(k[len(prefix) :].split(".")[0]) for k in state if k.startswith(prefix)})
     if idx != list(range(0, 2 * len(idx), 2)):
         raise ArtifactError(f"{path}: {prefix}* is not an MLP of Linear layers (indices {idx})")
-    layers: list[nn.Module] = []
+    layers = []
     for i in idx:
         w = state[f"{prefix}{i}.weight"]
         if w.dim() != 2 or f"{prefix}{i}.bias" not in state:
             raise ArtifactError(f"{path}: {prefix}{i} is not a Linear layer with a bias")
+        layers.append(nn.Linear(w.shape[1], w.shape[0]))
+    return layers
+
+
+def _mlp(state: dict[str, torch.Tensor], prefix: str, activation: str, path: Path) -> nn.Sequential:
+    """SB3's ``create_mlp`` layout under ``prefix``: the Linear layers with the activation
+    between them (none after the last), at the same indices as in the state dict."""
+    layers: list[nn.Module] = []
+    for linear in _linear_layers(state, prefix, path):
         if layers:
             layers.append(ACTIVATIONS[activation]())
-        layers.append(nn.Linear(w.shape[1], w.shape[0]))
+        layers.append(linear)
     return nn.Sequential(*layers)
 
 
@@ -349,15 +358,7 @@ class Sb3ActorCriticGraph(nn.Module):
 
 def _linears(state: dict, prefix: str, path: Path) -> nn.Sequential:
     """The Linear layers of an SB3 mlp_extractor branch (Linear, act, Linear, act, ...)."""
-    idx = sorted({int(k[len(prefix) :].split(".")[0]) for k in state if k.startswith(prefix)})
-    if idx != list(range(0, 2 * len(idx), 2)):
-        raise ArtifactError(f"{path}: {prefix}* is not an MLP of Linear layers (indices {idx})")
-    return nn.Sequential(
-        *(
-            nn.Linear(state[f"{prefix}{i}.weight"].shape[1], state[f"{prefix}{i}.weight"].shape[0])
-            for i in idx
-        )  # fmt: skip
-    )
+    return nn.Sequential(*_linear_layers(state, prefix, path))
 
 
 def build_network(agent: Sb3Agent) -> nn.Module:
