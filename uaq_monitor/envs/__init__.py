@@ -3,7 +3,8 @@
 ``register_envs()`` registers the chain world with gymnasium (imported lazily, so the numpy-only
 OOD state sets in :mod:`uaq_monitor.envs.ood_states` stay usable without gymnasium).
 ``make_env()`` is the one place an env is built from an id: an unknown id or a missing
-gymnasium extra becomes a one-line error.
+gymnasium extra becomes a one-line error. Atari ids get the preprocessing of
+:mod:`uaq_monitor.envs.atari` (the training or the evaluation variant).
 """
 
 from __future__ import annotations
@@ -25,8 +26,17 @@ def register_envs() -> None:
         )
 
 
-def make_env(env_id: str, **kwargs):
+def is_atari(env_id: str) -> bool:
+    """True for ALE ids (``ALE/Pong-v5``, ``PongNoFrameskip-v4``)."""
+    return env_id.startswith("ALE/") or "NoFrameskip" in env_id
+
+
+def make_env(env_id: str, *, training: bool = False, raw: bool = False, **kwargs):
     """``gymnasium.make(env_id, **kwargs)`` with the package's envs registered.
+
+    Atari ids (:func:`is_atari`) are preprocessed: ``training=True`` gives
+    :func:`~uaq_monitor.envs.atari.make_train_env`, otherwise
+    :func:`~uaq_monitor.envs.atari.make_eval_env`; ``raw=True`` skips the preprocessing.
 
     Raises :class:`~uaq_monitor.errors.ConfigError` for an id gymnasium does not know, and
     :class:`~uaq_monitor.errors.DependencyNotInstalled` naming the gymnasium extra when the env
@@ -36,6 +46,15 @@ def make_env(env_id: str, **kwargs):
 
     gym = require("gymnasium", "train")
     register_envs()
+    if is_atari(env_id) and not raw:
+        from uaq_monitor.envs import atari
+
+        build = atari.make_train_env if training else atari.make_eval_env
+        return build(env_id, **kwargs)
+    if is_atari(env_id):
+        from uaq_monitor.envs.atari import register_atari
+
+        register_atari()
     try:
         return gym.make(env_id, **kwargs)
     except gym.error.DependencyNotInstalled as exc:

@@ -111,7 +111,11 @@ def calibrate_alarm(
     out_dir = Path(out_dir)
     policy = greedy_policy(artifact)
     monitor = None
-    if transition_model is None and len(artifact.obs_shape) == 1:
+    if transition_model is None and len(artifact.obs_shape) != 1:
+        notes.append("note: the dynamics model is for vector observations; on "
+                     f"{list(artifact.obs_shape)} observations the alarm watches the energy "
+                     "only")  # fmt: skip
+    elif transition_model is None:
         try:
             from uaq_monitor.train.dynamics import export_dynamics, fit_dynamics
         except DependencyNotInstalled as exc:

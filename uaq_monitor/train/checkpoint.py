@@ -57,6 +57,7 @@ def save_checkpoint(result, out_dir: Path, *, space, n_actions: int) -> None:
         "n_actions": int(n_actions),
         "training_steps": result.config.total_steps,
         "n_updates": result.n_updates,
+        "train_time_s": result.train_time_s,
         "eval_return": result.eval_return,
         "eval_returns": result.evaluation.returns,
         "eval_seeds": result.evaluation.seeds,

@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from uaq_monitor.envs import is_atari
 from uaq_monitor.errors import ConfigError
 
 Q_KINDS = ("dqn", "qrdqn", "ensemble")
@@ -109,6 +110,11 @@ class TrainConfig:
     """Env steps between rows of the metrics log."""
     torch_threads: int = 1
     """torch intra-op threads (small MLPs run fastest on one)."""
+    device: str = "cpu"
+    """torch device of the networks and the gradient steps ('cpu', 'cuda', 'cuda:1', ...)."""
+    checkpoint_every: int = 0
+    """Env steps between resume states in ``<out_dir>/resume`` (``--resume`` continues from
+    the last one); 0 = none."""
 
     extra: dict[str, Any] = field(default_factory=dict)
     """Free-form notes carried into the checkpoint (never read by the trainer)."""
@@ -147,6 +153,10 @@ class TrainConfig:
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.checkpoint_every < 0:
+            raise ConfigError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        if self.device.split(":")[0] not in ("cpu", "cuda", "mps"):
+            raise ConfigError(f"device must be 'cpu', 'cuda[:N]' or 'mps', got {self.device!r}")
         if self.learning_starts < 0:
             raise ConfigError(f"learning_starts must be >= 0, got {self.learning_starts}")
         if not 0.0 < self.gamma <= 1.0:
@@ -167,6 +177,10 @@ class TrainConfig:
             raise ConfigError(f"hidden_sizes must be positive widths, got {self.hidden_sizes}")
         if self.q_kind == "ensemble" and self.reg_weight > 0:
             raise ConfigError("the ensemble baseline is trained without energy regularisation")
+
+    #: Fields that say how a run is executed, not what it computes: a run may resume under
+    #: other values of these.
+    MECHANICS = ("device", "torch_threads", "checkpoint_every", "log_interval", "extra")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -231,10 +245,6 @@ ATARI_PRESET: dict[str, Any] = {
     "net": "nature_cnn",
     "ood_source": "noise_square",
 }
-
-
-def is_atari(env_id: str) -> bool:
-    return env_id.startswith("ALE/") or "NoFrameskip" in env_id
 
 
 def preset(algo: str, env_id: str = "uaq/Chain-v0", **overrides: Any) -> TrainConfig:

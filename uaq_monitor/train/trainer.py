@@ -95,6 +95,7 @@ class _Learner:
         self.target_net = target_net
         self.ood_source = ood_source
         self.head = make_head(config.q_kind, config.td_loss)
+        self.device = torch.device(config.device)
         self.params = [p for p in q_net.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(
             self.params, lr=config.learning_rate, eps=config.adam_eps, fused=True
@@ -129,6 +130,12 @@ class _Learner:
         ood_all = None
         if self.ood_source is not None and c.reg_weight > 0:
             ood_all = torch.from_numpy(self.ood_source(phase.obs.numpy(), rng))
+        if phase.obs.dim() == 4:  # frames [B, C, H, W] in the networks' NHWC layout
+            phase = phase._replace(obs=_nhwc(phase.obs), next_obs=_nhwc(phase.next_obs))
+            ood_all = None if ood_all is None else _nhwc(ood_all)
+        if self.device.type != "cpu":
+            phase = ReplayBatch(*(None if t is None else t.to(self.device) for t in phase))
+            ood_all = None if ood_all is None else ood_all.to(self.device)
         block = max(1, 1024 // bs)
         # the first n_ood of each step's OOD states (all of them by default: the same draws)
         n_ood = max(1, round(c.ood_fraction * bs))
@@ -189,6 +196,10 @@ def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> None:
     torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
 
 
+def _nhwc(frames: torch.Tensor) -> torch.Tensor:
+    return frames.contiguous(memory_format=torch.channels_last)
+
+
 def _rows(batch: ReplayBatch, lo: int, hi: int) -> ReplayBatch:
     return ReplayBatch(*(None if t is None else t[lo:hi] for t in batch))
 
@@ -204,8 +215,14 @@ def train(
     out_dir: str | Path | None = None,
     *,
     progress: bool = False,
+    resume: bool = False,
 ) -> TrainResult:
     """Train one agent; write a checkpoint and ``metrics.jsonl`` to ``out_dir`` if given.
+
+    With ``config.checkpoint_every`` the run's whole state is saved in ``out_dir/resume``
+    every that many env steps (:mod:`uaq_monitor.train.resume`); ``resume=True`` continues
+    from it when it is there (and starts afresh when it is not). The resume state is removed
+    once the final checkpoint is written.
 
     While it runs, torch uses ``config.torch_threads`` threads and flushes denormals (Adam's
     second moments underflow into denormals, ~50x slower on x86); both process-wide settings
@@ -216,19 +233,23 @@ def train(
     torch.set_num_threads(config.torch_threads)
     torch.set_flush_denormal(True)
     try:
-        return _train(config, out_dir, progress)
+        return _train(config, out_dir, progress, resume)
     finally:
         torch.set_num_threads(threads)
         torch.set_flush_denormal(False)
 
 
-def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> TrainResult:
+def _train(
+    config: TrainConfig, out_dir: str | Path | None, progress: bool, resume: bool
+) -> TrainResult:
     import gymnasium as gym
+
+    from uaq_monitor.train import resume as state
 
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
 
-    env = make_env(config.env_id)
+    env = make_env(config.env_id, training=True)
     if not isinstance(env.action_space, gym.spaces.Discrete):
         env.close()
         raise ConfigError(
@@ -244,11 +265,15 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
     low = getattr(space, "low", None)
     high = getattr(space, "high", None)
 
+    device = torch.device(config.device)
     q_net = build_q_network(config, obs_shape, obs_dtype, n_actions)
     if config.init_weights is not None:
         from safetensors.torch import load_file
 
         q_net.load_state_dict(load_file(config.init_weights), strict=True)
+    q_net.to(device)
+    if image:  # oneDNN's convolutions are ~25% faster on NHWC (measured: atari_speed.py)
+        q_net.to(memory_format=torch.channels_last)
     target_net = copy.deepcopy(q_net)
     for p in target_net.parameters():
         p.requires_grad_(False)
@@ -276,10 +301,25 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
     )
 
     out_path = Path(out_dir) if out_dir is not None else None
+    run_config = {k: v for k, v in config.to_dict().items() if k not in config.MECHANICS}
+    counters = state.Counters()
+    log: list[dict] = []
+    if resume and out_path is not None and state.has_state(out_path):
+        counters = state.load_state(
+            out_path,
+            config=run_config,
+            q_net=q_net,
+            target_net=target_net,
+            optimizer=learner.optimizer,
+            buffer=buffer,
+            rng=rng,
+        )
+        log = [row for row in _read_log(out_path) if row["step"] <= counters.step]
     log_file = None
     if out_path is not None:
         out_path.mkdir(parents=True, exist_ok=True)
         log_file = open(out_path / "metrics.jsonl", "w", encoding="utf-8")  # noqa: SIM115
+        log_file.writelines(json.dumps(row) + "\n" for row in log)
 
     bar = None
     if progress:
@@ -292,24 +332,31 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
             dynamic_ncols=True,
         )
 
-    log: list[dict] = []
-    recent_returns: deque[float] = deque(maxlen=20)
-    ep_return, episodes, n_updates = 0.0, 0, 0
-    dirty = False  # online weights changed since the last target copy
-    head = int(rng.integers(config.n_heads)) if ensemble else 0
-    actor = numpy_actor(q_net)
-    obs, _ = env.reset(seed=config.seed)
-    t0 = time.perf_counter()
-    last_log_t, last_log_step, bar_step = t0, 0, 0
+    recent_returns: deque[float] = deque(counters.recent_returns, maxlen=20)
+    episodes, n_updates = counters.episodes, counters.n_updates
+    dirty = counters.dirty  # online weights changed since the last target copy
+    start = counters.step
+    if start == 0:
+        head = int(rng.integers(config.n_heads)) if ensemble else 0
+        obs, _ = env.reset(seed=config.seed)
+    else:  # a resumed run: a new episode (the emulator's state is not saved)
+        head = counters.head
+        obs, _ = env.reset(seed=config.seed + start)
+    ep_return = 0.0
+    actor = numpy_actor(q_net) if device.type == "cpu" else None
+    t0 = time.perf_counter() - counters.train_time_s
+    last_log_t, last_log_step, bar_step = time.perf_counter(), start, start
+    if bar is not None:
+        bar.update(start)
     try:
-        for step in range(1, config.total_steps + 1):
+        for step in range(start + 1, config.total_steps + 1):
             if step <= config.learning_starts or rng.random() < linear_epsilon(config, step - 1):
                 action = int(rng.integers(n_actions))
             elif actor is not None:
                 action = actor(obs)
             else:
                 with torch.inference_mode():
-                    raw = q_net(to_input(obs).unsqueeze(0))
+                    raw = q_net(to_input(obs).unsqueeze(0).to(device))
                     q = raw[:, head] if ensemble else q_from_output(raw)
                     action = int(q.argmax(dim=1))
             next_obs, reward, terminated, truncated, _ = env.step(action)
@@ -354,6 +401,25 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
                     bar.update(step - bar_step)
                     bar_step = step
                     bar.set_postfix(_postfix(row), refresh=False)
+            if (
+                out_path is not None
+                and config.checkpoint_every
+                and (step % config.checkpoint_every == 0 and step < config.total_steps)
+            ):
+                log_file.flush()
+                state.save_state(
+                    out_path,
+                    config=run_config,
+                    counters=state.Counters(
+                        step, episodes, n_updates, dirty, head, time.perf_counter() - t0,
+                        tuple(recent_returns),
+                    ),
+                    q_net=q_net,
+                    target_net=target_net,
+                    optimizer=learner.optimizer,
+                    buffer=buffer,
+                    rng=rng,
+                )  # fmt: skip
         train_time = time.perf_counter() - t0
     finally:
         env.close()
@@ -362,7 +428,7 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
         if log_file is not None:
             log_file.close()
 
-    q_net.eval()
+    q_net.cpu().eval()
     evaluation = rollout(
         greedy_policy(q_net),
         config.env_id,
@@ -383,7 +449,15 @@ def _train(config: TrainConfig, out_dir: str | Path | None, progress: bool) -> T
         from uaq_monitor.train.checkpoint import save_checkpoint
 
         save_checkpoint(result, out_path, space=space, n_actions=n_actions)
+        state.discard_state(out_path)
     return result
+
+
+def _read_log(out_dir: Path) -> list[dict]:
+    path = out_dir / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line]
 
 
 def _postfix(row: dict) -> dict[str, str]:
