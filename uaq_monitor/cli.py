@@ -65,15 +65,26 @@ def train(
         typer.Option("--set", help="any TrainConfig field, e.g. --set double_dqn=true"),
     ] = None,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    checkpoint_every: Annotated[
+        int, typer.Option(help="save the run's whole state every N env steps (0 = never)")
+    ] = 0,
+    resume: Annotated[
+        bool, typer.Option(help="continue from the state saved in --out, if there is one")
+    ] = False,
 ) -> None:
     """Train an agent (default: energy-regularised DQN on the chain world, seconds), save a
-    checkpoint, and report its return and OOD detection on the env's test OOD states.
+    checkpoint, and report its return and OOD detection on the env's test OOD states (Atari:
+    random play of the paper's other four games).
 
     Example: `uaq train --algo energy-dqn --env CartPole-v1 --steps 100000 --out runs/cp`
+
+    Example: `uaq train --env PongNoFrameskip-v4 --steps 200000 --checkpoint-every 25000
+    --resume --out runs/pong` (extra atari; run it again to continue after a stop)
     """
     from uaq_monitor.errors import ConfigError, DependencyNotInstalled, UAQError
 
     try:
+        from uaq_monitor.envs import is_atari
         from uaq_monitor.evaluation.detection import (
             OOD_SEED_OFFSET,
             evaluate_detection,
@@ -87,6 +98,8 @@ def train(
         raise typer.Exit(2) from exc
 
     overrides = _parse_overrides(set_ or [])
+    if checkpoint_every:
+        overrides["checkpoint_every"] = checkpoint_every
     for key, value in (("total_steps", steps), ("reg_weight", reg_weight), ("e_out", e_out)):
         if value is not None:
             overrides[key] = value
@@ -97,7 +110,7 @@ def train(
         raise typer.Exit(2) from exc
     out_dir = out or Path("runs") / f"{algo}-{env.replace('/', '_')}-s{seed}"
     try:
-        result = run_training(config, out_dir, progress=progress)
+        result = run_training(config, out_dir, progress=progress, resume=resume)
     except UAQError as exc:
         raise _fail(exc) from exc
     typer.echo(f"checkpoint: {out_dir}")
@@ -112,11 +125,17 @@ def train(
     )
     if warning:
         typer.echo(warning, err=True)
-    try:
-        rows = [evaluate_detection(result)]
-    except ValueError:
-        rows = []  # no test OOD set of the paper for this env: the generic sensor faults
-    rows += sensor_fault_report(result.scores, ev.states, seed=OOD_SEED_OFFSET + config.seed)
+    if is_atari(config.env_id):
+        from uaq_monitor.envs.atari import game_name
+        from uaq_monitor.evaluation.atari import cross_game_report
+
+        rows = cross_game_report(result.scores, ev.states, game_name(config.env_id))
+    else:
+        try:
+            rows = [evaluate_detection(result)]
+        except ValueError:
+            rows = []  # no test OOD set of the paper for this env: the generic sensor faults
+        rows += sensor_fault_report(result.scores, ev.states, seed=OOD_SEED_OFFSET + config.seed)
     _print_detection(rows, len(ev.states))
 
 
@@ -314,9 +333,9 @@ def calibrate(
                 artifact, env, episodes=alarm_episodes, seed=seed, rate_per_1000=alarm_rate,
                 out_dir=out.resolve().parent, transition_model=transition_model,
             )  # fmt: skip
-    except UAQError as exc:
+        cal.save(out)
+    except (UAQError, OSError) as exc:
         raise _fail(exc) from exc
-    cal.save(out)
     if cal.method == "episode":
         rule = (f"episode-level: TPR >= {tpr} on fresh episodes with confidence {confidence}, "
                 f"from {cal.n_episodes} episodes, {cal.n} states")  # fmt: skip

@@ -250,3 +250,20 @@ def test_ray_fan_out_gives_the_in_process_numbers(tmp_path):
     assert set(here["pairs"]) == {"Breakout"}
     # a finished run is reused, not trained again
     assert bench.run_one("Pong", "energy-dqn", 0, cache=str(tmp_path / "a"), **kwargs) == here
+
+
+def test_calibrate_on_atari_rollouts(pong_onnx, tmp_path):
+    from typer.testing import CliRunner
+
+    from uaq_monitor import Guard
+    from uaq_monitor.cli import app
+
+    out = tmp_path / "new-folder" / "calibration.json"  # the folder is created
+    r = CliRunner().invoke(app, ["calibrate", str(pong_onnx), "--env", PONG, "--episodes", "2",
+                                 "--alarm-episodes", "2", "-o", str(out)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "the alarm watches the energy only" in r.output
+    guard = Guard.load(pong_onnx, out, fallback_action=0)
+    assert guard.new_alarm() is not None  # the energy CUSUM, from the calibration
+    frames = random_policy_states(PONG, 3, seed=0)
+    assert guard.decide_batch(frames).energy.shape == (3,)

@@ -23,6 +23,10 @@ SKIPPED = {
     "uaq train --algo energy-dqn --env CartPole-v1 --steps 100000 --seed 0 --out runs/cp":
         "minutes of training; tests/train/test_cli_pipeline.py runs train, export, calibrate "
         "and evaluate at a small budget",
+    "uaq train --algo energy-dqn --env PongNoFrameskip-v4 --steps 200000 --set "
+    "learning_starts=20000 --checkpoint-every 25000 --resume --out runs/pong":
+        "about an hour of CPU training; tests/train/test_atari.py trains, resumes, exports, "
+        "calibrates and serves a Pong agent at a small budget",
     "uaq export runs/cp -o model.onnx                      # checks the graph and torch parity":
         "needs the checkpoint of the training block above (see its reason)",
     "docker build -t uaq-monitor . && docker run --rm -p 8000:8000 -e UAQ_WORKERS=2 uaq-monitor":

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +100,32 @@ def ood_set(game: str, n: int, seed: int = OOD_SEED, cache: Path = CACHE) -> np.
     return states
 
 
+def cross_game_report(
+    score: Callable[[np.ndarray], np.ndarray],
+    id_states: np.ndarray,
+    game: str,
+    *,
+    games: list[str] | tuple[str, ...] | None = None,
+    n_ood: int = 2000,
+    cache: Path = CACHE,
+) -> list[dict]:
+    """Detection of ``game``'s ID states against random play of each other game (the paper's
+    Table 1 protocol): one row per OOD game with FPR95, AUROC and AUPR-In. ``score`` maps
+    frame stacks [n, 4, 84, 84] to scores, higher = in-distribution."""
+    from uaq_monitor.envs.atari import GAMES
+    from uaq_monitor.runtime.metrics import detection_metrics
+
+    id_scores = score(id_states)
+    rows = []
+    for other in games or GAMES:
+        if other == game:
+            continue
+        m = detection_metrics(id_scores, score(ood_set(other, n_ood, cache=cache)))
+        rows.append({"ood_game": other, "ood_set": f"{other} (random play)", "n_ood": n_ood,
+                     **m.to_dict()})  # fmt: skip
+    return rows
+
+
 def run_key(game: str, algo: str, seed: int, steps: int, learning_starts: int) -> str:
     return f"{game}-{algo}-s{seed}-{steps}-ls{learning_starts}"
 
@@ -123,7 +151,6 @@ def run_one(
 
     from uaq_monitor.envs.atari import game_env_id
     from uaq_monitor.envs.rollouts import EVAL_SEED_OFFSET, rollout
-    from uaq_monitor.runtime.metrics import detection_metrics
     from uaq_monitor.train import train
     from uaq_monitor.train.checkpoint import load_checkpoint
     from uaq_monitor.train.config import preset
@@ -158,14 +185,9 @@ def run_one(
     states = evaluation.states
     if len(states) > n_id:
         states = states[np.sort(rng.choice(len(states), n_id, replace=False))]
-    id_scores = ood_score(q_net, states, batch_size=256)
-    pairs = {}
-    for other in games:
-        if other == game:
-            continue
-        m = detection_metrics(id_scores, ood_score(q_net, ood_set(other, n_ood, cache=cache_dir),
-                                                   batch_size=256))  # fmt: skip
-        pairs[other] = {"fpr95": m.fpr95, "auroc": m.auroc}
+    score = partial(ood_score, q_net, batch_size=256)
+    report = cross_game_report(score, states, game, games=games, n_ood=n_ood, cache=cache_dir)
+    pairs = {r["ood_game"]: {"fpr95": r["fpr95"], "auroc": r["auroc"]} for r in report}
     row = {
         "game": game,
         "algo": algo,

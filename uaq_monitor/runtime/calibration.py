@@ -203,6 +203,8 @@ class Calibration:
         return {"format": FORMAT, "format_version": FORMAT_VERSION, **asdict(self)}
 
     def save(self, path: str | Path) -> None:
+        """Write the JSON file, creating its folder if needed."""
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(json.dumps(self.to_dict(), indent=2), encoding="utf-8")
 
     @classmethod
