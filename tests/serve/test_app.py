@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -100,14 +101,57 @@ def test_open_inference_protocol(client):
                                              json=req).json()["outputs"]}  # fmt: skip
     assert out["in_distribution"]["data"] == [True, False]
     assert out["q_values"]["shape"] == [2, 2] and out["action"]["datatype"] == "INT64"
+    # the protocol's error body, {"error": ...}, with 400 for a bad request
     bad = {"inputs": [{"name": "obs", "shape": [1, 3], "datatype": "FP32", "data": [0, 0, 0]}]}
     r = client.post("/v2/models/cartpole-energy-dqn/infer", json=bad)
-    assert r.status_code == 422 and "[B, 4]" in r.json()["detail"]
+    assert r.status_code == 400 and "[B, 4]" in r.json()["error"]
     twice = {"inputs": [req["inputs"][0], req["inputs"][0]]}
     r = client.post("/v2/models/cartpole-energy-dqn/infer", json=twice)
-    assert r.status_code == 422 and "exactly one input" in r.json()["detail"]
-    wrong = {"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "INT8", "data": ID}]}
-    assert client.post("/v2/models/cartpole-energy-dqn/infer", json=wrong).status_code == 422
+    assert r.status_code == 400 and "exactly one input" in r.json()["error"]
+    wrong = {"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "BYTES", "data": ID}]}
+    assert client.post("/v2/models/cartpole-energy-dqn/infer", json=wrong).status_code == 400
+    assert client.get("/v2/models/other").json()["error"].startswith("model 'other' not found")
+    assert "error" in client.get("/v2/no/such/route").json()
+    server = client.get("/v2").json()
+    assert server["name"] == "uaq-monitor" and server["extensions"] == ["binary_tensor_data"]
+
+
+def test_v2_infer_accepts_what_the_protocol_allows(client):
+    url = "/v2/models/cartpole-energy-dqn/infer"
+    flat = {"inputs": [{"name": "obs", "shape": [2, 4], "datatype": "FP32", "data": ID + FAR}]}
+    want = client.post(url, json=flat).json()["outputs"]
+    nested = {"inputs": [{**flat["inputs"][0], "data": [ID, FAR]}]}
+    assert client.post(url, json=nested).json()["outputs"] == want
+    # no Content-Type at all (tritonclient sends none): still JSON
+    raw = json.dumps(flat).encode()
+    r = client.post(url, content=raw, headers={"content-type": ""})
+    assert r.status_code == 200 and r.json()["outputs"] == want
+    # integer datatypes are cast to float32 (uint8 frames may be sent as UINT8)
+    ints = {"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "INT32", "data": [0, 0, 0, 0]}]}
+    assert client.post(url, json=ints).status_code == 200
+    # the requested outputs only, in the requested order
+    only = {**flat, "outputs": [{"name": "action"}, {"name": "energy"}]}
+    names = [o["name"] for o in client.post(url, json=only).json()["outputs"]]
+    assert names == ["action", "energy"]
+    r = client.post(url, json={**flat, "outputs": [{"name": "nope"}]})
+    assert r.status_code == 400 and "unknown output" in r.json()["error"]
+    # binary tensor data in and out
+    header = json.dumps({"inputs": [{"name": "obs", "shape": [2, 4], "datatype": "FP32",
+                                     "parameters": {"binary_data_size": 32}}],
+                         "parameters": {"binary_data_output": True}}).encode()  # fmt: skip
+    body = header + np.array([ID, FAR], "<f4").tobytes()
+    length = {"Inference-Header-Content-Length": str(len(header))}
+    r = client.post(url, content=body, headers=length)
+    assert r.status_code == 200
+    n = int(r.headers["inference-header-content-length"])
+    head = json.loads(r.content[:n])
+    sizes = [o["parameters"]["binary_data_size"] for o in head["outputs"]]
+    at = n + sizes[0]  # outputs in order: q_values, energy, ...
+    energy = np.frombuffer(r.content[at : at + sizes[1]], "<f4")
+    assert energy.tolist() == pytest.approx([o for o in want if o["name"] == "energy"][0]["data"])
+    short = header + b"\0" * 8
+    r = client.post(url, content=short, headers=length)
+    assert r.status_code == 400 and "binary" in r.json()["error"]
 
 
 def test_metrics(client):
@@ -133,6 +177,9 @@ def test_bearer_token(tmp_path):
         assert c.post("/v1/act", json={"observation": ID}, headers=good).status_code == 200
         assert c.get("/v2/models/cartpole-energy-dqn", headers=good).status_code == 200
         assert c.get("/v2/models/cartpole-energy-dqn").status_code == 401
+        # the token is checked before the body is read: malformed JSON without it is a 401
+        r = c.post("/v2/models/cartpole-energy-dqn/infer", content=b"{not json")
+        assert r.status_code == 401 and "bearer token" in r.json()["error"]
         assert c.get("/healthz").status_code == 200 and c.get("/metrics").status_code == 200
 
 

@@ -25,14 +25,16 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from uaq_monitor import __version__
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.guard import Guard
 from uaq_monitor.serve import schemas as S
-from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp
+from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp, problem_body
 from uaq_monitor.serve.metrics import Metrics, energy_buckets, render
 from uaq_monitor.serve.settings import Settings
+from uaq_monitor.serve.v2 import router as v2_router
 
 log = logging.getLogger("uaq_monitor.serve")
 
@@ -132,9 +134,14 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     for exc_type, status in ERROR_STATUS.items():
 
         def handler(request: Request, exc: Exception, status: int = status) -> JSONResponse:
-            return JSONResponse({"detail": str(exc)}, status_code=status)
+            return JSONResponse(problem_body(request.url.path, str(exc)), status_code=status)
 
         app.add_exception_handler(exc_type, handler)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse(problem_body(request.url.path, str(exc.detail)),
+                            status_code=exc.status_code, headers=exc.headers)  # fmt: skip
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -142,7 +149,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         for e in exc.errors():
             loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body")
             msgs.append(f"{loc or 'body'}: {e.get('msg')}")
-        return JSONResponse({"detail": "; ".join(msgs)}, status_code=422)
+        return JSONResponse(problem_body(request.url.path, "; ".join(msgs)), status_code=422)
 
     # --- body limit: a pure ASGI middleware (BaseHTTPMiddleware costs a task per request) --
 
@@ -319,93 +326,15 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             },
         }
 
-    # --- /v2: Open Inference Protocol subset --------------------------------------------
+    # --- /v2: Open Inference Protocol subset (serve/v2.py) ----------------------------
 
-    v2 = APIRouter(prefix="/v2", tags=["v2"])
-
-    @v2.get("/health/live")
-    def live() -> dict:
-        return {"live": True}
-
-    @v2.get("/health/ready")
-    def ready_v2() -> Response:
-        ok = state.guard is not None and not state.draining
-        return JSONResponse({"ready": ok}, status_code=200 if ok else 503)
-
-    def _named(name: str) -> Guard:
-        guard = current_guard()
-        if name != guard.artifact.name:
-            raise HTTPException(404, f"model {name!r} not found; serving {guard.artifact.name!r}")
-        return guard
-
-    @v2.get("/models/{name}", dependencies=[Depends(authorize)])
-    def model_metadata(name: str) -> dict:
-        guard = _named(name)
-        shape = [-1, *guard.artifact.obs_shape]
-        return {
-            "name": name,
-            "versions": [guard.artifact.sha256[:12]],
-            "platform": "onnxruntime",
-            "inputs": [{"name": "obs", "datatype": "FP32", "shape": shape}],
-            "outputs": [
-                {
-                    "name": guard.artifact.action_values_output,
-                    "datatype": "FP32",
-                    "shape": [-1, guard.artifact.n_actions],
-                },
-                {"name": "energy", "datatype": "FP32", "shape": [-1]},
-                {"name": "action", "datatype": "INT64", "shape": [-1]},
-                {"name": "in_distribution", "datatype": "BOOL", "shape": [-1]},
-            ],
-        }
-
-    @v2.get("/models/{name}/ready", dependencies=[Depends(authorize)])
-    def model_ready(name: str) -> Response:
-        _named(name)
-        ok = not state.draining
-        return JSONResponse({"name": name, "ready": ok}, status_code=200 if ok else 503)
-
-    @v2.post("/models/{name}/infer", response_model=S.InferResponse,
-             dependencies=[Depends(authorize)])  # fmt: skip
-    def infer(name: str, body: S.InferRequest) -> S.InferResponse:
-        guard = _named(name)
-        named = [t for t in body.inputs if t.name == "obs"]
-        if len(named) != 1:
-            raise HTTPException(422, f"exactly one input 'obs' is required, got {len(named)}")
-        tensor = named[0]
-        if tensor.datatype != "FP32":
-            raise HTTPException(422, f"input 'obs' must be FP32, got {tensor.datatype}")
-        shape = guard.artifact.obs_shape
-        if len(tensor.shape) != len(shape) + 1 or tuple(tensor.shape[1:]) != shape:
-            raise HTTPException(
-                422, f"input 'obs' must have shape [B, {', '.join(map(str, shape))}]"
-            )
-        b_rows = tensor.shape[0]
-        if b_rows > settings.max_batch:
-            raise HTTPException(413, f"batch of {b_rows} exceeds max_batch {settings.max_batch}")
-        flat = S.to_array(tensor.data, (int(np.prod(tensor.shape)),), batched=False)
-        x = flat.reshape(tensor.shape)
-        t0 = time.perf_counter()
-        b = guard.decide_batch(x, q_values=True)
-        state.metrics.inference_seconds.observe(time.perf_counter() - t0)
-        state.metrics.observe(b.reason, b.energy, b.fallback_used)
-
-        def t(name: str, dtype: str, arr: np.ndarray) -> S.InferTensor:
-            data = [None if isinstance(v, float) and not np.isfinite(v) else v
-                    for v in arr.reshape(-1).tolist()]  # fmt: skip
-            return S.InferTensor(name=name, shape=list(arr.shape), datatype=dtype, data=data)
-
-        return S.InferResponse(
-            model_name=name,
-            model_version=guard.artifact.sha256[:12],
-            id=body.id,
-            outputs=[
-                t(guard.artifact.action_values_output, "FP32", b.q_values),
-                t("energy", "FP32", b.energy.astype(np.float32)),
-                t("action", "INT64", b.action),
-                t("in_distribution", "BOOL", b.in_distribution),
-            ],
-        )
+    v2 = v2_router(
+        current_guard=current_guard,
+        authorize=authorize,
+        draining=lambda: state.guard is None or state.draining,
+        max_batch=settings.max_batch,
+        metrics=lambda: state.metrics,
+    )
 
     # --- health, metrics, admin --------------------------------------------------------
 

@@ -51,8 +51,15 @@ async def send_json(send, status: int, body: bytes, headers: dict[str, str] | No
     await send({"type": "http.response.body", "body": body})
 
 
-async def send_problem(send, status: int, detail: str, headers=None) -> None:
-    await send_json(send, status, json.dumps({"detail": detail}).encode(), headers)
+def problem_body(path: str, detail: str) -> dict[str, str]:
+    """The error body: ``{"error": ...}`` on /v2 (the Open Inference Protocol's), else
+    ``{"detail": ...}`` (FastAPI's)."""
+    return {"error": detail} if path == "/v2" or path.startswith("/v2/") else {"detail": detail}
+
+
+async def send_problem(send, status: int, detail: str, headers=None, path: str = "") -> None:
+    body = json.dumps(problem_body(path, detail)).encode()
+    await send_json(send, status, body, headers)
 
 
 def _declared_length(value: bytes, max_bytes: int) -> None:
@@ -137,7 +144,7 @@ class BodyLimit:
                 if name == b"content-length":
                     _declared_length(value, self.max_bytes)
         except HTTPException as exc:
-            return await send_problem(send, exc.status_code, exc.detail)
+            return await send_problem(send, exc.status_code, exc.detail, path=route_path(scope))
         seen = 0
 
         async def limited():
@@ -152,7 +159,8 @@ class BodyLimit:
         try:
             return await self.app(scope, limited, send)
         except _TooLarge:
-            return await send_problem(send, 413, f"body exceeds {self.max_bytes} bytes")
+            return await send_problem(send, 413, f"body exceeds {self.max_bytes} bytes",
+                                      path=route_path(scope))  # fmt: skip
 
 
 class _TooLarge(Exception):

@@ -187,19 +187,35 @@ class Problem(BaseModel):
     detail: str
 
 
-# --- Open Inference Protocol (KServe V2) subset ---------------------------------------
+# --- Open Inference Protocol (KServe V2) subset (validated by hand in serve/v2.py) -------
+
+
+class ErrorBody(BaseModel):
+    """The protocol's error response."""
+
+    error: str
 
 
 class InferTensor(BaseModel):
     name: str
     shape: list[int]
     datatype: str
-    data: list[Any]
+    parameters: dict[str, Any] | None = Field(
+        None, description="binary_data_size: the tensor's bytes follow the JSON header"
+    )
+    data: list[Any] | None = Field(None, description="flat (row-major) or nested values")
+
+
+class RequestedOutput(BaseModel):
+    name: str
+    parameters: dict[str, Any] | None = Field(None, description="binary_data: true or false")
 
 
 class InferRequest(BaseModel):
     id: str | None = None
+    parameters: dict[str, Any] | None = Field(None, description="binary_data_output")
     inputs: list[InferTensor] = Field(min_length=1)
+    outputs: list[RequestedOutput] | None = Field(None, description="the outputs to return")
 
 
 class InferResponse(BaseModel):
