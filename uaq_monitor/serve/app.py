@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -279,12 +279,13 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     # The same handlers as FastAPI routes: what the OpenAPI schema documents. ServiceApp
     # answers these paths before its router, so requests do not reach these routes.
-    body_doc = {
-        "requestBody": {
-            "required": True,
-            "content": {"application/json": {"schema": S.ActRequest.model_json_schema()}},
-        }
-    }
+    def body_doc(act: bool) -> dict:
+        a = state.guard.artifact
+        n_actions = a.n_actions if act and state.guard.transition is not None else None
+        schema = S.act_request_schema(a.obs_shape, settings.max_batch, n_actions=n_actions)
+        return {"requestBody": {"required": True,
+                                "content": {"application/json": {"schema": schema}}}}  # fmt: skip
+
     problems = {401: {"model": S.Problem}, 413: {"model": S.Problem}, 422: {"model": S.Problem}}
     docs = {
         "/act": (S.ActResponse, "Guarded actions for one observation or a batch."),
@@ -301,7 +302,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     for path, (model, summary) in docs.items():
         v1.add_api_route(
             path, as_route(hot["/v1" + path]), methods=["POST"], response_model=model,
-            openapi_extra=body_doc, responses=problems, description=summary,
+            openapi_extra=body_doc(path == "/act"), responses=problems, description=summary,
             name=path.strip("/"),
         )  # fmt: skip
 
@@ -350,7 +351,8 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             return JSONResponse({"ready": False, "detail": "draining"}, status_code=503)
         return JSONResponse({"ready": True})
 
-    @app.get("/metrics", tags=["health"])
+    @app.get("/metrics", tags=["health"], response_class=PlainTextResponse,
+             responses={200: {"content": {"text/plain": {}}}})  # fmt: skip
     def metrics() -> Response:
         return Response(render(registry), media_type=CONTENT_TYPE_LATEST)
 

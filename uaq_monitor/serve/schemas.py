@@ -9,7 +9,7 @@ import math
 from typing import Any, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 
 class ObservationInputError(ValueError):
@@ -97,7 +97,7 @@ class Previous(NamedTuple):
 
 
 def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Previous | None]:
-    """The body of /v1/act and /v1/score (``ActRequest``) -> (observation(s), batched,
+    """The body of /v1/act and /v1/score (``act_request_schema``) -> (observation(s), batched,
     previous transition or None). ``previous`` is accepted by /v1/act, with one observation.
 
     By hand: pydantic's validation of this small body costs more than the model call.
@@ -133,24 +133,43 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
     return one, False, Previous(prev["observation"], action)
 
 
-class PreviousIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    observation: list[Any]
-    action: int
-
-
-class ActRequest(BaseModel):
-    """Exactly one of ``observation`` (one state) or ``observations`` (a batch): the request
-    schema of /v1/act and /v1/score, published in OpenAPI; ``parse_act`` validates bodies."""
-
-    model_config = ConfigDict(extra="forbid")
-    observation: list[Any] | None = Field(None, description="one observation; null = missing")
-    observations: list[Any] | None = Field(None, description="a batch of observations")
-    previous: PreviousIn | None = Field(
-        None,
-        description="/v1/act with one observation: the observation before it and the action "
-        "executed on it; the decision then carries the transition score",
-    )
+def act_request_schema(
+    obs_shape: tuple[int, ...], max_batch: int, *, n_actions: int | None = None
+) -> dict:
+    """The JSON schema of a /v1/act or /v1/score body for one model: what ``parse_act`` and
+    ``to_array`` accept, so that a body the schema admits is answered. ``n_actions`` (/v1/act
+    with a dynamics model in the calibration) adds the optional ``previous`` transition."""
+    obs: dict[str, Any] = {"type": ["number", "null"]}
+    for d in reversed(obs_shape):
+        obs = {"type": "array", "items": obs, "minItems": d, "maxItems": d}
+    one: dict[str, Any] = {
+        "observation": {
+            **obs,
+            "description": "one observation; null components = missing (a non-finite decision)",
+        }
+    }
+    if n_actions is not None:
+        one["previous"] = {
+            "type": "object",
+            "additionalProperties": False,
+            "required": ["observation", "action"],
+            "properties": {
+                "observation": obs,
+                "action": {"type": "integer", "minimum": 0, "maximum": n_actions - 1},
+            },
+            "description": "the observation before this one and the action executed on it; "
+            "the decision then carries the transition score (needs a dynamics model)",
+        }
+    many = {"observations": {"type": "array", "items": obs, "maxItems": max_batch,
+                             "description": "a batch of observations"}}  # fmt: skip
+    return {
+        "oneOf": [
+            {"type": "object", "additionalProperties": False, "required": ["observation"],
+             "properties": one},
+            {"type": "object", "additionalProperties": False, "required": ["observations"],
+             "properties": many},
+        ]
+    }  # fmt: skip
 
 
 class ModelRef(BaseModel):
