@@ -32,6 +32,7 @@ A model's identity (what a calibration is paired with) is the SHA-256 of the ONN
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -77,13 +78,19 @@ def bundled_models() -> list[str]:
     return sorted(p.parent.name for p in d.glob(f"*/{MODEL_FILE}")) if d.is_dir() else []
 
 
-def resolve_model(model: str | Path) -> tuple[Path, str]:
-    """A path, or the name of a bundled model -> (path of the ONNX file, display name)."""
+def resolve_model(model: str | Path) -> tuple[Path, str | None]:
+    """A path, or the name of a bundled model -> (path of the ONNX file, display name): the
+    bundled name, the file's stem, or None for a file named ``model.onnx`` outside the bundled
+    models (its folder's name says nothing: "models" in the Kubernetes deployment, "" in the
+    current folder; :func:`metadata_name` names it)."""
     p = Path(model)
     if p.is_dir():
         p = p / MODEL_FILE
     if p.is_file():
-        return p, p.parent.name if p.name == MODEL_FILE else p.stem
+        if p.name != MODEL_FILE:
+            return p, p.stem
+        bundled = p.resolve().parent.parent == bundled_dir().resolve()
+        return p, p.parent.name if bundled else None
     if isinstance(model, str) and "/" not in model and model in bundled_models():
         return bundled_dir() / model / MODEL_FILE, model
     raise ArtifactError(
@@ -166,9 +173,17 @@ class ModelArtifact:
         }
 
 
+def metadata_name(meta: dict[str, Any]) -> str:
+    """A model's name from its metadata: ``<algorithm>-<env id>``, lowercase, with characters
+    outside ``[a-z0-9._-]`` replaced by '-' (``energy-dqn-cartpole-v1``)."""
+    raw = f"{meta.get('algorithm', 'model')}-{meta.get('env_id', '')}".lower().strip("-")
+    return re.sub(r"[^a-z0-9._-]+", "-", raw).strip("-") or "model"
+
+
 def load_artifact(
     model: str | Path,
     *,
+    name: str | None = None,
     intra_op_threads: int = 1,
     inter_op_threads: int = 1,
     spinning: bool = False,
@@ -177,11 +192,11 @@ def load_artifact(
     """Load and validate a model; raises :class:`ArtifactError` on anything but a good one.
 
     ``score`` picks the output to threshold among the model's ``score_outputs`` (default:
-    its ``score_output``).
+    its ``score_output``). ``name`` overrides the model's name (:func:`resolve_model`).
     """
     import onnxruntime as ort
 
-    path, name = resolve_model(model)
+    path, default_name = resolve_model(model)
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -219,6 +234,7 @@ def load_artifact(
         "score": score,
     }
     digest = hashlib.sha256(data).hexdigest()
+    name = name or default_name or metadata_name(meta)
     return ModelArtifact(path, name, meta, digest, sess, options, score or "")
 
 

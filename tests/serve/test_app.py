@@ -207,3 +207,49 @@ def test_hot_reload_rejects_a_bad_pair_and_keeps_serving(tmp_path):
         create_app(Settings(admin_reload=True))
     with TestClient(create_app(Settings())) as c:
         assert c.post("/admin/reload").status_code == 404  # off by default
+
+
+def test_served_name_comes_from_the_metadata_or_the_setting(tmp_path, monkeypatch):
+    folder = tmp_path / "models"  # the Kubernetes deployment's mount
+    folder.mkdir()
+    (folder / "model.onnx").write_bytes(
+        (bundled_dir() / "cartpole-energy-dqn" / "model.onnx").read_bytes()
+    )
+    monkeypatch.chdir(folder)
+    for model in (str(folder / "model.onnx"), "model.onnx"):  # also the README's ./model.onnx
+        with TestClient(create_app(Settings(model=model, threshold=0.0))) as c:
+            name = c.get("/v1/models").json()["model"]["name"]
+            assert name == "energy-dqn-cartpole-v1"
+            assert c.get(f"/v2/models/{name}").status_code == 200
+    with TestClient(
+        create_app(Settings(model="model.onnx", model_name="pole", threshold=0.0))
+    ) as c:
+        assert c.get("/v2/models/pole/ready").status_code == 200
+        assert 'uaq_model_info{algorithm="energy-dqn",name="pole"' in c.get("/metrics").text
+    with pytest.raises(ValueError, match="model_name"):
+        Settings(model_name="bad name/")
+
+
+def test_a_reload_to_another_observation_shape_is_rejected(tmp_path):
+    model = tmp_path / "m.onnx"
+    model.write_bytes((bundled_dir() / "cartpole-energy-dqn" / "model.onnx").read_bytes())
+    s = Settings(model=str(model), threshold=0.0, api_key="k", admin_reload=True)
+    auth = {"Authorization": "Bearer k"}
+    with TestClient(create_app(s)) as c:
+        model.write_bytes((bundled_dir() / "chain-energy-dqn" / "model.onnx").read_bytes())
+        r = c.post("/admin/reload", headers=auth)
+        assert r.status_code == 409 and "clients would fail" in r.json()["detail"]
+        assert c.post("/v1/act", json={"observation": ID}, headers=auth).status_code == 200
+        assert c.get("/readyz").status_code == 200
+    with TestClient(create_app(s.model_copy(update={"reload_new_shape": True}))) as c:
+        assert c.post("/admin/reload", headers=auth).status_code == 200  # asked for explicitly
+
+
+def test_metrics_can_require_their_own_token():
+    with TestClient(create_app(Settings(api_key="k", metrics_api_key="m"))) as c:
+        assert c.get("/metrics").status_code == 401
+        assert c.get("/metrics", headers={"Authorization": "Bearer k"}).status_code == 401
+        r = c.get("/metrics", headers={"Authorization": "Bearer m"})
+        assert r.status_code == 200 and "uaq_decisions_total" in r.text
+    with TestClient(create_app(Settings(api_key="k"))) as c:
+        assert c.get("/metrics").status_code == 200  # default: open for the scrape

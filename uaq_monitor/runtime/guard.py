@@ -162,15 +162,17 @@ class Guard:
         intra_op_threads: int = 1,
         spinning: bool = False,
         score: str | None = None,
+        name: str | None = None,
     ) -> Guard:
-        """Load ``model`` (a path or a bundled name) with its calibration or a threshold.
+        """Load ``model`` (a path or a bundled name) with its calibration or a threshold;
+        ``name`` overrides the model's name (``artifact.resolve_model``).
 
         A bundled model comes with its calibration, used when neither is given. An explicit
         ``threshold`` overrides the calibration's. ``score`` picks the output to threshold
         among the model's ``score_outputs``; by default the calibration's, else the model's.
         """
         options = {"intra_op_threads": intra_op_threads, "spinning": spinning}
-        artifact = load_artifact(model, score=score, **options)
+        artifact = load_artifact(model, score=score, name=name, **options)
         if calibration is None and threshold is None:
             default = artifact.path.parent / "calibration.json"
             if artifact.path.name == "model.onnx" and default.is_file():

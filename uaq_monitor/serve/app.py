@@ -47,6 +47,7 @@ def load_guard(settings: Settings) -> Guard:
     return Guard.load(
         settings.model,
         settings.calibration,
+        name=settings.model_name,
         threshold=settings.threshold,
         on_ood=settings.on_ood,
         fallback_action=settings.fallback_action,
@@ -122,6 +123,17 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             guard = await asyncio.to_thread(load_guard, cfg)
         finally:
             state.reload_lock.release()
+        old, new_ = state.guard.artifact, guard.artifact
+        if not cfg.reload_new_shape and (old.obs_shape, old.n_actions) != (
+            new_.obs_shape,
+            new_.n_actions,
+        ):
+            raise ConfigError(
+                f"the new model takes observations {list(new_.obs_shape)} with "
+                f"{new_.n_actions} actions, the served one {list(old.obs_shape)} with "
+                f"{old.n_actions}: its clients would fail; still serving the previous model "
+                "(set UAQ_RELOAD_NEW_SHAPE=true to allow)"
+            )  # fmt: skip
         install(guard)
         return {"model": _model_ref(guard).model_dump(), "threshold": guard.threshold}
 
@@ -157,12 +169,14 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     # --- auth ---------------------------------------------------------------------------
 
-    def authorize_header(header: str | None) -> None:
-        if api_key is None:
+    def authorize_header(header: str | None, key: str | None = api_key,
+                         what: str = "") -> None:  # fmt: skip
+        """401 unless ``header`` is ``Bearer <key>`` (no key: nothing to check)."""
+        if key is None:
             return
         scheme, _, token = (header or "").partition(" ")
-        if scheme.lower() != "bearer" or not hmac.compare_digest(token.encode(), api_key.encode()):
-            raise HTTPException(401, "missing or wrong bearer token",
+        if scheme.lower() != "bearer" or not hmac.compare_digest(token.encode(), key.encode()):
+            raise HTTPException(401, f"missing or wrong bearer token{what}",
                                 headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
 
     def authorize(request: Request) -> None:
@@ -351,8 +365,17 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             return JSONResponse({"ready": False, "detail": "draining"}, status_code=503)
         return JSONResponse({"ready": True})
 
-    @app.get("/metrics", tags=["health"], response_class=PlainTextResponse,
-             responses={200: {"content": {"text/plain": {}}}})  # fmt: skip
+    def authorize_metrics(request: Request) -> None:
+        authorize_header(request.headers.get("authorization"), settings.metrics_api_key,
+                         " for /metrics")  # fmt: skip
+
+    @app.get(
+        "/metrics",
+        tags=["health"],
+        response_class=PlainTextResponse,
+        dependencies=[Depends(authorize_metrics)],
+        responses={200: {"content": {"text/plain": {}}}, 401: {"model": S.Problem}},
+    )
     def metrics() -> Response:
         return Response(render(registry), media_type=CONTENT_TYPE_LATEST)
 

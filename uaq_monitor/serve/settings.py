@@ -16,6 +16,12 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="UAQ_", extra="ignore")
 
     model: str = Field("cartpole-energy-dqn", description="ONNX file or bundled model name")
+    model_name: str | None = Field(
+        None,
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$",
+        description="the name served on /v2 and in the metrics (default: the bundled name, the "
+        "file's stem, or for a file named model.onnx the model's algorithm and env)",
+    )
     calibration: Path | None = Field(None, description="calibration JSON (bundled: its own)")
     threshold: float | None = Field(None, description="explicit threshold, overrides calibration")
     on_ood: Literal["fallback", "abstain"] = "abstain"
@@ -25,6 +31,16 @@ class Settings(BaseSettings):
     api_key: str | None = Field(None, description="bearer token required on /v1 and /v2")
     api_key_file: Path | None = Field(None, description="file holding the bearer token")
     admin_reload: bool = Field(False, description="enable POST /admin/reload (needs api_key)")
+    reload_new_shape: bool = Field(
+        False,
+        description="let a reload switch to a model with another observation shape or action "
+        "count (clients of the old one then fail); off: such a reload is rejected",
+    )
+    metrics_api_key: str | None = Field(
+        None,
+        description="bearer token for /metrics (it shows the model hash, the threshold and "
+        "the traffic); unset: /metrics is open, for the Prometheus scrape",
+    )
     intra_op_threads: int = Field(1, ge=1)
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
