@@ -138,7 +138,11 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         return {"model": _model_ref(guard).model_dump(), "threshold": guard.threshold}
 
     app = ServiceApp(title="uaq-monitor", version=__version__, lifespan=lifespan)
-    app.max_body_bytes = settings.max_body_bytes
+    body_limit = settings.body_limit(math.prod(state.guard.artifact.obs_shape))
+    app.max_body_bytes = body_limit
+    app.max_in_flight = settings.max_in_flight
+    app.body_timeout = settings.body_timeout_seconds
+    app.on_shed = lambda path: state.metrics.shed(path)
     app.state.uaq = state
 
     # --- errors ------------------------------------------------------------------------
@@ -165,7 +169,8 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     # --- body limit: a pure ASGI middleware (BaseHTTPMiddleware costs a task per request) --
 
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(BodyLimit, max_bytes=body_limit,
+                       timeout=settings.body_timeout_seconds)  # fmt: skip
 
     # --- auth ---------------------------------------------------------------------------
 

@@ -1,15 +1,27 @@
-"""The service's pure-ASGI parts: the hot POST routes, the body limit, problem responses.
+"""The service's pure-ASGI parts: the hot POST routes, load shedding, the body limit and read
+deadline, problem responses.
 
 ``/v1/act`` and ``/v1/score`` are answered by ``ServiceApp`` before FastAPI's middleware stack
 and router: on a single-observation request that stack costs more than the model call. Their
 handlers take the raw body and the Authorization header and return the JSON body; every
 exception becomes a JSON problem response through the same table as the rest of the app.
+
+Load shedding: at most ``max_in_flight`` POST requests are inside the app at once; one more is
+answered at once with 503 and ``Retry-After: 1`` (after its body is read, so that the
+connection stays usable), which keeps the latency of the accepted ones bounded at any offered
+load. uvicorn's own ``limit_concurrency`` counts open connections, idle keep-alive ones
+included, and answers without Retry-After, so it is not used. A body that does not arrive
+within ``body_timeout`` seconds gets 408 (a client that declares more than it sends cannot
+hold a request open).
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import logging
+import time
 from collections.abc import Callable
 
 from fastapi import FastAPI
@@ -28,6 +40,9 @@ ERROR_STATUS: dict[type[Exception], int] = {
     CalibrationError: 409,
     ConfigError: 409,
 }
+
+#: Bodies larger than this are parsed and answered in a worker thread, off the event loop.
+THREAD_BYTES = 64 * 1024
 
 #: (raw body, Authorization header or None) -> JSON response body; raises on a problem.
 HotHandler = Callable[[bytes, "str | None"], bytes]
@@ -73,10 +88,19 @@ class _Disconnected(Exception):
     pass
 
 
-async def _read_body(receive, max_bytes: int) -> bytes:
+async def _receive_by(receive, deadline: float):
+    """``receive()``, or 408 once ``deadline`` (a ``time.monotonic()`` value) has passed."""
+    try:
+        return await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+    except TimeoutError as exc:
+        raise HTTPException(408, "the request body did not arrive in time") from exc
+
+
+async def _read_body(receive, max_bytes: int, timeout: float) -> bytes:
     chunks, seen, more = [], 0, True
+    deadline = time.monotonic() + timeout
     while more:
-        msg = await receive()
+        msg = await _receive_by(receive, deadline)
         if msg["type"] == "http.disconnect":
             raise _Disconnected
         chunk = msg.get("body", b"")
@@ -102,13 +126,34 @@ class ServiceApp(FastAPI):
 
     hot_routes: dict[str, HotHandler]
     max_body_bytes: int
+    body_timeout: float = 10.0
+    max_in_flight: int = 64
+    in_flight: int = 0
+    #: called with the path of each shed request (the metrics count them)
+    on_shed: Callable[[str], None] = staticmethod(lambda path: None)
 
     async def __call__(self, scope, receive, send) -> None:
-        if scope["type"] == "http" and scope["method"] == "POST":
-            handler = self.hot_routes.get(route_path(scope))
+        if scope["type"] != "http" or scope["method"] != "POST":
+            return await super().__call__(scope, receive, send)
+        path = route_path(scope)
+        if self.in_flight >= self.max_in_flight:
+            return await self._shed(path, receive, send)
+        self.in_flight += 1
+        try:
+            handler = self.hot_routes.get(path)
             if handler is not None:
                 return await self._hot(handler, scope, receive, send)
-        return await super().__call__(scope, receive, send)
+            return await super().__call__(scope, receive, send)
+        finally:
+            self.in_flight -= 1
+
+    async def _shed(self, path: str, receive, send) -> None:
+        self.on_shed(path)
+        # the 503 goes out all the same after a bad or slow body (or to nobody after a hang-up)
+        with contextlib.suppress(HTTPException, _Disconnected):
+            await _read_body(receive, self.max_body_bytes, self.body_timeout)
+        detail = f"overloaded: {self.max_in_flight} requests in flight; retry shortly"
+        await send_problem(send, 503, detail, {"Retry-After": "1"}, path=path)
 
     async def _hot(self, handler: HotHandler, scope, receive, send) -> None:
         status, headers = 200, None
@@ -119,7 +164,11 @@ class ServiceApp(FastAPI):
                     _declared_length(value, self.max_body_bytes)
                 elif name == b"authorization" and authorization is None:
                     authorization = value.decode("latin-1")
-            out = handler(await _read_body(receive, self.max_body_bytes), authorization)
+            body = await _read_body(receive, self.max_body_bytes, self.body_timeout)
+            if len(body) > THREAD_BYTES:  # parsing it would stall every other request
+                out = await asyncio.to_thread(handler, body, authorization)
+            else:
+                out = handler(body, authorization)
         except _Disconnected:
             return
         except Exception as exc:
@@ -132,9 +181,10 @@ class BodyLimit:
     """Reject bodies over ``max_bytes`` with 413, by Content-Length or while streaming (the
     routes behind FastAPI's stack; the hot routes check their bodies themselves)."""
 
-    def __init__(self, app, max_bytes: int) -> None:
+    def __init__(self, app, max_bytes: int, timeout: float = 10.0) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.timeout = timeout
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -146,10 +196,14 @@ class BodyLimit:
         except HTTPException as exc:
             return await send_problem(send, exc.status_code, exc.detail, path=route_path(scope))
         seen = 0
+        deadline = time.monotonic() + self.timeout
 
         async def limited():
             nonlocal seen
-            msg = await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError as exc:
+                raise _TooSlow from exc
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.max_bytes:
@@ -161,7 +215,14 @@ class BodyLimit:
         except _TooLarge:
             return await send_problem(send, 413, f"body exceeds {self.max_bytes} bytes",
                                       path=route_path(scope))  # fmt: skip
+        except _TooSlow:
+            return await send_problem(send, 408, "the request body did not arrive in time",
+                                      path=route_path(scope))  # fmt: skip
 
 
 class _TooLarge(Exception):
+    pass
+
+
+class _TooSlow(Exception):
     pass

@@ -21,6 +21,8 @@ from prometheus_client import (
 )
 
 OUTCOMES = ("in_distribution", "ood", "error")
+#: POST routes counted by name when shed (V2 infer as "infer", anything else as "other").
+SHED_ENDPOINTS = ("/v1/act", "/v1/score", "/admin/reload")
 #: Guard reasons -> decision outcome.
 OUTCOME_OF = {
     "in_distribution": "in_distribution",
@@ -92,9 +94,20 @@ class Metrics:
             "uaq_shift_alarms_total", "Episode-level shift alarms raised (CUSUM, latched).",
             registry=registry,
         )  # fmt: skip
+        self.shed_requests = Counter(
+            "uaq_requests_shed_total", "Requests answered 503 because max_in_flight were busy.",
+            ["endpoint"], registry=registry,
+        )  # fmt: skip
         # Children bound once: labels() takes a lock and a dict lookup on every call.
         self._decision = {o: self.decisions.labels(o) for o in OUTCOMES}
         self._request: dict[str, Histogram] = {}
+
+    def shed(self, path: str) -> None:
+        """Count one shed request; the label is the route, never the raw path (unbounded)."""
+        endpoint = (
+            path if path in SHED_ENDPOINTS else "infer" if path.endswith("/infer") else "other"
+        )
+        self.shed_requests.labels(endpoint).inc()
 
     def request_timer(self, endpoint: str) -> Histogram:
         child = self._request.get(endpoint)

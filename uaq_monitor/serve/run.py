@@ -65,7 +65,8 @@ def fresh_multiprocess_dir() -> None:
 def run_server(settings: Settings) -> None:
     fresh_multiprocess_dir()
     common = dict(host=settings.host, port=settings.port, log_level="warning",
-                  timeout_graceful_shutdown=graceful_timeout(settings))  # fmt: skip
+                  timeout_graceful_shutdown=graceful_timeout(settings),
+                  timeout_keep_alive=settings.keep_alive_seconds)  # fmt: skip
     if settings.workers > 1:
         os.environ["UAQ_SETTINGS_JSON"] = settings.model_dump_json()
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):

@@ -27,7 +27,11 @@ class Settings(BaseSettings):
     on_ood: Literal["fallback", "abstain"] = "abstain"
     fallback_action: int | None = Field(None, description="action taken on OOD states")
     max_batch: int = Field(1024, ge=1, description="observations per request at most")
-    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="request body limit")
+    max_body_bytes: int | None = Field(
+        None,
+        ge=1024,
+        description="request body limit (default: from the model, Settings.body_limit)",
+    )
     api_key: str | None = Field(None, description="bearer token required on /v1 and /v2")
     api_key_file: Path | None = Field(None, description="file holding the bearer token")
     admin_reload: bool = Field(False, description="enable POST /admin/reload (needs api_key)")
@@ -41,11 +45,26 @@ class Settings(BaseSettings):
         description="bearer token for /metrics (it shows the model hash, the threshold and "
         "the traffic); unset: /metrics is open, for the Prometheus scrape",
     )
+    max_in_flight: int = Field(
+        64, ge=1, description="POST requests inside the app at once; more get 503 + Retry-After"
+    )
+    body_timeout_seconds: float = Field(
+        10.0, gt=0, description="a request body must arrive within this; else 408"
+    )
+    keep_alive_seconds: float = Field(5.0, gt=0, description="idle keep-alive connections close")
     intra_op_threads: int = Field(1, ge=1)
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     workers: int = Field(1, ge=1)
     drain_seconds: float = Field(5.0, ge=0, description="grace for in-flight requests")
+
+    def body_limit(self, obs_size: int) -> int:
+        """``max_body_bytes``, or by default room for ``max_batch`` observations of
+        ``obs_size`` numbers in JSON (24 bytes a number, the longest a float32 prints) plus
+        64 KiB, at most 16 MiB. Bodies over 64 KiB are parsed off the event loop."""
+        if self.max_body_bytes is not None:
+            return self.max_body_bytes
+        return min(self.max_batch * obs_size * 24 + 64 * 1024, 16 * 1024 * 1024)
 
     def resolved_api_key(self) -> str | None:
         if self.api_key:

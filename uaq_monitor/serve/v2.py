@@ -34,6 +34,7 @@ from starlette.concurrency import run_in_threadpool
 from uaq_monitor import __version__
 from uaq_monitor.runtime.guard import Guard
 from uaq_monitor.serve import schemas as S
+from uaq_monitor.serve.asgi import THREAD_BYTES
 
 PREFIX = "/v2"
 HEADER_LENGTH = "inference-header-content-length"
@@ -46,8 +47,6 @@ DATATYPES: dict[str, np.dtype] = {
         "FP16": "f2", "FP32": "f4", "FP64": "f8",
     }.items()
 }  # fmt: skip
-#: Bodies larger than this are parsed and scored in a worker thread, off the event loop.
-THREAD_BYTES = 64 * 1024
 EXTENSIONS = ["binary_tensor_data"]
 
 
