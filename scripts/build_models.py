@@ -2,6 +2,7 @@
 
     python scripts/build_models.py            # all of them
     python scripts/build_models.py --only chain-energy-dqn
+    python scripts/build_models.py --only pong-energy-dqn   # extra atari; about an hour on CPU
 
 For each model: train (checkpoint under runs/bundled/NAME), export to models/NAME/model.onnx,
 calibrate at 95% TPR with 95% confidence on the states of greedy episodes with seeds
@@ -23,7 +24,12 @@ MODELS = {
                          episodes=20, ood="cartpole-diagonal"),
     "chain-energy-dqn": dict(algo="energy-dqn", env="uaq/Chain-v0", seed=0, steps=10_000,
                              episodes=100, ood="chain-outside"),
+    # The run of benchmarks/atari.py (its checkpoint in the cache is reused when it is there).
+    "pong-energy-dqn": dict(algo="energy-dqn", env="PongNoFrameskip-v4", seed=0,
+                            steps=200_000, learning_starts=20_000, episodes=10, atari=True),
 }  # fmt: skip
+#: The largest ONNX file bundled in the package.
+MAX_BUNDLED_BYTES = 8 * 1024 * 1024
 
 CARD = """# {name}
 
@@ -107,13 +113,108 @@ def build(name: str, spec: dict, root: Path) -> dict:
     return summary
 
 
+ATARI_CARD = """# {name}
+
+Energy-regularised DQN (ours) on `{env}`, trained by uaq-monitor {version} at a reduced
+budget: {steps:,} env steps ({frac:.0%} of the paper's 10M), learning_starts {ls:,}
+(paper: 100,000), seed {seed}; otherwise the paper's Table 3 Atari settings. It plays Pong
+badly at this budget (see the return): it is here to serve frame stacks through every path,
+not to play.
+
+| | |
+|---|---|
+| algorithm | `{algo}` (lambda = {reg_weight}, E_out = {e_out}) |
+| evaluation return (10 greedy whole games, seeds 1000..1009) | {ret:.1f} ± {ret_std:.1f} |
+| threshold (95% TPR, 95% confidence) | {threshold:.4f} ({rule}) |
+| held-out TPR | {heldout_tpr:.4f} on {heldout_n} states |
+| model SHA-256 | `{sha}` |
+
+Cross-game OOD detection (the paper's Table 1 protocol): ID states of the 10 evaluation games
+(at most 5,000) against 2,000 frame stacks of random play of each other game (seed 424242).
+
+| OOD game | FPR95 | AUROC | FPR at the threshold |
+|---|---|---|---|
+{rows}
+
+Input: float32 `[B, 4, 84, 84]`, the env's uint8 frames as numbers 0..255 (the graph divides
+by 255); the preprocessing of `uaq_monitor/envs/atari.py`. Rebuild:
+`python scripts/build_models.py --only {name}` (reuses the checkpoint of
+`python benchmarks/atari.py` in the cache when it is there). Calibration ID states: greedy
+games with seeds 0..{last_seed}.
+"""
+
+
+def build_atari(name: str, spec: dict, root: Path) -> dict:
+    import numpy as np
+
+    from uaq_monitor import __version__
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.envs.atari import GAMES, game_name
+    from uaq_monitor.evaluation import atari
+    from uaq_monitor.evaluation import calibrate as lib
+    from uaq_monitor.train import train
+    from uaq_monitor.train.checkpoint import load_checkpoint
+    from uaq_monitor.train.config import preset
+    from uaq_monitor.train.export import export_onnx
+
+    game = game_name(spec["env"])
+    ck = atari.CACHE / "runs" / atari.run_key(game, spec["algo"], spec["seed"], spec["steps"],
+                                              spec["learning_starts"])  # fmt: skip
+    config = preset(spec["algo"], spec["env"], seed=spec["seed"], total_steps=spec["steps"],
+                    learning_starts=spec["learning_starts"], checkpoint_every=25_000)  # fmt: skip
+    if not (ck / "config.json").is_file():
+        train(config, ck, progress=True, resume=True)
+    cfg, _, _ = load_checkpoint(ck)
+    out = root / "models" / name
+    out.mkdir(parents=True, exist_ok=True)
+    export_onnx(ck, out / "model.onnx")
+    size = (out / "model.onnx").stat().st_size
+    if size > MAX_BUNDLED_BYTES:
+        raise SystemExit(f"{name}: model.onnx is {size:,} bytes, over {MAX_BUNDLED_BYTES:,}")
+    art = load_artifact(out / "model.onnx")
+    id_states, source = lib.rollout_states(art, spec["env"], spec["episodes"], 0)
+    cal = lib.calibrate_model(art, id_states, source=source, heldout_fraction=0.2, seed=0)
+    cal.save(out / "calibration.json")
+    r = lib_rollout(art, spec["env"], 10, 1000)
+    states = r.states
+    if len(states) > 5000:
+        states = states[np.sort(np.random.default_rng(0).choice(len(states), 5000, False))]
+    rows, summary = [], {"name": name, "eval_return": r.mean_return, "size_bytes": size}
+    for other in GAMES:
+        if other == game:
+            continue
+        ev = lib.evaluate_model(art, cal, states, atari.ood_set(other, 2000))
+        rows.append(f"| {other} | {ev['fpr95']:.4f} | {ev['auroc']:.4f} | "
+                    f"{ev['fpr_at_threshold']:.4f} |")  # fmt: skip
+        summary[other] = {k: ev[k] for k in ("fpr95", "auroc", "fpr_at_threshold")}
+    rule = (f"episode-level, {cal.n_episodes} games" if cal.method == "episode"
+            else f"rank {cal.rank} of {cal.n} calibration states")  # fmt: skip
+    (out / "card.md").write_text(ATARI_CARD.format(
+        name=name, env=spec["env"], version=__version__, steps=spec["steps"],
+        frac=spec["steps"] / 10_000_000, ls=spec["learning_starts"], seed=spec["seed"],
+        algo=spec["algo"], reg_weight=cfg.reg_weight, e_out=cfg.e_out, ret=r.mean_return,
+        ret_std=r.std_return, threshold=cal.threshold, rule=rule,
+        heldout_tpr=cal.heldout["realised_tpr"], heldout_n=cal.heldout["n"], sha=art.sha256,
+        rows="\n".join(rows), last_seed=spec["episodes"] - 1,
+    ))  # fmt: skip
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+def lib_rollout(art, env_id: str, episodes: int, seed: int):
+    from uaq_monitor.envs.rollouts import rollout
+    from uaq_monitor.runtime.scoring import greedy_policy
+
+    return rollout(greedy_policy(art), env_id, episodes, seed)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", choices=sorted(MODELS), default=sorted(MODELS))
     a = ap.parse_args()
     root = Path(__file__).resolve().parents[1]
     for name in a.only:
-        build(name, MODELS[name], root)
+        (build_atari if MODELS[name].get("atari") else build)(name, MODELS[name], root)
 
 
 if __name__ == "__main__":

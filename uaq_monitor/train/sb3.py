@@ -20,7 +20,7 @@ Supported: ``DQN`` and sb3-contrib ``QRDQN`` with ``MlpPolicy`` (exported like `
 ``q_values``, ``energy``, ``action``), and ``A2C`` / ``PPO`` with ``MlpPolicy`` and a discrete
 action space (exported with ``logits``, ``action``, ``value`` = V(s) and ``neg_entropy`` =
 -H(pi(.|s)), the paper's baselines; ``value`` is the default score). Not supported: image
-policies (``CnnPolicy``; there is no Atari pipeline here yet), dict observations
+policies (``CnnPolicy``: the import of SB3's CNN is not written yet), dict observations
 (``MultiInputPolicy``), custom feature extractors, recurrent policies, continuous actions, and
 ``VecNormalize`` statistics (they live outside the zip; the graph takes raw observations).
 """
@@ -160,7 +160,8 @@ def _spaces(data: dict, path: Path, env_id: str | None):
     if dtype == np.uint8 or len(shape) == 3:
         raise ArtifactError(
             f"{path}: image observations {list(shape)} {dtype} are not supported yet "
-            "(CnnPolicy and SB3's Atari preprocessing need the Atari pipeline)"
+            "(importing SB3's CnnPolicy is not written yet; train with `uaq train` on the "
+            "Atari pipeline instead)"
         )
     n, start = int(str(act.get("n"))), int(str(act.get("start", "0")))
     if start != 0:
@@ -215,7 +216,8 @@ def read_sb3_zip(path: str | Path, env_id: str | None = None) -> Sb3Agent:
     kind = POLICIES.get((module, cls))
     if kind is None:
         hint = (
-            "image policies (CnnPolicy) need the Atari pipeline"
+            "importing image policies (CnnPolicy) is not written yet; train with `uaq train` "
+            "on the Atari pipeline instead"
             if "Cnn" in cls
             else "dict observations are not supported"
             if "MultiInput" in cls
