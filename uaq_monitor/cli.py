@@ -535,16 +535,25 @@ def serve(
 
     Example: `uaq serve --model model.onnx --calibration calibration.json --port 8000`
     """
-    from uaq_monitor.errors import DependencyNotInstalled
+    from uaq_monitor.errors import DependencyNotInstalled, UAQError
 
     try:
+        from pydantic import ValidationError
+
         from uaq_monitor.serve.run import run_server
         from uaq_monitor.serve.settings import Settings
     except (ImportError, DependencyNotInstalled) as exc:
         raise _fail(DependencyNotInstalled("fastapi/uvicorn", "serve")) from exc
     flags = dict(model=model, calibration=calibration, host=host, port=port, workers=workers,
                  on_ood=on_ood, fallback_action=fallback_action)  # fmt: skip
-    run_server(Settings(**{k: v for k, v in flags.items() if v is not None}))
+    try:
+        settings = Settings(**{k: v for k, v in flags.items() if v is not None})
+        run_server(settings, announce=lambda line: typer.echo(line, err=True))
+    except ValidationError as exc:
+        errors = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise _fail(UAQError(f"invalid setting: {errors}")) from exc
+    except (UAQError, OSError) as exc:  # a missing model, a mismatched pair, a busy port
+        raise _fail(exc) from exc
 
 
 def main() -> None:

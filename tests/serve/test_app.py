@@ -245,6 +245,31 @@ def test_a_reload_to_another_observation_shape_is_rejected(tmp_path):
         assert c.post("/admin/reload", headers=auth).status_code == 200  # asked for explicitly
 
 
+def test_scores_are_not_counted_as_decisions(client):
+    client.post("/v1/score", json={"observations": [ID, FAR]})
+    assert sample(client, "uaq_decisions_total", outcome="in_distribution") == 0.0
+    assert sample(client, "uaq_energy_count") == 2.0  # the energies are still observed
+    client.post("/v1/act", json={"observation": ID})
+    assert sample(client, "uaq_decisions_total", outcome="in_distribution") == 1.0
+
+
+def test_a_calibration_whose_threshold_is_not_a_number_is_a_409_on_reload(tmp_path):
+    import json as _json
+
+    model, cal = tmp_path / "model.onnx", tmp_path / "calibration.json"
+    model.write_bytes((bundled_dir() / "cartpole-energy-dqn" / "model.onnx").read_bytes())
+    good = (bundled_dir() / "cartpole-energy-dqn" / "calibration.json").read_text()
+    cal.write_text(good)
+    s = Settings(model=str(model), calibration=cal, api_key="k", admin_reload=True)
+    auth = {"Authorization": "Bearer k"}
+    with TestClient(create_app(s)) as c:
+        for bad in ("abc", None, [1.0], True):
+            cal.write_text(_json.dumps({**_json.loads(good), "threshold": bad}))
+            r = c.post("/admin/reload", headers=auth)
+            assert r.status_code == 409 and "not a finite number" in r.json()["detail"]
+        assert c.post("/v1/act", json={"observation": ID}, headers=auth).status_code == 200
+
+
 def test_metrics_can_require_their_own_token():
     with TestClient(create_app(Settings(api_key="k", metrics_api_key="m"))) as c:
         assert c.get("/metrics").status_code == 401
@@ -253,3 +278,28 @@ def test_metrics_can_require_their_own_token():
         assert r.status_code == 200 and "uaq_decisions_total" in r.text
     with TestClient(create_app(Settings(api_key="k"))) as c:
         assert c.get("/metrics").status_code == 200  # default: open for the scrape
+
+
+def test_a_reload_moves_the_energy_histogram_to_the_new_models_buckets(tmp_path):
+    from uaq_monitor.runtime.calibration import Calibration
+
+    model, cal = tmp_path / "model.onnx", tmp_path / "calibration.json"
+
+    def put(name):
+        model.write_bytes((bundled_dir() / name / "model.onnx").read_bytes())
+        cal.write_text((bundled_dir() / name / "calibration.json").read_text())
+
+    def edges(c) -> set[float]:
+        text = c.get("/metrics").text
+        return {float(line.split('le="')[1].split('"')[0]) for line in text.splitlines()
+                if line.startswith("uaq_energy_bucket") and "+Inf" not in line}  # fmt: skip
+
+    put("cartpole-energy-dqn")
+    s = Settings(model=str(model), calibration=cal, api_key="k", admin_reload=True)
+    with TestClient(create_app(s)) as c:
+        first = Calibration.load(cal).threshold
+        assert round(first, 6) in edges(c)
+        put("cartpole-dqn")
+        assert c.post("/admin/reload", headers={"Authorization": "Bearer k"}).status_code == 200
+        second = Calibration.load(cal).threshold
+        assert round(second, 6) in edges(c) and round(first, 6) not in edges(c)

@@ -20,6 +20,23 @@ def test_uaq_serve_alone_serves_the_bundled_model(tmp_path):
         assert "uaq_decisions_total" in request(base + "/metrics")[1]
     finally:
         stop(proc)
+    out = proc.stdout.read().decode()
+    assert f"serving cartpole-energy-dqn on {base} (1 worker)" in out  # the address, once
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--model", "/nowhere/model.onnx"], "error: no model at '/nowhere/model.onnx'"),
+    (["--port", "99999"], "error: invalid setting: port"),
+    (["--workers", "2", "--model", "/nowhere/model.onnx"], "error: no model at"),
+])  # fmt: skip
+def test_uaq_serve_start_up_failures_are_one_line(args, message):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "uaq_monitor.cli", "serve", *args],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith(message) and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_sigterm_drains_before_stopping(tmp_path):
@@ -85,5 +102,43 @@ def test_sighup_reloads_and_a_bad_pair_keeps_the_old_one(tmp_path):
         while served_sha(base) == first and time.monotonic() < deadline:
             time.sleep(0.2)
         assert served_sha(base) != first
+    finally:
+        stop(proc)
+
+
+@pytest.mark.slow
+def test_two_workers_report_only_the_model_they_serve_after_a_reload(tmp_path):
+    from uaq_monitor.artifact import bundled_dir
+
+    model, cal, prom = tmp_path / "model.onnx", tmp_path / "calibration.json", tmp_path / "prom"
+    prom.mkdir()
+
+    def put(name):
+        model.write_bytes((bundled_dir() / name / "model.onnx").read_bytes())
+        cal.write_text((bundled_dir() / name / "calibration.json").read_text())
+
+    def served(base):  # sha256 -> value of the uaq_model_info rows, summed over workers
+        rows: dict[str, float] = {}
+        for line in request(base + "/metrics")[1].splitlines():
+            if line.startswith("uaq_model_info{"):
+                sha = line.split('sha256="')[1].split('"')[0]
+                rows[sha] = rows.get(sha, 0.0) + float(line.split()[-1])
+        return rows
+
+    put("cartpole-energy-dqn")
+    proc, base = start(tmp_path, "--model", str(model), "--calibration", str(cal),
+                       "--workers", "2", env={"PROMETHEUS_MULTIPROC_DIR": str(prom)})  # fmt: skip
+    try:
+        first = json.loads(request(base + "/v1/act", {"observation": ID})[1])["model"]["sha256"]
+        assert served(base) == {first: 2.0}  # one row per worker
+        put("cartpole-dqn")
+        proc.send_signal(signal.SIGHUP)  # uvicorn's supervisor restarts the workers
+        deadline, rows = time.monotonic() + 20, {}
+        while time.monotonic() < deadline:
+            rows = served(base) if request(base + "/readyz")[0] == 200 else {}
+            if rows and rows.get(first, 0.0) == 0.0 and sum(rows.values()) == 2.0:
+                break
+            time.sleep(0.3)
+        assert rows.get(first, 0.0) == 0.0 and sum(rows.values()) == 2.0, rows
     finally:
         stop(proc)

@@ -216,8 +216,9 @@ class Calibration:
             cal = cls(**fields)
         except TypeError as exc:
             raise CalibrationError(f"{p}: malformed calibration: {exc}") from exc
-        if not math.isfinite(float(cal.threshold)):
-            raise CalibrationError(f"{p}: threshold {cal.threshold!r} is not finite")
+        t = cal.threshold
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+            raise CalibrationError(f"{p}: threshold {t!r} is not a finite number")
         return cal
 
     def check_model(self, sha256: str, name: str = "") -> None:

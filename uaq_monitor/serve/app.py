@@ -84,9 +84,11 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     def install(guard: Guard) -> None:
         cal = guard.calibration
+        buckets = energy_buckets(cal.id_quantiles if cal else None, guard.threshold)
         if state.metrics is None:
-            buckets = energy_buckets(cal.id_quantiles if cal else None, guard.threshold)
             state.metrics = Metrics(registry, buckets)
+        else:
+            state.metrics.rebucket(buckets)
         state.metrics.set_model(
             guard.artifact.summary(), guard.threshold, cal.tpr_target if cal else None
         )
@@ -197,8 +199,9 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     v1 = APIRouter(prefix="/v1", tags=["v1"])
 
     def _guarded(body: bytes, authorization: str | None, batched_answer, one_answer,
-                 allow_previous: bool = False):  # fmt: skip
-        """The hot requests: token, body, the serving guard, the decision(s), the metrics.
+                 allow_previous: bool = False, decisions: bool = True):  # fmt: skip
+        """The hot requests: token, body, the serving guard, the decision(s), the metrics
+        (``decisions=False``, /v1/score: the energies only, no decision counted).
         Returns ``*_answer(decision(s), transition score or None)``, the serving guard's
         pre-encoded JSON tail (threshold and model) and the start time."""
         t0 = time.perf_counter()
@@ -218,7 +221,10 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             transition = _transition(guard, previous, x)
             m.observe_transition(transition)
         m.inference_seconds.observe(time.perf_counter() - t1)
-        (m.observe if batched else m.observe_one)(d.reason, d.energy, d.fallback_used)
+        if decisions:
+            (m.observe if batched else m.observe_one)(d.reason, d.energy, d.fallback_used)
+        else:
+            m.observe_energies(d.energy if batched else [d.energy])
         head = batched_answer(d) if batched else one_answer(d, transition)
         return head, state.tails[guard.artifact.sha256], t0
 
@@ -288,7 +294,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     def hot_score(body: bytes, authorization: str | None) -> bytes:
         energies, tail, t0 = _guarded(
             body, authorization, lambda b: [_finite(e) for e in b.energy.tolist()],
-            lambda d, _: [_finite(d.energy)],
+            lambda d, _: [_finite(d.energy)], decisions=False,
         )  # fmt: skip
         out = b'{"energies": ' + json.dumps(energies).encode() + tail
         state.metrics.request_timer("/v1/score").observe(time.perf_counter() - t0)

@@ -61,10 +61,8 @@ class Metrics:
         self.fallbacks = Counter(
             "uaq_fallbacks_total", "OOD decisions that executed the fallback.", registry=registry
         )
-        self.energy = Histogram(
-            "uaq_energy", "OOD score (energy) of scored observations; higher = ID.",
-            buckets=buckets, registry=registry,
-        )  # fmt: skip
+        self.buckets = tuple(buckets)
+        self.energy = self._energy_histogram(self.buckets)
         self.threshold = Gauge(
             "uaq_threshold", "Calibrated OOD threshold.", registry=registry,
             multiprocess_mode="mostrecent",
@@ -81,10 +79,13 @@ class Metrics:
             "uaq_inference_duration_seconds", "Guard call latency.", buckets=LATENCY_BUCKETS,
             registry=registry,
         )  # fmt: skip
+        # One row per live worker (label pid in multiprocess mode): during a rollout or
+        # after a reload each worker says what it serves; a model it stopped serving is 0.
         self.model_info = Gauge(
-            "uaq_model_info", "The served model (value 1).", ["name", "sha256", "algorithm"],
-            registry=registry, multiprocess_mode="mostrecent",
+            "uaq_model_info", "The served model (value 1; 0 = served before a reload).",
+            ["name", "sha256", "algorithm"], registry=registry, multiprocess_mode="liveall",
         )  # fmt: skip
+        self._model_labels: tuple[str, str, str] | None = None
         self.transition = Histogram(
             "uaq_transition_score",
             "Transition score of observed transitions (dynamics model); higher = nominal.",
@@ -101,6 +102,24 @@ class Metrics:
         # Children bound once: labels() takes a lock and a dict lookup on every call.
         self._decision = {o: self.decisions.labels(o) for o in OUTCOMES}
         self._request: dict[str, Histogram] = {}
+
+    def _energy_histogram(self, buckets: tuple[float, ...]) -> Histogram:
+        return Histogram(
+            "uaq_energy", "OOD score (energy) of scored observations; higher = ID.",
+            buckets=buckets, registry=self.registry,
+        )  # fmt: skip
+
+    def rebucket(self, buckets: tuple[float, ...]) -> None:
+        """After a reload to a model with other energy quantiles: a new ``uaq_energy`` with the
+        new model's buckets (its counts start at 0; Prometheus sees a counter reset). Not in
+        multiprocess mode: prometheus-client sums every worker's file, the dead ones' too, so
+        after a SIGHUP (new workers, the new model's buckets) ``uaq_energy`` shows both
+        models' edges until the server restarts (README, Metrics)."""
+        buckets = tuple(buckets)
+        if buckets == self.buckets or multiprocess_dir():
+            return
+        self.registry.unregister(self.energy)
+        self.buckets, self.energy = buckets, self._energy_histogram(buckets)
 
     def shed(self, path: str) -> None:
         """Count one shed request; the label is the route, never the raw path (unbounded)."""
@@ -127,8 +146,12 @@ class Metrics:
         return m
 
     def set_model(self, summary: dict, threshold: float, tpr_target: float | None) -> None:
-        self.model_info.clear()
-        self.model_info.labels(summary["name"], summary["sha256"], summary["algorithm"]).set(1)
+        labels = (summary["name"], summary["sha256"], summary["algorithm"])
+        if self._model_labels is not None and self._model_labels != labels:
+            # multiprocess mode cannot remove a label set: the old row stays, at 0
+            self.model_info.labels(*self._model_labels).set(0)
+        self._model_labels = labels
+        self.model_info.labels(*labels).set(1)
         self.threshold.set(threshold)
         if tpr_target is not None:
             self.tpr_target.set(tpr_target)
@@ -157,8 +180,38 @@ class Metrics:
         n_fb = int(np.count_nonzero(fallback_used))
         if n_fb:
             self.fallbacks.inc(n_fb)
+        self.observe_energies(energies)
+
+    def observe_energies(self, energies) -> None:
+        """The energy histogram alone (scores that were not decisions: /v1/score)."""
         e = np.asarray(energies, dtype=np.float64)
         observe_many(self.energy, e[np.isfinite(e)])
+
+
+def reap_dead_workers() -> None:
+    """In multiprocess mode, drop the live gauges of worker processes that are gone (uvicorn's
+    supervisor replaces every worker on SIGHUP), so that ``uaq_model_info`` lists the live
+    workers only; run at each scrape. prometheus-client leaves this to the server
+    (``mark_process_dead``)."""
+    path = multiprocess_dir()
+    if not path or not os.path.isdir(path):
+        return
+    for name in os.listdir(path):
+        if not (name.startswith("gauge_live") and name.endswith(".db")):
+            continue
+        pid = name.removesuffix(".db").rsplit("_", 1)[-1]
+        if pid.isdigit() and not _alive(int(pid)):
+            multiprocess.mark_process_dead(int(pid), path)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def observe_many(hist: Histogram, values: np.ndarray) -> None:
@@ -190,6 +243,7 @@ def multiprocess_dir() -> str | None:
 def render(registry: CollectorRegistry) -> bytes:
     """The exposition text: this registry, or every worker's values in multiprocess mode."""
     if multiprocess_dir():
+        reap_dead_workers()  # uvicorn replaces workers (SIGHUP) without telling anyone
         merged = CollectorRegistry()
         multiprocess.MultiProcessCollector(merged)
         return generate_latest(merged)

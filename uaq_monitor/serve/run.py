@@ -62,12 +62,21 @@ def fresh_multiprocess_dir() -> None:
                 os.unlink(os.path.join(path, name))
 
 
-def run_server(settings: Settings) -> None:
+def run_server(settings: Settings, announce=None) -> None:
+    """Serve until stopped; ``announce(line)`` is told the address once the model loaded (a
+    bad model or calibration raises before anything listens)."""
     fresh_multiprocess_dir()
+    say = announce or (lambda line: None)
+    where = (f"uaq-monitor serving {settings.model} on http://{settings.host}:{settings.port} "
+             f"({settings.workers} worker{'s' if settings.workers > 1 else ''})")  # fmt: skip
     common = dict(host=settings.host, port=settings.port, log_level="warning",
                   timeout_graceful_shutdown=graceful_timeout(settings),
                   timeout_keep_alive=settings.keep_alive_seconds)  # fmt: skip
     if settings.workers > 1:
+        from uaq_monitor.serve.app import load_guard
+
+        load_guard(settings)  # fail here, with one error, not in every worker
+        say(where)
         os.environ["UAQ_SETTINGS_JSON"] = settings.model_dump_json()
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="uaq-prom-")
@@ -76,5 +85,6 @@ def run_server(settings: Settings) -> None:
     from uaq_monitor.serve.app import create_app
 
     app = create_app(settings)
+    say(where)
     server = _DrainingServer(uvicorn.Config(app, **common), app, settings.drain_seconds)
     server.run()
