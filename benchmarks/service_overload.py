@@ -1,0 +1,203 @@
+"""Overload: `uaq serve` at twice its capacity, with and without load shedding (max_in_flight).
+
+    python benchmarks/service_overload.py --seconds 60 --batch 64 --caps 100000 64 16
+
+One worker on a free loopback port per setting. First the capacity: closed-loop requests of
+``--batch`` observations on 16 keep-alive connections for 10 s (requests/s). Then an open-loop
+load at ``--factor`` x that rate for ``--seconds``: requests are *scheduled* at a fixed rate
+and sent on a pool of keep-alive connections (a new connection opens when all are busy), and
+each latency is measured from the scheduled send time, so a server that falls behind cannot
+hide it (coordinated omission). The client is asyncio on raw sockets, in this process; with
+batches of 64 observations per request the server, not the client, is the bottleneck on this
+machine. Reports, per ``max_in_flight`` (100000 = no shedding, the old behaviour): accepted
+requests/s, their p50 / p99 latency, the 503s and their p99 latency, and socket errors.
+Targets at 2x: accepted p99 <= 50 ms, the rest 503 quickly, 0 socket errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+from report import emit
+
+ID = [0.01, 0.1, -0.02, 0.05]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(cap: int) -> tuple[subprocess.Popen, int]:
+    port = free_port()
+    env = {**os.environ, "UAQ_MAX_IN_FLIGHT": str(cap)}
+    proc = subprocess.Popen([sys.executable, "-m", "uaq_monitor.cli", "serve", "--port",
+                             str(port)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=1):
+                return proc, port
+        except OSError:
+            time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("uaq serve did not become ready")
+
+
+class Conn:
+    """One keep-alive HTTP/1.1 connection; ``request`` returns the status."""
+
+    def __init__(self, reader, writer) -> None:
+        self.reader, self.writer = reader, writer
+
+    @classmethod
+    async def open(cls, port: int) -> Conn:
+        return cls(*await asyncio.open_connection("127.0.0.1", port))
+
+    async def request(self, raw: bytes) -> int:
+        self.writer.write(raw)
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        lines = head.split(b"\r\n")
+        status = int(lines[0].split()[1])
+        length = next(int(v) for k, _, v in (ln.partition(b": ") for ln in lines[1:])
+                      if k.lower() == b"content-length")  # fmt: skip
+        await self.reader.readexactly(length)
+        return status
+
+
+def request_bytes(batch: int) -> bytes:
+    body = json.dumps({"observations": [ID] * batch}).encode()
+    return (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b"Content-Length: %d\r\n\r\n%s" % (len(body), body))  # fmt: skip
+
+
+async def capacity(port: int, raw: bytes, seconds: float, connections: int = 16) -> float:
+    done = 0
+    stop = time.perf_counter() + seconds
+
+    async def loop():
+        nonlocal done
+        c = await Conn.open(port)
+        while time.perf_counter() < stop:
+            if await c.request(raw) == 200:
+                done += 1
+        c.writer.close()
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(loop() for _ in range(connections)))
+    return done / (time.perf_counter() - t0)
+
+
+async def paced(port: int, raw: bytes, rate: float, seconds: float) -> dict:
+    idle: list[Conn] = []
+    lat: dict[int, list[float]] = {}
+    errors = 0
+    opened = 0
+    tasks = set()
+    start = time.perf_counter() + 0.2
+
+    async def one(scheduled: float) -> None:
+        nonlocal errors, opened
+        try:
+            if idle:
+                c = idle.pop()
+            else:
+                c = await Conn.open(port)
+                opened += 1
+            status = await c.request(raw)
+            lat.setdefault(status, []).append(time.perf_counter() - scheduled)
+            idle.append(c)
+        except (OSError, asyncio.IncompleteReadError, ValueError, StopIteration):
+            errors += 1
+
+    n = int(rate * seconds)
+    for i in range(n):
+        scheduled = start + i / rate
+        delay = scheduled - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        t = asyncio.create_task(one(scheduled))
+        tasks.add(t)
+        t.add_done_callback(tasks.discard)
+    await asyncio.gather(*tasks)
+    for c in idle:
+        c.writer.close()
+    wall = time.perf_counter() - start
+
+    def q(status: int, p: float) -> float | None:
+        v = lat.get(status)
+        return None if not v else float(np.percentile(v, p) * 1000)
+
+    return {
+        "offered_rps": rate,
+        "sent": n,
+        "ok_rps": len(lat.get(200, [])) / wall,
+        "ok": len(lat.get(200, [])),
+        "p50_ms": q(200, 50),
+        "p99_ms": q(200, 99),
+        "shed": len(lat.get(503, [])),
+        "shed_p99_ms": q(503, 99),
+        "other": sum(len(v) for k, v in lat.items() if k not in (200, 503)),
+        "errors": errors,
+        "connections": opened,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--factor", type=float, default=2.0)
+    ap.add_argument("--caps", type=int, nargs="+", default=[100_000, 64, 16])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    raw = request_bytes(args.batch)
+    rows = []
+    for cap in args.caps:
+        proc, port = start(cap)
+        try:
+            cap_rps = asyncio.run(capacity(port, raw, 10))
+            r = asyncio.run(paced(port, raw, args.factor * cap_rps, args.seconds))
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+        rows.append({"max_in_flight": cap, "capacity_rps": cap_rps, **r})
+        print(json.dumps(rows[-1]), flush=True)
+
+    def f(v, fmt=".1f"):
+        return "-" if v is None else format(v, fmt)
+
+    lines = [
+        f"# Overload: `uaq serve` (one worker) at {args.factor:g}x capacity for "
+        f"{args.seconds:g} s, {args.batch} observations per request",
+        "",
+        f"Produced by `python benchmarks/service_overload.py --seconds {args.seconds:g} "
+        f"--batch {args.batch} --caps {' '.join(map(str, args.caps))}`. Latency from the "
+        "scheduled send time (open loop). max_in_flight 100000 = no shedding.",
+        "",
+        "| max_in_flight | capacity req/s | offered req/s | accepted req/s | accepted p50 / p99 "
+        "ms | 503s | 503 p99 ms | socket errors | connections |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['max_in_flight']} | {r['capacity_rps']:.0f} | {r['offered_rps']:.0f} | "
+            f"{r['ok_rps']:.0f} | {f(r['p50_ms'])} / {f(r['p99_ms'])} | {r['shed']} | "
+            f"{f(r['shed_p99_ms'])} | {r['errors']} | {r['connections']} |"
+        )
+    emit("\n".join(lines) + "\n", args.out)
+
+
+if __name__ == "__main__":
+    main()
