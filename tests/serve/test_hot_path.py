@@ -11,9 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from prometheus_client import CollectorRegistry, Histogram
 
+from uaq_monitor.errors import ObservationError
 from uaq_monitor.serve import Settings, create_app
 from uaq_monitor.serve.metrics import observe_many
-from uaq_monitor.serve.schemas import ObservationInputError, _to_array_exact, to_array
+from uaq_monitor.serve.schemas import _to_array_exact, to_array
 
 ID = [0.0, 0.1, 0.0, 0.0]
 JSON_ATOMS = st.one_of(
@@ -26,7 +27,7 @@ JSON_VALUES = st.recursive(JSON_ATOMS, lambda kids: st.lists(kids, max_size=5), 
 def _outcome(f, value, shape, batched):
     try:
         return f(value, shape, batched)
-    except ObservationInputError as exc:
+    except ObservationError as exc:
         return exc
 
 
@@ -38,7 +39,7 @@ def test_fast_conversion_agrees_with_the_exact_one(value, batched, width):
     fast, exact = _outcome(to_array, value, shape, batched), _outcome(_to_array_exact, value,
                                                                       shape, batched)  # fmt: skip
     if isinstance(exact, Exception):
-        assert isinstance(fast, ObservationInputError) and str(fast) == str(exact)
+        assert isinstance(fast, ObservationError) and str(fast) == str(exact)
     else:
         assert fast.dtype == np.float32 and fast.shape == exact.shape
         np.testing.assert_array_equal(fast, exact)  # NaN == NaN here

@@ -29,7 +29,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from uaq_monitor import __version__
 from uaq_monitor.errors import ConfigError
-from uaq_monitor.runtime.guard import Guard
+from uaq_monitor.runtime.guard import BatchDecision, Guard
 from uaq_monitor.serve import schemas as S
 from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp, problem_body
 from uaq_monitor.serve.metrics import Metrics, energy_buckets, render
@@ -247,46 +247,15 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     def _finite(e: float) -> float | None:
         return e if math.isfinite(e) else None
 
-    def _decision_dict(d) -> dict:
-        return {
-            "action": d.action,
-            "requested_action": d.requested_action,
-            "energy": _finite(d.energy),
-            "in_distribution": d.in_distribution,
-            "fallback_used": d.fallback_used,
-            "reason": d.reason,
-        }
-
-    def _batch_dicts(b) -> list[dict]:
-        cols = zip(
-            b.action.tolist(),
-            b.requested_action.tolist(),
-            b.energy.tolist(),
-            b.in_distribution.tolist(),
-            b.fallback_used.tolist(),
-            b.reason.tolist(),
-            strict=True,
-        )
-        return [
-            {
-                "action": None if a < 0 else a,
-                "requested_action": None if r < 0 else r,
-                "energy": _finite(e),
-                "in_distribution": i,
-                "fallback_used": f,
-                "reason": why,
-            }
-            for a, r, e, i, f, why in cols
-        ]
-
     def _one_act(d, transition) -> list[dict]:
-        out = _decision_dict(d)
+        out = d.to_json()
         if transition is not _NO_PREVIOUS:  # the key only where the client sent 'previous'
             out["transition_score"] = transition
         return [out]
 
     def hot_act(body: bytes, authorization: str | None) -> bytes:
-        decisions, tail, t0 = _guarded(body, authorization, _batch_dicts, _one_act, True)
+        decisions, tail, t0 = _guarded(body, authorization, BatchDecision.to_json, _one_act,
+                                       True)  # fmt: skip
         out = b'{"decisions": ' + json.dumps(decisions).encode() + tail
         state.metrics.request_timer("/v1/act").observe(time.perf_counter() - t0)
         return out

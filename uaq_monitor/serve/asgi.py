@@ -28,13 +28,11 @@ from fastapi import FastAPI
 from starlette.exceptions import HTTPException
 
 from uaq_monitor.errors import ArtifactError, CalibrationError, ConfigError, ObservationError
-from uaq_monitor.serve.schemas import ObservationInputError
 
 log = logging.getLogger("uaq_monitor.serve")
 
 #: Exceptions -> HTTP status. Anything else is a server fault (500), never client input.
 ERROR_STATUS: dict[type[Exception], int] = {
-    ObservationInputError: 422,
     ObservationError: 422,
     ArtifactError: 409,
     CalibrationError: 409,

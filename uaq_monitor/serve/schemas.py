@@ -11,9 +11,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from pydantic import BaseModel, Field
 
-
-class ObservationInputError(ValueError):
-    """An observation is not a nested list of numbers of the model's shape."""
+from uaq_monitor.errors import ObservationError
 
 
 def _flatten(value: Any, depth: int, out: list[float]) -> tuple[int, ...]:
@@ -22,17 +20,17 @@ def _flatten(value: Any, depth: int, out: list[float]) -> tuple[int, ...]:
             out.append(math.nan)
             return ()
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ObservationInputError(f"components must be numbers or null, got {value!r:.40}")
+            raise ObservationError(f"components must be numbers or null, got {value!r:.40}")
         try:
             out.append(float(value))
         except OverflowError:  # an int beyond float64
             out.append(math.inf if value > 0 else -math.inf)
         return ()
     if not isinstance(value, list):
-        raise ObservationInputError(f"expected a nested list of depth {depth}, got {value!r:.40}")
+        raise ObservationError(f"expected a nested list of depth {depth}, got {value!r:.40}")
     shapes = {_flatten(v, depth - 1, out) for v in value}
     if len(shapes) > 1:
-        raise ObservationInputError("ragged observation: sub-lists differ in length")
+        raise ObservationError("ragged observation: sub-lists differ in length")
     return (len(value), *(shapes.pop() if shapes else ()))
 
 
@@ -76,7 +74,7 @@ def _to_array_exact(value: Any, shape: tuple[int, ...], batched: bool) -> np.nda
         return np.zeros((0, *shape), np.float32)
     if got != want:
         what = "observations" if batched else "observation"
-        raise ObservationInputError(
+        raise ObservationError(
             f"{what} must have shape {list(want if not batched else ['B', *shape])}, "
             f"got {list(got)}"
         )
@@ -105,31 +103,31 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
     try:
         obj = json.loads(raw)
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError
-        raise ObservationInputError(f"malformed JSON: {exc}") from exc
+        raise ObservationError(f"malformed JSON: {exc}") from exc
     if not isinstance(obj, dict):
-        raise ObservationInputError('body must be a JSON object: {"observation": [...]}')
+        raise ObservationError('body must be a JSON object: {"observation": [...]}')
     fields = ACT_FIELDS | {PREVIOUS} if allow_previous else ACT_FIELDS
     if not fields.issuperset(obj):
         extra = sorted(set(obj) - fields)
-        raise ObservationInputError(
+        raise ObservationError(
             f"unknown field(s) {extra}; give exactly one of 'observation' or 'observations'"
         )
     one, many = obj.get("observation"), obj.get("observations")
     if (one is None) == (many is None):
-        raise ObservationInputError("give exactly one of 'observation' or 'observations'")
+        raise ObservationError("give exactly one of 'observation' or 'observations'")
     prev = obj.get(PREVIOUS)
     if prev is None:
         return (one, False, None) if many is None else (many, True, None)
     if many is not None:
-        raise ObservationInputError("'previous' goes with one 'observation', not a batch")
+        raise ObservationError("'previous' goes with one 'observation', not a batch")
     if not isinstance(prev, dict) or set(prev) != {"observation", "action"}:
-        raise ObservationInputError(
+        raise ObservationError(
             '\'previous\' must be {"observation": [...], "action": int}: the observation '
             "before this one and the action executed on it"
         )
     action = prev["action"]
     if not isinstance(action, int) or isinstance(action, bool):
-        raise ObservationInputError(f"'previous.action' must be an integer, got {action!r}")
+        raise ObservationError(f"'previous.action' must be an integer, got {action!r}")
     return one, False, Previous(prev["observation"], action)
 
 
