@@ -21,6 +21,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
@@ -256,7 +257,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     def hot_act(body: bytes, authorization: str | None) -> bytes:
         decisions, tail, t0 = _guarded(body, authorization, BatchDecision.to_json, _one_act,
                                        True)  # fmt: skip
-        out = b'{"decisions": ' + json.dumps(decisions).encode() + tail
+        out = b'{"decisions": ' + orjson.dumps(decisions) + tail
         state.metrics.request_timer("/v1/act").observe(time.perf_counter() - t0)
         return out
 
@@ -265,7 +266,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
             body, authorization, lambda b: [_finite(e) for e in b.energy.tolist()],
             lambda d, _: [_finite(d.energy)], decisions=False,
         )  # fmt: skip
-        out = b'{"energies": ' + json.dumps(energies).encode() + tail
+        out = b'{"energies": ' + orjson.dumps(energies) + tail
         state.metrics.request_timer("/v1/score").observe(time.perf_counter() - t0)
         return out
 

@@ -27,6 +27,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
@@ -142,7 +143,7 @@ def encode_response(head: dict[str, Any], tensors: list[tuple[str, str, np.ndarr
             t["data"] = [None if isinstance(v, float) and not math.isfinite(v) else v
                          for v in arr.reshape(-1).tolist()]  # fmt: skip
         outputs.append(t)
-    body = json.dumps({**head, "outputs": outputs}).encode()
+    body = orjson.dumps({**head, "outputs": outputs})
     if not chunks:
         return Response(body, media_type="application/json")
     return Response(body + b"".join(chunks), media_type="application/octet-stream",
