@@ -56,17 +56,30 @@ def load_guard(settings: Settings) -> Guard:
     )
 
 
+@dataclass(frozen=True)
+class Served:
+    """The served model: the guard with the parts of every response that follow from it (the
+    "model" object, the pre-encoded JSON end of /v1 responses). A reload swaps the whole
+    object in one assignment, so a request that took it answers from one pair throughout."""
+
+    guard: Guard
+    ref: dict
+    tail: bytes
+
+
 @dataclass
 class State:
-    """What the app serves; ``guard`` is replaced atomically on reload."""
+    """What the app serves (``served``, replaced in one step on reload) and its metrics."""
 
     settings: Settings
-    guard: Guard | None = None
+    served: Served | None = None
     metrics: Metrics | None = None
-    refs: dict = field(default_factory=dict)  # model sha256 -> the "model" object of responses
-    tails: dict = field(default_factory=dict)  # model sha256 -> the JSON end of /v1 responses
     draining: bool = False
     reload_lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def guard(self) -> Guard | None:
+        return None if self.served is None else self.served.guard
 
 
 def _model_ref(guard: Guard) -> S.ModelRef:
@@ -93,12 +106,9 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         state.metrics.set_model(
             guard.artifact.summary(), guard.threshold, cal.tpr_target if cal else None
         )
-        # One assignment swaps the pair: a request that took the old guard answers with the
-        # old guard's threshold and model reference throughout.
-        ref = state.refs[guard.artifact.sha256] = _model_ref(guard).model_dump()
+        ref = _model_ref(guard).model_dump()
         tail = f', "threshold": {json.dumps(guard.threshold)}, "model": {json.dumps(ref)}}}'
-        state.tails[guard.artifact.sha256] = tail.encode()
-        state.guard = guard
+        state.served = Served(guard, ref, tail.encode())
 
     # Load before serving: a bad model or calibration fails the start, not every request.
     install(load_guard(settings))
@@ -190,10 +200,14 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     def authorize(request: Request) -> None:
         authorize_header(request.headers.get("authorization"))
 
-    def current_guard() -> Guard:
-        if state.guard is None:
+    def current() -> Served:
+        served = state.served
+        if served is None:
             raise HTTPException(503, "model not loaded")
-        return state.guard
+        return served
+
+    def current_guard() -> Guard:
+        return current().guard
 
     # --- /v1 ----------------------------------------------------------------------------
 
@@ -208,7 +222,8 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         t0 = time.perf_counter()
         authorize_header(authorization)
         value, batched, previous = S.parse_act(body, allow_previous)
-        guard = current_guard()
+        served = current()
+        guard = served.guard
         if batched and isinstance(value, list) and len(value) > settings.max_batch:
             raise HTTPException(
                 413, f"batch of {len(value)} exceeds max_batch {settings.max_batch}"
@@ -227,7 +242,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         else:
             m.observe_energies(d.energy if batched else [d.energy])
         head = batched_answer(d) if batched else one_answer(d, transition)
-        return head, state.tails[guard.artifact.sha256], t0
+        return head, served.tail, t0
 
     def _transition(guard: Guard, previous: S.Previous, x: np.ndarray) -> float | None:
         """The transition score of previous -> x; a 422 when the served calibration has no
@@ -304,10 +319,10 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     @v1.get("/models", dependencies=[Depends(authorize)])
     def models() -> dict:
         """The served model's metadata and calibration summary."""
-        guard = current_guard()
-        cal = guard.calibration
+        served = current()
+        guard, cal = served.guard, served.guard.calibration
         return {
-            "model": state.refs[guard.artifact.sha256],
+            "model": served.ref,
             "metadata": guard.artifact.metadata,
             "threshold": guard.threshold,
             "on_ood": guard.on_ood,
