@@ -117,9 +117,10 @@ ATARI_CARD = """# {name}
 
 Energy-regularised DQN (ours) on `{env}`, trained by uaq-monitor {version} at a reduced
 budget: {steps:,} env steps ({frac:.0%} of the paper's 10M), learning_starts {ls:,}
-(paper: 100,000), seed {seed}; otherwise the paper's Table 3 Atari settings. It plays Pong
-badly at this budget (see the return): it is here to serve frame stacks through every path,
-not to play.
+(paper: 100,000), seed {seed}; otherwise the paper's Table 3 Atari settings. At this budget
+it has barely started to learn the game (see the return; the paper's agents score about 20):
+it is here to serve frame stacks through every path, and its detection numbers describe a
+2%-budget agent.
 
 | | |
 |---|---|
@@ -132,8 +133,8 @@ not to play.
 Cross-game OOD detection (the paper's Table 1 protocol): ID states of the 10 evaluation games
 (at most 5,000) against 2,000 frame stacks of random play of each other game (seed 424242).
 
-| OOD game | FPR95 | AUROC | FPR at the threshold |
-|---|---|---|---|
+| OOD game | FPR95 | AUROC | FPR at the threshold | paper, 10M steps (FPR95 / AUROC) |
+|---|---|---|---|---|
 {rows}
 
 Input: float32 `[B, 4, 84, 84]`, the env's uint8 frames as numbers 0..255 (the graph divides
@@ -184,8 +185,10 @@ def build_atari(name: str, spec: dict, root: Path) -> dict:
         if other == game:
             continue
         ev = lib.evaluate_model(art, cal, states, atari.ood_set(other, 2000))
+        paper = atari.paper_pair(game, spec["algo"], other)
+        ref = "-" if paper is None else f"{paper[0] / 100:.4f} / {paper[1] / 100:.4f}"
         rows.append(f"| {other} | {ev['fpr95']:.4f} | {ev['auroc']:.4f} | "
-                    f"{ev['fpr_at_threshold']:.4f} |")  # fmt: skip
+                    f"{ev['fpr_at_threshold']:.4f} | {ref} |")  # fmt: skip
         summary[other] = {k: ev[k] for k in ("fpr95", "auroc", "fpr_at_threshold")}
     rule = (f"episode-level, {cal.n_episodes} games" if cal.method == "episode"
             else f"rank {cal.rank} of {cal.n} calibration states")  # fmt: skip

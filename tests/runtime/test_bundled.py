@@ -7,7 +7,7 @@ from uaq_monitor import Guard
 from uaq_monitor.artifact import bundled_dir, bundled_models, load_artifact
 from uaq_monitor.runtime.calibration import Calibration
 
-EXPECTED = {"cartpole-energy-dqn", "cartpole-dqn", "chain-energy-dqn"}
+EXPECTED = {"cartpole-energy-dqn", "cartpole-dqn", "chain-energy-dqn", "pong-energy-dqn"}
 
 
 def test_bundled_models_ship_with_card_and_paired_calibration():

@@ -267,3 +267,14 @@ def test_calibrate_on_atari_rollouts(pong_onnx, tmp_path):
     assert guard.new_alarm() is not None  # the energy CUSUM, from the calibration
     frames = random_policy_states(PONG, 3, seed=0)
     assert guard.decide_batch(frames).energy.shape == (3,)
+
+
+def test_the_bundled_pong_model_flags_other_games_frames():
+    from uaq_monitor import Guard
+
+    guard = Guard.load("pong-energy-dqn", fallback_action=0)  # its calibration comes with it
+    assert guard.calibration.method == "episode"
+    seaquest = random_policy_states("SeaquestNoFrameskip-v4", 100, seed=1)
+    assert not guard.decide_batch(seaquest).in_distribution.any()  # the card: FPR 0.0000
+    d = guard.decide(seaquest[0])
+    assert d.reason == "below_threshold" and d.fallback_used and d.action == 0
