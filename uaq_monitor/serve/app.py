@@ -1,9 +1,10 @@
 """``create_app(settings)``: the FastAPI application. Nothing is built at import time.
 
-Routers: /v1 (act, score, models), /v2 (the Open Inference Protocol subset), health
-(/healthz, /readyz), /metrics, and /admin/reload (off unless enabled). ``POST /v1/act`` and
-``/v1/score`` are answered ahead of FastAPI's stack (``asgi.ServiceApp``). One table maps the
-package's exceptions to HTTP responses; client input never produces a 5xx.
+Routers: /v1 (``serve/v1.py``: act, score, models), /v2 (``serve/v2.py``: the Open Inference
+Protocol subset), and here health (/healthz, /readyz), /metrics and /admin/reload (off unless
+enabled), all over one :class:`Served` object that a reload swaps in one step. ``POST /v1/act``
+and ``/v1/score`` are answered ahead of FastAPI's stack (``asgi.ServiceApp``). One table maps
+the package's exceptions to HTTP responses; client input never produces a 5xx.
 """
 
 from __future__ import annotations
@@ -16,13 +17,10 @@ import logging
 import math
 import signal
 import threading
-import time
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 
-import numpy as np
-import orjson
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
+from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
@@ -30,18 +28,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from uaq_monitor import __version__
 from uaq_monitor.errors import ConfigError
-from uaq_monitor.runtime.guard import BatchDecision, Guard
+from uaq_monitor.runtime.guard import Guard
 from uaq_monitor.serve import schemas as S
 from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp, problem_body
 from uaq_monitor.serve.metrics import Metrics, energy_buckets, render
 from uaq_monitor.serve.settings import Settings
+from uaq_monitor.serve.v1 import router as v1_router
 from uaq_monitor.serve.v2 import router as v2_router
 
 log = logging.getLogger("uaq_monitor.serve")
-
-
-#: _guarded's transition score where the request had no 'previous'.
-_NO_PREVIOUS = object()
 
 
 def load_guard(settings: Settings) -> Guard:
@@ -209,133 +204,10 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     def current_guard() -> Guard:
         return current().guard
 
-    # --- /v1 ----------------------------------------------------------------------------
+    # --- /v1 (serve/v1.py) --------------------------------------------------------------
 
-    v1 = APIRouter(prefix="/v1", tags=["v1"])
-
-    def _guarded(body: bytes, authorization: str | None, batched_answer, one_answer,
-                 allow_previous: bool = False, decisions: bool = True):  # fmt: skip
-        """The hot requests: token, body, the serving guard, the decision(s), the metrics
-        (``decisions=False``, /v1/score: the energies only, no decision counted).
-        Returns ``*_answer(decision(s), transition score or None)``, the serving guard's
-        pre-encoded JSON tail (threshold and model) and the start time."""
-        t0 = time.perf_counter()
-        authorize_header(authorization)
-        value, batched, previous = S.parse_act(body, allow_previous)
-        served = current()
-        guard = served.guard
-        if batched and isinstance(value, list) and len(value) > settings.max_batch:
-            raise HTTPException(
-                413, f"batch of {len(value)} exceeds max_batch {settings.max_batch}"
-            )
-        x = S.to_array(value, guard.artifact.obs_shape, batched=batched)
-        m = state.metrics
-        t1 = time.perf_counter()
-        d = guard.decide_batch(x) if batched else guard.decide(x)
-        transition = _NO_PREVIOUS
-        if previous is not None:
-            transition = _transition(guard, previous, x)
-            m.observe_transition(transition)
-        m.inference_seconds.observe(time.perf_counter() - t1)
-        if decisions:
-            (m.observe if batched else m.observe_one)(d.reason, d.energy, d.fallback_used)
-        else:
-            m.observe_energies(d.energy if batched else [d.energy])
-        head = batched_answer(d) if batched else one_answer(d, transition)
-        return head, served.tail, t0
-
-    def _transition(guard: Guard, previous: S.Previous, x: np.ndarray) -> float | None:
-        """The transition score of previous -> x; a 422 when the served calibration has no
-        dynamics model (a null would read as "nothing changed")."""
-        if guard.transition is None:
-            raise HTTPException(
-                422, "'previous' needs a calibration with a dynamics model (uaq calibrate "
-                "--env ... fits one); this model's calibration has none",
-            )  # fmt: skip
-        prev = S.to_array(previous.observation, guard.artifact.obs_shape, batched=False)
-        if not 0 <= previous.action < guard.artifact.n_actions:
-            raise HTTPException(
-                422, f"'previous.action' must be in 0..{guard.artifact.n_actions - 1}"
-            )
-        t = guard.transition_score(prev, previous.action, x)
-        return t if t is not None and math.isfinite(t) else None
-
-    def _finite(e: float) -> float | None:
-        return e if math.isfinite(e) else None
-
-    def _one_act(d, transition) -> list[dict]:
-        out = d.to_json()
-        if transition is not _NO_PREVIOUS:  # the key only where the client sent 'previous'
-            out["transition_score"] = transition
-        return [out]
-
-    def hot_act(body: bytes, authorization: str | None) -> bytes:
-        decisions, tail, t0 = _guarded(body, authorization, BatchDecision.to_json, _one_act,
-                                       True)  # fmt: skip
-        out = b'{"decisions": ' + orjson.dumps(decisions) + tail
-        state.metrics.request_timer("/v1/act").observe(time.perf_counter() - t0)
-        return out
-
-    def hot_score(body: bytes, authorization: str | None) -> bytes:
-        energies, tail, t0 = _guarded(
-            body, authorization, lambda b: [_finite(e) for e in b.energy.tolist()],
-            lambda d, _: [_finite(d.energy)], decisions=False,
-        )  # fmt: skip
-        out = b'{"energies": ' + orjson.dumps(energies) + tail
-        state.metrics.request_timer("/v1/score").observe(time.perf_counter() - t0)
-        return out
-
-    hot = app.hot_routes = {"/v1/act": hot_act, "/v1/score": hot_score}
-
-    # The same handlers as FastAPI routes: what the OpenAPI schema documents. ServiceApp
-    # answers these paths before its router, so requests do not reach these routes.
-    def body_doc(act: bool) -> dict:
-        a = state.guard.artifact
-        n_actions = a.n_actions if act and state.guard.transition is not None else None
-        schema = S.act_request_schema(a.obs_shape, settings.max_batch, n_actions=n_actions)
-        return {"requestBody": {"required": True,
-                                "content": {"application/json": {"schema": schema}}}}  # fmt: skip
-
-    problems = {401: {"model": S.Problem}, 413: {"model": S.Problem}, 422: {"model": S.Problem}}
-    docs = {
-        "/act": (S.ActResponse, "Guarded actions for one observation or a batch."),
-        "/score": (S.ScoreResponse, "OOD scores (energies) only; higher = in-distribution."),
-    }
-
-    def as_route(handle):
-        async def endpoint(request: Request) -> Response:
-            raw = handle(await request.body(), request.headers.get("authorization"))
-            return Response(raw, media_type="application/json")
-
-        return endpoint
-
-    for path, (model, summary) in docs.items():
-        v1.add_api_route(
-            path, as_route(hot["/v1" + path]), methods=["POST"], response_model=model,
-            openapi_extra=body_doc(path == "/act"), responses=problems, description=summary,
-            name=path.strip("/"),
-        )  # fmt: skip
-
-    @v1.get("/models", dependencies=[Depends(authorize)])
-    def models() -> dict:
-        """The served model's metadata and calibration summary."""
-        served = current()
-        guard, cal = served.guard, served.guard.calibration
-        return {
-            "model": served.ref,
-            "metadata": guard.artifact.metadata,
-            "threshold": guard.threshold,
-            "on_ood": guard.on_ood,
-            "calibration": None
-            if cal is None
-            else {
-                "tpr_target": cal.tpr_target,
-                "confidence": cal.confidence,
-                "n": cal.n,
-                "id_quantiles": cal.id_quantiles,
-                "created": cal.created,
-            },
-        }
+    v1, app.hot_routes = v1_router(state=state, authorize_header=authorize_header,
+                                   authorize=authorize, current=current)  # fmt: skip
 
     # --- /v2: Open Inference Protocol subset (serve/v2.py) ----------------------------
 
