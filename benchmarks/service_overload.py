@@ -1,16 +1,18 @@
 """Overload: `uaq serve` at twice its capacity, with and without load shedding (max_in_flight).
 
-    python benchmarks/service_overload.py --seconds 60 --batch 64 --caps 100000 64 16
+    python benchmarks/service_overload.py --seconds 60 --batch 64 --settings off 64:20 16:10
 
 One worker on a free loopback port per setting. First the capacity: closed-loop requests of
 ``--batch`` observations on 16 keep-alive connections for 10 s (requests/s). Then an open-loop
 load at ``--factor`` x that rate for ``--seconds``: requests are *scheduled* at a fixed rate
-and sent on a pool of keep-alive connections (a new connection opens when all are busy), and
+and sent on a pool of up to 256 keep-alive connections (a new one opens when all are busy), and
 each latency is measured from the scheduled send time, so a server that falls behind cannot
 hide it (coordinated omission). The client is asyncio on raw sockets, in this process; with
 batches of 64 observations per request the server, not the client, is the bottleneck on this
-machine. Reports, per ``max_in_flight`` (100000 = no shedding, the old behaviour): accepted
-requests/s, their p50 / p99 latency, the 503s and their p99 latency, and socket errors.
+machine. Reports, per setting ``max_in_flight:max_queue_ms`` (``off`` = no shedding, the old
+behaviour): accepted requests/s, their p50 / p99 latency, the 503s and their p99 latency,
+and socket errors. The client shares the 2-core machine with the server: its own delays are
+in the latencies too.
 Targets at 2x: accepted p99 <= 50 ms, the rest 503 quickly, 0 socket errors.
 """
 
@@ -38,9 +40,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start(cap: int) -> tuple[subprocess.Popen, int]:
+def start(setting: str) -> tuple[subprocess.Popen, int]:
     port = free_port()
-    env = {**os.environ, "UAQ_MAX_IN_FLIGHT": str(cap)}
+    cap, queue = ("1000000", "1e9") if setting == "off" else setting.split(":")
+    env = {**os.environ, "UAQ_MAX_IN_FLIGHT": cap, "UAQ_MAX_QUEUE_MS": queue}
     proc = subprocess.Popen([sys.executable, "-m", "uaq_monitor.cli", "serve", "--port",
                              str(port)], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)  # fmt: skip
@@ -99,27 +102,34 @@ async def capacity(port: int, raw: bytes, seconds: float, connections: int = 16)
     return done / (time.perf_counter() - t0)
 
 
+#: The client's connection pool: beyond it a request waits for a free connection (its
+#: latency still counts from its scheduled time).
+MAX_CONNECTIONS = 256
+
+
 async def paced(port: int, raw: bytes, rate: float, seconds: float) -> dict:
     idle: list[Conn] = []
     lat: dict[int, list[float]] = {}
     errors = 0
     opened = 0
     tasks = set()
+    slots = asyncio.Semaphore(MAX_CONNECTIONS)
     start = time.perf_counter() + 0.2
 
     async def one(scheduled: float) -> None:
         nonlocal errors, opened
-        try:
-            if idle:
-                c = idle.pop()
-            else:
-                c = await Conn.open(port)
-                opened += 1
-            status = await c.request(raw)
-            lat.setdefault(status, []).append(time.perf_counter() - scheduled)
-            idle.append(c)
-        except (OSError, asyncio.IncompleteReadError, ValueError, StopIteration):
-            errors += 1
+        async with slots:
+            try:
+                if idle:
+                    c = idle.pop()
+                else:
+                    c = await Conn.open(port)
+                    opened += 1
+                status = await c.request(raw)
+                lat.setdefault(status, []).append(time.perf_counter() - scheduled)
+                idle.append(c)
+            except (OSError, asyncio.IncompleteReadError, ValueError, StopIteration):
+                errors += 1
 
     n = int(rate * seconds)
     for i in range(n):
@@ -159,12 +169,17 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--factor", type=float, default=2.0)
-    ap.add_argument("--caps", type=int, nargs="+", default=[100_000, 64, 16])
+    ap.add_argument(
+        "--settings",
+        nargs="+",
+        default=["off", "64:20", "16:10"],
+        help="max_in_flight:max_queue_ms, or off",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     raw = request_bytes(args.batch)
     rows = []
-    for cap in args.caps:
+    for cap in args.settings:
         proc, port = start(cap)
         try:
             cap_rps = asyncio.run(capacity(port, raw, 10))
@@ -172,7 +187,7 @@ def main() -> None:
         finally:
             proc.terminate()
             proc.wait(timeout=30)
-        rows.append({"max_in_flight": cap, "capacity_rps": cap_rps, **r})
+        rows.append({"setting": cap, "capacity_rps": cap_rps, **r})
         print(json.dumps(rows[-1]), flush=True)
 
     def f(v, fmt=".1f"):
@@ -183,16 +198,17 @@ def main() -> None:
         f"{args.seconds:g} s, {args.batch} observations per request",
         "",
         f"Produced by `python benchmarks/service_overload.py --seconds {args.seconds:g} "
-        f"--batch {args.batch} --caps {' '.join(map(str, args.caps))}`. Latency from the "
-        "scheduled send time (open loop). max_in_flight 100000 = no shedding.",
+        f"--batch {args.batch} --settings {' '.join(args.settings)}`. Latency from the "
+        "scheduled send time (open loop); setting = max_in_flight:max_queue_ms, off = no "
+        "shedding. The client runs on the same 2-core machine as the server.",
         "",
-        "| max_in_flight | capacity req/s | offered req/s | accepted req/s | accepted p50 / p99 "
+        "| setting | capacity req/s | offered req/s | accepted req/s | accepted p50 / p99 "
         "ms | 503s | 503 p99 ms | socket errors | connections |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['max_in_flight']} | {r['capacity_rps']:.0f} | {r['offered_rps']:.0f} | "
+            f"| {r['setting']} | {r['capacity_rps']:.0f} | {r['offered_rps']:.0f} | "
             f"{r['ok_rps']:.0f} | {f(r['p50_ms'])} / {f(r['p99_ms'])} | {r['shed']} | "
             f"{f(r['shed_p99_ms'])} | {r['errors']} | {r['connections']} |"
         )

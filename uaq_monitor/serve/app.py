@@ -121,7 +121,9 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         # SIGHUP: reload model + calibration off the request path (main thread only).
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(on_sighup()))
+        lag = loop.create_task(app.watch_lag())
         yield
+        lag.cancel()
 
     async def reload(new: Settings | None = None) -> dict:
         cfg = new or Settings(**settings.model_dump())
@@ -149,6 +151,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     body_limit = settings.body_limit(math.prod(state.guard.artifact.obs_shape))
     app.max_body_bytes = body_limit
     app.max_in_flight = settings.max_in_flight
+    app.max_lag = settings.max_queue_ms / 1000
     app.body_timeout = settings.body_timeout_seconds
     app.on_shed = lambda path: state.metrics.shed(path)
     app.state.uaq = state

@@ -6,11 +6,13 @@ and router: on a single-observation request that stack costs more than the model
 handlers take the raw body and the Authorization header and return the JSON body; every
 exception becomes a JSON problem response through the same table as the rest of the app.
 
-Load shedding: at most ``max_in_flight`` POST requests are inside the app at once; one more is
-answered at once with 503 and ``Retry-After: 1`` (after its body is read, so that the
-connection stays usable), which keeps the latency of the accepted ones bounded at any offered
-load. uvicorn's own ``limit_concurrency`` counts open connections, idle keep-alive ones
-included, and answers without Retry-After, so it is not used. A body that does not arrive
+Load shedding: at most ``max_in_flight`` POST requests are inside the app at once, and none is
+taken while the event loop runs more than ``max_lag`` seconds late with requests in flight
+(requests queue in the loop before the app sees them; one slow call alone is not a queue);
+others are answered at once with 503 and ``Retry-After: 1`` (after
+their body is read, so that the connection stays usable). uvicorn's own
+``limit_concurrency`` counts open connections, idle keep-alive ones included, and answers
+without Retry-After, so it is not used. A body that does not arrive
 within ``body_timeout`` seconds gets 408 (a client that declares more than it sends cannot
 hold a request open).
 """
@@ -127,6 +129,9 @@ class ServiceApp(FastAPI):
     body_timeout: float = 10.0
     max_in_flight: int = 64
     in_flight: int = 0
+    #: shed while the event loop runs this late (seconds): the queue in front of the app
+    max_lag: float = 0.02
+    loop_lag: float = 0.0
     #: called with the path of each shed request (the metrics count them)
     on_shed: Callable[[str], None] = staticmethod(lambda path: None)
 
@@ -134,7 +139,8 @@ class ServiceApp(FastAPI):
         if scope["type"] != "http" or scope["method"] != "POST":
             return await super().__call__(scope, receive, send)
         path = route_path(scope)
-        if self.in_flight >= self.max_in_flight:
+        late = self.loop_lag > self.max_lag and self.in_flight > 0  # a queue, not one slow call
+        if self.in_flight >= self.max_in_flight or late:
             return await self._shed(path, receive, send)
         self.in_flight += 1
         try:
@@ -144,6 +150,16 @@ class ServiceApp(FastAPI):
             return await super().__call__(scope, receive, send)
         finally:
             self.in_flight -= 1
+
+    async def watch_lag(self, interval: float = 0.005) -> None:
+        """Measure how late the event loop wakes a sleeper (``loop_lag``): under overload the
+        requests wait in the loop's queue before the app sees them, where ``in_flight`` cannot
+        count them. Runs for the app's lifetime (started by the lifespan)."""
+        loop = asyncio.get_running_loop()
+        while True:
+            t = loop.time()
+            await asyncio.sleep(interval)
+            self.loop_lag = max(0.0, loop.time() - t - interval)
 
     async def _shed(self, path: str, receive, send) -> None:
         self.on_shed(path)

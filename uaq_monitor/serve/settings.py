@@ -48,6 +48,9 @@ class Settings(BaseSettings):
     max_in_flight: int = Field(
         64, ge=1, description="POST requests inside the app at once; more get 503 + Retry-After"
     )
+    max_queue_ms: float = Field(
+        20.0, gt=0, description="shed (503) while the event loop runs this many ms late"
+    )
     body_timeout_seconds: float = Field(
         10.0, gt=0, description="a request body must arrive within this; else 408"
     )
