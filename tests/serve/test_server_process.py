@@ -130,6 +130,9 @@ def test_two_workers_report_only_the_model_they_serve_after_a_reload(tmp_path):
                        "--workers", "2", env={"PROMETHEUS_MULTIPROC_DIR": str(prom)})  # fmt: skip
     try:
         first = json.loads(request(base + "/v1/act", {"observation": ID})[1])["model"]["sha256"]
+        deadline = time.monotonic() + 20
+        while served(base) != {first: 2.0} and time.monotonic() < deadline:
+            time.sleep(0.2)  # /readyz answers as soon as one worker is up
         assert served(base) == {first: 2.0}  # one row per worker
         put("cartpole-dqn")
         proc.send_signal(signal.SIGHUP)  # uvicorn's supervisor restarts the workers
