@@ -146,25 +146,24 @@ games with seeds 0..{last_seed}.
 
 
 def build_atari(name: str, spec: dict, root: Path) -> dict:
-    import numpy as np
 
     from uaq_monitor import __version__
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs.atari import GAMES, game_name
+    from uaq_monitor.envs.rollouts import rollout
     from uaq_monitor.evaluation import atari
     from uaq_monitor.evaluation import calibrate as lib
+    from uaq_monitor.runtime.scoring import greedy_policy
     from uaq_monitor.train import train
     from uaq_monitor.train.checkpoint import load_checkpoint
-    from uaq_monitor.train.config import preset
     from uaq_monitor.train.export import export_onnx
 
     game = game_name(spec["env"])
-    ck = atari.CACHE / "runs" / atari.run_key(game, spec["algo"], spec["seed"], spec["steps"],
-                                              spec["learning_starts"])  # fmt: skip
-    config = preset(spec["algo"], spec["env"], seed=spec["seed"], total_steps=spec["steps"],
-                    learning_starts=spec["learning_starts"], checkpoint_every=25_000)  # fmt: skip
+    budget = dict(steps=spec["steps"], learning_starts=spec["learning_starts"])
+    ck = atari.run_dir(game, spec["algo"], spec["seed"], **budget)
     if not (ck / "config.json").is_file():
-        train(config, ck, progress=True, resume=True)
+        train(atari.run_config(game, spec["algo"], spec["seed"], **budget), ck, progress=True,
+              resume=True)  # fmt: skip
     cfg, _, _ = load_checkpoint(ck)
     out = root / "models" / name
     out.mkdir(parents=True, exist_ok=True)
@@ -176,10 +175,8 @@ def build_atari(name: str, spec: dict, root: Path) -> dict:
     id_states, source = lib.rollout_states(art, spec["env"], spec["episodes"], 0)
     cal = lib.calibrate_model(art, id_states, source=source, heldout_fraction=0.2, seed=0)
     cal.save(out / "calibration.json")
-    r = lib_rollout(art, spec["env"], 10, 1000)
-    states = r.states
-    if len(states) > 5000:
-        states = states[np.sort(np.random.default_rng(0).choice(len(states), 5000, False))]
+    r = rollout(greedy_policy(art), spec["env"], 10, 1000)
+    states = atari.id_subsample(r.states, 5000, 0)
     rows, summary = [], {"name": name, "eval_return": r.mean_return, "size_bytes": size}
     for other in GAMES:
         if other == game:
@@ -202,13 +199,6 @@ def build_atari(name: str, spec: dict, root: Path) -> dict:
     ))  # fmt: skip
     print(json.dumps(summary, indent=2))
     return summary
-
-
-def lib_rollout(art, env_id: str, episodes: int, seed: int):
-    from uaq_monitor.envs.rollouts import rollout
-    from uaq_monitor.runtime.scoring import greedy_policy
-
-    return rollout(greedy_policy(art), env_id, episodes, seed)
 
 
 def main() -> None:

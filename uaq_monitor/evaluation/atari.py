@@ -130,6 +130,41 @@ def run_key(game: str, algo: str, seed: int, steps: int, learning_starts: int) -
     return f"{game}-{algo}-s{seed}-{steps}-ls{learning_starts}"
 
 
+def run_config(
+    game: str,
+    algo: str,
+    seed: int,
+    *,
+    steps: int,
+    learning_starts: int,
+    checkpoint_every: int = 25_000,
+    eval_episodes: int = 10,
+    device: str = "cpu",
+):
+    """The TrainConfig of one run: the paper's Table 3 Atari preset with only the budget, the
+    checkpoint interval and the device set here (the one home of a run's settings: the
+    benchmark and ``scripts/build_models.py`` resume each other's runs with it)."""
+    from uaq_monitor.envs.atari import game_env_id
+    from uaq_monitor.train.config import preset
+
+    return preset(algo, game_env_id(game), seed=seed, total_steps=steps,
+                  learning_starts=learning_starts, eval_episodes=eval_episodes,
+                  checkpoint_every=checkpoint_every, log_interval=5000,
+                  device=device)  # fmt: skip
+
+
+def run_dir(game: str, algo: str, seed: int, steps: int, learning_starts: int,
+            cache: Path = CACHE) -> Path:  # fmt: skip
+    return Path(cache) / "runs" / run_key(game, algo, seed, steps, learning_starts)
+
+
+def id_subsample(states: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """At most ``n`` of the ID states, a seeded subsample in visit order."""
+    if len(states) <= n:
+        return states
+    return states[np.sort(np.random.default_rng(seed).choice(len(states), n, replace=False))]
+
+
 def run_one(
     game: str,
     algo: str,
@@ -149,30 +184,20 @@ def run_one(
     """Train (or resume, or reuse) one run and evaluate it; returns its result row."""
     import torch
 
-    from uaq_monitor.envs.atari import game_env_id
     from uaq_monitor.envs.rollouts import EVAL_SEED_OFFSET, rollout
     from uaq_monitor.train import train
     from uaq_monitor.train.checkpoint import load_checkpoint
-    from uaq_monitor.train.config import preset
     from uaq_monitor.train.networks import greedy_policy, ood_score
 
     cache_dir = Path(cache)
-    out = cache_dir / "runs" / run_key(game, algo, seed, steps, learning_starts)
+    out = run_dir(game, algo, seed, steps, learning_starts, cache_dir)
     done = out / "result.json"
     if done.is_file():
         return json.loads(done.read_text())
     torch.set_num_threads(1)
-    config = preset(
-        algo,
-        game_env_id(game),
-        seed=seed,
-        total_steps=steps,
-        learning_starts=learning_starts,
-        eval_episodes=eval_episodes,
-        checkpoint_every=checkpoint_every,
-        log_interval=5000,
-        device=device,
-    )
+    config = run_config(game, algo, seed, steps=steps, learning_starts=learning_starts,
+                        checkpoint_every=checkpoint_every, eval_episodes=eval_episodes,
+                        device=device)  # fmt: skip
     if (out / "config.json").is_file():  # trained, not yet evaluated
         _, q_net, meta = load_checkpoint(out)
         evaluation = rollout(greedy_policy(q_net), config.env_id, eval_episodes,
@@ -181,10 +206,7 @@ def run_one(
     else:
         result = train(config, out, progress=True, resume=resume)
         q_net, evaluation, train_time = result.q_net, result.evaluation, result.train_time_s
-    rng = np.random.default_rng(seed)
-    states = evaluation.states
-    if len(states) > n_id:
-        states = states[np.sort(rng.choice(len(states), n_id, replace=False))]
+    states = id_subsample(evaluation.states, n_id, seed)
     score = partial(ood_score, q_net, batch_size=256)
     report = cross_game_report(score, states, game, games=games, n_ood=n_ood, cache=cache_dir)
     pairs = {r["ood_game"]: {"fpr95": r["fpr95"], "auroc": r["auroc"]} for r in report}
