@@ -12,11 +12,15 @@ variant only, on seeds apart from the evaluation seeds:
   played with 10% random actions (seeds FIT_SEED..), for coverage;
 * thresholds (episode-level rule, TPR 0.95) and CUSUM alarms (`CusumAlarm.calibrate`, target
   --rate false alarms per 1,000 nominal steps) on --cal-episodes nominal episodes (CAL_SEED..);
-* evaluation: --episodes episodes per scenario (EVAL_SEED..), the nominal row included.
+* evaluation: --episodes episodes per scenario (seeds --eval-seed.., EVAL_SEED by default),
+  the nominal row included. Settings of the detectors (the observer's gain, the covariance
+  ridge) were chosen on seeds EVAL_SEED..; `--eval-seed 80000` re-checks them on fresh ones.
 
 Detectors: per-state energy (today's Guard), 3-of-5 window on it, CUSUM on the energy, the
-transition score per step and its CUSUM, the recommended combination (CUSUM on the energy OR
-on the transition score, each at half the false-alarm budget), and a reference from outside
+one-step transition score and the observer score (`uaq_monitor.train.dynamics`) per step and
+with their CUSUMs, the recommended combination (`ShiftAlarm`: a CUSUM on the energy OR the
+transition score OR the observer score, each at a third of the false-alarm budget), and a
+reference from outside
 the method: the distance to the 5 nearest nominal training states (scikit-learn), per state
 and with a CUSUM. Per scenario and detector: episodes detected (an alarm at or after the
 onset), median and 90th-percentile delay in steps, false alarms per 1,000 nominal steps
@@ -41,12 +45,16 @@ from report import emit
 MODEL = "cartpole-energy-dqn"
 FIT_SEED, CAL_SEED, EVAL_SEED = 50_000, 60_000, 70_000
 ONSET = (50, 150)
+#: The per-step scores (higher = nominal) each detector family is built on.
+KINDS = ("energy", "transition", "observer", "kNN")
 DETECTORS = (
     "energy",
     "energy 3-of-5",
     "energy CUSUM",
     "transition",
     "transition CUSUM",
+    "observer",
+    "observer CUSUM",
     "recommended",
     "kNN",
     "kNN CUSUM",
@@ -87,25 +95,24 @@ def play(act, variant: str, scenario: str, seed: int, onset: int, eps: float = 0
     return ep
 
 
-def play_guarded(guard, monitor, alarm_e, alarm_t, variant, scenario, seed, onset, mode) -> float:
+def play_guarded(guard, track, alarm, variant, scenario, seed, onset, mode) -> float:
     """Return of one episode where the fallback (a balancing controller) takes over on the
-    per-state Guard's OOD decisions (mode 'state') or once the recommended alarm fired."""
+    per-state Guard's OOD decisions (mode 'state') or once the recommended alarm
+    (``ShiftAlarm``, with the stream's ``TransitionTrack``) fired."""
     from uaq_monitor.evaluation.demo import balance_controller
 
     env = make_env(variant, scenario, onset, seed)
     obs, _ = env.reset(seed=seed)
-    alarm_e.reset()
-    alarm_t.reset()
-    total, done, prev, prev_a, fired = 0.0, False, None, None, False
+    alarm.reset()
+    track.reset()
+    total, done, prev, prev_a = 0.0, False, None, None
     while not done:
         d = guard.decide(obs)
         if mode == "state":
             use_fallback = not d.in_distribution
         else:
-            fired = alarm_e.update(d.energy) or fired
-            if prev is not None:
-                fired = alarm_t.update(monitor.score(prev, prev_a, obs)) or fired
-            use_fallback = fired
+            scores = (None, None) if prev is None else track.update(prev, prev_a, obs)
+            use_fallback = alarm.update(d.energy, *scores)
         a = balance_controller(np.nan_to_num(obs)) if use_fallback else d.requested_action
         if a is None:
             a = balance_controller(np.nan_to_num(obs))
@@ -138,18 +145,18 @@ def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
 
 
 def run_variant(args: tuple) -> dict:
-    variant, scenarios, episodes, fit_eps, cal_eps, rate, cache = args
-    path = Path(cache) / f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}.json"
+    variant, scenarios, episodes, fit_eps, cal_eps, rate, eval_seed, cache = args
+    path = Path(cache) / f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}-{eval_seed}.json"
     if path.is_file():
         return json.loads(path.read_text())
     from sklearn.neighbors import NearestNeighbors
 
     from uaq_monitor import Guard
     from uaq_monitor.artifact import load_artifact
-    from uaq_monitor.runtime.alarm import CusumAlarm, WindowAlarm
+    from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm, WindowAlarm
     from uaq_monitor.runtime.calibration import calibrate_scores
     from uaq_monitor.runtime.scoring import greedy_policy, score_states
-    from uaq_monitor.runtime.transition import TransitionMonitor
+    from uaq_monitor.runtime.transition import TransitionMonitor, TransitionTrack
     from uaq_monitor.train.dynamics import export_dynamics, fit_dynamics
 
     t0 = time.perf_counter()
@@ -175,26 +182,29 @@ def run_variant(args: tuple) -> dict:
         nxt = np.stack(ep.obs[1:])
         e = score_states(art, s)
         # the transition into state t (t >= 1); t = 0 has none: neutral (NaN -> skipped)
-        tr = np.r_[np.nan, monitor.score_batch(s[:-1], ep.actions[:-1], nxt[:-1])]
+        one, obs_score = monitor.episode_scores(s[:-1], ep.actions[:-1], nxt[:-1])
         kn = -knn.kneighbors(s)[0].mean(axis=1)
-        return {"energy": e, "transition": tr, "kNN": kn}
+        return {"energy": e, "transition": np.r_[np.nan, one],
+                "observer": np.r_[np.nan, obs_score], "kNN": kn}  # fmt: skip
 
     # --- calibrate on nominal episodes ---
     cal = [scores(play(act, variant, "none", CAL_SEED + i, 0)) for i in range(cal_eps)]
     thr, cusum = {}, {}
-    for key in ("energy", "transition", "kNN"):
+    for key in KINDS:
         per_ep = [c[key][np.isfinite(c[key])] for c in cal]
         labels = np.concatenate([np.full(len(v), i) for i, v in enumerate(per_ep)])
         thr[key] = calibrate_scores(np.concatenate(per_ep), model_sha256="-",
                                     episodes=labels).threshold  # fmt: skip
         cusum[key] = CusumAlarm.calibrate(per_ep, rate)
-    half = {k: CusumAlarm.calibrate([c[k][np.isfinite(c[k])] for c in cal], rate / 2)
-            for k in ("energy", "transition")}  # fmt: skip
+    recommended = ShiftAlarm.calibrate(
+        *([c[k][np.isfinite(c[k])] for c in cal] for k in ("energy", "transition")), rate,
+        observer_episodes=[c["observer"][np.isfinite(c["observer"])] for c in cal],
+    )  # fmt: skip
 
     def alarms(sc: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """detector -> (alarm flags [T], OOD statistic [T], higher = more OOD)."""
         out = {}
-        for key in ("energy", "transition", "kNN"):
+        for key in KINDS:
             v = sc[key]
             flags = np.where(np.isfinite(v), v < thr[key], False)
             out[key] = (flags, -v)
@@ -204,24 +214,24 @@ def run_variant(args: tuple) -> dict:
         w = WindowAlarm()
         out["energy 3-of-5"] = (np.array([w.update(f) for f in out["energy"][0]]),
                                 -sc["energy"])  # fmt: skip
-        stats = []
-        for key in ("energy", "transition"):
-            c, v = half[key], sc[key]
+        # the product's alarm, part by part (each latched; the alarm fires with the first)
+        fired, stat = np.zeros(len(sc["energy"]), bool), np.zeros(len(sc["energy"]))
+        for key in ShiftAlarm.PARTS:
+            c, v = getattr(recommended, key), sc[key]
             s = CusumAlarm.statistic(np.where(np.isfinite(v), v, c.mu), c.mu, c.sigma, c.k)
-            stats.append((s > c.h, s / c.h))
-        fired = np.maximum.accumulate(stats[0][0] | stats[1][0])
-        out["recommended"] = (fired, np.maximum(stats[0][1], stats[1][1]))
+            fired, stat = fired | (s > c.h), np.maximum(stat, s / c.h)
+        out["recommended"] = (np.maximum.accumulate(fired), stat)
         return out
 
     guard = Guard(art, thr["energy"], on_ood="abstain")
     rows = {}
     for sc_name in scenarios:
-        rng = np.random.default_rng(EVAL_SEED)
+        rng = np.random.default_rng(eval_seed)
         per = {d: {"detected": [], "delay": [], "pos": [], "neg": [], "edges": 0}
                for d in DETECTORS}  # fmt: skip
         rets, steps, g_state, g_rec = [], 0, [], []
         for i in range(episodes):
-            seed = EVAL_SEED + i
+            seed = eval_seed + i
             onset = onset_of(rng) if sc_name != "none" else 10**9
             ep = play(act, variant, sc_name, seed, min(onset, 10**6))
             rets.append(ep.ret)
@@ -238,11 +248,11 @@ def run_variant(args: tuple) -> dict:
                     p["delay"].append(int(hit[0]))
                 p["pos"].append(stat[onset:])
                 p["neg"].append(stat[:onset])
-            alarm_e = CusumAlarm(**half["energy"].to_dict())
-            alarm_t = CusumAlarm(**half["transition"].to_dict())
-            args_g = (variant, sc_name, seed, min(onset, 10**6))
-            g_state.append(play_guarded(guard, monitor, alarm_e, alarm_t, *args_g, "state"))
-            g_rec.append(play_guarded(guard, monitor, alarm_e, alarm_t, *args_g, "recommended"))
+            alarm = ShiftAlarm.from_dict(recommended.to_dict())
+            args_g = (guard, TransitionTrack(monitor), alarm, variant, sc_name, seed,
+                      min(onset, 10**6))  # fmt: skip
+            g_state.append(play_guarded(*args_g, "state"))
+            g_rec.append(play_guarded(*args_g, "recommended"))
         row = {"return": float(np.mean(rets)), "return_guarded_state": float(np.mean(g_state)),
                "return_guarded_recommended": float(np.mean(g_rec)), "steps": steps,
                "detectors": {}}  # fmt: skip
@@ -279,11 +289,12 @@ def tables(results: list[dict], a) -> str:
         f"# Realistic shifts: {MODEL} on CartPole-v1, {a.episodes} episodes per scenario",
         "",
         f"Produced by `python benchmarks/shifts.py --episodes {a.episodes} --variants "
-        f"{' '.join(a.variants)} --rate {a.rate}`. Onset uniform in [{ONSET[0]}, {ONSET[1]}] "
-        f"per episode; evaluation seeds {EVAL_SEED}.., calibration seeds {CAL_SEED}.. "
+        f"{' '.join(a.variants)} --rate {a.rate} --eval-seed {a.eval_seed}`. Onset uniform in "
+        f"[{ONSET[0]}, {ONSET[1]}] per episode; evaluation seeds {a.eval_seed}.., calibration "
+        f"seeds {CAL_SEED}.. "
         f"({a.cal_episodes} nominal episodes), dynamics fit seeds {FIT_SEED}.. "
         f"({a.fit_episodes} nominal episodes, 10% random actions). CUSUM alarms calibrated for "
-        f"{a.rate} false alarms per 1,000 nominal steps (the recommended alarm: half each). "
+        f"{a.rate} false alarms per 1,000 nominal steps (the recommended alarm: a third each). "
         "Cells: episodes detected (median delay in steps); the nominal row: false alarms per "
         "1,000 steps. Returns: the agent alone / under the per-state Guard / under the "
         "recommended alarm (fallback: a balancing controller).",
@@ -370,12 +381,13 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=0.1, help="CUSUM false alarms per 1,000 steps")
     ap.add_argument("--variants", nargs="+", default=list(NominalVariant.VARIANTS))
     ap.add_argument("--scenarios", nargs="+", default=["none", *SCENARIOS, *MORE_SCENARIOS])
+    ap.add_argument("--eval-seed", type=int, default=EVAL_SEED)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--runs-dir", default=str(Path.home() / ".cache/uaq-monitor/shifts"))
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
-    jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.rate, a.runs_dir)
-            for v in a.variants]  # fmt: skip
+    jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.rate, a.eval_seed,
+             a.runs_dir) for v in a.variants]  # fmt: skip
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(run_variant, jobs))
     emit(tables(results, a), a.out)

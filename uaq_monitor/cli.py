@@ -352,8 +352,8 @@ def calibrate(
         typer.echo(note)
     if cal.alarm:
         a = cal.alarm
-        watches = "energy and transitions" if a["transition_model"] else "energy"
-        typer.echo(f"shift alarm: CUSUM on the {watches}, calibrated on {a['episodes']} nominal "
+        watches = " + ".join(k for k, v in a["settings"].items() if v)
+        typer.echo(f"shift alarm: CUSUM on {watches}, calibrated on {a['episodes']} nominal "
                    f"episodes for {a['rate_per_1000']} false alarms per 1,000 steps")  # fmt: skip
     if cal.heldout:
         typer.echo(f"held-out TPR: {cal.heldout['realised_tpr']:.4f} on {cal.heldout['n']} states")

@@ -17,5 +17,5 @@ def alarm_calibration(tmp_path_factory):
                                  "--episodes", "10", "--alarm-episodes", "40",
                                  "-o", str(d / "calibration.json")])  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert "shift alarm: CUSUM on the energy and transitions" in r.output
+    assert "shift alarm: CUSUM on energy + transition + observer" in r.output
     return d / "calibration.json"

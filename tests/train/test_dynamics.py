@@ -65,3 +65,86 @@ def test_bad_inputs(monitor, tmp_path):
         TransitionMonitor.load(tmp_path / "x.onnx")
     with pytest.raises(ArtifactError, match="not a uaq-monitor transition model"):
         TransitionMonitor.load("models/cartpole-energy-dqn/model.onnx")
+
+
+def stable_system(rng, n, gain=0.9, obs_noise=0.05):
+    """One run of s' = gain * s + 0.2 * (2a - 1) + small process noise, observed with white
+    noise: a state the observer can follow."""
+    s, xs, acts = np.zeros(3, np.float32), [], []
+    for _ in range(n + 1):
+        xs.append(s + rng.normal(0, obs_noise, 3))
+        a = int(rng.integers(2))
+        acts.append(a)
+        s = gain * s + 0.2 * (2 * a - 1) + rng.normal(0, 0.01, 3)
+    x = np.asarray(xs, np.float32)
+    return x[:-1], np.asarray(acts[:-1]), x[1:]
+
+
+def test_the_observer_catches_a_slow_change_that_sensor_noise_hides_from_one_step(tmp_path):
+    from uaq_monitor.runtime.transition import TransitionTrack
+
+    rng = np.random.default_rng(0)
+    model, record = fit_dynamics(*stable_system(rng, 4000), n_actions=2)
+    assert record["n_runs"] == 1 and record["observer_gain"] > 0
+    export_dynamics(model, tmp_path / "dyn.onnx", env_id="test", fit=record)
+    mon = TransitionMonitor.load(tmp_path / "dyn.onnx")
+    nominal = stable_system(rng, 2000)
+    shifted = stable_system(rng, 2000, gain=0.8)  # a change the noise hides step by step
+    (one_n, obs_n), (one_s, obs_s) = mon.episode_scores(*nominal), mon.episode_scores(*shifted)
+
+    def separation(n, s):  # drop of the median in nominal robust scales
+        return (np.median(n) - np.median(s)) / (1.4826 * np.median(np.abs(n - np.median(n))))
+
+    assert separation(obs_n, obs_s) > 2 * separation(one_n, one_s)
+    # the graph's observer score is the module's, along the same estimates
+    track = TransitionTrack(mon)
+    x, a, y = nominal
+    got = [track.update(x[t], int(a[t]), y[t]) for t in range(50)]
+    np.testing.assert_allclose([g[1] for g in got], obs_n[:50], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose([g[0] for g in got], one_n[:50], rtol=1e-5, atol=1e-6)
+    est = x[0]
+    with torch.no_grad():
+        for t in range(3):
+            blend = est + record["observer_gain"] * (x[t] - est)
+            mean, _, _, want = model(torch.from_numpy(blend[None]), torch.tensor([a[t]]),
+                                     torch.from_numpy(y[t : t + 1]))  # fmt: skip
+            est = mean[0].numpy()
+            assert obs_n[t] == pytest.approx(float(want[0]), rel=1e-4, abs=1e-5)
+    # a reset starts the estimate again at the observation: the first step of a run
+    track.reset()
+    assert track.update(x[0], int(a[0]), y[0])[1] == pytest.approx(obs_n[0], abs=1e-6)
+    # a non-finite observation: NaN scores, and the estimate starts again after it
+    assert all(np.isnan(v) for v in track.update(np.full(3, np.nan), 0, y[1]))
+    assert track.estimate is None
+
+
+def test_a_schema_1_dynamics_model_still_loads_without_an_observer(monitor, tmp_path):
+    import json
+
+    import onnx
+
+    from uaq_monitor.runtime.transition import METADATA_KEY, TransitionTrack
+
+    m = onnx.load(str(tmp_path / "dyn.onnx"))
+    entry = next(p for p in m.metadata_props if p.key == METADATA_KEY)
+    meta = json.loads(entry.value)
+    meta["schema_version"] = 1
+    for k in ("observer_gain", "observer_output"):
+        meta.pop(k)
+    entry.value = json.dumps(meta)
+    onnx.save(m, str(tmp_path / "v1.onnx"))
+    old = TransitionMonitor.load(tmp_path / "v1.onnx")
+    assert old.observer_gain is None
+    s, a, nxt = linear_system(np.random.default_rng(2), 20)
+    one, observer = old.episode_scores(s, a, nxt)
+    assert observer is None and one.shape == (20,)
+    score, obs_score = TransitionTrack(old).update(s[0], int(a[0]), nxt[0])
+    assert obs_score is None and score == pytest.approx(one[0], abs=1e-6)
+
+
+def test_held_out_transitions_are_whole_runs():
+    rng = np.random.default_rng(3)
+    runs = [stable_system(rng, 100) for _ in range(10)]
+    x, a, y = (np.concatenate(parts) for parts in zip(*runs, strict=True))
+    _, record = fit_dynamics(x, a, y, n_actions=2)
+    assert record["n_runs"] == 10 and record["n_heldout"] == 200  # two of the ten runs

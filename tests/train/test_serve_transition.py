@@ -67,3 +67,41 @@ def test_previous_without_a_dynamics_model_is_a_clear_422():
                                     "previous": {"observation": ID, "action": 0}})  # fmt: skip
         assert r.status_code == 422 and "dynamics model" in r.text
         assert np.isfinite(c.post("/v1/act", json={"observation": ID}).json()["threshold"])
+
+
+def test_a_stateless_client_runs_the_observer_by_sending_the_estimate_back(calibration):
+    """The estimate each answer returns, sent back as 'previous.estimate', gives the observer
+    scores an in-process TransitionTrack gives along the same episode."""
+    import gymnasium as gym
+
+    settings = Settings(calibration=calibration, fallback_action=0, on_ood="fallback")
+    guard = Guard.load("cartpole-energy-dqn", calibration, fallback_action=0)
+    track = guard.new_track()
+    env = gym.make("CartPole-v1")
+    obs, _ = env.reset(seed=1)
+    with TestClient(create_app(settings)) as c:
+        previous, got, want = None, [], []
+        for _ in range(30):
+            body = {"observation": obs.tolist()}
+            if previous is not None:
+                body["previous"] = previous
+            (d,) = c.post("/v1/act", json=body).json()["decisions"]
+            if previous is not None:
+                got.append(d["observer_score"])
+                want.append(track.update(previous["observation"], previous["action"], obs)[1])
+                assert len(d["estimate"]) == 4
+            previous = {"observation": obs.tolist(), "action": d["action"]}
+            if "estimate" in d:
+                previous["estimate"] = d["estimate"]
+            obs, *_ = env.step(d["action"])
+        np.testing.assert_allclose(got, want, rtol=1e-5)
+        # without the estimate the stream starts again at previous.observation
+        previous.pop("estimate")
+        (d,) = c.post("/v1/act", json={"observation": obs.tolist(), "previous": previous}).json()[
+            "decisions"]  # fmt: skip
+        track.reset()
+        fresh = track.update(previous["observation"], previous["action"], obs)[1]
+        assert d["observer_score"] == pytest.approx(fresh, rel=1e-5)
+        bad = {"observation": ID, "previous": {"observation": ID, "action": 0, "estimate": [1]}}
+        r = c.post("/v1/act", json=bad)
+        assert r.status_code == 422 and "shape" in r.text

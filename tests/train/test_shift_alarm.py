@@ -133,3 +133,36 @@ def test_vector_env_keeps_one_alarm_stream_per_sub_env(calibrated):
                 first[i] = t
     assert first[0] is not None and 60 <= first[0] <= 100  # the shifted sub-env
     assert first[1] is None  # the nominal one stays quiet
+
+
+def test_the_observer_part_runs_in_every_wrapper_alike(calibrated):
+    """GuardedEnv, GuardedPolicy and GuardedVectorEnv give the same observer scores along
+    the same episode (the stream's estimate kept by each), and reset it between episodes."""
+    from uaq_monitor.wrappers import GuardedPolicy, GuardedVectorEnv
+
+    guard = Guard.load("cartpole-energy-dqn", calibrated, fallback_action=0)
+    assert guard.new_alarm().observer is not None
+    policy = greedy_policy(guard.artifact)
+    single = [run(GuardedEnv(gym.make("CartPole-v1"), guard), policy)[0] for _ in range(2)]
+    obs_scores = [i["observer_score"] for i in single[0][:60]]
+    assert obs_scores[:2] == [None, None] and all(v is not None for v in obs_scores[2:])
+    assert [i["observer_score"] for i in single[1][:60]] == obs_scores  # reset between runs
+    pol, env = GuardedPolicy(guard), gym.make("CartPole-v1")
+    obs, _ = env.reset(seed=3)
+    pol.reset()
+    via_policy = []
+    for _ in range(60):
+        obs, *_ = env.step(pol(obs))
+        via_policy.append(pol.last["observer_score"])
+    # the policy scores the transition into the observation it is called on
+    np.testing.assert_allclose(via_policy[1:59], obs_scores[2:60], rtol=1e-6)
+    venv = GuardedVectorEnv(gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 2),
+                            guard)  # fmt: skip
+    obs, _ = venv.reset(seed=[3, 3])
+    rows = []
+    for _ in range(59):
+        obs, *_, info = venv.step(policy(obs))
+        rows.append(info["uaq"]["observer_score"])
+    got = np.array(rows)[1:]  # step t reports the transition into the observation it acted on
+    np.testing.assert_allclose(got[:, 0], obs_scores[2:60], rtol=1e-6)
+    np.testing.assert_allclose(got[:, 1], got[:, 0], rtol=1e-6)

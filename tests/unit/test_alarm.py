@@ -64,3 +64,27 @@ def test_cusum_latches_treats_nan_as_a_large_step_and_validates():
         CusumAlarm(mu=0.0, sigma=0.0, h=1.0)
     with pytest.raises(ValueError, match="h > 0"):
         CusumAlarm(mu=0.0, sigma=1.0, h=-1.0)
+
+
+def test_shift_alarm_splits_the_budget_over_its_parts_and_reads_older_records():
+    import numpy as np
+
+    from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm
+
+    rng = np.random.default_rng(0)
+    eps = [rng.normal(0, 1, 300) for _ in range(400)]
+    three = ShiftAlarm.calibrate(eps, eps, 0.3, observer_episodes=eps)
+    assert three.observer.h == CusumAlarm.calibrate(eps, 0.1).h  # a third of 0.3 each
+    two = ShiftAlarm.calibrate(eps, eps, 0.3)
+    assert two.observer is None and two.transition.h == CusumAlarm.calibrate(eps, 0.15).h
+    # any part fires the alarm; a part whose score is None (no transition yet) waits
+    a = ShiftAlarm.from_dict(three.to_dict())
+    assert not a.update(0.0, None, None)
+    assert a.update(0.0, 0.0, -1e9) and a.observer.fired and not a.transition.fired
+    a.reset()
+    assert not a.fired
+    # a record written before the observer existed loads without it
+    old = {"energy": three.energy.to_dict(), "transition": three.transition.to_dict()}
+    assert ShiftAlarm.from_dict(old).observer is None
+    with pytest.raises(ValueError, match="malformed alarm settings"):
+        ShiftAlarm.from_dict({"transition": None})

@@ -132,10 +132,13 @@ def calibrate_alarm(
         monitor = TransitionMonitor.load(transition_model)
     r = rollout(policy, env_id, episodes, seed + ALARM_SEED_OFFSET)
     energy = _per_episode(score_states(artifact, r.states), r.lengths)
-    trans = None
+    trans = observer = None
     if monitor is not None:
-        trans = _per_episode(monitor.score_batch(r.states, r.actions, r.next_states), r.lengths)
-    alarm = ShiftAlarm.calibrate(energy, trans, rate_per_1000)
+        runs = np.split(np.arange(len(r.states)), np.cumsum(r.lengths)[:-1])
+        per = [monitor.episode_scores(r.states[i], r.actions[i], r.next_states[i]) for i in runs]
+        trans = [one for one, _ in per]
+        observer = None if monitor.observer_gain is None else [o for _, o in per]
+    alarm = ShiftAlarm.calibrate(energy, trans, rate_per_1000, observer_episodes=observer)
     tm = None
     if monitor is not None:
         path = Path(transition_model).resolve()

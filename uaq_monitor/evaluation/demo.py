@@ -12,9 +12,9 @@ agent alone and once under the Guard, whose fallback is a simple balancing contr
 
 Alarms are given three ways: per state (the Guard's own decision: calibrated to flag 5% of ID
 states), windowed (``WindowAlarm``: at least 3 of the last 5 states OOD) and the episode-level
-shift alarm (``ShiftAlarm``: a CUSUM on the energy or on the transition score, latched; from
-the calibration, or calibrated here on 50 nominal episodes for 0.1 false alarms per 1,000
-steps when the calibration has none). The guarded run's fallback follows the per-state
+shift alarm (``ShiftAlarm``: a CUSUM on the energy, the transition or the observer score,
+latched; from the calibration, or calibrated here on 50 nominal episodes for 0.1 false alarms
+per 1,000 steps when the calibration has none). The guarded run's fallback follows the per-state
 decision; the shift alarm is reported beside it.
 """
 
@@ -60,7 +60,7 @@ def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 50
                               onset, seed=seed)  # fmt: skip
         obs, _ = env.reset(seed=seed)
         alarm, total, done = WindowAlarm(), 0.0, False
-        shift, prev = guard.new_alarm(), None
+        shift, track, prev = guard.new_alarm(), guard.new_track(), None
         while not done:
             d = guard.decide(obs)
             policy_action = d.requested_action
@@ -71,8 +71,10 @@ def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 50
                 tr.ood.append(not d.in_distribution)
                 tr.window.append(alarm.update(not d.in_distribution))
                 if shift is not None:
-                    t_score = None if prev is None else guard.transition_score(*prev, obs)
-                    tr.shift.append(shift.update(d.energy, t_score))
+                    scores = (None, None)
+                    if prev is not None and track is not None:
+                        scores = track.update(*prev, obs)
+                    tr.shift.append(shift.update(d.energy, *scores))
                 action = (
                     policy_action if d.in_distribution else balance_controller(np.nan_to_num(obs))
                 )

@@ -113,42 +113,65 @@ class CusumAlarm:
 
 class ShiftAlarm:
     """The recommended episode-level alarm (``benchmarks/shifts.py``): a CUSUM on the energy
-    OR a CUSUM on the transition score, each calibrated for half the false-alarm budget.
+    OR on the one-step transition score OR on the observer score
+    (:mod:`uaq_monitor.train.dynamics`), the false-alarm budget split evenly between the parts
+    there are.
 
-    ``update(energy, transition_score=None) -> alarm``; ``transition_score`` is None on the
-    first step of an episode (no transition yet) or without a transition model. Latched until
-    :meth:`reset`. One instance per stream (episode, robot, client): it holds that stream's
-    sums.
+    ``update(energy, transition_score=None, observer_score=None) -> alarm``; a transition
+    score is None on the first step of an episode (no transition yet) or without a transition
+    model. Latched until :meth:`reset`. One instance per stream (episode, robot, client): it
+    holds that stream's sums.
     """
 
-    def __init__(self, energy: CusumAlarm, transition: CusumAlarm | None = None) -> None:
-        self.energy, self.transition = energy, transition
+    PARTS = ("energy", "transition", "observer")
+
+    def __init__(
+        self,
+        energy: CusumAlarm,
+        transition: CusumAlarm | None = None,
+        observer: CusumAlarm | None = None,
+    ) -> None:
+        self.energy, self.transition, self.observer = energy, transition, observer
+
+    def _parts(self) -> list[CusumAlarm]:
+        return [c for c in (self.energy, self.transition, self.observer) if c is not None]
 
     def reset(self) -> None:
-        self.energy.reset()
-        if self.transition is not None:
-            self.transition.reset()
+        for c in self._parts():
+            c.reset()
 
-    def update(self, energy: float, transition_score: float | None = None) -> bool:
-        fired = self.energy.update(energy)
-        if self.transition is not None and transition_score is not None:
-            fired = self.transition.update(transition_score) or fired
-        return fired or self.fired
+    def update(
+        self,
+        energy: float,
+        transition_score: float | None = None,
+        observer_score: float | None = None,
+    ) -> bool:
+        self.energy.update(energy)
+        for c, v in ((self.transition, transition_score), (self.observer, observer_score)):
+            if c is not None and v is not None:
+                c.update(v)
+        return self.fired
 
     @property
     def fired(self) -> bool:
-        return self.energy.fired or (self.transition is not None and self.transition.fired)
+        return any(c.fired for c in self._parts())
 
     def to_dict(self) -> dict:
-        t = self.transition
-        return {"energy": self.energy.to_dict(), "transition": None if t is None else t.to_dict()}
+        parts = (self.energy, self.transition, self.observer)
+        return {
+            k: None if c is None else c.to_dict() for k, c in zip(self.PARTS, parts, strict=True)
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> ShiftAlarm:
+        """From :meth:`to_dict`'s record (one without ``observer``, written before the
+        observer existed, loads without it)."""
         try:
-            t = d.get("transition")
-            return cls(CusumAlarm(**d["energy"]), None if t is None else CusumAlarm(**t))
-        except (KeyError, TypeError, ValueError) as exc:
+            parts = {k: d.get(k) for k in cls.PARTS}
+            if parts["energy"] is None:
+                raise KeyError("energy")
+            return cls(**{k: None if v is None else CusumAlarm(**v) for k, v in parts.items()})
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ValueError(f"malformed alarm settings: {exc}") from exc
 
     @classmethod
@@ -158,11 +181,11 @@ class ShiftAlarm:
         transition_episodes: list[np.ndarray] | None,
         rate_per_1000: float,
         k: float = 0.5,
+        observer_episodes: list[np.ndarray] | None = None,
     ) -> ShiftAlarm:
-        """Each CUSUM at half of ``rate_per_1000`` (the whole budget without transitions)."""
-        if transition_episodes is None:
-            return cls(CusumAlarm.calibrate(energy_episodes, rate_per_1000, k))
-        return cls(
-            CusumAlarm.calibrate(energy_episodes, rate_per_1000 / 2, k),
-            CusumAlarm.calibrate(transition_episodes, rate_per_1000 / 2, k),
-        )
+        """Each part's CUSUM at ``rate_per_1000`` / the number of parts."""
+        eps = {"energy": energy_episodes, "transition": transition_episodes,
+               "observer": observer_episodes}  # fmt: skip
+        given = {name: e for name, e in eps.items() if e is not None}
+        rate = rate_per_1000 / len(given)
+        return cls(**{name: CusumAlarm.calibrate(e, rate, k) for name, e in given.items()})

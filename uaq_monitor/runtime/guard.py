@@ -33,7 +33,7 @@ from uaq_monitor.errors import CalibrationError, ConfigError, UAQError
 from uaq_monitor.runtime.alarm import ShiftAlarm
 from uaq_monitor.runtime.calibration import Calibration, accepts
 from uaq_monitor.runtime.scoring import check_observations
-from uaq_monitor.runtime.transition import TransitionMonitor
+from uaq_monitor.runtime.transition import TransitionMonitor, TransitionTrack
 
 REASONS = (
     "in_distribution",
@@ -401,7 +401,15 @@ class Guard:
         a = ShiftAlarm.from_dict(alarm["settings"])
         if self.transition is None:
             a.transition = None  # its dynamics model is not loaded: the energy part only
+        if self.transition is None or self.transition.observer_gain is None:
+            a.observer = None
         return a
+
+    def new_track(self) -> TransitionTrack | None:
+        """A fresh :class:`~uaq_monitor.runtime.transition.TransitionTrack` (the transition
+        scores of one stream, the observer's estimate included); None without a dynamics
+        model."""
+        return None if self.transition is None else TransitionTrack(self.transition)
 
     def transition_score(self, obs, action: int, next_obs) -> float | None:
         """The transition score of ``obs --action--> next_obs`` (higher = nominal); None

@@ -85,13 +85,16 @@ def _to_array_exact(value: Any, shape: tuple[int, ...], batched: bool) -> np.nda
 ACT_FIELDS = frozenset({"observation", "observations"})
 #: /v1/act only: the transition into the observation, for the transition score.
 PREVIOUS = "previous"
+PREVIOUS_KEYS = frozenset({"observation", "action", "estimate"})
 
 
 class Previous(NamedTuple):
-    """The previous observation and the action executed on it (``"previous"`` in /v1/act)."""
+    """The previous observation and the action executed on it (``"previous"`` in /v1/act),
+    and the observer's estimate the previous answer returned (None: the stream starts)."""
 
     observation: Any
     action: int
+    estimate: Any = None
 
 
 def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Previous | None]:
@@ -120,15 +123,16 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
         return (one, False, None) if many is None else (many, True, None)
     if many is not None:
         raise ObservationError("'previous' goes with one 'observation', not a batch")
-    if not isinstance(prev, dict) or set(prev) != {"observation", "action"}:
+    if not isinstance(prev, dict) or not {"observation", "action"} <= set(prev) <= PREVIOUS_KEYS:
         raise ObservationError(
-            '\'previous\' must be {"observation": [...], "action": int}: the observation '
-            "before this one and the action executed on it"
+            '\'previous\' must be {"observation": [...], "action": int} and optionally '
+            '"estimate": [...]: the observation before this one, the action executed on it '
+            "and the estimate the previous answer returned"
         )
     action = prev["action"]
     if not isinstance(action, int) or isinstance(action, bool):
         raise ObservationError(f"'previous.action' must be an integer, got {action!r}")
-    return one, False, Previous(prev["observation"], action)
+    return one, False, Previous(prev["observation"], action, prev.get("estimate"))
 
 
 def act_request_schema(
@@ -154,10 +158,13 @@ def act_request_schema(
             "properties": {
                 "observation": obs,
                 "action": {"type": "integer", "minimum": 0, "maximum": n_actions - 1},
+                "estimate": {**obs, "description": "the 'estimate' of the previous answer "
+                             "(absent: the stream starts at 'observation')"},
             },
             "description": "the observation before this one and the action executed on it; "
-            "the decision then carries the transition score (needs a dynamics model)",
-        }
+            "the decision then carries the transition and observer scores (needs a dynamics "
+            "model)",
+        }  # fmt: skip
     many = {"observations": {"type": "array", "items": obs, "maxItems": max_batch,
                              "description": "a batch of observations"}}  # fmt: skip
     return {
@@ -186,6 +193,13 @@ class DecisionOut(BaseModel):
     transition_score: float | None = Field(
         None, description="with 'previous': the transition score, higher = nominal dynamics"
     )
+    observer_score: float | None = Field(
+        None, description="with 'previous': the observer score, higher = nominal dynamics"
+    )
+    estimate: list[float] | None = Field(
+        None, description="with 'previous': the observer's estimate of this observation; send "
+        "it back as 'previous.estimate' with the next one",
+    )  # fmt: skip
 
 
 class ActResponse(BaseModel):

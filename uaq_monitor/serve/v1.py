@@ -21,7 +21,7 @@ from uaq_monitor.serve.asgi import HotHandler
 if TYPE_CHECKING:
     from uaq_monitor.serve.app import Served, State
 
-#: _guarded's transition score where the request had no 'previous'.
+#: _guarded's transition fields where the request had no 'previous'.
 _NO_PREVIOUS = object()
 
 
@@ -41,7 +41,7 @@ def router(
                  allow_previous: bool = False, decisions: bool = True):  # fmt: skip
         """The hot requests: token, body, the serving guard, the decision(s), the metrics
         (``decisions=False``, /v1/score: the energies only, no decision counted).
-        Returns ``*_answer(decision(s), transition score or None)``, the serving guard's
+        Returns ``*_answer(decision(s), transition fields or _NO_PREVIOUS)``, the serving guard's
         pre-encoded JSON tail (threshold and model) and the start time."""
         t0 = time.perf_counter()
         authorize_header(authorization)
@@ -59,7 +59,7 @@ def router(
         transition = _NO_PREVIOUS
         if previous is not None:
             transition = _transition(guard, previous, x)
-            m.observe_transition(transition)
+            m.observe_transition(transition["transition_score"])
         m.inference_seconds.observe(time.perf_counter() - t1)
         if decisions:
             (m.observe if batched else m.observe_one)(d.reason, d.energy, d.fallback_used)
@@ -68,9 +68,10 @@ def router(
         head = batched_answer(d) if batched else one_answer(d, transition)
         return head, served.tail, t0
 
-    def _transition(guard: Guard, previous: S.Previous, x: np.ndarray) -> float | None:
-        """The transition score of previous -> x; a 422 when the served calibration has no
-        dynamics model (a null would read as "nothing changed")."""
+    def _transition(guard: Guard, previous: S.Previous, x: np.ndarray) -> dict:
+        """The transition fields of previous -> x: ``transition_score``, and with an observer
+        ``observer_score`` and ``estimate`` (non-finite scores as null); a 422 when the served
+        calibration has no dynamics model (a null would read as "nothing changed")."""
         if guard.transition is None:
             raise HTTPException(
                 422, "'previous' needs a calibration with a dynamics model (uaq calibrate "
@@ -81,16 +82,27 @@ def router(
             raise HTTPException(
                 422, f"'previous.action' must be in 0..{guard.artifact.n_actions - 1}"
             )
-        t = guard.transition_score(prev, previous.action, x)
-        return t if t is not None and math.isfinite(t) else None
+        shape = guard.artifact.obs_shape
+        est = None
+        if previous.estimate is not None:
+            est = S.to_array(previous.estimate, shape, batched=False).reshape(1, -1)
+        nxt = np.asarray(x, np.float32).reshape(1, -1)
+        one, obs_score, new = guard.transition.step_batch(est, prev.reshape(1, -1),
+                                                          [previous.action], nxt)  # fmt: skip
+        out = {"transition_score": _finite(float(one[0]))}
+        if obs_score is not None:
+            finite = np.isfinite(new).all()
+            out.update(observer_score=_finite(float(obs_score[0])),
+                       estimate=new[0].tolist() if finite else None)  # fmt: skip
+        return out
 
     def _finite(e: float) -> float | None:
         return e if math.isfinite(e) else None
 
     def _one_act(d, transition) -> list[dict]:
         out = d.to_json()
-        if transition is not _NO_PREVIOUS:  # the key only where the client sent 'previous'
-            out["transition_score"] = transition
+        if transition is not _NO_PREVIOUS:  # the keys only where the client sent 'previous'
+            out.update(transition)
         return [out]
 
     def hot_act(body: bytes, authorization: str | None) -> bytes:

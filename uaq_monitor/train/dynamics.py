@@ -4,19 +4,33 @@
 a question about transitions (PEDM, Haider et al. 2023; Danesh & Fern 2021). The model
 predicts the change of the observation after an action,
 
-    s' - s ~ N(mu(s, a), diag(sigma^2)),   mu(s, a) = W phi(s, a),
+    s' - s ~ N(mu(s, a), Sigma),   mu(s, a) = W phi(s, a),
     phi(s, a) = [1, s, onehot(a), s_i s_j (i <= j), s (x) onehot(a)],
 
-a ridge regression on quadratic features (closed form, deterministic, fast to fit), with one
-residual variance per dimension estimated on held-out nominal transitions: the monitor is
-calibrated against nominal noise, not against a perfect fit. Its score is
+a ridge regression on quadratic features (closed form, deterministic, fast to fit), with the
+residual covariance Sigma estimated on held-out nominal transitions: the monitor is
+calibrated against nominal noise, not against a perfect fit. Two scores, higher = nominal:
 
-    transition_score = -log(1 + mean_d (s'_d - s_d - mu_d)^2 / sigma_d^2),
+* ``transition_score = -log(1 + r^T Sigma^-1 r / d)``, ``r = s' - s - mu(s, a)``: the
+  one-step residual. Sigma is full, not diagonal: one noise source often moves several
+  dimensions at once (a jittered push force moves the cart's and the pole's velocities
+  together), and a diagonal Sigma lets that shared noise drown a change that moves them in
+  another ratio (gravity x5 under force jitter: ``docs/results/shifts.md``).
+* ``observer_score``, the same form on the residual of a constant-gain state observer
+  (Luenberger; observer-based residual generation, Frank 1990): the estimate follows the
+  model, pulled towards each observation by :data:`OBSERVER_GAIN`,
+  ``est_{t+1} = est_t' + mu(est_t', a_t)`` with ``est_t' = est_t + g (s_t - est_t)``, and the
+  residual is ``s_{t+1} - est_{t+1}`` (its own Sigma, from the held-out runs). White
+  observation noise averages out along the estimate while a changed world (gravity, a stuck
+  sensor) keeps pulling it away, so the observer catches what the one-step residual loses in
+  sensor noise. It needs the stream's estimate, which
+  :class:`uaq_monitor.runtime.transition.TransitionTrack` keeps.
 
-higher = the transition is like the nominal ones. Exported as its own ONNX graph (inputs
-``obs`` [B, d] float32, ``action`` [B] int64, ``next_obs`` [B, d] float32; outputs
-``pred_mean`` [B, d] (predicted s'), ``pred_var`` [B, d] and ``transition_score`` [B]), read
-at run time by :class:`uaq_monitor.runtime.transition.TransitionMonitor` (onnxruntime only).
+Exported as its own ONNX graph: inputs ``obs`` [B, d] float32 (s, or the observer's
+``est_t'``), ``action`` [B] int64, ``next_obs`` [B, d] float32; outputs ``pred_mean`` [B, d]
+(predicted s'), ``pred_var`` [B, d] (diag Sigma), ``transition_score`` [B] and
+``observer_score`` [B]; read at run time by
+:class:`uaq_monitor.runtime.transition.TransitionMonitor` (onnxruntime only).
 """
 
 from __future__ import annotations
@@ -32,12 +46,21 @@ from torch import nn
 
 from uaq_monitor import __version__
 from uaq_monitor.errors import ConfigError, require
-from uaq_monitor.runtime.transition import METADATA_KEY, SCHEMA_VERSION, SCORE_OUTPUT
+from uaq_monitor.runtime.transition import (
+    METADATA_KEY,
+    OBSERVER_OUTPUT,
+    SCHEMA_VERSION,
+    SCORE_OUTPUT,
+)
 
 #: Ridge penalty on the (standardised) features.
 RIDGE = 1e-3
 #: Fraction of the transitions kept out of the fit to estimate the residual variance.
 HELDOUT = 0.2
+#: Shrinkage of the residual correlation towards the identity (keeps Sigma invertible).
+COV_RIDGE = 1e-5
+#: The observer's gain g: how far each step's estimate is pulled towards the observation.
+OBSERVER_GAIN = 0.3
 
 
 class QuadraticDynamics(nn.Module):
@@ -55,7 +78,9 @@ class QuadraticDynamics(nn.Module):
         self.register_buffer("feat_scale", torch.ones(n_feat))
         self.register_buffer("eye", torch.eye(self.n_actions))
         self.linear = nn.Linear(n_feat, self.obs_dim)
-        self.register_buffer("log_var", torch.zeros(self.obs_dim))
+        self.register_buffer("log_var", torch.zeros(self.obs_dim))  # diag(Sigma), logged
+        self.register_buffer("whiten", torch.eye(self.obs_dim))  # L, L L^T = Sigma^-1
+        self.register_buffer("observer_whiten", torch.eye(self.obs_dim))  # the observer's L
 
     def n_features(self) -> int:
         d, a = self.obs_dim, self.n_actions
@@ -72,17 +97,69 @@ class QuadraticDynamics(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
         mean = obs + self.linear(self.features(obs, action))  # [B, d]
         var = self.log_var.exp().expand_as(mean)  # [B, d]
-        z2 = (next_obs - mean).pow(2) / var
-        score = -torch.log1p(z2.mean(dim=1))  # [B], higher = nominal
-        return mean, var, score
+        r = next_obs - mean  # [B, d]
+        score = -torch.log1p((r @ self.whiten).pow(2).mean(dim=1))  # [B], higher = nominal
+        obs_score = -torch.log1p((r @ self.observer_whiten).pow(2).mean(dim=1))
+        return mean, var, score, obs_score
+
+
+def _segments(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
+    """Index runs of consecutive transitions (next_obs[i] is obs[i + 1]): episodes, or the
+    pieces of a replay buffer between its episode ends and its wrap-around."""
+    cont = np.all(y[:-1] == x[1:], axis=1)
+    cuts = np.flatnonzero(~cont) + 1
+    return np.split(np.arange(len(x)), cuts)
+
+
+def _heldout(segments: list[np.ndarray], n: int, seed: int) -> np.ndarray:
+    """A mask of about :data:`HELDOUT` of the transitions, taken as whole runs (the observer
+    is run along them): random runs, or the tail of the only run."""
+    held = np.zeros(n, bool)
+    if len(segments) == 1:
+        held[int((1.0 - HELDOUT) * n) :] = True
+        return held
+    for i in np.random.default_rng(seed).permutation(len(segments)):
+        if held.sum() >= HELDOUT * n:
+            break
+        held[segments[i]] = True
+    return held
+
+
+def _whitening(resid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residual std [d], correlation [d, d] and L [d, d] with L L^T = Sigma^-1. Sigma gets a
+    small relative ridge (:data:`COV_RIDGE`), so that a dimension the fit predicts exactly (a
+    position integrated from its velocity) or two that move together stay invertible."""
+    d = resid.shape[1]
+    sd = np.sqrt(np.maximum(resid.var(axis=0), 1e-12))
+    corr = np.corrcoef(resid.T) if len(resid) > 1 else np.eye(d)
+    corr = np.nan_to_num(corr, nan=0.0) * (1.0 - COV_RIDGE) + COV_RIDGE * np.eye(d)
+    whiten = np.linalg.cholesky(np.linalg.inv(corr)) / sd[:, None]
+    return sd, corr, whiten
+
+
+def observer_residuals(model: QuadraticDynamics, x, a, y) -> np.ndarray:
+    """Residuals [T, d] of the observer along one run of transitions: the estimate starts at
+    obs[0], and each step predicts from it pulled towards the observation,
+    ``est' = mu(est + g (obs - est), a)``; the residual is ``next_obs - est'``."""
+    est = x[0].astype(np.float32)
+    out = np.empty((len(x), x.shape[1]))
+    with torch.no_grad():
+        for t in range(len(x)):
+            blend = est + OBSERVER_GAIN * (x[t] - est)
+            est = model(torch.from_numpy(blend[None]), torch.from_numpy(a[t : t + 1]),
+                        torch.from_numpy(y[t : t + 1]))[0][0].numpy()  # fmt: skip
+            out[t] = y[t] - est
+    return out
 
 
 def fit_dynamics(
     obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, n_actions: int, seed: int = 0
 ) -> tuple[QuadraticDynamics, dict[str, Any]]:
-    """Fit the model on nominal transitions (obs [n, d], actions [n], next_obs [n, d]); the
-    residual variances come from a held-out :data:`HELDOUT` split. Returns the model and a
-    record of the fit."""
+    """Fit the model on nominal transitions (obs [n, d], actions [n], next_obs [n, d]), in
+    the order they happened (consecutive transitions of an episode next to each other: the
+    observer's residuals are measured along them). The residual covariances come from held-out
+    runs of about :data:`HELDOUT` of the transitions. Returns the model and a record of the
+    fit."""
     x = np.asarray(obs, np.float32)
     a = np.asarray(actions, np.int64).reshape(-1)
     y = np.asarray(next_obs, np.float32)
@@ -96,29 +173,36 @@ def fit_dynamics(
     if a.min() < 0 or a.max() >= n_actions:
         raise ConfigError(f"actions must be in 0..{n_actions - 1}")
     model = QuadraticDynamics(x.shape[1], n_actions)
-    perm = np.random.default_rng(seed).permutation(len(x))
-    n_held = max(1, int(HELDOUT * len(x)))
-    held, fit = perm[:n_held], perm[n_held:]
+    segments = _segments(x, y)
+    held = _heldout(segments, len(x), seed)
     with torch.no_grad():
         phi_raw = model.features(torch.from_numpy(x), torch.from_numpy(a)).double().numpy()
-    mean = phi_raw[fit].mean(axis=0)
-    scale = phi_raw[fit].std(axis=0)
+    mean = phi_raw[~held].mean(axis=0)
+    scale = phi_raw[~held].std(axis=0)
     scale = np.where(scale > 1e-8, scale, 1.0)
-    phi = (phi_raw - mean) / scale
+    phi = np.c_[(phi_raw - mean) / scale, np.ones(len(x))]
     target = (y - x).astype(np.float64)
-    f = np.c_[phi[fit], np.ones(len(fit))]
-    gram = f.T @ f + RIDGE * len(fit) * np.diag(np.r_[np.ones(phi.shape[1]), 0.0])
-    w = np.linalg.solve(gram, f.T @ target[fit])  # [F + 1, d]
-    resid = target[held] - np.c_[phi[held], np.ones(n_held)] @ w
-    var = np.maximum(resid.var(axis=0), 1e-12)
+    f = phi[~held]
+    gram = f.T @ f + RIDGE * len(f) * np.diag(np.r_[np.ones(phi.shape[1] - 1), 0.0])
+    w = np.linalg.solve(gram, f.T @ target[~held])  # [F + 1, d]
+    sd, corr, whiten = _whitening(target[held] - phi[held] @ w)
     with torch.no_grad():
         model.feat_mean.copy_(torch.from_numpy(mean))
         model.feat_scale.copy_(torch.from_numpy(scale))
         model.linear.weight.copy_(torch.from_numpy(w[:-1].T))
         model.linear.bias.copy_(torch.from_numpy(w[-1]))
-        model.log_var.copy_(torch.from_numpy(np.log(var)))
-    record = {"n_transitions": int(len(x)), "n_heldout": int(n_held),
-              "residual_std": np.sqrt(var).tolist(), "ridge": RIDGE, "seed": seed}  # fmt: skip
+        model.log_var.copy_(torch.from_numpy(2.0 * np.log(sd)))
+        model.whiten.copy_(torch.from_numpy(whiten))
+    runs = [i[held[i]] for i in segments if held[i].any()]  # held-out runs (or a run's tail)
+    obs_resid = np.concatenate([observer_residuals(model, x[i], a[i], y[i]) for i in runs])
+    obs_sd, obs_corr, obs_whiten = _whitening(obs_resid)
+    with torch.no_grad():
+        model.observer_whiten.copy_(torch.from_numpy(obs_whiten))
+    record = {"n_transitions": int(len(x)), "n_heldout": int(held.sum()),
+              "n_runs": len(segments), "residual_std": sd.tolist(),
+              "residual_corr": np.round(corr, 4).tolist(), "observer_gain": OBSERVER_GAIN,
+              "observer_residual_std": obs_sd.tolist(), "ridge": RIDGE,
+              "cov_ridge": COV_RIDGE, "seed": seed}  # fmt: skip
     return model.eval(), record
 
 
@@ -128,7 +212,7 @@ def export_dynamics(
     """Write ``model`` as an ONNX graph with its metadata; returns the metadata."""
     onnx = require("onnx", "train")
     d, n_act = model.obs_dim, model.n_actions
-    names = ["pred_mean", "pred_var", SCORE_OUTPUT]
+    names = ["pred_mean", "pred_var", SCORE_OUTPUT, OBSERVER_OUTPUT]
     ex = (torch.zeros(1, d), torch.zeros(1, dtype=torch.int64), torch.zeros(1, d))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -141,11 +225,13 @@ def export_dynamics(
         )  # fmt: skip
     meta = {
         "schema_version": SCHEMA_VERSION,
-        "kind": "quadratic-ridge-gaussian",
+        "kind": "quadratic-ridge-gaussian-fullcov",
         "env_id": env_id,
         "obs_dim": d,
         "n_actions": n_act,
         "score_output": SCORE_OUTPUT,
+        "observer_output": OBSERVER_OUTPUT,
+        "observer_gain": OBSERVER_GAIN,
         "score_direction": "higher_is_in_distribution",
         "fit": fit,
         "package_version": __version__,

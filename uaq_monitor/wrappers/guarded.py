@@ -30,8 +30,12 @@ ON_OOD = ("fallback", "noop", "terminate")
 ON_ALARM = ("report", "fallback", "terminate")
 
 
+#: No transition scored (the first step of an episode, or no dynamics model).
+NO_TRANSITION: tuple[None, None] = (None, None)
+
+
 def _uaq_info(
-    d, requested: int, executed: int | None, transition: float | None = None, alarm=None
+    d, requested: int, executed: int | None, transition=NO_TRANSITION, alarm=None
 ) -> dict[str, Any]:
     return {
         "energy": d.energy,
@@ -40,7 +44,8 @@ def _uaq_info(
         "requested_action": requested,
         "executed_action": executed,
         "reason": d.reason,
-        "transition_score": transition,
+        "transition_score": transition[0],
+        "observer_score": transition[1],
         "alarm": alarm,
     }
 
@@ -71,8 +76,9 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             'fallback' (the Guard's fallback for the rest of the episode) or 'terminate'.
 
     ``info["uaq"]``: energy, threshold, in_distribution, requested_action, executed_action
-    (None when the episode was ended), reason, transition_score (of the transition into the
-    current observation; None on the first step or without a dynamics model) and alarm (the
+    (None when the episode was ended), reason, transition_score and observer_score (of the
+    transition into the current observation; None on the first step or without a dynamics
+    model; :mod:`uaq_monitor.train.dynamics`) and alarm (the
     episode-level shift alarm, latched; None without one). ``reset`` puts the decision for
     the first observation (with the Guard's own greedy action as ``requested_action``) in its
     info.
@@ -115,17 +121,20 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._reset_decision = None
         self.on_alarm = on_alarm
         self.alarm = guard.new_alarm()  # this env's own stream of the shift alarm
-        self._transition: float | None = None  # score of the transition into self._obs
+        self._track = guard.new_track()  # and of the transition scores
+        self._transition = NO_TRANSITION  # scores of the transition into self._obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs = obs
-        self._transition = None
+        self._transition = NO_TRANSITION
         if self.alarm is not None:
             self.alarm.reset()
+        if self._track is not None:
+            self._track.reset()
         d = self._reset_decision = self.guard.decide(obs)
         info = dict(info)
-        info["uaq"] = _uaq_info(d, d.requested_action, None, None, self._alarm_state())
+        info["uaq"] = _uaq_info(d, d.requested_action, None, NO_TRANSITION, self._alarm_state())
         return obs, info
 
     def _alarm_state(self) -> bool | None:
@@ -141,11 +150,11 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         was_fired = self.alarm is not None and self.alarm.fired
         alarm = None
         if self.alarm is not None:
-            alarm = self.alarm.update(d.energy, self._transition)
+            alarm = self.alarm.update(d.energy, *self._transition)
         if self.metrics is not None:
             fb = self.on_ood == "fallback" and d.fallback_used
             self.metrics.observe_one(d.reason, d.energy, fb)
-            self.metrics.observe_transition(self._transition, alarm and not was_fired)
+            self.metrics.observe_transition(self._transition[0], alarm and not was_fired)
         if alarm and self.on_alarm != "report":
             # the alarm overrides the per-state decision: the world changed
             executed = None if self.on_alarm == "terminate" else self.guard.fallback(self._obs)
@@ -162,7 +171,8 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return self._obs, 0.0, False, True, info
         obs, reward, terminated, truncated, info = self.env.step(executed)
         transition_in = self._transition
-        self._transition = self.guard.transition_score(self._obs, executed, obs)
+        if self._track is not None:
+            self._transition = self._track.update(self._obs, executed, obs)
         self._obs = obs
         info = dict(info)
         info["uaq"] = _uaq_info(d, requested, executed, transition_in, alarm)
@@ -204,6 +214,7 @@ class GuardedPolicy:
         self.metrics = metrics
         self.on_alarm = on_alarm
         self.alarm = guard.new_alarm()
+        self._track = guard.new_track()
         self.last: dict[str, Any] | None = None
         self._prev: tuple[np.ndarray, int] | None = None
 
@@ -212,18 +223,20 @@ class GuardedPolicy:
         self._prev = None
         if self.alarm is not None:
             self.alarm.reset()
+        if self._track is not None:
+            self._track.reset()
 
     def __call__(self, obs) -> int:
         d = self.guard.decide(obs)
-        transition = None
-        if self._prev is not None and self.alarm is not None:
-            transition = self.guard.transition_score(*self._prev, obs)
+        transition = NO_TRANSITION
+        if self._prev is not None and self._track is not None:
+            transition = self._track.update(*self._prev, obs)
         was_fired = self.alarm is not None and self.alarm.fired
-        alarm = None if self.alarm is None else self.alarm.update(d.energy, transition)
+        alarm = None if self.alarm is None else self.alarm.update(d.energy, *transition)
         if self.metrics is not None:
             fb = self.on_ood == "fallback" and d.fallback_used
             self.metrics.observe_one(d.reason, d.energy, fb)
-            self.metrics.observe_transition(transition, bool(alarm) and not was_fired)
+            self.metrics.observe_transition(transition[0], bool(alarm) and not was_fired)
         requested = d.requested_action
         if self.policy is not None:
             requested = int(self.policy(obs))
@@ -248,8 +261,9 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
     per step. ``infos["uaq"]`` holds arrays over the sub-envs.
 
     With a calibration that carries the shift alarm, each sub-env has its own alarm stream:
-    ``transition_score`` (NaN where there is no transition: the first observation of an
-    episode) and ``alarm`` (bool) are in ``infos["uaq"]``; ``on_alarm`` 'report' or 'fallback'.
+    ``transition_score`` and ``observer_score`` (NaN where there is no transition: the first
+    observation of an episode) and ``alarm`` (bool) are in ``infos["uaq"]``; ``on_alarm``
+    'report' or 'fallback'.
     Sub-env episodes end and restart by gymnasium's autoreset (next-step or same-step mode).
     """
 
@@ -286,7 +300,9 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         n = self.num_envs
         first = guard.new_alarm()
         self.alarms = None if first is None else [first, *(guard.new_alarm() for _ in range(n - 1))]
-        self._transition = np.full(n, np.nan)  # score of the transition into each obs
+        self._transition = np.full(n, np.nan)  # scores of the transition into each obs
+        self._observer = np.full(n, np.nan)
+        self._estimate: np.ndarray | None = None  # the observer's, [n, d] (NaN: none yet)
         self._done = np.zeros(n, bool)  # the last step ended the sub-env's episode
         mode = getattr(env, "metadata", {}).get("autoreset_mode")
         self._same_step = str(mode).endswith("SAME_STEP")
@@ -295,6 +311,8 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs = obs
         self._transition[:] = np.nan
+        self._observer[:] = np.nan
+        self._estimate = None
         self._done[:] = False
         for a in self.alarms or []:
             a.reset()
@@ -305,12 +323,12 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
             return None
         fired = np.zeros(self.num_envs, bool)
         for i, a in enumerate(self.alarms):
-            t = self._transition[i]
+            t, o = (None if np.isnan(v) else float(v)
+                    for v in (self._transition[i], self._observer[i]))  # fmt: skip
             was = a.fired
-            fired[i] = a.update(float(energy[i]), None if np.isnan(t) else float(t))
+            fired[i] = a.update(float(energy[i]), t, o)
             if self.metrics is not None:
-                self.metrics.observe_transition(None if np.isnan(t) else float(t),
-                                                fired[i] and not was)  # fmt: skip
+                self.metrics.observe_transition(t, fired[i] and not was)
         return fired
 
     def _after_step(self, prev: np.ndarray, executed, obs, terminated, truncated) -> None:
@@ -326,8 +344,16 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         y = np.asarray(obs, np.float32).reshape(self.num_envs, -1)
         ok = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1) & ~fresh
         self._transition[:] = np.nan
+        self._observer[:] = np.nan
+        est = np.full_like(x, np.nan) if self._estimate is None else self._estimate
+        new_est = np.full_like(x, np.nan)  # streams without a transition start again
         if ok.any():
-            self._transition[ok] = self.guard.transition.score_batch(x[ok], executed[ok], y[ok])
+            one, obs_score, nxt = self.guard.transition.step_batch(est[ok], x[ok], executed[ok],
+                                                                   y[ok])  # fmt: skip
+            self._transition[ok] = one
+            if obs_score is not None:
+                self._observer[ok], new_est[ok] = obs_score, nxt
+        self._estimate = new_est
         for i in np.flatnonzero(fresh):
             self.alarms[i].reset()
 
@@ -346,7 +372,7 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         else:
             executed[ood] = b.action[ood]
         fired = self._update_alarms(b.energy)
-        transition_in = self._transition.copy()
+        transition_in, observer_in = self._transition.copy(), self._observer.copy()
         if fired is not None and self.on_alarm == "fallback":
             executed[fired] = self.guard.fallback_action
         prev = self._obs
@@ -362,6 +388,7 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
             "executed_action": executed,
             "reason": b.reason,
             "transition_score": transition_in,
+            "observer_score": observer_in,
             "alarm": fired,
         }
         return obs, reward, terminated, truncated, info
