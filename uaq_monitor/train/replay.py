@@ -104,6 +104,23 @@ class ReplayBuffer:
         # The final observation of an episode is never a transition start.
         self._pending = not episode_end
 
+    #: The arrays :meth:`state` returns (``masks`` only with bootstrap heads).
+    ARRAYS = ("obs", "actions", "rewards", "terminated", "valid", "masks")
+
+    def state(self) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+        """What a checkpoint needs: the arrays (by name) and the write position."""
+        arrays = {n: getattr(self, n) for n in self.ARRAYS if getattr(self, n) is not None}
+        return arrays, {"pos": self.pos, "filled": self.filled}
+
+    def restore(self, arrays, position: dict[str, int]) -> None:
+        """Load :meth:`state`'s record into this buffer (of the same shapes). The episode
+        that was running is dropped: its last stored observation ends it."""
+        for name in self.ARRAYS:
+            if getattr(self, name) is not None:
+                getattr(self, name)[...] = arrays[name]
+        self.pos, self.filled = int(position["pos"]), int(position["filled"])
+        self._pending = False
+
     def sample(self, batch_size: int, rng: np.random.Generator) -> ReplayBatch:
         """Uniform sample of ``batch_size`` valid transitions (with replacement)."""
         if not self.valid.any():

@@ -30,7 +30,6 @@ from uaq_monitor.versioned import read_versioned
 FORMAT = "uaq-resume"
 FORMAT_VERSION = 1
 DIR = "resume"
-_BUFFER_ARRAYS = ("obs", "actions", "rewards", "terminated", "valid", "masks")
 
 
 @dataclass
@@ -74,7 +73,7 @@ def save_state(
     tensors["torch_rng"] = torch.get_rng_state()
     save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()},
               str(tmp / "state.safetensors"))  # fmt: skip
-    arrays = {n: getattr(buffer, n) for n in _BUFFER_ARRAYS if getattr(buffer, n) is not None}
+    arrays, position = buffer.state()
     np.savez(tmp / "replay.npz", **arrays)
     meta = {
         "format": FORMAT,
@@ -82,7 +81,7 @@ def save_state(
         "config": config,
         "counters": {**counters.__dict__, "recent_returns": list(counters.recent_returns)},
         "numpy_rng": rng.bit_generator.state,
-        "buffer": {"pos": buffer.pos, "filled": buffer.filled},
+        "buffer": position,
         "adam_param_groups": opt["param_groups"],
     }
     (tmp / "state.json").write_text(json.dumps(meta), encoding="utf-8")
@@ -132,10 +131,7 @@ def load_state(
         optimizer.load_state_dict({"state": state, "param_groups": meta["adam_param_groups"]})
         torch.set_rng_state(tensors["torch_rng"])
         with np.load(d / "replay.npz", allow_pickle=False) as arrays:
-            for name in arrays.files:
-                getattr(buffer, name)[...] = arrays[name]
-        buffer.pos, buffer.filled = int(meta["buffer"]["pos"]), int(meta["buffer"]["filled"])
-        buffer._pending = False  # the running episode is dropped: its last state ends it
+            buffer.restore(arrays, meta["buffer"])
         rng.bit_generator.state = meta["numpy_rng"]
         c = meta["counters"]
         return Counters(**{**c, "recent_returns": tuple(c["recent_returns"])})
