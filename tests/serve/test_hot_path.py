@@ -14,7 +14,7 @@ from prometheus_client import CollectorRegistry, Histogram
 from uaq_monitor.errors import ObservationError
 from uaq_monitor.serve import Settings, create_app
 from uaq_monitor.serve.metrics import observe_many
-from uaq_monitor.serve.schemas import _to_array_exact, to_array
+from uaq_monitor.serve.schemas import ActParser, parse_act, to_array
 
 ID = [0.0, 0.1, 0.0, 0.0]
 JSON_ATOMS = st.one_of(
@@ -24,25 +24,34 @@ JSON_ATOMS = st.one_of(
 JSON_VALUES = st.recursive(JSON_ATOMS, lambda kids: st.lists(kids, max_size=5), max_leaves=30)
 
 
-def _outcome(f, value, shape, batched):
+def _outcome(f, *args):
     try:
-        return f(value, shape, batched)
+        return f(*args)
     except ObservationError as exc:
         return exc
 
 
 @given(value=JSON_VALUES, batched=st.booleans(), width=st.integers(0, 4))
 @settings(max_examples=400, deadline=None)
-def test_fast_conversion_agrees_with_the_exact_one(value, batched, width):
-    """Same array (NaN where null, inf beyond float32) or the same error, for any value."""
+def test_the_pydantic_parser_agrees_with_the_hand_written_reading(value, batched, width):
+    """For any JSON value as the observation(s): the same array (NaN where null, inf beyond
+    float32) or an ObservationError with the hand-written message."""
     shape = (width,)
-    fast, exact = _outcome(to_array, value, shape, batched), _outcome(_to_array_exact, value,
-                                                                      shape, batched)  # fmt: skip
+    raw = json.dumps({"observations" if batched else "observation": value}).encode()
+    parsed = _outcome(ActParser(shape, 10**6, None, act=False).parse, raw)
+
+    def hand(raw):
+        value, is_batch, _ = parse_act(raw)
+        return to_array(value, shape, is_batch)
+
+    exact = _outcome(hand, raw)
     if isinstance(exact, Exception):
-        assert isinstance(fast, ObservationError) and str(fast) == str(exact)
+        assert isinstance(parsed, ObservationError) and str(parsed) == str(exact)
     else:
-        assert fast.dtype == np.float32 and fast.shape == exact.shape
-        np.testing.assert_array_equal(fast, exact)  # NaN == NaN here
+        got, got_batched, prev = parsed
+        assert got_batched == batched and prev is None
+        assert got.dtype == np.float32 and got.shape == exact.shape
+        np.testing.assert_array_equal(got, exact)  # NaN == NaN here
 
 
 def test_numbers_beyond_float32_are_non_finite_observations():

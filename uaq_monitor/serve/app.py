@@ -60,6 +60,8 @@ class Served:
     guard: Guard
     ref: dict
     tail: bytes
+    #: the /v1 body parsers (and their schemas) for this model: path -> ActParser
+    parsers: dict[str, S.ActParser]
 
 
 @dataclass
@@ -103,7 +105,11 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         )
         ref = _model_ref(guard).model_dump()
         tail = f', "threshold": {json.dumps(guard.threshold)}, "model": {json.dumps(ref)}}}'
-        state.served = Served(guard, ref, tail.encode())
+        a, batch = guard.artifact, settings.max_batch
+        n_actions = a.n_actions if guard.transition is not None else None
+        parsers = {"/v1/act": S.ActParser(a.obs_shape, batch, n_actions, act=True),
+                   "/v1/score": S.ActParser(a.obs_shape, batch, None, act=False)}  # fmt: skip
+        state.served = Served(guard, ref, tail.encode(), parsers)
 
     # Load before serving: a bad model or calibration fails the start, not every request.
     install(load_guard(settings))

@@ -1,15 +1,23 @@
-"""Request and response bodies. Observations are validated by hand (``to_array``) so that every
-malformed one gets a 422 that names what was expected, and null / NaN / Infinity components
-reach the Guard (a ``non_finite_observation`` decision) instead of failing validation."""
+"""Request and response bodies.
+
+/v1/act and /v1/score bodies are validated by one pydantic model per served model
+(:class:`ActParser`: strict numbers or null, the model's observation shape, at most
+``max_batch`` rows, ``previous`` only where it can be answered), which is also the published
+OpenAPI schema. A body the model refuses is explained by the hand-written checks
+(:func:`parse_act`, :func:`to_array`), which name what was expected in one line. null / NaN /
+Infinity components and numbers beyond float32 reach the Guard (a ``non_finite_observation``
+decision) instead of failing validation."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
-from typing import Any, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, create_model
+from starlette.exceptions import HTTPException
 
 from uaq_monitor.errors import ObservationError
 
@@ -34,38 +42,10 @@ def _flatten(value: Any, depth: int, out: list[float]) -> tuple[int, ...]:
     return (len(value), *(shapes.pop() if shapes else ()))
 
 
-_NUMBER = frozenset({float, int})
-
-
-def _to_array_fast(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray | None:
-    """The common case in C: a nested list of the right shape holding only numbers.
-    None where anything else (null, strings, bools, ragged lists, huge ints) is present."""
-    if not isinstance(value, list):
-        return None
-    try:
-        obj = np.array(value, dtype=object)
-    except (ValueError, TypeError, RecursionError):
-        return None
-    if obj.ndim != len(shape) + int(batched) or obj.shape[int(batched) :] != shape:
-        return None
-    if not _NUMBER.issuperset(map(type, obj.reshape(-1))):
-        return None
-    try:
-        with np.errstate(over="ignore"):  # beyond float32 -> inf, as on the exact path
-            return obj.astype(np.float32)
-    except OverflowError:  # an int beyond float64
-        return None
-
-
 def to_array(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
-    """JSON value -> float32 array [*shape] or [B, *shape]; null -> NaN; numbers beyond
-    float32's range -> +-inf (a ``non_finite_observation`` decision, like NaN)."""
-    fast = _to_array_fast(value, shape, batched)
-    return fast if fast is not None else _to_array_exact(value, shape, batched)
-
-
-def _to_array_exact(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
-    """Element by element: any JSON value, and the error that names what is wrong."""
+    """JSON value -> float32 array [*shape] or [B, *shape], element by element, or the
+    :class:`ObservationError` that names what is wrong; null -> NaN; numbers beyond float32's
+    range -> +-inf (a ``non_finite_observation`` decision, like NaN)."""
     out: list[float] = []
     depth = len(shape) + int(batched)
     got = _flatten(value, depth, out)
@@ -98,10 +78,9 @@ class Previous(NamedTuple):
 
 
 def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Previous | None]:
-    """The body of /v1/act and /v1/score (``act_request_schema``) -> (observation(s), batched,
-    previous transition or None). ``previous`` is accepted by /v1/act, with one observation.
-
-    By hand: pydantic's validation of this small body costs more than the model call.
+    """The hand-written reading of a /v1/act or /v1/score body -> (observation(s) as JSON
+    values, batched, previous transition or None), for :meth:`ActParser._explain`: what is
+    wrong with a body the pydantic model refused. ``previous`` goes with one observation.
     """
     try:
         obj = json.loads(raw)
@@ -135,46 +114,126 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
     return one, False, Previous(prev["observation"], action, prev.get("estimate"))
 
 
-def act_request_schema(
-    obs_shape: tuple[int, ...], max_batch: int, *, n_actions: int | None = None
-) -> dict:
-    """The JSON schema of a /v1/act or /v1/score body for one model: what ``parse_act`` and
-    ``to_array`` accept, so that a body the schema admits is answered. ``n_actions`` (/v1/act
-    with a dynamics model in the calibration) adds the optional ``previous`` transition."""
-    obs: dict[str, Any] = {"type": ["number", "null"]}
+def _observation_type(obs_shape: tuple[int, ...], description: str) -> Any:
+    leaf: Any = Annotated[float | None, Field(strict=True)]
     for d in reversed(obs_shape):
-        obs = {"type": "array", "items": obs, "minItems": d, "maxItems": d}
-    one: dict[str, Any] = {
-        "observation": {
-            **obs,
-            "description": "one observation; null components = missing (a non-finite decision)",
-        }
-    }
+        leaf = Annotated[list[leaf], Field(min_length=d, max_length=d)]
+    return Annotated[leaf, Field(description=description)]
+
+
+_STRICT = ConfigDict(extra="forbid")
+
+
+@functools.lru_cache(maxsize=32)
+def _request_adapter(
+    obs_shape: tuple[int, ...], max_batch: int, n_actions: int | None
+) -> TypeAdapter:
+    """The body's pydantic type: one observation (with ``previous`` where ``n_actions`` is
+    given: /v1/act with a dynamics model) or a batch."""
+    obs = _observation_type(obs_shape, "one observation; null components = missing "
+                            "(a non-finite decision)")  # fmt: skip
+    one: dict[str, Any] = {"observation": (obs, ...)}
     if n_actions is not None:
-        one["previous"] = {
-            "type": "object",
-            "additionalProperties": False,
-            "required": ["observation", "action"],
-            "properties": {
-                "observation": obs,
-                "action": {"type": "integer", "minimum": 0, "maximum": n_actions - 1},
-                "estimate": {**obs, "description": "the 'estimate' of the previous answer "
-                             "(absent: the stream starts at 'observation')"},
-            },
-            "description": "the observation before this one and the action executed on it; "
-            "the decision then carries the transition and observer scores (needs a dynamics "
-            "model)",
-        }  # fmt: skip
-    many = {"observations": {"type": "array", "items": obs, "maxItems": max_batch,
-                             "description": "a batch of observations"}}  # fmt: skip
-    return {
-        "oneOf": [
-            {"type": "object", "additionalProperties": False, "required": ["observation"],
-             "properties": one},
-            {"type": "object", "additionalProperties": False, "required": ["observations"],
-             "properties": many},
-        ]
-    }  # fmt: skip
+        prev = create_model(
+            "Previous",
+            __config__=_STRICT,
+            observation=(_observation_type(obs_shape, "the observation before this one"), ...),
+            action=(Annotated[int, Field(strict=True, ge=0, le=n_actions - 1,
+                                         description="the action executed on it")], ...),
+            estimate=(_observation_type(obs_shape, "the 'estimate' of the previous answer "
+                      "(absent: the stream starts at 'observation')") | None, None),
+        )  # fmt: skip
+        one[PREVIOUS] = (
+            prev | None,
+            Field(
+                None,
+                description=(
+                    "the observation before this one and the action executed on it; the decision "
+                    "then carries the transition and observer scores (needs a dynamics model)"
+                ),
+            ),
+        )
+    many = Annotated[list[obs], Field(max_length=max_batch, description="a batch of observations")]
+    models = (create_model("ActOne", __config__=_STRICT, **one),
+              create_model("ActBatch", __config__=_STRICT, observations=(many, ...)))  # fmt: skip
+    return TypeAdapter(models[0] | models[1])
+
+
+def _floats(value: Any) -> np.ndarray:
+    with np.errstate(over="ignore"):  # beyond float32 -> inf, like NaN a non-finite decision
+        return np.array(value, dtype=np.float64).astype(np.float32)  # null -> NaN
+
+
+class ActParser:
+    """The /v1/act (``act=True``) or /v1/score body of one served model: ``parse(raw) ->
+    (observation(s) float32, batched, previous or None)``, and its JSON ``schema``.
+
+    ``previous`` is accepted on /v1/act when the served calibration has a dynamics model
+    (``n_actions`` given); anywhere else it is refused with a message that says why.
+    """
+
+    def __init__(self, obs_shape: tuple[int, ...], max_batch: int, n_actions: int | None,
+                 act: bool) -> None:  # fmt: skip
+        self.obs_shape, self.max_batch, self.act = tuple(obs_shape), int(max_batch), act
+        self.n_actions = n_actions if act else None
+        self.adapter = _request_adapter(self.obs_shape, self.max_batch, self.n_actions)
+
+    def schema(self) -> dict:
+        """The body's JSON schema, self-contained (no ``$defs``: it is placed inside the
+        OpenAPI document, where such references would not resolve)."""
+        schema = self.adapter.json_schema()
+        defs = schema.pop("$defs", {})
+
+        def inline(node: Any) -> Any:
+            if isinstance(node, dict):
+                ref = node.get("$ref", "")
+                if ref.startswith("#/$defs/"):
+                    return inline(defs[ref.removeprefix("#/$defs/")])
+                return {k: inline(v) for k, v in node.items()}
+            return [inline(v) for v in node] if isinstance(node, list) else node
+
+        return inline(schema)
+
+    def parse(self, raw: bytes) -> tuple[np.ndarray, bool, Previous | None]:
+        try:
+            req = self.adapter.validate_json(raw)
+        except ValidationError as exc:
+            raise self._explain(raw, exc) from None
+        fields = req.__dict__  # (a missing attribute on a pydantic model costs ~2 us)
+        if "observations" in fields:
+            rows = req.observations
+            return _floats(rows).reshape(len(rows), *self.obs_shape), True, None
+        prev = fields.get(PREVIOUS)
+        if prev is not None:
+            est = None if prev.estimate is None else _floats(prev.estimate)
+            prev = Previous(_floats(prev.observation), prev.action, est)
+        return _floats(req.observation), False, prev
+
+    def _explain(self, raw: bytes, exc: ValidationError) -> Exception:
+        """The one-line reason the body was refused, from the hand-written checks."""
+        try:
+            value, batched, previous = parse_act(raw, allow_previous=self.act)
+            if batched and isinstance(value, list) and len(value) > self.max_batch:
+                return HTTPException(
+                    413, f"batch of {len(value)} exceeds max_batch {self.max_batch}"
+                )
+            to_array(value, self.obs_shape, batched)
+            if previous is not None:
+                if self.n_actions is None:
+                    return ObservationError(
+                        "'previous' needs a calibration with a dynamics model (uaq calibrate "
+                        "--env ... fits one); this model's calibration has none"
+                    )
+                to_array(previous.observation, self.obs_shape, batched=False)
+                if previous.estimate is not None:
+                    to_array(previous.estimate, self.obs_shape, batched=False)
+                if not 0 <= previous.action < self.n_actions:
+                    return ObservationError(f"'previous.action' must be in 0..{self.n_actions - 1}")
+        except ObservationError as err:
+            return err
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"][1:])
+        return ObservationError(f"invalid body at {where or 'top level'}: {first['msg']}")
 
 
 class ModelRef(BaseModel):

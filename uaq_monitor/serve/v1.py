@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import orjson
-from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
 from uaq_monitor.runtime.guard import BatchDecision, Guard
@@ -34,25 +34,20 @@ def router(
 ) -> tuple[APIRouter, dict[str, HotHandler]]:
     """The /v1 router and the hot handlers (path -> ``(body, authorization) -> JSON``), over
     the app's ``state`` (its served model, swapped on reload, and its metrics)."""
-    settings = state.settings
     v1 = APIRouter(prefix="/v1", tags=["v1"])
 
-    def _guarded(body: bytes, authorization: str | None, batched_answer, one_answer,
-                 allow_previous: bool = False, decisions: bool = True):  # fmt: skip
-        """The hot requests: token, body, the serving guard, the decision(s), the metrics
-        (``decisions=False``, /v1/score: the energies only, no decision counted).
-        Returns ``*_answer(decision(s), transition fields or _NO_PREVIOUS)``, the serving guard's
-        pre-encoded JSON tail (threshold and model) and the start time."""
+    def _guarded(path: str, body: bytes, authorization: str | None, batched_answer,
+                 one_answer, decisions: bool = True):  # fmt: skip
+        """The hot requests: token, body (the served model's parser for ``path``), the
+        decision(s), the metrics (``decisions=False``, /v1/score: the energies only, no
+        decision counted). Returns ``*_answer(decision(s), transition fields or
+        _NO_PREVIOUS)``, the serving guard's pre-encoded JSON tail (threshold and model) and
+        the start time."""
         t0 = time.perf_counter()
         authorize_header(authorization)
-        value, batched, previous = S.parse_act(body, allow_previous)
         served = current()
         guard = served.guard
-        if batched and isinstance(value, list) and len(value) > settings.max_batch:
-            raise HTTPException(
-                413, f"batch of {len(value)} exceeds max_batch {settings.max_batch}"
-            )
-        x = S.to_array(value, guard.artifact.obs_shape, batched=batched)
+        x, batched, previous = served.parsers[path].parse(body)
         m = state.metrics
         t1 = time.perf_counter()
         d = guard.decide_batch(x) if batched else guard.decide(x)
@@ -69,26 +64,13 @@ def router(
         return head, served.tail, t0
 
     def _transition(guard: Guard, previous: S.Previous, x: np.ndarray) -> dict:
-        """The transition fields of previous -> x: ``transition_score``, and with an observer
-        ``observer_score`` and ``estimate`` (non-finite scores as null); a 422 when the served
-        calibration has no dynamics model (a null would read as "nothing changed")."""
-        if guard.transition is None:
-            raise HTTPException(
-                422, "'previous' needs a calibration with a dynamics model (uaq calibrate "
-                "--env ... fits one); this model's calibration has none",
-            )  # fmt: skip
-        prev = S.to_array(previous.observation, guard.artifact.obs_shape, batched=False)
-        if not 0 <= previous.action < guard.artifact.n_actions:
-            raise HTTPException(
-                422, f"'previous.action' must be in 0..{guard.artifact.n_actions - 1}"
-            )
-        shape = guard.artifact.obs_shape
-        est = None
-        if previous.estimate is not None:
-            est = S.to_array(previous.estimate, shape, batched=False).reshape(1, -1)
-        nxt = np.asarray(x, np.float32).reshape(1, -1)
-        one, obs_score, new = guard.transition.step_batch(est, prev.reshape(1, -1),
-                                                          [previous.action], nxt)  # fmt: skip
+        """The transition fields of previous -> x (validated by the parser, which accepts
+        'previous' only with a dynamics model): ``transition_score``, and with an observer
+        ``observer_score`` and ``estimate``; non-finite values as null."""
+        est = None if previous.estimate is None else previous.estimate.reshape(1, -1)
+        one, obs_score, new = guard.transition.step_batch(
+            est, previous.observation.reshape(1, -1), [previous.action], x.reshape(1, -1)
+        )
         out = {"transition_score": _finite(float(one[0]))}
         if obs_score is not None:
             finite = np.isfinite(new).all()
@@ -106,15 +88,15 @@ def router(
         return [out]
 
     def hot_act(body: bytes, authorization: str | None) -> bytes:
-        decisions, tail, t0 = _guarded(body, authorization, BatchDecision.to_json, _one_act,
-                                       True)  # fmt: skip
+        decisions, tail, t0 = _guarded("/v1/act", body, authorization, BatchDecision.to_json,
+                                       _one_act)  # fmt: skip
         out = b'{"decisions": ' + orjson.dumps(decisions) + tail
         state.metrics.request_timer("/v1/act").observe(time.perf_counter() - t0)
         return out
 
     def hot_score(body: bytes, authorization: str | None) -> bytes:
         energies, tail, t0 = _guarded(
-            body, authorization, lambda b: [_finite(e) for e in b.energy.tolist()],
+            "/v1/score", body, authorization, lambda b: [_finite(e) for e in b.energy.tolist()],
             lambda d, _: [_finite(d.energy)], decisions=False,
         )  # fmt: skip
         out = b'{"energies": ' + orjson.dumps(energies) + tail
@@ -125,10 +107,8 @@ def router(
 
     # The same handlers as FastAPI routes: what the OpenAPI schema documents. ServiceApp
     # answers these paths before its router, so requests do not reach these routes.
-    def body_doc(act: bool) -> dict:
-        a = state.guard.artifact
-        n_actions = a.n_actions if act and state.guard.transition is not None else None
-        schema = S.act_request_schema(a.obs_shape, settings.max_batch, n_actions=n_actions)
+    def body_doc(path: str) -> dict:
+        schema = state.served.parsers[path].schema()
         return {"requestBody": {"required": True,
                                 "content": {"application/json": {"schema": schema}}}}  # fmt: skip
 
@@ -148,7 +128,7 @@ def router(
     for path, (model, summary) in docs.items():
         v1.add_api_route(
             path, as_route(hot["/v1" + path]), methods=["POST"], response_model=model,
-            openapi_extra=body_doc(path == "/act"), responses=problems, description=summary,
+            openapi_extra=body_doc("/v1" + path), responses=problems, description=summary,
             name=path.strip("/"),
         )  # fmt: skip
 
