@@ -1,8 +1,9 @@
 """``create_app(settings)``: the FastAPI application. Nothing is built at import time.
 
 Routers: /v1 (``serve/v1.py``: act, score, models), /v2 (``serve/v2.py``: the Open Inference
-Protocol subset), and here health (/healthz, /readyz), /metrics and /admin/reload (off unless
-enabled), all over one :class:`Served` object that a reload swaps in one step. ``POST /v1/act``
+Protocol subset) and operations (``serve/ops.py``: /healthz, /readyz, /metrics,
+/admin/reload), all over one :class:`Served` object that a reload swaps in one step; here the
+loading, the reload, the error table and the auth they share. ``POST /v1/act``
 and ``/v1/score`` are answered ahead of FastAPI's stack (``asgi.ServiceApp``). One table maps
 the package's exceptions to HTTP responses; client input never produces a 5xx.
 """
@@ -20,10 +21,10 @@ import threading
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 
-from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
+from fastapi.responses import JSONResponse
+from prometheus_client import CollectorRegistry
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from uaq_monitor import __version__
@@ -31,7 +32,8 @@ from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.guard import Guard
 from uaq_monitor.serve import schemas as S
 from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp, problem_body
-from uaq_monitor.serve.metrics import Metrics, energy_buckets, render
+from uaq_monitor.serve.metrics import Metrics, energy_buckets
+from uaq_monitor.serve.ops import router as ops_router
 from uaq_monitor.serve.settings import Settings
 from uaq_monitor.serve.v1 import router as v1_router
 from uaq_monitor.serve.v2 import router as v2_router
@@ -228,46 +230,14 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         metrics=lambda: state.metrics,
     )
 
-    # --- health, metrics, admin --------------------------------------------------------
+    # --- health, metrics, admin (serve/ops.py) ----------------------------------------
 
-    @app.get("/healthz", tags=["health"])
-    def healthz() -> dict:
-        return {"status": "ok"}
-
-    @app.get("/readyz", tags=["health"])
-    def readyz() -> Response:
-        if state.guard is None:
-            return JSONResponse({"ready": False, "detail": "loading"}, status_code=503)
-        if state.draining:
-            return JSONResponse({"ready": False, "detail": "draining"}, status_code=503)
-        return JSONResponse({"ready": True})
-
-    def authorize_metrics(request: Request) -> None:
-        authorize_header(request.headers.get("authorization"), settings.metrics_api_key,
-                         " for /metrics")  # fmt: skip
-
-    @app.get(
-        "/metrics",
-        tags=["health"],
-        response_class=PlainTextResponse,
-        dependencies=[Depends(authorize_metrics)],
-        responses={200: {"content": {"text/plain": {}}}, 401: {"model": S.Problem}},
-    )
-    def metrics() -> Response:
-        return Response(render(registry), media_type=CONTENT_TYPE_LATEST)
-
-    if settings.admin_reload:
-        if api_key is None:
-            raise ConfigError("admin_reload needs an api_key: the endpoint must be authenticated")
-
-        @app.post("/admin/reload", dependencies=[Depends(authorize)], tags=["admin"])
-        async def admin_reload() -> dict:
-            """Reload model + calibration from the configured paths; a bad pair is rejected and
-            the old one keeps serving."""
-            return await reload()
+    ops = ops_router(state=state, registry=registry, authorize=authorize,
+                     authorize_header=authorize_header, reload=reload)  # fmt: skip
 
     app.include_router(v1)
     app.include_router(v2)
+    app.include_router(ops)
     app.state.reload = reload
     app.state.registry = registry
     return app
