@@ -106,9 +106,19 @@ def test_sighup_reloads_and_a_bad_pair_keeps_the_old_one(tmp_path):
         stop(proc)
 
 
+def calibration_buckets(name: str) -> tuple[float, ...]:
+    from uaq_monitor.artifact import bundled_dir
+    from uaq_monitor.runtime.calibration import Calibration
+    from uaq_monitor.serve.metrics import energy_buckets
+
+    cal = Calibration.load(bundled_dir() / name / "calibration.json")
+    return energy_buckets(cal.id_quantiles, cal.threshold)
+
+
 @pytest.mark.slow
 def test_two_workers_report_only_the_model_they_serve_after_a_reload(tmp_path):
     from uaq_monitor.artifact import bundled_dir
+    from uaq_monitor.serve.metrics import edges_label
 
     model, cal, prom = tmp_path / "model.onnx", tmp_path / "calibration.json", tmp_path / "prom"
     prom.mkdir()
@@ -143,5 +153,17 @@ def test_two_workers_report_only_the_model_they_serve_after_a_reload(tmp_path):
                 break
             time.sleep(0.3)
         assert rows.get(first, 0.0) == 0.0 and sum(rows.values()) == 2.0, rows
+        for _ in range(3):
+            request(base + "/v1/act", {"observation": ID})
+        # every energy series has one model's bucket layout: the dead workers' counts stay
+        # under the old model's edges, the new model's start under its own
+        layouts: dict[str, set[float]] = {}
+        for line in request(base + "/metrics")[1].splitlines():
+            if line.startswith("uaq_energy_bucket{") and "+Inf" not in line:
+                label = line.split('edges="')[1].split('"')[0]
+                layouts.setdefault(label, set()).add(float(line.split('le="')[1].split('"')[0]))
+        both = map(calibration_buckets, ("cartpole-energy-dqn", "cartpole-dqn"))
+        want = {edges_label(b): set(b) for b in both}
+        assert layouts == want
     finally:
         stop(proc)

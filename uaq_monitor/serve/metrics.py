@@ -7,6 +7,7 @@ all worker processes at scrape time.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 
@@ -104,21 +105,23 @@ class Metrics:
         self._request: dict[str, Histogram] = {}
 
     def _energy_histogram(self, buckets: tuple[float, ...]) -> Histogram:
-        return Histogram(
-            "uaq_energy", "OOD score (energy) of scored observations; higher = ID.",
+        """The ``uaq_energy`` series of one bucket layout (label ``edges``: a short hash of
+        the edges). A reload to other edges starts a new series instead of mixing two layouts
+        in one: in multiprocess mode prometheus-client keeps summing the files of workers that
+        served the old model, and their counts stay under the old label."""
+        self._energy_parent = Histogram(
+            "uaq_energy", "OOD score (energy) of scored observations; higher = ID.", ["edges"],
             buckets=buckets, registry=self.registry,
         )  # fmt: skip
+        return self._energy_parent.labels(edges_label(buckets))
 
     def rebucket(self, buckets: tuple[float, ...]) -> None:
-        """After a reload to a model with other energy quantiles: a new ``uaq_energy`` with the
-        new model's buckets (its counts start at 0; Prometheus sees a counter reset). Not in
-        multiprocess mode: prometheus-client sums every worker's file, the dead ones' too, so
-        after a SIGHUP (new workers, the new model's buckets) ``uaq_energy`` shows both
-        models' edges until the server restarts (README, Metrics)."""
+        """After a reload to a model with other energy quantiles: ``uaq_energy`` goes on under
+        the new edges' label, with the new buckets, from 0."""
         buckets = tuple(buckets)
-        if buckets == self.buckets or multiprocess_dir():
+        if buckets == self.buckets:
             return
-        self.registry.unregister(self.energy)
+        self.registry.unregister(self._energy_parent)
         self.buckets, self.energy = buckets, self._energy_histogram(buckets)
 
     def shed(self, path: str) -> None:
@@ -234,6 +237,11 @@ def observe_many(hist: Histogram, values: np.ndarray) -> None:
         if n:
             bucket.inc(n)
     total.inc(float(values.sum()))
+
+
+def edges_label(buckets: tuple[float, ...]) -> str:
+    """The ``edges`` label of an energy bucket layout: 8 hex digits of its SHA-256."""
+    return hashlib.sha256(",".join(repr(float(b)) for b in buckets).encode()).hexdigest()[:8]
 
 
 def multiprocess_dir() -> str | None:
