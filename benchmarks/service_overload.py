@@ -110,7 +110,7 @@ MAX_CONNECTIONS = 256
 async def paced(port: int, raw: bytes, rate: float, seconds: float) -> dict:
     idle: list[Conn] = []
     lat: dict[int, list[float]] = {}
-    errors = 0
+    errors: dict[str, int] = {}  # socket errors by kind
     opened = 0
     tasks = set()
     slots = asyncio.Semaphore(MAX_CONNECTIONS)
@@ -120,6 +120,7 @@ async def paced(port: int, raw: bytes, rate: float, seconds: float) -> dict:
         nonlocal errors, opened
         async with slots:
             try:
+                fresh = not idle  # a new connection for this request
                 if idle:
                     c = idle.pop()
                 else:
@@ -128,8 +129,9 @@ async def paced(port: int, raw: bytes, rate: float, seconds: float) -> dict:
                 status = await c.request(raw)
                 lat.setdefault(status, []).append(time.perf_counter() - scheduled)
                 idle.append(c)
-            except (OSError, asyncio.IncompleteReadError, ValueError, StopIteration):
-                errors += 1
+            except (OSError, asyncio.IncompleteReadError, ValueError, StopIteration) as exc:
+                kind = type(exc).__name__ + (" on connect" if fresh else "")
+                errors[kind] = errors.get(kind, 0) + 1
 
     n = int(rate * seconds)
     for i in range(n):
@@ -159,7 +161,8 @@ async def paced(port: int, raw: bytes, rate: float, seconds: float) -> dict:
         "shed": len(lat.get(503, [])),
         "shed_p99_ms": q(503, 99),
         "other": sum(len(v) for k, v in lat.items() if k not in (200, 503)),
-        "errors": errors,
+        "errors": sum(errors.values()),
+        "error_kinds": errors,
         "connections": opened,
     }
 
@@ -190,6 +193,10 @@ def main() -> None:
         rows.append({"setting": cap, "capacity_rps": cap_rps, **r})
         print(json.dumps(rows[-1]), flush=True)
 
+    def kinds(r) -> str:
+        k = r.get("error_kinds") or {}
+        return "(" + ", ".join(f"{n} {name}" for name, n in sorted(k.items())) + ")" if k else ""
+
     def f(v, fmt=".1f"):
         return "-" if v is None else format(v, fmt)
 
@@ -210,7 +217,7 @@ def main() -> None:
         lines.append(
             f"| {r['setting']} | {r['capacity_rps']:.0f} | {r['offered_rps']:.0f} | "
             f"{r['ok_rps']:.0f} | {f(r['p50_ms'])} / {f(r['p99_ms'])} | {r['shed']} | "
-            f"{f(r['shed_p99_ms'])} | {r['errors']} | {r['connections']} |"
+            f"{f(r['shed_p99_ms'])} | {r['errors']} {kinds(r)} | {r['connections']} |"
         )
     emit("\n".join(lines) + "\n", args.out)
 

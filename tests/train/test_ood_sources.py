@@ -79,3 +79,24 @@ def test_uniform_source_has_the_gaussians_std_and_the_bounds():
     np.testing.assert_allclose(x[:, [1, 3]].std(axis=0), [5.0, 5.0], rtol=0.03)
     assert np.abs(x[:, 2]).max() <= 0.418 + 1e-6  # clamped to the pole-angle bound
     assert abs(np.mean(np.abs(x[:, 2]) > 0.3)) > 0.05  # uniform mass near the bound
+
+
+def test_anchored_states_keep_some_dimensions_of_their_replay_state():
+    from uaq_monitor.train.ood import AnchoredStates, MixedStates
+
+    rng = np.random.default_rng(0)
+    id_obs = rng.normal(0, 0.05, (4000, 4)).astype(np.float32)
+    out = AnchoredStates(GaussianStates((2.0, 5.0, 0.2, 5.0), CP_LOW, -CP_LOW))(id_obs, rng)
+    assert out.shape == id_obs.shape and out.dtype == np.float32
+    kept = out == id_obs
+    assert kept.any(axis=1).mean() > 0.8  # most keep at least one dimension as it was
+    assert (~kept).any(axis=1).all()  # every state is changed somewhere
+    assert out[:, 0].max() <= 4.8 and out[:, 2].min() >= -0.418  # clamped
+    src = make_ood_source("mixed", env_id="CartPole-v1", obs_shape=(4,), low=CP_LOW,
+                          high=-CP_LOW, std=(2.0, 5.0, 0.2, 5.0))  # fmt: skip
+    assert isinstance(src, MixedStates)
+    mixed = src(id_obs[:101], rng)
+    assert mixed.shape == (101, 4)
+    # the second half is anchored: each of its states keeps some of its replay state's values
+    assert (mixed[51:] == id_obs[51:101]).any(axis=1).mean() > 0.8
+    assert (mixed[:51] == id_obs[:51]).any(axis=1).mean() < 0.05

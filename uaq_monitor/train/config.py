@@ -17,7 +17,8 @@ from uaq_monitor.errors import ConfigError
 Q_KINDS = ("dqn", "qrdqn", "ensemble")
 TD_LOSSES = ("huber", "squared")
 NETS = ("auto", "mlp", "nature_cnn")
-OOD_SOURCES = ("auto", "gaussian", "uniform", "box", "noise_square", "chain", "none")
+OOD_SOURCES = ("auto", "gaussian", "uniform", "anchored", "mixed", "box", "noise_square", "chain",
+               "none")  # fmt: skip
 
 
 @dataclass
@@ -84,8 +85,10 @@ class TrainConfig:
     e_out: float = 0.0
     """Energy margin E_out of eq. 7: OOD training energies are pushed below it."""
     ood_source: str = "auto"
-    """Training OOD states: 'gaussian', 'uniform' (same std), 'box', 'noise_square', 'chain',
-    'none' or 'auto'."""
+    """Training OOD states: 'gaussian', 'uniform' (same std), 'anchored' (replay states with
+    a random subset of dimensions replaced by the Gaussian noise or scaled), 'mixed' (half
+    'gaussian', half 'anchored'), 'box', 'noise_square', 'chain', 'none' or 'auto'
+    (``uaq_monitor.train.ood``)."""
     ood_fraction: float = 1.0
     """OOD states per gradient step as a fraction of the replay batch (1 = as many)."""
     ood_std: tuple[float, ...] | None = None

@@ -56,6 +56,41 @@ class UniformStates(GaussianStates):
         return np.clip(x, self.low, self.high).astype(id_obs.dtype, copy=False)
 
 
+class AnchoredStates:
+    """ID-anchored states, the vector analogue of the paper's image source (a square of an ID
+    frame replaced by noise): each replay state keeps its other dimensions and has a random
+    non-empty subset of them (each with probability 1/2) replaced by the ``gaussian``
+    source's noise or scaled by a factor in [2, 5] with a random sign (half the states each),
+    clamped to the bounds. A broken sensor on a working system looks like this; the paper's
+    independent Gaussians put every dimension far away at once."""
+
+    def __init__(self, noise: GaussianStates) -> None:
+        self.noise = noise
+
+    def __call__(self, id_obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        x = np.asarray(id_obs, dtype=np.float64).copy()
+        n, d = x.shape
+        hit = rng.random((n, d)) < 0.5
+        none = ~hit.any(axis=1)
+        hit[none, rng.integers(d, size=int(none.sum()))] = True  # at least one dimension
+        noise = self.noise(id_obs, rng).astype(np.float64)
+        factor = rng.uniform(2.0, 5.0, (n, 1)) * rng.choice([-1.0, 1.0], (n, 1))
+        replace = rng.random((n, 1)) < 0.5
+        x = np.where(hit, np.where(replace, noise, x * factor), x)
+        return np.clip(x, self.noise.low, self.noise.high).astype(id_obs.dtype, copy=False)
+
+
+class MixedStates:
+    """Half the batch from each of two sources (the first gets the odd one)."""
+
+    def __init__(self, first: OODSource, second: OODSource) -> None:
+        self.first, self.second = first, second
+
+    def __call__(self, id_obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        k = (len(id_obs) + 1) // 2
+        return np.concatenate([self.first(id_obs[:k], rng), self.second(id_obs[k:], rng)])
+
+
 def box_default(low, high) -> GaussianStates:
     """Default for any Box space: zero-mean Gaussians whose std is the half-width of each
     dimension's bounds where they are finite, and ``BOX_DEFAULT_STD`` where they are not,
@@ -130,7 +165,9 @@ def make_ood_source(
     """Build the source named in the config; 'auto' picks by env and observation type.
 
     'auto': 'chain' on the chain world, 'noise_square' for images, 'gaussian' when ``std``
-    is given, else 'box'. 'none' returns None.
+    is given, else 'box'. 'anchored' (:class:`AnchoredStates` around the 'gaussian' noise)
+    and 'mixed' (half 'gaussian', half 'anchored') are beyond the paper. 'none' returns
+    None.
     """
     if name == "auto":
         if env_id == "uaq/Chain-v0":
@@ -149,10 +186,16 @@ def make_ood_source(
         return NoiseSquareStates(alpha, noise)
     if low is None or high is None:
         raise ConfigError(f"ood source {name!r} needs a Box observation space")
-    if name in ("gaussian", "uniform"):
+    if name in ("gaussian", "uniform", "anchored", "mixed"):
         if std is None:
             raise ConfigError(f"the {name!r} OOD source needs ood_std (one std per dimension)")
-        return (GaussianStates if name == "gaussian" else UniformStates)(std, low, high)
+        if name == "uniform":
+            return UniformStates(std, low, high)
+        gaussian = GaussianStates(std, low, high)
+        if name == "gaussian":
+            return gaussian
+        anchored = AnchoredStates(gaussian)
+        return anchored if name == "anchored" else MixedStates(gaussian, anchored)
     if name == "box":
         return box_default(low, high)
     raise ConfigError(f"unknown OOD source {name!r}")
