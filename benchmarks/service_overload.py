@@ -58,11 +58,19 @@ def start(setting: str) -> tuple[subprocess.Popen, int]:
     raise SystemExit("uaq serve did not become ready")
 
 
+#: The client drops a pooled connection idle this long (s): under the server's keep-alive
+#: timeout (UAQ_KEEP_ALIVE_SECONDS, 5 s), after which the server closes it. Reusing one the
+#: server is closing fails as a reset or a cut-off read, an error of the client's pool, not
+#: of the server (every keep-alive client needs an idle timeout below the server's).
+CLIENT_IDLE_SECONDS = 4.0
+
+
 class Conn:
     """One keep-alive HTTP/1.1 connection; ``request`` returns the status."""
 
     def __init__(self, reader, writer) -> None:
         self.reader, self.writer = reader, writer
+        self.last_used = time.perf_counter()
 
     @classmethod
     async def open(cls, port: int) -> Conn:
@@ -76,6 +84,7 @@ class Conn:
         length = next(int(v) for k, _, v in (ln.partition(b": ") for ln in lines[1:])
                       if k.lower() == b"content-length")  # fmt: skip
         await self.reader.readexactly(length)
+        self.last_used = time.perf_counter()
         return status
 
 
@@ -120,6 +129,8 @@ async def paced(port: int, raw: bytes, rate: float, seconds: float) -> dict:
         nonlocal errors, opened
         async with slots:
             try:
+                while idle and time.perf_counter() - idle[-1].last_used > CLIENT_IDLE_SECONDS:
+                    idle.pop().writer.close()  # about to be closed by the server
                 fresh = not idle  # a new connection for this request
                 if idle:
                     c = idle.pop()
