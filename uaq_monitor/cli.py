@@ -527,11 +527,17 @@ def serve(
     host: Annotated[str | None, typer.Option(help="bind address")] = None,
     port: Annotated[int | None, typer.Option(help="port")] = None,
     workers: Annotated[int | None, typer.Option(help="worker processes")] = None,
-    on_ood: Annotated[str | None, typer.Option(help="fallback | abstain")] = None,
+    on_ood: Annotated[
+        str | None,
+        typer.Option(help="abstain (the default: the server knows no safe action) | fallback"),
+    ] = None,
     fallback_action: Annotated[int | None, typer.Option(help="action on OOD states")] = None,
 ) -> None:
-    """Serve the guarded model over HTTP (default: the bundled cartpole-energy-dqn). Settings
-    come from UAQ_* environment variables; flags override them.
+    """Serve the guarded model over HTTP; on an OOD state it abstains (action null) unless
+    --on-ood fallback with a --fallback-action (the in-process Guard.load falls back).
+
+    Default model: the bundled cartpole-energy-dqn. Settings come from UAQ_* environment
+    variables; flags override them.
 
     Example: `uaq serve --model model.onnx --calibration calibration.json --port 8000`
     """

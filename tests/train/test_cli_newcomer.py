@@ -82,3 +82,13 @@ def test_calibrate_plot(tmp_path):
             "-o", str(tmp_path / "c.json"))  # fmt: skip
     assert r.exit_code == 0, r.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_the_server_and_the_guard_say_their_ood_default_first():
+    """`uaq serve` abstains by default and Guard.load falls back: each says so at once."""
+    from uaq_monitor import Guard
+
+    out = CliRunner().invoke(app, ["serve", "--help"], env={"COLUMNS": "200"}).output
+    first = next(line for line in out.splitlines() if "Serve the guarded model" in line)
+    assert "abstains" in first
+    assert "fallback" in Guard.load.__doc__.split(".")[0]

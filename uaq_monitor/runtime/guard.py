@@ -200,8 +200,9 @@ class Guard:
         score: str | None = None,
         name: str | None = None,
     ) -> Guard:
-        """Load ``model`` (a path or a bundled name) with its calibration or a threshold;
-        ``name`` overrides the model's name (``artifact.resolve_model``).
+        """Load ``model`` (a path or a bundled name); on an OOD state the Guard takes the
+        fallback (``on_ood='fallback'``, the default; ``uaq serve`` abstains by default) or
+        abstains. ``name`` overrides the model's name (``artifact.resolve_model``).
 
         A bundled model comes with its calibration, used when neither is given. An explicit
         ``threshold`` overrides the calibration's. ``score`` picks the output to threshold
