@@ -102,6 +102,7 @@ def test_a_stateless_client_runs_the_observer_by_sending_the_estimate_back(calib
         track.reset()
         fresh = track.update(previous["observation"], previous["action"], obs)[1]
         assert d["observer_score"] == pytest.approx(fresh, rel=1e-5)
+        assert "uaq_observer_score_count 30.0" in c.get("/metrics").text  # 29 + this one
         bad = {"observation": ID, "previous": {"observation": ID, "action": 0, "estimate": [1]}}
         r = c.post("/v1/act", json=bad)
         assert r.status_code == 422 and "shape" in r.text

@@ -58,6 +58,7 @@ def test_guarded_env_raises_the_alarm_after_a_physics_change_not_before(calibrat
     assert metrics.registry.get_sample_value("uaq_shift_alarms_total") == 1.0
     n = metrics.registry.get_sample_value("uaq_transition_score_count")
     assert n == (len(nominal) - 2) + (len(shifted) - 2)  # every transition but the first
+    assert metrics.registry.get_sample_value("uaq_observer_score_count") == n
 
 
 def test_on_alarm_terminate_ends_the_episode(calibrated):

@@ -92,6 +92,11 @@ class Metrics:
             "Transition score of observed transitions (dynamics model); higher = nominal.",
             buckets=TRANSITION_BUCKETS, registry=registry,
         )  # fmt: skip
+        self.observer = Histogram(
+            "uaq_observer_score",
+            "Observer score of observed transitions (dynamics model); higher = nominal.",
+            buckets=TRANSITION_BUCKETS, registry=registry,
+        )  # fmt: skip
         self.shift_alarms = Counter(
             "uaq_shift_alarms_total", "Episode-level shift alarms raised (CUSUM, latched).",
             registry=registry,
@@ -166,11 +171,14 @@ class Metrics:
         if math.isfinite(energy):
             self.energy.observe(energy)
 
-    def observe_transition(self, score: float | None, new_alarm: bool = False) -> None:
-        """One transition score (None: no transition, e.g. the first step) and whether the
-        shift alarm has just fired."""
-        if score is not None and math.isfinite(score):
-            self.transition.observe(score)
+    def observe_transition(
+        self, score: float | None, new_alarm: bool = False, observer: float | None = None
+    ) -> None:
+        """One transition's one-step and observer scores (None: no transition, e.g. the
+        first step, or no observer) and whether the shift alarm has just fired."""
+        for hist, value in ((self.transition, score), (self.observer, observer)):
+            if value is not None and math.isfinite(value):
+                hist.observe(value)
         if new_alarm:
             self.shift_alarms.inc()
 

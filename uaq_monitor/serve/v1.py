@@ -54,7 +54,8 @@ def router(
         transition = _NO_PREVIOUS
         if previous is not None:
             transition = _transition(guard, previous, x)
-            m.observe_transition(transition["transition_score"])
+            m.observe_transition(transition["transition_score"],
+                                 observer=transition.get("observer_score"))  # fmt: skip
         m.inference_seconds.observe(time.perf_counter() - t1)
         if decisions:
             (m.observe if batched else m.observe_one)(d.reason, d.energy, d.fallback_used)

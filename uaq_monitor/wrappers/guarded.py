@@ -154,7 +154,8 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.metrics is not None:
             fb = self.on_ood == "fallback" and d.fallback_used
             self.metrics.observe_one(d.reason, d.energy, fb)
-            self.metrics.observe_transition(self._transition[0], alarm and not was_fired)
+            self.metrics.observe_transition(self._transition[0], alarm and not was_fired,
+                                            observer=self._transition[1])  # fmt: skip
         if alarm and self.on_alarm != "report":
             # the alarm overrides the per-state decision: the world changed
             executed = None if self.on_alarm == "terminate" else self.guard.fallback(self._obs)
@@ -236,7 +237,8 @@ class GuardedPolicy:
         if self.metrics is not None:
             fb = self.on_ood == "fallback" and d.fallback_used
             self.metrics.observe_one(d.reason, d.energy, fb)
-            self.metrics.observe_transition(transition[0], bool(alarm) and not was_fired)
+            self.metrics.observe_transition(transition[0], bool(alarm) and not was_fired,
+                                            observer=transition[1])  # fmt: skip
         requested = d.requested_action
         if self.policy is not None:
             requested = int(self.policy(obs))
@@ -328,7 +330,7 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
             was = a.fired
             fired[i] = a.update(float(energy[i]), t, o)
             if self.metrics is not None:
-                self.metrics.observe_transition(t, fired[i] and not was)
+                self.metrics.observe_transition(t, fired[i] and not was, observer=o)
         return fired
 
     def _after_step(self, prev: np.ndarray, executed, obs, terminated, truncated) -> None:
