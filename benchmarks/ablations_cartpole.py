@@ -13,14 +13,13 @@ interval over seeds, AUROC, return, and each setting against the default seed by
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from report import emit
+from report import emit, runs_parser
 from table11 import bootstrap_ci, inside_box
 
 DEFAULT = {}
@@ -67,13 +66,7 @@ def run_one(args: tuple) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--env", default="CartPole-v0")
-    ap.add_argument("--steps", type=int, default=100_000)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--runs-dir", default=str(Path.home() / ".cache/uaq-monitor/ablations"))
-    ap.add_argument("--out", default=None)
+    ap = runs_parser(__doc__, "ablations")
     tables = sorted({t for t, _, _ in SETTINGS})
     ap.add_argument("--tables", nargs="+", default=None, choices=tables,
                     help="only these ablations (default: all)")  # fmt: skip

@@ -15,14 +15,13 @@ interval over seeds, and against 'gaussian' seed by seed.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from report import emit
+from report import emit, runs_parser
 from table11 import bootstrap_ci
 
 SOURCES = ("gaussian", "anchored", "mixed")
@@ -83,13 +82,7 @@ def run_one(args: tuple) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--env", default="CartPole-v0")
-    ap.add_argument("--steps", type=int, default=100_000)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--runs-dir", default=str(Path.home() / ".cache/uaq-monitor/ood-sources"))
-    ap.add_argument("--out", default=None)
+    ap = runs_parser(__doc__, "ood-sources")
     a = ap.parse_args()
     jobs = [(src, a.env, s, a.steps, a.runs_dir) for src in SOURCES for s in a.seeds]
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
