@@ -105,4 +105,4 @@ def test_a_stateless_client_runs_the_observer_by_sending_the_estimate_back(calib
         assert "uaq_observer_score_count 30.0" in c.get("/metrics").text  # 29 + this one
         bad = {"observation": ID, "previous": {"observation": ID, "action": 0, "estimate": [1]}}
         r = c.post("/v1/act", json=bad)
-        assert r.status_code == 422 and "shape" in r.text
+        assert r.status_code == 422 and "'previous.estimate': observation must have shape" in r.text

@@ -224,9 +224,13 @@ class ActParser:
                         "'previous' needs a calibration with a dynamics model (uaq calibrate "
                         "--env ... fits one); this model's calibration has none"
                     )
-                to_array(previous.observation, self.obs_shape, batched=False)
-                if previous.estimate is not None:
-                    to_array(previous.estimate, self.obs_shape, batched=False)
+                for name in ("observation", "estimate"):
+                    value = getattr(previous, name)
+                    try:
+                        if value is not None or name == "observation":
+                            to_array(value, self.obs_shape, batched=False)
+                    except ObservationError as err:
+                        return ObservationError(f"'previous.{name}': {err}")
                 if not 0 <= previous.action < self.n_actions:
                     return ObservationError(f"'previous.action' must be in 0..{self.n_actions - 1}")
         except ObservationError as err:
