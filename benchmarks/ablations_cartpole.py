@@ -70,8 +70,11 @@ def main() -> None:
     tables = sorted({t for t, _, _ in SETTINGS})
     ap.add_argument("--tables", nargs="+", default=None, choices=tables,
                     help="only these ablations (default: all)")  # fmt: skip
+    ap.add_argument("--only", nargs="+", default=None, choices=[label for _, label, _ in SETTINGS],
+                    help="only these settings (with the default beside them)")  # fmt: skip
     a = ap.parse_args()
-    settings = [x for x in SETTINGS if a.tables is None or x[0] in a.tables]
+    settings = [x for x in SETTINGS if (a.tables is None or x[0] in a.tables)
+                and (a.only is None or x[1] in a.only)]  # fmt: skip
     unique = {key(o): o for _, _, o in settings}
     unique.setdefault("default", {})
     jobs = [(o, a.env, s, a.steps, a.runs_dir) for o in unique.values() for s in a.seeds]
