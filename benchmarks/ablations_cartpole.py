@@ -14,6 +14,7 @@ interval over seeds, AUROC, return, and each setting against the default seed by
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -73,8 +74,11 @@ def main() -> None:
     ap.add_argument("--only", nargs="+", default=None, choices=[label for _, label, _ in SETTINGS],
                     help="only these settings (with the default beside them)")  # fmt: skip
     a = ap.parse_args()
-    settings = [x for x in SETTINGS if (a.tables is None or x[0] in a.tables)
-                and (a.only is None or x[1] in a.only)]  # fmt: skip
+    settings = [x for x in SETTINGS if a.tables is None or x[0] in a.tables]
+    if a.only is not None:  # those settings, and the default in their tables
+        tables_of = {t for t, label, _ in settings if label in a.only}
+        settings = [x for x in settings if x[1] in a.only
+                    or (x[0] in tables_of and key(x[2]) == "default")]  # fmt: skip
     unique = {key(o): o for _, _, o in settings}
     unique.setdefault("default", {})
     jobs = [(o, a.env, s, a.steps, a.runs_dir) for o in unique.values() for s in a.seeds]
@@ -87,7 +91,7 @@ def main() -> None:
     lines = [
         f"# Ablations of Ours (DQN) on {a.env}, {a.steps:,} steps, seeds {a.seeds}",
         "",
-        f"Produced by `python benchmarks/ablations_cartpole.py {' '.join(sys.argv[1:])}`. "
+        f"Produced by `python benchmarks/ablations_cartpole.py {shlex.join(sys.argv[1:])}`. "
         "ID and test states as in table11.py (the paper's test states c * (1, 1, 1, 1)). "
         "The default (lambda 0.01, E_out 0, Gaussian OOD states, as many as the replay "
         "batch) is marked *. Against the default: seeds where the setting's FPR95 is lower / "
