@@ -124,11 +124,12 @@ class TransitionMonitor:
         """The one-step and the observer scores float64 [T] along one run of T consecutive
         transitions (an episode); the observer's are None for a schema 1 model."""
         x, a, y = self._check(obs, actions, next_obs)
-        one = self.score_batch(x, a, y)
         if self.observer_gain is None:
-            return one, None
-        track = TransitionTrack(self)
-        return one, np.array([track.update(x[t], int(a[t]), y[t])[1] for t in range(len(x))])
+            return self.score_batch(x, a, y), None
+        track = TransitionTrack(self)  # each step gives both scores: one call per transition
+        pairs = [track.update(x[t], int(a[t]), y[t]) for t in range(len(x))]
+        both = np.array(pairs, float).reshape(-1, 2)
+        return both[:, 0], both[:, 1]
 
     def score(self, obs, action: int, next_obs) -> float:
         """The score of one transition (NaN for non-finite observations)."""
