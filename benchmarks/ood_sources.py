@@ -1,21 +1,26 @@
-"""OOD training states beyond the paper: do ID-anchored states help Ours (DQN) on CartPole?
+"""Settings of Ours (DQN) beyond the paper, on the paper's test states and on realistic shifts.
 
     python benchmarks/ood_sources.py --env CartPole-v0 --seeds 0 1 2 3 4 --jobs 2
+    python benchmarks/ood_sources.py --env CartPole-v1 --only "lambda 0.5"
 
 Ours (DQN) with three sources of the OOD training states of eq. 7, everything else the
 preset's: 'gaussian' (the paper's independent Gaussians, the default), 'anchored' (replay
 states with a random subset of dimensions replaced by that noise or scaled x2..x5:
-``uaq_monitor.train.ood.AnchoredStates``) and 'mixed' (half each). Per run: FPR95 / AUROC on
+``uaq_monitor.train.ood.AnchoredStates``) and 'mixed' (half each); and 'lambda 0.5' (the
+paper's source with the regulariser's weight that `ablations_cartpole.py` found best on the
+test states), to see whether it holds on the shifts. Per run: FPR95 / AUROC on
 the paper's test states c * (1, 1, 1, 1) (as table11.py), the greedy return, and the
 per-state AUROC on the shift scenarios of ``uaq_monitor.envs.shifts`` (the demo's seven):
 10 episodes per scenario (seeds SHIFT_SEED..), shift from step 100, the post-onset states
 positive, lower energy = more OOD (sign-aware). Per source: means with a 95% bootstrap
-interval over seeds, and against 'gaussian' seed by seed.
+interval over seeds, and against 'gaussian' seed by seed. --only runs the named settings
+beside 'gaussian'.
 """
 
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -24,7 +29,14 @@ import numpy as np
 from report import emit, runs_parser
 from table11 import bootstrap_ci
 
-SOURCES = ("gaussian", "anchored", "mixed")
+#: label -> (run cache name, overrides of Ours (DQN)); the first is the baseline.
+SETTINGS = {
+    "gaussian": ("gaussian", {}),
+    "anchored": ("anchored", {"ood_source": "anchored"}),
+    "mixed": ("mixed", {"ood_source": "mixed"}),
+    "lambda 0.5": ("reg_weight=0.5", {"reg_weight": 0.5}),
+}
+BASELINE = next(iter(SETTINGS))
 SHIFT_SEED, ONSET, EPISODES = 30_000, 100, 10
 
 
@@ -64,30 +76,35 @@ def shift_aurocs(result) -> dict[str, float]:
 
 
 def run_one(args: tuple) -> dict:
-    source, env_id, seed, steps, cache = args
-    path = Path(cache) / env_id / f"{source}-s{seed}-{steps}.json"
+    label, env_id, seed, steps, cache = args
+    name, overrides = SETTINGS[label]
+    path = Path(cache) / env_id / f"{name}-s{seed}-{steps}.json"
     if path.is_file():
-        return json.loads(path.read_text())
+        return {**json.loads(path.read_text()), "setting": label}
     from uaq_monitor.evaluation.detection import evaluate_detection
     from uaq_monitor.train import train
     from uaq_monitor.train.config import preset
 
-    result = train(preset("energy-dqn", env_id, seed=seed, total_steps=steps, ood_source=source))
-    row = {**evaluate_detection(result), "source": source, "shifts": shift_aurocs(result)}
+    result = train(preset("energy-dqn", env_id, seed=seed, total_steps=steps, **overrides))
+    row = {**evaluate_detection(result), "shifts": shift_aurocs(result)}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(row, indent=2))
-    print(f"  {source:9s} seed {seed}: FPR95 {row['fpr95']:.4f} return {row['eval_return']:.1f} "
+    row["setting"] = label
+    print(f"  {label:10s} seed {seed}: FPR95 {row['fpr95']:.4f} return {row['eval_return']:.1f} "
           f"shifts {np.nanmean(list(row['shifts'].values())):.3f}", flush=True)  # fmt: skip
     return row
 
 
 def main() -> None:
     ap = runs_parser(__doc__, "ood-sources")
+    ap.add_argument("--only", nargs="+", default=None, choices=list(SETTINGS)[1:],
+                    help="these settings beside the baseline")  # fmt: skip
     a = ap.parse_args()
-    jobs = [(src, a.env, s, a.steps, a.runs_dir) for src in SOURCES for s in a.seeds]
+    labels = [BASELINE, *a.only] if a.only else list(SETTINGS)
+    jobs = [(label, a.env, s, a.steps, a.runs_dir) for label in labels for s in a.seeds]
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         rows = list(pool.map(run_one, jobs))
-    by = {src: {r["seed"]: r for r in rows if r["source"] == src} for src in SOURCES}
+    by = {label: {r["seed"]: r for r in rows if r["setting"] == label} for label in labels}
     scenarios = list(rows[0]["shifts"])
 
     def ci(values) -> str:
@@ -98,43 +115,43 @@ def main() -> None:
         return float(np.nanmean(list(r["shifts"].values())))
 
     lines = [
-        f"# OOD training states beyond the paper: Ours (DQN) on {a.env}, {a.steps:,} steps, "
-        f"seeds {a.seeds}",
+        f"# Settings of Ours (DQN) beyond the paper on {a.env}, {a.steps:,} steps, seeds {a.seeds}",
         "",
-        f"Produced by `python benchmarks/ood_sources.py {' '.join(sys.argv[1:])}`. Test states: "
+        f"Produced by `python benchmarks/ood_sources.py {shlex.join(sys.argv[1:])}`. Test states: "
         "the paper's c * (1, 1, 1, 1) (as table11.py). Shifts: per-state AUROC on the demo's "
         f"seven scenarios, {EPISODES} episodes each (seeds {SHIFT_SEED}..), shift from step "
         f"{ONSET}, post-onset states positive, lower energy = OOD. Means with a 95% bootstrap "
-        "interval over seeds; against 'gaussian' (the paper's source) seed by seed: lower "
-        "FPR95 / higher shift AUROC wins.",
+        f"interval over seeds; against '{BASELINE}' (the paper's source and lambda) seed by "
+        "seed: lower FPR95 / higher shift AUROC wins; paired differences (setting minus "
+        "baseline) with a 95% bootstrap interval.",
         "",
-        "| source | FPR95 [95% CI] | AUROC | return | shift AUROC (mean of 7) [95% CI] | vs "
-        "gaussian: FPR95 wins / losses | shift AUROC wins / losses |",
+        "| setting | FPR95 [95% CI] | AUROC | return | shift AUROC (mean of 7) [95% CI] | "
+        "FPR95 wins / losses, paired diff | shift AUROC wins / losses, paired diff |",
         "|---|---|---|---|---|---|---|",
     ]
-    for src in SOURCES:
-        sel = [by[src][s] for s in a.seeds]
-        base = [by["gaussian"][s] for s in a.seeds]
-        if src == "gaussian":
+    for label in labels:
+        sel = [by[label][s] for s in a.seeds]
+        base = [by[BASELINE][s] for s in a.seeds]
+        if label == BASELINE:
             vs_f = vs_s = "-"
         else:
             df = np.array([r["fpr95"] - b["fpr95"] for r, b in zip(sel, base, strict=True)])
             ds = np.array([shift_mean(r) - shift_mean(b) for r, b in zip(sel, base, strict=True)])
-            vs_f = f"{int((df < 0).sum())} / {int((df > 0).sum())}"
-            vs_s = f"{int((ds > 0).sum())} / {int((ds < 0).sum())}"
+            vs_f = f"{int((df < 0).sum())} / {int((df > 0).sum())}, {ci(df)}"
+            vs_s = f"{int((ds > 0).sum())} / {int((ds < 0).sum())}, {ci(ds)}"
         lines.append(
-            f"| {src} | {ci([r['fpr95'] for r in sel])} | "
+            f"| {label} | {ci([r['fpr95'] for r in sel])} | "
             f"{np.mean([r['auroc'] for r in sel]):.4f} | "
             f"{np.mean([r['eval_return'] for r in sel]):.1f} | "
             f"{ci([shift_mean(r) for r in sel])} | {vs_f} | {vs_s} |"
         )
     lines += ["", "Per scenario (mean shift AUROC over seeds):", "",
-              "| source | " + " | ".join(scenarios) + " |",
+              "| setting | " + " | ".join(scenarios) + " |",
               "|---" * (len(scenarios) + 1) + "|"]  # fmt: skip
-    for src in SOURCES:
-        cells = [f"{np.nanmean([by[src][s]['shifts'][sc] for s in a.seeds]):.3f}"
+    for label in labels:
+        cells = [f"{np.nanmean([by[label][s]['shifts'][sc] for s in a.seeds]):.3f}"
                  for sc in scenarios]  # fmt: skip
-        lines.append(f"| {src} | " + " | ".join(cells) + " |")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     emit("\n".join(lines) + "\n", a.out or f"docs/results/ood-sources-{a.env}.md")
 
 

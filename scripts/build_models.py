@@ -43,9 +43,15 @@ CARD = """# {name}
 | evaluation return (10 greedy episodes, seeds 1000000..) | {ret:.1f} ± {ret_std:.1f} |
 | threshold (95% TPR, 95% confidence) | {threshold:.4f} (rank {rank} of {n} calibration states) |
 | held-out TPR | {heldout_tpr:.4f} on {heldout_n} states |
-| FPR95 / AUROC on `{ood}` | {fpr95:.4f} / {auroc:.4f} |
-| TPR / FPR at the threshold | {tpr_at:.4f} / {fpr_at:.4f} |
+| FPR95 on `{ood}` [95% CI] | {fpr95:.4f} {fpr95_ci} |
+| AUROC on `{ood}` [95% CI] | {auroc:.4f} {auroc_ci} |
+| TPR at the threshold [95% CI] | {tpr_at:.4f} {tpr_at_ci} |
+| FPR at the threshold [95% CI] | {fpr_at:.4f} {fpr_at_ci} |
 | model SHA-256 | `{sha}` |
+
+Intervals: this model's, 95% percentile bootstrap over the 10 evaluation episodes (resampled
+whole) and the test OOD states. They say how well these numbers are measured, not how another
+seed of the same recipe would do.{across}
 
 Rebuild: `python scripts/build_models.py --only {name}`, the library equivalent of
 
@@ -95,9 +101,14 @@ def build(name: str, spec: dict, root: Path) -> dict:
         ood_label=spec["ood"],
     )
     cal.save(out / "calibration.json")
-    eval_states, _ = lib.rollout_states(art, spec["env"], 10, 1000)
-    ev = lib.evaluate_model(art, cal, eval_states, ood)
+    eval_states, eval_source = lib.rollout_states(art, spec["env"], 10, 1000)
+    ev = lib.evaluate_model(art, cal, eval_states, ood, episode_lengths=eval_source["lengths"])
+    ci = {f"{k}_ci": "[{:.4f}, {:.4f}]".format(*ev["interval"][k]) for k in lib.INTERVAL_KEYS}
     cfg = result.config
+    seeds_doc = f"docs/results/table11-{spec['env']}-20seeds.md"
+    across = (f" The recipe across 20 seeds, against vanilla DQN, with intervals over seeds:\n"
+              f"`{seeds_doc}` (`python benchmarks/table11.py`)."
+              if (root / seeds_doc).is_file() else "")  # fmt: skip
     what = "Energy-regularised DQN (ours)" if cfg.reg_weight > 0 else "Vanilla DQN (baseline)"
     (out / "card.md").write_text(CARD.format(
         name=name, what=what, env=spec["env"], version=__version__, algo=spec["algo"],
@@ -106,6 +117,8 @@ def build(name: str, spec: dict, root: Path) -> dict:
         threshold=cal.threshold, rank=cal.rank, n=cal.n, heldout_tpr=cal.heldout["realised_tpr"],
         heldout_n=cal.heldout["n"], ood=spec["ood"], fpr95=ev["fpr95"], auroc=ev["auroc"],
         tpr_at=ev["tpr_at_threshold"], fpr_at=ev["fpr_at_threshold"], sha=art.sha256,
+        fpr95_ci=ci["fpr95_ci"], auroc_ci=ci["auroc_ci"], tpr_at_ci=ci["tpr_at_threshold_ci"],
+        fpr_at_ci=ci["fpr_at_threshold_ci"], across=across,
         episodes=spec["episodes"], last_seed=spec["episodes"] - 1,
     ))  # fmt: skip
     summary = {"name": name, "eval_return": result.eval_return, **ev}

@@ -142,3 +142,39 @@ def test_version_1_calibration_files_still_load(tmp_path):
     (tmp_path / "v3.json").write_text(json.dumps(d))
     with pytest.raises(CalibrationError, match="reads 1 or 2"):
         Calibration.load(tmp_path / "v3.json")
+
+
+def test_evaluation_intervals_resample_whole_episodes(model_path):
+    pytest.importorskip("scipy")
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.evaluation.calibrate import evaluate_model
+    from uaq_monitor.runtime.scoring import score_states
+
+    art = load_artifact(model_path)
+    rng = np.random.default_rng(0)
+    episode = rng.normal(0.0, 1.0, (50, 4)).astype(np.float32)
+    ood = rng.normal(0.0, 3.0, (400, 4)).astype(np.float32)
+    cal = calibrate_scores(
+        score_states(art, np.tile(episode, (4, 1))), model_sha256=art.sha256, confidence=0.5
+    )
+
+    # ten copies of one episode: every episode resample is the same ID set, so the TPR at
+    # the threshold has no spread; the OOD states are resampled one by one
+    same = evaluate_model(art, cal, np.tile(episode, (10, 1)), ood, episode_lengths=[50] * 10,
+                          reps=200)  # fmt: skip
+    lo, hi = same["interval"]["tpr_at_threshold"]
+    assert lo == hi == same["tpr_at_threshold"]
+    lo, hi = same["interval"]["fpr_at_threshold"]
+    assert lo < same["fpr_at_threshold"] < hi
+
+    # ten different episodes: the TPR interval is a real interval around the estimate
+    ids = rng.normal(0.0, 1.0, (500, 4)).astype(np.float32)
+    res = evaluate_model(art, cal, ids, ood, episode_lengths=[50] * 10, reps=200)
+    for key in ("fpr95", "auroc", "tpr_at_threshold", "fpr_at_threshold"):
+        lo, hi = res["interval"][key]
+        assert lo <= res[key] <= hi, key
+    assert res["interval"]["tpr_at_threshold"][0] < res["interval"]["tpr_at_threshold"][1]
+    assert "interval" not in evaluate_model(art, cal, ids, ood)
+
+    with pytest.raises(CalibrationError, match="at least 2 episodes"):
+        evaluate_model(art, cal, ids, ood, episode_lengths=[500])

@@ -223,13 +223,26 @@ def calibrate_model(
 
 
 def evaluate_model(
-    artifact: ModelArtifact, cal: Calibration, id_states: np.ndarray, ood_states: np.ndarray
+    artifact: ModelArtifact,
+    cal: Calibration,
+    id_states: np.ndarray,
+    ood_states: np.ndarray,
+    *,
+    episode_lengths: list[int] | None = None,
+    reps: int = 1000,
+    seed: int = 0,
 ) -> dict[str, Any]:
-    """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold."""
+    """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold.
+
+    With ``episode_lengths`` (the ID states as consecutive episodes, as `rollout_states`
+    gives them), also ``interval``: 95% percentile-bootstrap intervals of FPR95, AUROC and the
+    TPR / FPR at the threshold, over ``reps`` resamples of whole ID episodes (states of one
+    episode are not independent) and of the OOD states one by one.
+    """
     cal.check_model(artifact.sha256, artifact.name)
     id_s, ood_s = score_states(artifact, id_states), score_states(artifact, ood_states)
     m = detection_metrics(id_s, ood_s)
-    return {
+    out = {
         "model": artifact.name,
         "model_sha256": artifact.sha256,
         **m.to_dict(),
@@ -237,6 +250,43 @@ def evaluate_model(
         "tpr_at_threshold": float(np.mean(accepts(id_s, cal.threshold))),
         "fpr_at_threshold": float(np.mean(accepts(ood_s, cal.threshold))),
     }
+    if episode_lengths is not None:
+        out["interval"] = _episode_bootstrap(
+            _per_episode(id_s, episode_lengths), ood_s, cal.threshold, reps, seed
+        )
+    return out
+
+
+#: The quantities :func:`evaluate_model` gives an interval for.
+INTERVAL_KEYS = ("fpr95", "auroc", "tpr_at_threshold", "fpr_at_threshold")
+
+
+def _episode_bootstrap(
+    episodes: list[np.ndarray], ood: np.ndarray, threshold: float, reps: int, seed: int
+) -> dict[str, list[float]]:
+    from scipy.stats import bootstrap
+
+    if len(episodes) < 2:
+        raise CalibrationError("an interval over episodes needs at least 2 episodes")
+
+    def stat(ep_idx, ood_idx):
+        ids = np.concatenate([episodes[i] for i in ep_idx.astype(int)])
+        o = ood[ood_idx.astype(int)]
+        m = detection_metrics(ids, o)
+        return np.array(
+            [m.fpr95, m.auroc, np.mean(accepts(ids, threshold)), np.mean(accepts(o, threshold))]
+        )
+
+    res = bootstrap(
+        (np.arange(len(episodes), dtype=float), np.arange(ood.size, dtype=float)),
+        stat,
+        vectorized=False,
+        n_resamples=reps,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    )
+    lo, hi = res.confidence_interval
+    return {k: [float(a), float(b)] for k, a, b in zip(INTERVAL_KEYS, lo, hi, strict=True)}
 
 
 def plot_calibration(
