@@ -252,6 +252,30 @@ def test_ray_fan_out_gives_the_in_process_numbers(tmp_path):
     assert bench.run_one("Pong", "energy-dqn", 0, cache=str(tmp_path / "a"), **kwargs) == here
 
 
+def test_an_ablation_fine_tune_starts_from_a_run_and_keeps_its_own_folder(tmp_path):
+    import json
+
+    from safetensors.torch import load_file
+
+    from uaq_monitor.evaluation import atari as bench
+
+    kwargs = dict(steps=300, learning_starts=100, checkpoint_every=0, eval_episodes=1, n_id=200,
+                  n_ood=50, games=["Pong", "Breakout"], cache=str(tmp_path))  # fmt: skip
+    base = bench.run_one("Pong", "dqn", 0, **kwargs)
+    base_dir = bench.run_dir("Pong", "dqn", 0, 300, 100, tmp_path)
+    init = str(base_dir / "weights.safetensors")
+    over = {"init_weights": init, "noise_location": "lower-right", "noise_alpha": 0.5}
+    row = bench.run_one("Pong", "energy-dqn", 0, overrides=over, tag="ft-lr", **kwargs)
+    run = bench.run_dir("Pong", "energy-dqn", 0, 300, 100, tmp_path, tag="ft-lr")
+    assert run.name.endswith("-ft-lr") and row["tag"] == "ft-lr" and row["overrides"] == over
+    config = json.loads((run / "config.json").read_text())["config"]
+    assert {k: config[k] for k in over} == over
+    # the starting run is reused as it was, and the fine-tune moved away from its weights
+    assert bench.run_one("Pong", "dqn", 0, **kwargs) == base
+    start, end = load_file(init), load_file(str(run / "weights.safetensors"))
+    assert start.keys() == end.keys() and any((start[k] != end[k]).any() for k in start)
+
+
 def test_calibrate_on_atari_rollouts(pong_onnx, tmp_path):
     from typer.testing import CliRunner
 

@@ -53,6 +53,29 @@ def test_noise_square_replaces_one_square_per_frame():
         NoiseSquareStates()(np.zeros((2, 40, 40), np.uint8), rng)
 
 
+@pytest.mark.parametrize(
+    "location, corner",
+    [("upper-left", (0, 0)), ("upper-right", (0, 1)), ("lower-left", (1, 0)),
+     ("lower-right", (1, 1)), ("middle", None)],
+)  # fmt: skip
+def test_noise_square_at_a_fixed_location(location, corner):
+    rng = np.random.default_rng(0)
+    frames = np.full((32, 2, 40, 40), 7, np.uint8)
+    out = NoiseSquareStates(alpha=0.25, location=location)(frames, rng)
+    sides = set()
+    for f in out:
+        changed = np.argwhere((f != 7).any(axis=0))
+        lo, hi = changed.min(axis=0), changed.max(axis=0)  # (y, x) of the noise square
+        if corner is None:  # centred: as far from the top / left as from the bottom / right
+            assert np.all(np.abs(lo - (39 - hi)) <= 2)
+        else:  # touches the named corner's two edges (a noise pixel may equal 7: slack 1)
+            assert np.all(np.where(corner, hi >= 38, lo <= 1))
+        sides.add(int(hi[0] - lo[0]))
+    assert len(sides) > 5  # the side is still drawn per frame
+    with pytest.raises(ConfigError, match="location must be one of"):
+        NoiseSquareStates(location="left")
+
+
 def test_make_ood_source_auto():
     kw = dict(obs_shape=(4,), low=CP_LOW, high=-CP_LOW)
     assert isinstance(make_ood_source("auto", env_id="uaq/Chain-v0", **kw), ChainStates)

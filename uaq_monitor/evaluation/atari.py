@@ -126,8 +126,10 @@ def cross_game_report(
     return rows
 
 
-def run_key(game: str, algo: str, seed: int, steps: int, learning_starts: int) -> str:
-    return f"{game}-{algo}-s{seed}-{steps}-ls{learning_starts}"
+def run_key(
+    game: str, algo: str, seed: int, steps: int, learning_starts: int, tag: str = ""
+) -> str:
+    return f"{game}-{algo}-s{seed}-{steps}-ls{learning_starts}" + (f"-{tag}" if tag else "")
 
 
 def run_config(
@@ -140,22 +142,25 @@ def run_config(
     checkpoint_every: int = 25_000,
     eval_episodes: int = 10,
     device: str = "cpu",
+    overrides: dict | None = None,
 ):
     """The TrainConfig of one run: the paper's Table 3 Atari preset with only the budget, the
     checkpoint interval and the device set here (the one home of a run's settings: the
-    benchmark and ``scripts/build_models.py`` resume each other's runs with it)."""
+    benchmark and ``scripts/build_models.py`` resume each other's runs with it), and
+    ``overrides`` (an ablation's settings) last."""
     from uaq_monitor.envs.atari import game_env_id
     from uaq_monitor.train.config import preset
 
     return preset(algo, game_env_id(game), seed=seed, total_steps=steps,
                   learning_starts=learning_starts, eval_episodes=eval_episodes,
                   checkpoint_every=checkpoint_every, log_interval=5000,
-                  device=device)  # fmt: skip
+                  device=device, **(overrides or {}))  # fmt: skip
 
 
 def run_dir(game: str, algo: str, seed: int, steps: int, learning_starts: int,
-            cache: Path = CACHE) -> Path:  # fmt: skip
-    return Path(cache) / "runs" / run_key(game, algo, seed, steps, learning_starts)
+            cache: Path = CACHE, tag: str = "") -> Path:  # fmt: skip
+    """A run's folder; ``tag`` names an ablation's setting (its overrides)."""
+    return Path(cache) / "runs" / run_key(game, algo, seed, steps, learning_starts, tag)
 
 
 def id_subsample(states: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -180,8 +185,11 @@ def run_one(
     device: str = "cpu",
     resume: bool = True,
     cache: str = str(CACHE),
+    overrides: dict | None = None,
+    tag: str = "",
 ) -> dict:
-    """Train (or resume, or reuse) one run and evaluate it; returns its result row."""
+    """Train (or resume, or reuse) one run and evaluate it; returns its result row.
+    ``overrides`` / ``tag``: an ablation's settings and the name its runs are cached under."""
     import torch
 
     from uaq_monitor.envs.rollouts import EVAL_SEED_OFFSET, rollout
@@ -190,14 +198,14 @@ def run_one(
     from uaq_monitor.train.networks import greedy_policy, ood_score
 
     cache_dir = Path(cache)
-    out = run_dir(game, algo, seed, steps, learning_starts, cache_dir)
+    out = run_dir(game, algo, seed, steps, learning_starts, cache_dir, tag)
     done = out / "result.json"
     if done.is_file():
         return json.loads(done.read_text())
     torch.set_num_threads(1)
     config = run_config(game, algo, seed, steps=steps, learning_starts=learning_starts,
                         checkpoint_every=checkpoint_every, eval_episodes=eval_episodes,
-                        device=device)  # fmt: skip
+                        device=device, overrides=overrides)  # fmt: skip
     if (out / "config.json").is_file():  # trained, not yet evaluated
         _, q_net, meta = load_checkpoint(out)
         evaluation = rollout(greedy_policy(q_net), config.env_id, eval_episodes,
@@ -222,6 +230,7 @@ def run_one(
         "n_ood": n_ood,
         "pairs": pairs,
         "train_time_s": train_time,
+        **({"tag": tag, "overrides": overrides} if tag else {}),
     }
     done.write_text(json.dumps(row, indent=2))
     return row

@@ -19,6 +19,9 @@ TD_LOSSES = ("huber", "squared")
 NETS = ("auto", "mlp", "nature_cnn")
 OOD_SOURCES = ("auto", "gaussian", "uniform", "anchored", "mixed", "box", "noise_square", "chain",
                "none")  # fmt: skip
+#: Where the noise square of the 'noise_square' source goes: anywhere (the paper's default) or
+#: at a fixed place (the paper's Table 7).
+NOISE_LOCATIONS = ("random", "upper-left", "upper-right", "lower-left", "lower-right", "middle")
 
 
 @dataclass
@@ -97,6 +100,9 @@ class TrainConfig:
     """'noise_square': the square's side is drawn from [alpha * W, W]."""
     noise_kind: str = "uniform"
     """'noise_square': 'uniform' in [0, 255] or 'gaussian' (N(0, 1) on the [0, 1] image)."""
+    noise_location: str = "random"
+    """'noise_square': where the square goes, 'random' or fixed: 'upper-left', 'upper-right',
+    'lower-left', 'lower-right', 'middle' (the paper's Table 7)."""
 
     # --- ensemble baseline (Bootstrapped DQN with randomized prior functions) ---
     n_heads: int = 10
@@ -136,6 +142,7 @@ class TrainConfig:
             "net": NETS,
             "ood_source": OOD_SOURCES,
             "noise_kind": ("uniform", "gaussian"),
+            "noise_location": NOISE_LOCATIONS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

@@ -16,6 +16,7 @@ from collections.abc import Callable
 import numpy as np
 
 from uaq_monitor.errors import ConfigError
+from uaq_monitor.train.config import NOISE_LOCATIONS
 
 OODSource = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
@@ -118,17 +119,31 @@ class NoiseSquareStates:
     """Image states with a random square replaced by noise (the paper's Atari source).
 
     For each ID frame [C, H, W], a square of side ``w ~ U{ceil(alpha * W), ..., W}`` at a
-    uniformly random place is filled, in every channel, with uniform noise in [0, 255]
-    ('uniform') or with the frame plus N(0, 1) noise on the [0, 1] scale ('gaussian').
+    uniformly random place ('random') or against a corner / in the middle (``location``) is
+    filled, in every channel, with uniform noise in [0, 255] ('uniform') or with the frame plus
+    N(0, 1) noise on the [0, 1] scale ('gaussian').
     """
 
-    def __init__(self, alpha: float = 0.25, noise: str = "uniform") -> None:
+    def __init__(
+        self, alpha: float = 0.25, noise: str = "uniform", location: str = "random"
+    ) -> None:
         if not 0.0 < alpha <= 1.0:
             raise ConfigError(f"alpha must be in (0, 1], got {alpha}")
         if noise not in ("uniform", "gaussian"):
             raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {noise!r}")
+        if location not in NOISE_LOCATIONS:
+            raise ConfigError(f"location must be one of {NOISE_LOCATIONS}, got {location!r}")
         self.alpha = alpha
         self.noise = noise
+        self.location = location
+
+    def _corner(self, rng: np.random.Generator, h: int, w: int, s: int) -> tuple[int, int]:
+        if self.location == "random":
+            return int(rng.integers(0, h - s + 1)), int(rng.integers(0, w - s + 1))
+        if self.location == "middle":
+            return (h - s) // 2, (w - s) // 2
+        vertical, horizontal = self.location.split("-")
+        return (0 if vertical == "upper" else h - s), (0 if horizontal == "left" else w - s)
 
     def __call__(self, id_obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if id_obs.ndim != 4:
@@ -139,8 +154,7 @@ class NoiseSquareStates:
         side_min = max(1, int(np.ceil(self.alpha * side_max)))
         sides = rng.integers(side_min, side_max + 1, size=b)
         for i, s in enumerate(sides):
-            y = rng.integers(0, h - s + 1)
-            x = rng.integers(0, w - s + 1)
+            y, x = self._corner(rng, h, w, int(s))
             patch = out[i, :, y : y + s, x : x + s]
             if self.noise == "uniform":
                 noisy = rng.uniform(0.0, 256.0, size=patch.shape)
@@ -160,6 +174,7 @@ def make_ood_source(
     std: tuple[float, ...] | None = None,
     alpha: float = 0.25,
     noise: str = "uniform",
+    location: str = "random",
     image: bool = False,
 ) -> OODSource | None:
     """Build the source named in the config; 'auto' picks by env and observation type.
@@ -183,7 +198,7 @@ def make_ood_source(
     if name == "noise_square":
         if not image:
             raise ConfigError(f"noise_square needs image observations, got shape {obs_shape}")
-        return NoiseSquareStates(alpha, noise)
+        return NoiseSquareStates(alpha, noise, location)
     if low is None or high is None:
         raise ConfigError(f"ood source {name!r} needs a Box observation space")
     if name in ("gaussian", "uniform", "anchored", "mixed"):

@@ -288,6 +288,7 @@ def _train(
             std=config.ood_std,
             alpha=config.noise_alpha,
             noise=config.noise_kind,
+            location=config.noise_location,
             image=image,
         )
     learner = _Learner(config, q_net, target_net, ood_source)
