@@ -17,6 +17,8 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 MODELS = {
     "cartpole-energy-dqn": dict(algo="energy-dqn", env="CartPole-v1", seed=0, steps=100_000,
                                 episodes=20, ood="cartpole-diagonal"),
@@ -41,7 +43,7 @@ CARD = """# {name}
 | seed | {seed} |
 | training steps | {steps:,} |
 | evaluation return (10 greedy episodes, seeds 1000000..) | {ret:.1f} ± {ret_std:.1f} |
-| threshold (95% TPR, 95% confidence) | {threshold:.4f} (rank {rank} of {n} calibration states) |
+| threshold (95% TPR, 95% confidence) | {threshold:.4f} ({rule}) |
 | held-out TPR | {heldout_tpr:.4f} on {heldout_n} states |
 | FPR95 on `{ood}` [95% CI] | {fpr95:.4f} {fpr95_ci} |
 | AUROC on `{ood}` [95% CI] | {auroc:.4f} {auroc_ci} |
@@ -70,23 +72,33 @@ states: 10,000 of `{ood}` with seed 20000.
 """
 
 
+def rule(cal, unit: str = "episodes") -> str:
+    """How the card's threshold was set."""
+    if cal.method == "episode":
+        return f"episode-level, {cal.n_episodes} {unit}"
+    return f"rank {cal.rank} of {cal.n} calibration states"
+
+
 def build(name: str, spec: dict, root: Path) -> dict:
     from uaq_monitor import __version__
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs.ood_states import draw_ood_states
     from uaq_monitor.evaluation import calibrate as lib
     from uaq_monitor.train import train
-    from uaq_monitor.train.config import preset
+    from uaq_monitor.train.checkpoint import load_checkpoint
+    from uaq_monitor.train.config import TrainConfig, preset
     from uaq_monitor.train.export import export_onnx
 
     ck = root / "runs" / "bundled" / name
     out = root / "models" / name
     out.mkdir(parents=True, exist_ok=True)
-    result = train(
-        preset(spec["algo"], spec["env"], seed=spec["seed"], total_steps=spec["steps"]),
-        ck,
-        progress=True,
-    )
+    cfg = preset(spec["algo"], spec["env"], seed=spec["seed"], total_steps=spec["steps"])
+    # a finished checkpoint of the same config is reused (training is seeded: same weights)
+    meta = load_checkpoint(ck)[2] if (ck / "config.json").is_file() else None
+    if meta is None or TrainConfig.from_dict(meta["config"]) != cfg:
+        train(cfg, ck, progress=True)
+        meta = load_checkpoint(ck)[2]
+    returns = np.asarray(meta["eval_returns"], float)
     export_onnx(ck, out / "model.onnx")
     art = load_artifact(out / "model.onnx")
     id_states, source = lib.rollout_states(art, spec["env"], spec["episodes"], 0)
@@ -104,24 +116,23 @@ def build(name: str, spec: dict, root: Path) -> dict:
     eval_states, eval_source = lib.rollout_states(art, spec["env"], 10, 1000)
     ev = lib.evaluate_model(art, cal, eval_states, ood, episode_lengths=eval_source["lengths"])
     ci = {f"{k}_ci": "[{:.4f}, {:.4f}]".format(*ev["interval"][k]) for k in lib.INTERVAL_KEYS}
-    cfg = result.config
     seeds_doc = f"docs/results/table11-{spec['env']}-20seeds.md"
-    across = (f" The recipe across 20 seeds, against vanilla DQN, with intervals over seeds:\n"
+    across = (f"\nThe recipe across 20 seeds, against vanilla DQN, with intervals over seeds:\n"
               f"`{seeds_doc}` (`python benchmarks/table11.py`)."
               if (root / seeds_doc).is_file() else "")  # fmt: skip
     what = "Energy-regularised DQN (ours)" if cfg.reg_weight > 0 else "Vanilla DQN (baseline)"
     (out / "card.md").write_text(CARD.format(
         name=name, what=what, env=spec["env"], version=__version__, algo=spec["algo"],
         reg_weight=cfg.reg_weight, e_out=cfg.e_out, seed=spec["seed"], steps=spec["steps"],
-        ret=result.eval_return, ret_std=result.evaluation.std_return,
-        threshold=cal.threshold, rank=cal.rank, n=cal.n, heldout_tpr=cal.heldout["realised_tpr"],
+        ret=returns.mean(), ret_std=returns.std(), threshold=cal.threshold, rule=rule(cal),
+        heldout_tpr=cal.heldout["realised_tpr"],
         heldout_n=cal.heldout["n"], ood=spec["ood"], fpr95=ev["fpr95"], auroc=ev["auroc"],
         tpr_at=ev["tpr_at_threshold"], fpr_at=ev["fpr_at_threshold"], sha=art.sha256,
         fpr95_ci=ci["fpr95_ci"], auroc_ci=ci["auroc_ci"], tpr_at_ci=ci["tpr_at_threshold_ci"],
         fpr_at_ci=ci["fpr_at_threshold_ci"], across=across,
         episodes=spec["episodes"], last_seed=spec["episodes"] - 1,
     ))  # fmt: skip
-    summary = {"name": name, "eval_return": result.eval_return, **ev}
+    summary = {"name": name, "eval_return": float(returns.mean()), **ev}
     print(json.dumps(summary, indent=2))
     return summary
 
@@ -200,13 +211,11 @@ def build_atari(name: str, spec: dict, root: Path) -> dict:
         rows.append(f"| {other} | {ev['fpr95']:.4f} | {ev['auroc']:.4f} | "
                     f"{ev['fpr_at_threshold']:.4f} | {ref} |")  # fmt: skip
         summary[other] = {k: ev[k] for k in ("fpr95", "auroc", "fpr_at_threshold")}
-    rule = (f"episode-level, {cal.n_episodes} games" if cal.method == "episode"
-            else f"rank {cal.rank} of {cal.n} calibration states")  # fmt: skip
     (out / "card.md").write_text(ATARI_CARD.format(
         name=name, env=spec["env"], version=__version__, steps=spec["steps"],
         frac=spec["steps"] / 10_000_000, ls=spec["learning_starts"], seed=spec["seed"],
         algo=spec["algo"], reg_weight=cfg.reg_weight, e_out=cfg.e_out, ret=r.mean_return,
-        ret_std=r.std_return, threshold=cal.threshold, rule=rule,
+        ret_std=r.std_return, threshold=cal.threshold, rule=rule(cal, "games"),
         heldout_tpr=cal.heldout["realised_tpr"], heldout_n=cal.heldout["n"], sha=art.sha256,
         rows="\n".join(rows), last_seed=spec["episodes"] - 1,
     ))  # fmt: skip
