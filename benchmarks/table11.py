@@ -211,6 +211,19 @@ def table(rows: list[dict], env_id: str, steps: int, seeds: list[int], command: 
             f"{np.median([r['steps_per_second'] for r in sel]):.0f} |"
         )
     lines += uncertainty_lines([r for r in rows if r["algo"] not in ACTOR_CRITIC])
+    timed = [r for r in rows if r.get("train_time_s")]
+    if timed:
+        per = {LABELS[a]: sum(r["train_time_s"] for r in timed if r["algo"] == a) / 60
+               for a in METHODS if any(r["algo"] == a for r in timed)}  # fmt: skip
+        total = sum(per.values())
+        lines += [
+            "",
+            f"Training time of these {len(timed)} runs (their own `train_time_s`, each on one "
+            f"torch thread, mostly beside another run): {total:.0f} min in all ("
+            + ", ".join(f"{k} {v:.0f}" for k, v in per.items())
+            + f"), so about {total / 2:.0f} min of wall time at two runs at a time, "
+            "evaluation not counted.",
+        ]
     lines += [
         "",
         "Per run:",
