@@ -448,10 +448,17 @@ def evaluate(
     ood_states: Annotated[Path | None, typer.Option(help="OOD states, .npy or .npz")] = None,
     ood_scenario: Annotated[str | None, typer.Option(help="named test OOD set")] = None,
     ood_seed: Annotated[int, typer.Option(help="seed of the named OOD set")] = 20_000,
+    intervals: Annotated[
+        bool,
+        typer.Option(help="95% bootstrap intervals over the rolled-out episodes (with --env)"),
+    ] = False,
+    resamples: Annotated[int, typer.Option(help="bootstrap resamples of --intervals")] = 1000,
     as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
 ) -> None:
     """FPR95, AUROC, AUPR, and the TPR / FPR at the calibrated threshold, on a named or given
-    OOD set and on the generic sensor faults (vector observations).
+    OOD set and on the generic sensor faults (vector observations). With --intervals, FPR95,
+    AUROC and the TPR / FPR at the threshold get 95% bootstrap intervals: whole episodes
+    resampled (--resamples times; seconds to a minute).
 
     Example: `uaq evaluate model.onnx --calibration calibration.json --env CartPole-v1
     --ood-scenario cartpole-diagonal`
@@ -464,12 +471,18 @@ def evaluate(
     try:
         cal = Calibration.load(calibration)
         artifact = load_artifact(model, score=cal.score_output)
-        ids, _ = _id_states(artifact, lib, env, episodes, seed, id_states)
+        ids, source = _id_states(artifact, lib, env, episodes, seed, id_states)
         oods, _ = _ood_states(lib, ood_states, ood_scenario, ood_seed)
         faults = _sensor_faults(artifact, ids, seed, cal.threshold)
         if oods is None and not faults:
             raise CalibrationError("give --ood-states FILE or --ood-scenario NAME")
-        res = lib.evaluate_model(artifact, cal, ids, oods) if oods is not None else {}
+        if intervals and (oods is None or env is None):
+            raise CalibrationError("--intervals needs --env (episodes) and an OOD set")
+        if resamples < 1:
+            raise CalibrationError(f"--resamples must be at least 1, got {resamples}")
+        lengths = source["lengths"] if intervals else None
+        res = (lib.evaluate_model(artifact, cal, ids, oods, episode_lengths=lengths,
+                                  reps=resamples) if oods is not None else {})  # fmt: skip
         res["sensor_faults"] = faults
     except UAQError as exc:
         raise _fail(exc) from exc
@@ -479,7 +492,9 @@ def evaluate(
     if oods is not None:
         keys = ("fpr95", "auroc", "aupr_in", "aupr_out", "tpr_at_threshold", "fpr_at_threshold")
         for key in keys:
-            typer.echo(f"{key:17s} {res[key]:.4f}")
+            ci = res.get("interval", {}).get(key)
+            typer.echo(f"{key:17s} {res[key]:.4f}" + ("" if ci is None else
+                       f"  [{ci[0]:.4f}, {ci[1]:.4f}]"))  # fmt: skip
         typer.echo(
             f"{'threshold':17s} {res['threshold']:.4f}  (n_id {res['n_id']}, n_ood {res['n_ood']})"
         )

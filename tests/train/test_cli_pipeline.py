@@ -37,7 +37,19 @@ def test_train_export_calibrate_evaluate(tmp_path):
     assert r.exit_code == 0, r.output
     res = json.loads(r.output)
     assert {"fpr95", "auroc", "aupr_in", "tpr_at_threshold", "fpr_at_threshold"} <= set(res)
-    assert res["threshold"] == c.threshold
+    assert res["threshold"] == c.threshold and "interval" not in res
+
+    # the same evaluation with bootstrap intervals over its 3 episodes
+    r = run(app, ["evaluate", str(model), "--calibration", str(cal), "--env", "CartPole-v1",
+                  "--episodes", "3", "--ood-scenario", "cartpole-diagonal", "--intervals",
+                  "--resamples", "50"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    line = next(x for x in r.output.splitlines() if x.startswith("fpr95"))
+    value, lo, hi = (float(v.strip("[],")) for v in line.split()[1:])
+    assert value == round(res["fpr95"], 4) and lo <= value <= hi
+    r = run(app, ["evaluate", str(model), "--calibration", str(cal), "--id-states", str(states),
+                  "--ood-scenario", "cartpole-diagonal", "--intervals"])  # fmt: skip
+    assert r.exit_code == 2 and "--intervals needs --env" in r.output
 
 
 def test_cli_errors_are_messages_not_tracebacks(tmp_path):
