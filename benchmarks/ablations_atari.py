@@ -126,10 +126,13 @@ def main() -> None:
         ref = ("-", "-") if paper is None else (
             ", ".join(f"{x:.2f}" for x in paper[:4]), f"{paper[4]:.1f}")  # fmt: skip
         lines.append(f"| {table} | {label} | {cells(r)} | {ref[0]} | {ref[1]} |")
+    train_min = sum(r.get("train_time_s") or 0.0 for r in rows) / 60
     lines += [
         "",
         "The paper's random-location row at alpha 1/4 is the crop-width table's alpha = 1/4 "
-        "row here (the default setting).",
+        f"row here (the default setting). Training time of the {len(rows)} fine-tunes (their "
+        f"own `train_time_s`, one torch thread each): {train_min:.0f} min, evaluation not "
+        "counted.",
     ]
     emit("\n".join(lines) + "\n", a.out)
 
