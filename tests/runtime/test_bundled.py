@@ -5,7 +5,7 @@ import pytest
 
 from uaq_monitor import Guard
 from uaq_monitor.artifact import bundled_dir, bundled_models, load_artifact
-from uaq_monitor.runtime.calibration import Calibration
+from uaq_monitor.runtime.calibration import FORMAT_VERSION, Calibration
 
 EXPECTED = {"cartpole-energy-dqn", "cartpole-dqn", "chain-energy-dqn", "pong-energy-dqn"}
 
@@ -20,6 +20,10 @@ def test_bundled_models_ship_with_card_and_paired_calibration():
         cal.check_model(art.sha256, name)
         assert (d / "card.md").read_text().count(art.sha256) == 1  # the card names this file
         assert cal.tpr_target == 0.95 and cal.confidence == 0.95
+        # made by today's rule from rolled-out episodes (scripts/build_models.py refreshes
+        # them): the threshold a user gets holds on fresh episodes, not only on fresh states
+        raw = json.loads((d / "calibration.json").read_text())
+        assert raw["format_version"] == FORMAT_VERSION and cal.method == "episode", name
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
