@@ -1,6 +1,6 @@
 """The paper's crop-width and crop-location ablations (Tables 6, 7) on Pong, at a small budget.
 
-    python benchmarks/ablations_atari.py --steps 20000 --jobs 2
+    python benchmarks/ablations_atari.py --steps 10000 --jobs 2
 
 The paper trains every setting from scratch for 10M env steps. Here every setting starts from
 the vanilla DQN of `benchmarks/atari.py` (Pong, 200k steps, learning_starts 20k, seed 0;
@@ -29,12 +29,13 @@ import numpy as np
 from report import emit
 
 from uaq_monitor.evaluation.atari import CACHE, run_dir, run_one
+from uaq_monitor.train.config import ATARI_PRESET
 
 GAME = "Pong"
 OOD_GAMES = ("Breakout", "Seaquest", "Qbert", "RoadRunner")
 #: The vanilla run every setting starts from (benchmarks/atari.py's Pong DQN).
 BASE = dict(algo="dqn", seed=0, steps=200_000, learning_starts=20_000)
-FINAL_EPS = 0.01  # the Atari preset's exploration_final_eps
+FINAL_EPS = ATARI_PRESET["exploration_final_eps"]
 
 #: (table, label, algo, overrides, the paper's FPR95 % on OOD_GAMES and ID reward at 10M steps)
 SETTINGS = [
@@ -76,7 +77,7 @@ def run(args: tuple) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=20_000, help="fine-tuning env steps per run")
+    ap.add_argument("--steps", type=int, default=10_000, help="fine-tuning env steps per run")
     ap.add_argument("--learning-starts", type=int, default=2_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--eval-episodes", type=int, default=10)
