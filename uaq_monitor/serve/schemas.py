@@ -224,11 +224,12 @@ class ActParser:
                         "'previous' needs a calibration with a dynamics model (uaq calibrate "
                         "--env ... fits one); this model's calibration has none"
                     )
-                for name in ("observation", "estimate"):
-                    value = getattr(previous, name)
+                vectors = [("observation", previous.observation)]
+                if previous.estimate is not None:  # optional
+                    vectors.append(("estimate", previous.estimate))
+                for name, vector in vectors:
                     try:
-                        if value is not None or name == "observation":
-                            to_array(value, self.obs_shape, batched=False)
+                        to_array(vector, self.obs_shape, batched=False)
                     except ObservationError as err:
                         return ObservationError(f"'previous.{name}': {err}")
                 if not 0 <= previous.action < self.n_actions:
