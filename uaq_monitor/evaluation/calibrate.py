@@ -10,7 +10,7 @@ import numpy as np
 from uaq_monitor.artifact import ModelArtifact
 from uaq_monitor.errors import CalibrationError, require
 from uaq_monitor.runtime.calibration import Calibration, accepts, calibrate_scores
-from uaq_monitor.runtime.metrics import detection_metrics
+from uaq_monitor.runtime.metrics import auroc, detection_metrics, fpr_at_tpr
 from uaq_monitor.runtime.scoring import greedy_policy, score_states
 
 
@@ -272,10 +272,8 @@ def _episode_bootstrap(
     def stat(ep_idx, ood_idx):
         ids = np.concatenate([episodes[i] for i in ep_idx.astype(int)])
         o = ood[ood_idx.astype(int)]
-        m = detection_metrics(ids, o)
-        return np.array(
-            [m.fpr95, m.auroc, np.mean(accepts(ids, threshold)), np.mean(accepts(o, threshold))]
-        )
+        return np.array([fpr_at_tpr(ids, o), auroc(ids, o), np.mean(accepts(ids, threshold)),
+                         np.mean(accepts(o, threshold))])  # fmt: skip
 
     res = bootstrap(
         (np.arange(len(episodes), dtype=float), np.arange(ood.size, dtype=float)),

@@ -66,6 +66,15 @@ def fpr_at_tpr(id_scores, ood_scores, tpr: float = TPR_TARGET) -> float:
     return float(fpr[np.searchsorted(tpr_curve, tpr, side="left")])
 
 
+def auroc(id_scores, ood_scores) -> float:
+    """Area under the ROC curve, ID = positive class; higher score = in-distribution."""
+    skm = require("sklearn.metrics", "eval")
+    id_s = _as_scores("id_scores", id_scores)
+    ood_s = _as_scores("ood_scores", ood_scores)
+    y = np.concatenate([np.ones(id_s.size), np.zeros(ood_s.size)])
+    return float(skm.roc_auc_score(y, np.concatenate([id_s, ood_s])))
+
+
 def detection_metrics(id_scores, ood_scores) -> DetectionMetrics:
     """FPR95, AUROC and AUPR of a score that is higher for in-distribution states.
 
@@ -80,7 +89,7 @@ def detection_metrics(id_scores, ood_scores) -> DetectionMetrics:
     s = np.concatenate([id_s, ood_s])
     return DetectionMetrics(
         fpr95=fpr_at_tpr(id_s, ood_s, TPR_TARGET),
-        auroc=float(skm.roc_auc_score(y, s)),
+        auroc=auroc(id_s, ood_s),
         aupr_in=float(skm.average_precision_score(y, s)),
         aupr_out=float(skm.average_precision_score(1 - y, -s)),
         n_id=int(id_s.size),
