@@ -39,11 +39,15 @@ def test_passes_gymnasium_env_checker(guard):
     check_env(GuardedEnv(gym.make("CartPole-v1").unwrapped, guard), skip_render_check=True)
 
 
+#: The reasons a state read by the model is OOD (its score, or outside the bounds).
+OOD_SCORED = ("below_threshold", "out_of_bounds")
+
+
 def test_each_step_executes_the_policy_action_or_the_fallback(guard):
-    env = GuardedEnv(gym.make("CartPole-v1"), guard)
+    env = GuardedEnv(gym.make("CartPole-v1"), guard, on_ood="fallback", on_alarm="report")
     obs, info = env.reset(seed=0)
     assert info["uaq"]["in_distribution"]
-    policy = GuardedPolicy(guard)
+    policy = GuardedPolicy(guard, on_ood="fallback", on_alarm="report")
     flags, done = [], False
     while not done:
         a = policy(obs)
@@ -55,7 +59,7 @@ def test_each_step_executes_the_policy_action_or_the_fallback(guard):
         if u["in_distribution"]:
             assert u["executed_action"] == u["requested_action"] == chosen["requested_action"]
         else:
-            assert u["executed_action"] == 0 and u["reason"] == "below_threshold"
+            assert u["executed_action"] == 0 and u["reason"] in OOD_SCORED
         flags.append(u["in_distribution"])
         done = term or trunc
     assert np.mean(flags) > 0.8  # mostly accepted: calibrated for 95% of ID states
@@ -64,7 +68,7 @@ def test_each_step_executes_the_policy_action_or_the_fallback(guard):
 @pytest.mark.parametrize("mode", ["fallback", "noop", "terminate"])
 def test_ood_states_trigger_the_configured_response(guard, mode):
     env = GuardedEnv(SensorFault(gym.make("CartPole-v1"), onset=5), guard, on_ood=mode,
-                     noop_action=1 if mode == "noop" else None)  # fmt: skip
+                     noop_action=1 if mode == "noop" else None, on_alarm="report")  # fmt: skip
     obs, _ = env.reset(seed=0)
     steps = 0
     while steps < 8:
@@ -74,7 +78,7 @@ def test_ood_states_trigger_the_configured_response(guard, mode):
         if not u["in_distribution"]:
             break
     # the fault appears in the observation after step 5; the next step's decision flags it
-    assert u["reason"] == "below_threshold" and steps == 6
+    assert u["reason"] in OOD_SCORED and steps == 6
     if mode == "fallback":
         assert u["executed_action"] == 0
     elif mode == "noop":
@@ -96,7 +100,7 @@ def test_constructor_validates(guard):
 
 def test_vector_variant_decides_per_sub_env(guard):
     venv = gym.make_vec("CartPole-v1", num_envs=3, vectorization_mode="sync")
-    env = GuardedVectorEnv(venv, guard)
+    env = GuardedVectorEnv(venv, guard, on_ood="fallback", on_alarm="report")
     obs, _ = env.reset(seed=0)
     obs, r, term, trunc, info = env.step(np.ones(3, np.int64))
     u = info["uaq"]
@@ -114,7 +118,8 @@ def test_in_process_metrics_use_the_service_names(guard):
     from uaq_monitor.serve.metrics import Metrics
 
     m = Metrics.for_guard(guard)
-    env = GuardedEnv(SensorFault(gym.make("CartPole-v1"), onset=5), guard, metrics=m)
+    env = GuardedEnv(SensorFault(gym.make("CartPole-v1"), onset=5), guard, metrics=m,
+                     on_ood="fallback", on_alarm="report")  # fmt: skip
     obs, _ = env.reset(seed=0)
     for _ in range(8):
         obs, *_ = env.step(guard.decide(obs).requested_action)

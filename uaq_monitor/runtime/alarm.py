@@ -10,10 +10,26 @@ false-alarm rate.
 
 from __future__ import annotations
 
-import math
 from collections import deque
 
 import numpy as np
+
+
+def cusum_step(s, score, mu, sigma, k, max_z):
+    """One step of Page's one-sided CUSUM on a score that is higher for in-distribution, the
+    one place the recursion is written (floats, or arrays that broadcast: parts, streams)::
+
+        z = min((mu - score) / sigma, max_z),   S' = max(0, S + z - k)
+
+    A non-finite score (NaN: the model could not score the state) counts as ``z = max_z``,
+    the largest step, so that it can neither hide a shift nor reset the sum. A score that is
+    *missing* (no transition yet: a stream's first step) is not a score: callers leave the
+    part's sum as it is (:meth:`ShiftAlarm.update`, :class:`~uaq_monitor.runtime.stream`).
+    """
+    score = np.asarray(score, float)
+    with np.errstate(invalid="ignore", over="ignore"):
+        z = np.where(np.isfinite(score), (mu - score) / sigma, max_z)
+    return np.maximum(0.0, s + np.minimum(z, max_z) - k)
 
 
 class WindowAlarm:
@@ -65,8 +81,7 @@ class CusumAlarm:
         self.s, self.fired = 0.0, False
 
     def update(self, score: float) -> bool:
-        z = (self.mu - score) / self.sigma if math.isfinite(score) else self.max_z
-        self.s = max(0.0, self.s + min(z, self.max_z) - self.k)
+        self.s = float(cusum_step(self.s, score, self.mu, self.sigma, self.k, self.max_z))
         self.fired = self.fired or self.s > self.h
         return self.fired
 
@@ -77,13 +92,11 @@ class CusumAlarm:
     @staticmethod
     def statistic(scores: np.ndarray, mu: float, sigma: float, k: float, max_z: float = 50.0):
         """The CUSUM path S_t of one episode's scores [T] (float64 [T])."""
-        z = np.where(np.isfinite(scores), (mu - np.asarray(scores, float)) / sigma, max_z)
-        z = np.minimum(z, max_z) - k
-        out = np.empty(len(z))
+        scores = np.asarray(scores, float)
+        out = np.empty(len(scores))
         s = 0.0
-        for t, v in enumerate(z):
-            s = max(0.0, s + v)
-            out[t] = s
+        for t in range(len(scores)):
+            s = out[t] = cusum_step(s, scores[t], mu, sigma, k, max_z)
         return out
 
     @classmethod
@@ -155,6 +168,17 @@ class ShiftAlarm:
     @property
     def fired(self) -> bool:
         return any(c.fired for c in self._parts())
+
+    @property
+    def part_names(self) -> tuple[str, ...]:
+        """The parts this alarm has, in :attr:`PARTS` order."""
+        parts = (self.energy, self.transition, self.observer)
+        return tuple(n for n, c in zip(self.PARTS, parts, strict=True) if c is not None)
+
+    def params(self) -> np.ndarray:
+        """The parts' ``(mu, sigma, h, k, max_z)`` as float64 [5, P] (P parts, in
+        :attr:`part_names` order): what a stream of :func:`cusum_step` calls needs."""
+        return np.array([[c.mu, c.sigma, c.h, c.k, c.max_z] for c in self._parts()], float).T
 
     def to_dict(self) -> dict:
         parts = (self.energy, self.transition, self.observer)

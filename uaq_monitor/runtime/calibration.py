@@ -198,6 +198,10 @@ class Calibration:
     #: ``rate_per_1000``, ``episodes``, and ``transition_model`` ({file, sha256}: the dynamics
     #: model's ONNX file, relative to the calibration file) or None; None = no alarm
     alarm: dict[str, Any] | None = None
+    #: the observation bounds (:func:`observation_bounds`): ``low`` and ``high`` per
+    #: component (vector observations) or one number each (images), ``margin``; a state
+    #: outside them is OOD (``out_of_bounds``) whatever its score. None = no bounds.
+    bounds: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": FORMAT, "format_version": FORMAT_VERSION, **asdict(self)}
@@ -229,6 +233,33 @@ class Calibration:
                 f"{self.model_sha256[:12]}..., not {name or 'this model'} sha256 {sha256[:12]}...; "
                 "recalibrate with `uaq calibrate`"
             )
+
+
+#: The bounds reach this many ID ranges beyond the calibration states' range on each side:
+#: a state three times as far out as any seen is not one the model was trained for, whatever
+#: its energy (a vanilla network's energy grows with its input). Wide enough that nominal
+#: states of fresh episodes stay inside (``tests/runtime/test_bounds.py``).
+BOUNDS_MARGIN = 1.0
+#: Observations with more components than this get one bound for all of them (frames).
+MAX_BOUNDS_COMPONENTS = 1024
+
+
+def observation_bounds(states) -> dict[str, Any]:
+    """The bounds of ``states`` [n, *obs_shape] (the calibration's ID states): per component
+    for vector observations of at most :data:`MAX_BOUNDS_COMPONENTS`, else one pair for all
+    components; the range widened by :data:`BOUNDS_MARGIN` ranges on each side (and by a
+    small floor where a component never moved)."""
+    x = np.asarray(states, dtype=np.float64)
+    x = x.reshape(len(x), -1)
+    x = x[np.isfinite(x).all(axis=1)]
+    if x.size == 0:
+        raise CalibrationError("bounds need at least one finite calibration state")
+    per = x.shape[1] <= MAX_BOUNDS_COMPONENTS
+    lo, hi = (x.min(axis=0), x.max(axis=0)) if per else (x.min(), x.max())
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    pad = BOUNDS_MARGIN * (hi - lo) + 1e-3 * np.maximum(1.0, np.maximum(abs(lo), abs(hi)))
+    low, high = (lo - pad).tolist(), (hi + pad).tolist()
+    return {"low": low, "high": high, "margin": BOUNDS_MARGIN}
 
 
 def calibrate_scores(

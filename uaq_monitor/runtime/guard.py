@@ -6,6 +6,12 @@ onnxruntime + numpy only. Score direction: higher = in-distribution; a state is 
 * ``in_distribution``: score at or above the threshold; the policy's action is returned;
 * ``below_threshold``: score below the threshold (OOD);
 * ``non_finite_observation``: NaN or infinity in the observation; the model is not run;
+* ``float32_overflow``: a finite number beyond float32's range (the model's input type), which
+  would reach the model as infinity; the model is not run;
+* ``out_of_bounds``: a component outside the calibration's observation bounds
+  (:func:`~uaq_monitor.runtime.calibration.observation_bounds`: the ID range widened by one
+  range on each side), whatever its score; the model is run, for the requested action and
+  the score, but the state is OOD;
 * ``non_finite_output``: the model returned NaN or infinity;
 * ``inference_error``: onnxruntime raised.
 
@@ -41,6 +47,8 @@ REASONS = (
     "non_finite_observation",
     "non_finite_output",
     "inference_error",
+    "float32_overflow",
+    "out_of_bounds",
 )
 ON_OOD = ("fallback", "abstain")
 _CODE = {r: i for i, r in enumerate(REASONS)}
@@ -181,6 +189,7 @@ class Guard:
         self._run = artifact.session.run
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
+        self._low, self._high = _bounds(calibration, self._obs_shape)
         #: the dynamics model of the calibration's shift alarm (None: energy only, or none)
         self.transition: TransitionMonitor | None = None
 
@@ -279,11 +288,28 @@ class Guard:
 
     # --- decisions ----------------------------------------------------------------------
 
+    def _non_finite_reason(self, obs) -> str:
+        """Why a float32 observation (or row) is not finite: its own NaN / infinity, or a
+        finite number that overflowed float32."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            finite64 = np.isfinite(np.asarray(obs, dtype=np.float64)).all()
+        return "float32_overflow" if finite64 else "non_finite_observation"
+
+    def out_of_bounds(self, x: np.ndarray) -> np.ndarray | bool:
+        """Whether ``x`` (one observation, or a batch [B, *obs_shape] -> bool [B]) has a
+        component outside the calibration's bounds; False without bounds."""
+        if self._low is None:
+            return False if x.ndim == len(self._obs_shape) else np.zeros(len(x), bool)
+        out = (x < self._low) | (x > self._high)
+        if x.ndim == len(self._obs_shape):
+            return bool(out.any())
+        return out.reshape(len(x), -1).any(axis=1)
+
     def decide(self, obs) -> Decision:
         """Decide for one observation of shape ``obs_shape``."""
         x = self._check(obs, batched=False)
         if not _all_finite(x):
-            return self._ood(x, None, float("nan"), "non_finite_observation")
+            return self._ood(x, None, float("nan"), self._non_finite_reason(obs))
         try:
             action, score = self._run(self._outputs, {"obs": x[None]})
         except Exception as exc:
@@ -295,6 +321,8 @@ class Guard:
             if self.strict:
                 raise UAQError(f"model returned a non-finite score {e!r}")
             return self._ood(x, a, e, "non_finite_output")
+        if self._low is not None and self.out_of_bounds(x):
+            return self._ood(x, a, e, "out_of_bounds")
         if accepts(e, self.threshold):
             self._count("in_distribution")
             return Decision(a, a, e, self.threshold, True, False, "in_distribution")
@@ -343,7 +371,11 @@ class Guard:
         # counting strings costs more than the model call on large batches.
         code = np.zeros(b, np.int8)
         finite_obs = np.isfinite(x).reshape(b, -1).all(axis=1) if b else np.zeros(0, bool)
-        code[~finite_obs] = _CODE["non_finite_observation"]
+        if not finite_obs.all():
+            with np.errstate(over="ignore", invalid="ignore"):
+                finite64 = np.isfinite(np.asarray(obs, np.float64).reshape(b, -1)).all(axis=1)
+            code[~finite_obs] = _CODE["non_finite_observation"]
+            code[~finite_obs & finite64] = _CODE["float32_overflow"]
         rows = np.flatnonzero(finite_obs)
         q = np.full((b, self.artifact.n_actions), np.nan, np.float32) if q_values else None
         if rows.size:
@@ -369,6 +401,9 @@ class Guard:
                     raise UAQError("model returned non-finite scores")
                 code[rows[bad]] = _CODE["non_finite_output"]
                 code[rows[~bad & ~accepts(e, self.threshold)]] = _CODE["below_threshold"]
+                if self._low is not None:
+                    oob = self.out_of_bounds(x[rows])
+                    code[rows[~bad & oob]] = _CODE["out_of_bounds"]
         in_dist = code == 0
         action[in_dist] = requested[in_dist]
         fallback_used = np.zeros(b, bool)
@@ -436,6 +471,25 @@ class Guard:
         """Decisions so far by reason, and ``fallback_error``: fallback-policy failures."""
         with self._lock:
             return {r: self._counts.get(r, 0) for r in (*REASONS, "fallback_error")}
+
+
+def _bounds(cal: Calibration | None, shape: tuple[int, ...]):
+    """The calibration's observation bounds as float32 arrays that broadcast against one
+    observation, or (None, None)."""
+    b = None if cal is None else cal.bounds
+    if not b:
+        return None, None
+    low, high = np.asarray(b["low"], np.float64), np.asarray(b["high"], np.float64)
+    if low.size > 1:
+        n = int(np.prod(shape))
+        if low.size != n or high.size != n:
+            raise CalibrationError(
+                f"the calibration's bounds have {low.size} components, the model observes {n}"
+            )
+        low, high = low.reshape(shape), high.reshape(shape)
+    # float32 like the observations; rounded outwards so that the bounds never shrink
+    return (np.nextafter(low.astype(np.float32), np.float32(-np.inf)),
+            np.nextafter(high.astype(np.float32), np.float32(np.inf)))  # fmt: skip
 
 
 def _load_transition(path: Path, sha256: str) -> TransitionMonitor:

@@ -1,12 +1,19 @@
 """Run a deployed policy under the Guard, in-process.
 
 * :class:`GuardedEnv` wraps an env: the action passed to ``step`` is the policy's choice for the
-  current observation; the Guard scores that observation and, when it is OOD, the wrapper
-  executes the fallback instead, or abstains (a configured no-op action, or ends the episode).
-  ``info["uaq"]`` carries the decision.
+  current observation; the Guard scores that observation and the wrapper executes what the
+  guarded step (:mod:`uaq_monitor.runtime.stream`) says: by default the policy's action until
+  the episode-level shift alarm fires and the Guard's fallback after it, every per-state
+  decision reported. ``info["uaq"]`` carries the step's record.
 * :class:`GuardedPolicy` is the same decision as a callable ``obs -> action`` for code that
   runs its own loop.
 * :class:`GuardedVectorEnv` is the vector-env variant, one batched Guard call per step.
+
+All three are thin: the step itself is :class:`~uaq_monitor.runtime.stream.GuardStream`
+(:class:`~uaq_monitor.runtime.stream.GuardStreams` for the vector env), the same one the
+service, the demo, the benchmarks and ``uaq calibrate``'s rollouts step. ``on_ood`` /
+``on_alarm``: what to execute on a per-state OOD decision / once the alarm fired; 'report'
+for both is the shadow mode (nothing executed differs from the policy's action).
 
 Each takes an optional ``metrics`` (``uaq_monitor.serve.metrics.Metrics.for_guard(guard)``,
 extra ``serve``): the service's Prometheus metrics, counted in-process.
@@ -22,66 +29,49 @@ import numpy as np
 
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.guard import Guard
+from uaq_monitor.runtime.stream import DEFAULT_ON_OOD, GuardStream, GuardStreams
 
-#: What to do on an OOD observation.
-ON_OOD = ("fallback", "noop", "terminate")
-#: What to do once the episode-level shift alarm fires: only report it in ``info``, take the
-#: Guard's fallback from then on, or end the episode.
+#: What to do on an OOD observation: report only (the default), execute the Guard's fallback,
+#: a no-op action, or end the episode.
+ON_OOD = ("report", "fallback", "noop", "terminate")
+#: What to do once the episode-level shift alarm fires: only report it, take the Guard's
+#: fallback from then on (the default where the Guard has one), or end the episode.
 ON_ALARM = ("report", "fallback", "terminate")
 
 
-#: No transition scored (the first step of an episode, or no dynamics model).
-NO_TRANSITION: tuple[None, None] = (None, None)
+def _stream_mode(mode: str | None, allowed: tuple[str, ...], what: str) -> str | None:
+    """A wrapper's mode as the stream's: 'terminate' is the stream's 'abstain'."""
+    if mode is not None and mode not in allowed:
+        raise ConfigError(f"{what} must be one of {allowed}, got {mode!r}")
+    return "abstain" if mode == "terminate" else mode
 
 
-def _uaq_info(
-    d, requested: int, executed: int | None, transition=NO_TRANSITION, alarm=None
-) -> dict[str, Any]:
-    return {
-        "energy": d.energy,
-        "threshold": d.threshold,
-        "in_distribution": d.in_distribution,
-        "requested_action": requested,
-        "executed_action": executed,
-        "reason": d.reason,
-        "transition_score": transition[0],
-        "observer_score": transition[1],
-        "alarm": alarm,
-    }
-
-
-def _check_mode(on_ood: str, guard: Guard, noop_action: int | None, n_actions: int) -> None:
-    if on_ood not in ON_OOD:
-        raise ConfigError(f"on_ood must be one of {ON_OOD}, got {on_ood!r}")
-    if on_ood == "noop" and (noop_action is None or not 0 <= int(noop_action) < n_actions):
-        raise ConfigError(
-            f"on_ood='noop' needs noop_action in 0..{n_actions - 1}, got {noop_action!r}"
-        )
-    if on_ood == "fallback" and guard.on_ood != "fallback":
-        raise ConfigError("on_ood='fallback' needs a Guard loaded with on_ood='fallback'")
+def _check_actions(guard: Guard, n_actions: int) -> None:
     if guard.artifact.n_actions != n_actions:
         raise ConfigError(f"the model has {guard.artifact.n_actions} actions, the env {n_actions}")
 
 
 class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """An env whose ``step(action)`` runs ``action`` only when the current state is ID.
+    """An env whose ``step(action)`` runs what the guarded step decides for the current state.
 
     Args:
         env: a gymnasium env with a Discrete action space and the model's observation shape.
         guard: a loaded :class:`~uaq_monitor.runtime.guard.Guard`.
-        on_ood: 'fallback' (execute the Guard's fallback), 'noop' (execute ``noop_action``) or
-            'terminate' (end the episode: ``truncated=True``, the env is not stepped).
+        on_ood: on a per-state OOD decision: 'report' (default: ``info`` only), 'fallback'
+            (execute the Guard's fallback), 'noop' (execute ``noop_action``) or 'terminate'
+            (end the episode: ``truncated=True``, the env is not stepped).
         noop_action: the no-op action for ``on_ood='noop'``.
-        on_alarm: with a calibration that carries the shift alarm: 'report' (``info`` only),
-            'fallback' (the Guard's fallback for the rest of the episode) or 'terminate'.
+        on_alarm: once the calibration's shift alarm fired: 'fallback' (the Guard's fallback
+            for the rest of the episode; the default where the Guard has a fallback),
+            'report' (the default otherwise) or 'terminate'.
 
-    ``info["uaq"]``: energy, threshold, in_distribution, requested_action, executed_action
-    (None when the episode was ended), reason, transition_score and observer_score (of the
-    transition into the current observation; None on the first step or without a dynamics
-    model; :mod:`uaq_monitor.train.dynamics`) and alarm (the
-    episode-level shift alarm, latched; None without one). ``reset`` puts the decision for
-    the first observation (with the Guard's own greedy action as ``requested_action``) in its
-    info.
+    ``info["uaq"]`` (:meth:`~uaq_monitor.runtime.stream.StepRecord.to_info`): energy,
+    threshold, in_distribution, requested_action, executed_action (None when the episode was
+    ended), fallback_used, reason, transition_score and observer_score (of the transition
+    into the current observation; None on the first step or without a dynamics model) and
+    alarm (latched; None without one). ``reset`` puts the record of the first observation,
+    with the model's own greedy action, in its info; the first ``step`` executes for that
+    same observation (one observation, one decision).
     """
 
     def __init__(
@@ -89,15 +79,11 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         env: gym.Env,
         guard: Guard,
         *,
-        on_ood: str = "fallback",
+        on_ood: str = DEFAULT_ON_OOD,
         noop_action: int | None = None,
         metrics=None,
-        on_alarm: str = "report",
+        on_alarm: str | None = None,
     ) -> None:
-        if on_alarm not in ON_ALARM:
-            raise ConfigError(f"on_alarm must be one of {ON_ALARM}, got {on_alarm!r}")
-        if on_alarm == "fallback" and guard.on_ood != "fallback":
-            raise ConfigError("on_alarm='fallback' needs a Guard loaded with on_ood='fallback'")
         if not isinstance(env.action_space, gym.spaces.Discrete):
             raise ConfigError(f"GuardedEnv needs a Discrete action space, got {env.action_space}")
         shape = tuple(env.observation_space.shape or ())
@@ -106,7 +92,14 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"the env observes shape {list(shape)}, the model expects "
                 f"{list(guard.artifact.obs_shape)}"
             )
-        _check_mode(on_ood, guard, noop_action, int(env.action_space.n))
+        _check_actions(guard, int(env.action_space.n))
+        self.stream = GuardStream(
+            guard,
+            on_ood=_stream_mode(on_ood, ON_OOD, "on_ood"),
+            on_alarm=_stream_mode(on_alarm, ON_ALARM, "on_alarm"),
+            noop_action=noop_action,
+            metrics=metrics,
+        )
         gym.utils.RecordConstructorArgs.__init__(
             self, guard=guard, on_ood=on_ood, noop_action=noop_action, on_alarm=on_alarm
         )
@@ -114,81 +107,62 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.guard = guard
         self.metrics = metrics
         self.on_ood = on_ood
+        self.on_alarm = "terminate" if self.stream.on_alarm == "abstain" else self.stream.on_alarm
         self.noop_action = None if noop_action is None else int(noop_action)
         self._obs: Any = None
-        # reset's decision on the first observation, reused by the first step: one
-        # observation, one decision (the Guard's counts and the metrics agree)
-        self._reset_decision = None
-        self.on_alarm = on_alarm
-        self.alarm = guard.new_alarm()  # this env's own stream of the shift alarm
-        self._track = guard.new_track()  # and of the transition scores
-        self._transition = NO_TRANSITION  # scores of the transition into self._obs
+        self._seen = None  # reset's observation, observed for its info, not yet acted on
+
+    @property
+    def alarm(self) -> bool | None:
+        """The episode's shift alarm (latched; None without one)."""
+        return self.stream.state.fired if self.stream.has_alarm else None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
+        self.stream.reset()
         self._obs = obs
-        self._transition = NO_TRANSITION
-        if self.alarm is not None:
-            self.alarm.reset()
-        if self._track is not None:
-            self._track.reset()
-        d = self._reset_decision = self.guard.decide(obs)
+        self._seen = self.stream.observe(obs)
         info = dict(info)
-        info["uaq"] = _uaq_info(d, d.requested_action, None, NO_TRANSITION, self._alarm_state())
+        info["uaq"] = self._preview(self._seen)
         return obs, info
 
-    def _alarm_state(self) -> bool | None:
-        return None if self.alarm is None else self.alarm.fired
+    @staticmethod
+    def _preview(seen) -> dict[str, Any]:
+        d = seen.decision
+        return {
+            "energy": d.energy, "threshold": d.threshold, "in_distribution": d.in_distribution,
+            "requested_action": d.requested_action, "executed_action": None,
+            "fallback_used": False, "reason": d.reason, "transition_score": None,
+            "observer_score": None, "alarm": seen.alarm,
+        }  # fmt: skip
 
     def step(self, action):
         if self._obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        requested = int(action)
-        d, self._reset_decision = self._reset_decision, None
-        if d is None:
-            d = self.guard.decide(self._obs)
-        was_fired = self.alarm is not None and self.alarm.fired
-        alarm = None
-        if self.alarm is not None:
-            alarm = self.alarm.update(d.energy, *self._transition)
-        if self.metrics is not None:
-            fb = self.on_ood == "fallback" and d.fallback_used
-            self.metrics.observe_one(d.reason, d.energy, fb)
-            self.metrics.observe_transition(self._transition[0], alarm and not was_fired,
-                                            observer=self._transition[1])  # fmt: skip
-        if alarm and self.on_alarm != "report":
-            # the alarm overrides the per-state decision: the world changed
-            executed = None if self.on_alarm == "terminate" else self.guard.fallback(self._obs)
-        elif d.in_distribution:
-            executed = requested
-        elif self.on_ood == "fallback":
-            executed = d.action
-        elif self.on_ood == "noop":
-            executed = self.noop_action
-        else:
-            executed = None
-        if executed is None:  # ended (or a Guard that abstains): do not step the env
-            info = {"uaq": _uaq_info(d, requested, None, self._transition, alarm)}
-            return self._obs, 0.0, False, True, info
-        obs, reward, terminated, truncated, info = self.env.step(executed)
-        transition_in = self._transition
-        if self._track is not None:
-            self._transition = self._track.update(self._obs, executed, obs)
+        # reset's observation was observed for its info; the later ones when acted on
+        seen, self._seen = self._seen, None
+        if seen is None:
+            seen = self.stream.observe(self._obs)
+        record = self.stream.act(seen, int(action))
+        if record.executed_action is None:  # ended (or nothing to execute): the env is not stepped
+            return self._obs, 0.0, False, True, {"uaq": record.to_info()}
+        obs, reward, terminated, truncated, info = self.env.step(record.executed_action)
         self._obs = obs
         info = dict(info)
-        info["uaq"] = _uaq_info(d, requested, executed, transition_in, alarm)
+        info["uaq"] = record.to_info()
         return obs, reward, terminated, truncated, info
 
 
 class GuardedPolicy:
-    """``obs -> action``: ``policy(obs)`` when the Guard accepts obs, else the fallback.
+    """``obs -> action``: the guarded step for ``policy(obs)`` (by default the model's own
+    greedy action), for code that runs its own loop.
 
-    ``policy`` defaults to the model's own greedy action. ``on_ood='noop'`` returns
-    ``noop_action``; 'fallback' the Guard's fallback. The last decision is kept in
-    ``self.last`` (the same fields as ``info["uaq"]``). With a calibration that carries the
-    shift alarm, consecutive calls are taken as one episode's consecutive observations (the
-    transition from the last observation, after the returned action, to this one is scored):
-    call :meth:`reset` when an episode starts. ``on_alarm``: 'report' or 'fallback'.
+    ``on_ood``: 'report' (default), 'fallback' or 'noop'; ``on_alarm``: 'fallback' (default
+    where the Guard has a fallback) or 'report'. The last step's record is ``self.last`` (the
+    fields of ``info["uaq"]``). Consecutive calls are one episode's consecutive observations
+    (the transition from the last observation, after the returned action, to this one is
+    scored): call :meth:`reset` when an episode starts. Returns None only where there is
+    nothing to execute (the model could not act and the Guard has no fallback).
     """
 
     def __init__(
@@ -196,77 +170,54 @@ class GuardedPolicy:
         guard: Guard,
         policy: Callable[[np.ndarray], int] | None = None,
         *,
-        on_ood: str = "fallback",
+        on_ood: str = DEFAULT_ON_OOD,
         noop_action: int | None = None,
         metrics=None,
-        on_alarm: str = "report",
+        on_alarm: str | None = None,
     ) -> None:
         if on_ood == "terminate" or on_alarm == "terminate":
-            raise ConfigError("a policy cannot end the episode; use 'fallback' or 'noop'")
-        if on_alarm not in ON_ALARM:
-            raise ConfigError(f"on_alarm must be one of {ON_ALARM[:2]}, got {on_alarm!r}")
-        if on_alarm == "fallback" and guard.on_ood != "fallback":
-            raise ConfigError("on_alarm='fallback' needs a Guard loaded with on_ood='fallback'")
-        _check_mode(on_ood, guard, noop_action, guard.artifact.n_actions)
+            raise ConfigError("a policy cannot end the episode; use 'fallback', 'noop' or 'report'")
+        self.stream = GuardStream(
+            guard,
+            on_ood=_stream_mode(on_ood, ON_OOD[:3], "on_ood"),
+            on_alarm=_stream_mode(on_alarm, ON_ALARM[:2], "on_alarm"),
+            noop_action=noop_action,
+            metrics=metrics,
+        )
         self.guard = guard
         self.policy = policy
         self.on_ood = on_ood
+        self.on_alarm = self.stream.on_alarm
         self.noop_action = noop_action
         self.metrics = metrics
-        self.on_alarm = on_alarm
-        self.alarm = guard.new_alarm()
-        self._track = guard.new_track()
         self.last: dict[str, Any] | None = None
-        self._prev: tuple[np.ndarray, int] | None = None
+
+    @property
+    def alarm(self) -> bool | None:
+        """The episode's shift alarm (latched; None without one)."""
+        return self.stream.state.fired if self.stream.has_alarm else None
 
     def reset(self) -> None:
         """A new episode: forget the last observation, reset the shift alarm."""
-        self._prev = None
-        if self.alarm is not None:
-            self.alarm.reset()
-        if self._track is not None:
-            self._track.reset()
+        self.stream.reset()
 
-    def __call__(self, obs) -> int:
-        d = self.guard.decide(obs)
-        transition = NO_TRANSITION
-        if self._prev is not None and self._track is not None:
-            transition = self._track.update(*self._prev, obs)
-        was_fired = self.alarm is not None and self.alarm.fired
-        alarm = None if self.alarm is None else self.alarm.update(d.energy, *transition)
-        if self.metrics is not None:
-            fb = self.on_ood == "fallback" and d.fallback_used
-            self.metrics.observe_one(d.reason, d.energy, fb)
-            self.metrics.observe_transition(transition[0], bool(alarm) and not was_fired,
-                                            observer=transition[1])  # fmt: skip
-        requested = d.requested_action
-        if self.policy is not None:
-            requested = int(self.policy(obs))
-        if alarm and self.on_alarm == "fallback":
-            executed = self.guard.fallback(obs)
-        elif d.in_distribution:
-            executed = requested
-        elif self.on_ood == "noop":
-            executed = self.noop_action
-        else:
-            executed = d.action
-        self.last = _uaq_info(d, requested, executed, transition, alarm)
-        if executed is not None and np.all(np.isfinite(np.asarray(obs, dtype=np.float64))):
-            self._prev = (np.asarray(obs, np.float32), int(executed))
-        else:
-            self._prev = None
-        return executed
+    def __call__(self, obs) -> int | None:
+        requested = None if self.policy is None else int(self.policy(obs))
+        record = self.stream.step(obs, requested)
+        self.last = record.to_info()
+        return record.executed_action
 
 
 class GuardedVectorEnv(gym.vector.VectorWrapper):
-    """Vector-env variant of :class:`GuardedEnv` ('fallback' or 'noop'), one batched Guard call
-    per step. ``infos["uaq"]`` holds arrays over the sub-envs.
+    """Vector-env variant of :class:`GuardedEnv`, one batched guarded step per env step
+    (:class:`~uaq_monitor.runtime.stream.GuardStreams`). ``infos["uaq"]`` holds the record's
+    fields as arrays over the sub-envs (actions -1 and scores NaN where there are none).
 
-    With a calibration that carries the shift alarm, each sub-env has its own alarm stream:
-    ``transition_score`` and ``observer_score`` (NaN where there is no transition: the first
-    observation of an episode) and ``alarm`` (bool) are in ``infos["uaq"]``; ``on_alarm``
-    'report' or 'fallback'.
-    Sub-env episodes end and restart by gymnasium's autoreset (next-step or same-step mode).
+    ``on_ood``: 'report' (default), 'fallback' or 'noop'; ``on_alarm``: 'fallback' (default
+    where the Guard has a ``fallback_action``) or 'report'. Every sub-env must be stepped, so
+    a fallback needs the Guard's ``fallback_action`` (the backstop of a fallback policy that
+    fails). Each sub-env is its own stream, restarted by gymnasium's autoreset (next-step or
+    same-step mode).
     """
 
     def __init__(
@@ -274,123 +225,61 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
         env: gym.vector.VectorEnv,
         guard: Guard,
         *,
-        on_ood: str = "fallback",
+        on_ood: str = DEFAULT_ON_OOD,
         noop_action: int | None = None,
         metrics=None,
-        on_alarm: str = "report",
+        on_alarm: str | None = None,
     ) -> None:
-        if on_alarm not in ON_ALARM[:2]:
-            raise ConfigError(f"on_alarm must be one of {ON_ALARM[:2]}, got {on_alarm!r}")
-        if on_alarm == "fallback" and guard.fallback_action is None:
-            raise ConfigError("on_alarm='fallback' needs a Guard with a fallback_action")
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Discrete):
             raise ConfigError(f"GuardedVectorEnv needs Discrete actions, got {space}")
-        if on_ood == "terminate":
-            raise ConfigError("GuardedVectorEnv supports on_ood='fallback' or 'noop'")
-        _check_mode(on_ood, guard, noop_action, int(space.n))
-        if on_ood == "fallback" and guard.fallback_action is None:
-            # Every sub-env must get an action; a fallback policy that fails needs a backstop.
-            raise ConfigError("GuardedVectorEnv with on_ood='fallback' needs a fallback_action")
+        if on_ood == "terminate" or on_alarm == "terminate":
+            raise ConfigError("GuardedVectorEnv cannot end one sub-env's episode; use "
+                              "'fallback', 'noop' or 'report'")  # fmt: skip
+        _check_actions(guard, int(space.n))
+        if on_alarm is None:
+            on_alarm = "fallback" if guard.fallback_action is not None else "report"
+        if "fallback" in (on_ood, on_alarm) and guard.fallback_action is None:
+            raise ConfigError("GuardedVectorEnv with a fallback needs a Guard with a "
+                              "fallback_action (every sub-env must get an action)")  # fmt: skip
         super().__init__(env)
+        self.streams = GuardStreams(
+            guard,
+            self.num_envs,
+            on_ood=_stream_mode(on_ood, ON_OOD[:3], "on_ood"),
+            on_alarm=_stream_mode(on_alarm, ON_ALARM[:2], "on_alarm"),
+            noop_action=noop_action,
+            metrics=metrics,
+        )
         self.guard = guard
         self.on_ood = on_ood
+        self.on_alarm = on_alarm
         self.noop_action = noop_action
         self.metrics = metrics
-        self.on_alarm = on_alarm
         self._obs: np.ndarray | None = None
-        n = self.num_envs
-        first = guard.new_alarm()
-        self.alarms = None if first is None else [first, *(guard.new_alarm() for _ in range(n - 1))]
-        self._transition = np.full(n, np.nan)  # scores of the transition into each obs
-        self._observer = np.full(n, np.nan)
-        self._estimate: np.ndarray | None = None  # the observer's, [n, d] (NaN: none yet)
-        self._done = np.zeros(n, bool)  # the last step ended the sub-env's episode
+        self._starts = np.ones(self.num_envs, bool)  # the current observation starts an episode
         mode = getattr(env, "metadata", {}).get("autoreset_mode")
         self._same_step = str(mode).endswith("SAME_STEP")
+        self._done = np.zeros(self.num_envs, bool)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._obs = obs
-        self._transition[:] = np.nan
-        self._observer[:] = np.nan
-        self._estimate = None
+        self._starts[:] = True
         self._done[:] = False
-        for a in self.alarms or []:
-            a.reset()
         return obs, info
-
-    def _update_alarms(self, energy: np.ndarray) -> np.ndarray | None:
-        if self.alarms is None:
-            return None
-        fired = np.zeros(self.num_envs, bool)
-        for i, a in enumerate(self.alarms):
-            t, o = (None if np.isnan(v) else float(v)
-                    for v in (self._transition[i], self._observer[i]))  # fmt: skip
-            was = a.fired
-            fired[i] = a.update(float(energy[i]), t, o)
-            if self.metrics is not None:
-                self.metrics.observe_transition(t, fired[i] and not was, observer=o)
-        return fired
-
-    def _after_step(self, prev: np.ndarray, executed, obs, terminated, truncated) -> None:
-        """Score the transitions; restart the streams of sub-envs that start an episode."""
-        done = np.asarray(terminated) | np.asarray(truncated)
-        # next-step autoreset: a sub-env done last step returns its reset observation now;
-        # same-step: a sub-env done now already returns the next episode's first observation
-        fresh = done if self._same_step else self._done
-        self._done = done
-        if self.alarms is None or self.guard.transition is None:
-            return
-        x = np.asarray(prev, np.float32).reshape(self.num_envs, -1)
-        y = np.asarray(obs, np.float32).reshape(self.num_envs, -1)
-        ok = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1) & ~fresh
-        self._transition[:] = np.nan
-        self._observer[:] = np.nan
-        est = np.full_like(x, np.nan) if self._estimate is None else self._estimate
-        new_est = np.full_like(x, np.nan)  # streams without a transition start again
-        if ok.any():
-            one, obs_score, nxt = self.guard.transition.step_batch(est[ok], x[ok], executed[ok],
-                                                                   y[ok])  # fmt: skip
-            self._transition[ok] = one
-            if obs_score is not None:
-                self._observer[ok], new_est[ok] = obs_score, nxt
-        self._estimate = new_est
-        for i in np.flatnonzero(fresh):
-            self.alarms[i].reset()
 
     def step(self, actions):
         if self._obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        requested = np.asarray(actions, dtype=np.int64)
-        b = self.guard.decide_batch(self._obs)
-        if self.metrics is not None:
-            fb = b.fallback_used if self.on_ood == "fallback" else np.zeros(len(b), bool)
-            self.metrics.observe(b.reason, b.energy, fb)
-        executed = requested.copy()
-        ood = ~b.in_distribution
-        if self.on_ood == "noop":
-            executed[ood] = self.noop_action
-        else:
-            executed[ood] = b.action[ood]
-        fired = self._update_alarms(b.energy)
-        transition_in, observer_in = self._transition.copy(), self._observer.copy()
-        if fired is not None and self.on_alarm == "fallback":
-            executed[fired] = self.guard.fallback_action
-        prev = self._obs
-        obs, reward, terminated, truncated, info = self.env.step(executed)
+        record = self.streams.step(self._obs, np.asarray(actions, np.int64), starts=self._starts)
+        obs, reward, terminated, truncated, info = self.env.step(record.executed_action)
+        done = np.asarray(terminated) | np.asarray(truncated)
+        # next-step autoreset: a sub-env done last step returns its reset observation now;
+        # same-step: a sub-env done now already returns the next episode's first observation
+        self._starts = done if self._same_step else self._done
+        self._done = done
         self._obs = obs
-        self._after_step(prev, executed, obs, terminated, truncated)
         info = dict(info)
-        info["uaq"] = {
-            "energy": b.energy,
-            "threshold": b.threshold,
-            "in_distribution": b.in_distribution,
-            "requested_action": requested,
-            "executed_action": executed,
-            "reason": b.reason,
-            "transition_score": transition_in,
-            "observer_score": observer_in,
-            "alarm": fired,
-        }
+        info["uaq"] = record.to_info()
         return obs, reward, terminated, truncated, info

@@ -1,0 +1,496 @@
+"""The guarded step, written once: decide, score the transition, update the shift alarm,
+choose the action to execute (onnxruntime + numpy).
+
+Every path that runs a policy under the Guard steps a stream: the wrappers
+(:mod:`uaq_monitor.wrappers.guarded`), ``POST /v1/act`` (stateless: the stream's state comes in
+the request's ``previous`` and goes back in the answer), the demo, the benchmarks and the
+calibration's nominal rollouts (so that the alarm is calibrated on the behaviour it will watch).
+
+A stream is one episode, robot or client. Its state: the previous observation and the action
+executed on it, the observer's estimate, and the alarm's CUSUM sums (latched once it fires).
+:class:`GuardStream` is one stream; :class:`GuardStreams` is B of them stepped with one
+batched Guard call (a vector env).
+
+What the step executes (``executed_action``; None = abstain):
+
+1. once the shift alarm has fired and ``on_alarm`` is not 'report': the Guard's fallback
+   ('fallback') or None ('abstain'), for the rest of the stream;
+2. else, on an OOD decision with ``on_ood`` 'fallback' / 'noop' / 'abstain': the Guard's
+   fallback / ``noop_action`` / None;
+3. else the requested action (the caller's policy, else the model's greedy action). Where
+   there is none (the model could not be run: a non-finite observation), the fallback.
+
+The defaults, ``on_ood='report'`` and ``on_alarm='fallback'`` (where the Guard has a
+fallback), intervene on the episode-level
+alarm (calibrated for a false-alarm rate) and report every per-state decision: a threshold at
+95% TPR flags one nominal state in twenty by design, and acting on each flag drives a
+balancing agent into states that really are OOD (``benchmarks/guard_price.py`` measures it).
+``on_ood='report'`` with ``on_alarm='report'`` is the shadow mode: every decision, score and
+alarm reported and counted, no action changed.
+
+One rule for the scores the alarm is given: a missing one (a stream's first step, or no
+dynamics model) leaves that part's sum alone; a non-finite one counts as the largest step
+(:func:`~uaq_monitor.runtime.alarm.cusum_step`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from uaq_monitor.errors import ConfigError
+from uaq_monitor.runtime.alarm import ShiftAlarm, cusum_step
+from uaq_monitor.runtime.guard import Guard
+
+#: What to execute on a per-state OOD decision (before the alarm fires).
+ON_OOD = ("report", "fallback", "noop", "abstain")
+#: What to execute once the shift alarm has fired.
+ON_ALARM = ("report", "fallback", "abstain")
+#: The default on a per-state OOD decision: report it.
+DEFAULT_ON_OOD = "report"
+
+
+def default_on_alarm(guard: Guard) -> str:
+    """The default once the alarm fires: the Guard's fallback where it has one, else
+    'report' (an abstaining Guard has nothing to execute instead)."""
+    has = guard.fallback_action is not None or guard.fallback_policy is not None
+    return "fallback" if has else "report"
+
+
+#: Reasons whose observation cannot start a transition (it did not reach the model).
+_UNREADABLE = ("non_finite_observation", "float32_overflow")
+
+
+def _finite_or_none(v: float | None) -> float | None:
+    return v if v is not None and math.isfinite(v) else None
+
+
+class StepRecord(NamedTuple):
+    """What one guarded step decided and saw. Scores: higher = in-distribution / nominal.
+
+    ``transition_score`` / ``observer_score``: of the transition into this observation (None
+    on a stream's first step or without a dynamics model). ``alarm``: the shift alarm,
+    latched (None without one); ``alarm_new``: it fired at this step. ``estimate`` and
+    ``cusum``: the stream's state after the step (the observer's estimate of this
+    observation, the alarm's sums in ``ShiftAlarm.part_names`` order), what a stateless
+    client sends back with its next observation.
+    """
+
+    energy: float
+    threshold: float
+    in_distribution: bool
+    reason: str
+    requested_action: int | None
+    executed_action: int | None
+    fallback_used: bool
+    transition_score: float | None
+    observer_score: float | None
+    alarm: bool | None
+    alarm_new: bool
+    estimate: np.ndarray | None
+    cusum: tuple[float, ...] | None
+
+    def to_info(self) -> dict[str, Any]:
+        """``info["uaq"]`` of the wrappers."""
+        return {
+            "energy": self.energy,
+            "threshold": self.threshold,
+            "in_distribution": self.in_distribution,
+            "requested_action": self.requested_action,
+            "executed_action": self.executed_action,
+            "fallback_used": self.fallback_used,
+            "reason": self.reason,
+            "transition_score": self.transition_score,
+            "observer_score": self.observer_score,
+            "alarm": self.alarm,
+        }
+
+    def to_json(self) -> dict[str, Any]:
+        """A ``/v1/act`` decision: JSON values, non-finite numbers as null; the stream's
+        state (``estimate``, ``cusum``) where there is one."""
+        out = {
+            "action": self.executed_action,
+            "requested_action": self.requested_action,
+            "energy": _finite_or_none(self.energy),
+            "in_distribution": self.in_distribution,
+            "fallback_used": self.fallback_used,
+            "reason": self.reason,
+            "transition_score": _finite_or_none(self.transition_score),
+            "observer_score": _finite_or_none(self.observer_score),
+            "alarm": self.alarm,
+        }
+        if self.estimate is not None:
+            out["estimate"] = self.estimate.tolist() if np.isfinite(self.estimate).all() else None
+        if self.cusum is not None:
+            out["cusum"] = list(self.cusum)
+        return out
+
+
+@dataclass
+class StreamState:
+    """A stream's state between steps: the previous observation and the action executed on
+    it (None: the stream starts), the observer's estimate of that observation, the alarm's
+    sums and whether it fired."""
+
+    observation: np.ndarray | None = None
+    action: int | None = None
+    estimate: np.ndarray | None = None
+    cusum: np.ndarray | None = None
+    fired: bool = False
+
+
+def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | None) -> None:
+    """The one check of a stream's modes, raised where a wrapper or the service is built."""
+    if on_ood not in ON_OOD:
+        raise ConfigError(f"on_ood must be one of {ON_OOD}, got {on_ood!r}")
+    if on_alarm not in ON_ALARM:
+        raise ConfigError(f"on_alarm must be one of {ON_ALARM}, got {on_alarm!r}")
+    n = guard.artifact.n_actions
+    if on_ood == "noop" and (noop_action is None or not 0 <= int(noop_action) < n):
+        raise ConfigError(f"on_ood='noop' needs noop_action in 0..{n - 1}, got {noop_action!r}")
+    needs = [m for m, v in (("on_ood", on_ood), ("on_alarm", on_alarm)) if v == "fallback"]
+    if needs and guard.fallback_action is None and guard.fallback_policy is None:
+        raise ConfigError(
+            f"{needs[0]}='fallback' needs a Guard with a fallback_action or fallback_policy "
+            f"(Guard.load(..., fallback_policy=...)); or {needs[0]}='report' (shadow mode)"
+        )
+
+
+class _Alarm:
+    """The calibration's alarm as arrays: its parts' names and ``(mu, sigma, h, k, max_z)``."""
+
+    def __init__(self, alarm: ShiftAlarm) -> None:
+        self.parts = alarm.part_names
+        self.mu, self.sigma, self.h, self.k, self.max_z = alarm.params()
+        self.index = {p: i for i, p in enumerate(self.parts)}
+
+
+def _alarm_of(guard: Guard) -> _Alarm | None:
+    """The Guard's alarm as arrays, built once per calibration record (the service builds a
+    stream per request)."""
+    record = None if guard.calibration is None else guard.calibration.alarm
+    key = (id(record), guard.transition is None)
+    cached = guard.__dict__.get("_stream_alarm")
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    a = guard.new_alarm()
+    out = None if a is None else _Alarm(a)
+    guard.__dict__["_stream_alarm"] = (key, out)
+    return out
+
+
+class Observed(NamedTuple):
+    """:meth:`GuardStream.observe`'s result, the input of :meth:`GuardStream.act`."""
+
+    obs: Any
+    decision: Any
+    transition_score: float | None
+    observer_score: float | None
+    alarm: bool | None
+    alarm_new: bool
+
+
+class GuardStream:
+    """One stream of guarded steps: ``step(obs, requested=None) -> StepRecord``.
+
+    Args:
+        guard: a loaded :class:`~uaq_monitor.runtime.guard.Guard`.
+        on_ood: 'report' (default), 'fallback', 'noop' or 'abstain' (see the module).
+        on_alarm: 'fallback', 'report' or 'abstain'; by default 'fallback' where the Guard
+            has a fallback, else 'report'.
+        noop_action: the action of ``on_ood='noop'``.
+        metrics: optional ``uaq_monitor.serve.metrics.Metrics``: every step is counted.
+
+    ``step`` takes the observation and the caller's own action for it (None: the model's
+    greedy action) and returns the record, ``executed_action`` the one to execute. The
+    stream then takes that action as executed on ``obs``: the next ``step`` scores the
+    transition into its observation. Call :meth:`reset` when the stream starts again.
+    """
+
+    def __init__(
+        self,
+        guard: Guard,
+        *,
+        on_ood: str = DEFAULT_ON_OOD,
+        on_alarm: str | None = None,
+        noop_action: int | None = None,
+        metrics=None,
+        state: StreamState | None = None,
+    ) -> None:
+        on_alarm = default_on_alarm(guard) if on_alarm is None else on_alarm
+        check_modes(guard, on_ood, on_alarm, noop_action)
+        self.guard, self.on_ood, self.on_alarm = guard, on_ood, on_alarm
+        self.noop_action = None if noop_action is None else int(noop_action)
+        self.metrics = metrics
+        self._alarm = _alarm_of(guard)
+        self.state = state if state is not None else StreamState()
+        if self._alarm is not None and self.state.cusum is None:
+            self.state.cusum = np.zeros(len(self._alarm.parts))
+
+    @property
+    def has_alarm(self) -> bool:
+        return self._alarm is not None
+
+    @property
+    def alarm_parts(self) -> tuple[str, ...]:
+        return () if self._alarm is None else self._alarm.parts
+
+    def reset(self) -> None:
+        """The stream starts again (a new episode): no previous observation, sums at 0."""
+        self.state = StreamState(
+            cusum=None if self._alarm is None else np.zeros(len(self._alarm.parts))
+        )
+
+    def forget_previous(self) -> None:
+        """The next observation does not follow the last one (the episode was cut, an action
+        was not executed): no transition is scored into it; the alarm keeps its sums."""
+        self.state.observation = self.state.action = self.state.estimate = None
+
+    def _transition(self, obs) -> tuple[float | None, float | None]:
+        st, monitor = self.state, self.guard.transition
+        if monitor is None or st.observation is None:
+            return None, None
+        x = np.asarray(st.observation, np.float32).reshape(1, -1)
+        y = np.asarray(obs, np.float32).reshape(1, -1)
+        observer = monitor.observer_gain is not None
+        if not (np.isfinite(x).all() and np.isfinite(y).all()):
+            st.estimate = None
+            return math.nan, (math.nan if observer else None)
+        est = None if st.estimate is None else np.asarray(st.estimate, np.float32).reshape(1, -1)
+        one, obs_score, new = monitor.step_batch(est, x, [int(st.action)], y)
+        st.estimate = None if new is None else new[0]
+        return float(one[0]), (None if obs_score is None else float(obs_score[0]))
+
+    def _update_alarm(self, energy: float, transition, observer) -> tuple[bool | None, bool]:
+        a, st = self._alarm, self.state
+        if a is None:
+            return None, False
+        given = {"energy": energy, "transition": transition, "observer": observer}
+        scores = np.array([np.nan if given[p] is None else given[p] for p in a.parts])
+        present = np.array([given[p] is not None for p in a.parts])
+        new = cusum_step(st.cusum, scores, a.mu, a.sigma, a.k, a.max_z)
+        st.cusum = np.where(present, new, st.cusum)
+        was = st.fired
+        st.fired = was or bool((st.cusum > a.h).any())
+        return st.fired, st.fired and not was
+
+    def step(self, obs, requested: int | None = None) -> StepRecord:
+        """:meth:`observe` then :meth:`act`: the whole guarded step."""
+        return self.act(self.observe(obs), requested)
+
+    def observe(self, obs) -> Observed:
+        """The part of the step that does not depend on the action: the decision, the
+        transition into ``obs`` and the alarm. Follow each call with one :meth:`act`."""
+        d = self.guard.decide(obs)
+        transition, observer = self._transition(obs)
+        alarm, alarm_new = self._update_alarm(d.energy, transition, observer)
+        return Observed(obs, d, transition, observer, alarm, alarm_new)
+
+    def act(self, seen: Observed, requested: int | None = None) -> StepRecord:
+        """The action to execute on :meth:`observe`'s observation, given the caller's own
+        ``requested`` action (None: the model's); the stream takes it as executed."""
+        guard, st = self.guard, self.state
+        obs, d, transition, observer, alarm, alarm_new = seen
+        want = d.requested_action if requested is None else int(requested)
+        fallback_used = False
+        if alarm and self.on_alarm != "report":
+            executed = guard.fallback(obs) if self.on_alarm == "fallback" else None
+            fallback_used = executed is not None
+        elif d.in_distribution or self.on_ood == "report":
+            executed = want
+            if executed is None:  # the model could not act on this observation
+                executed = guard.fallback(obs)
+                fallback_used = executed is not None
+        elif self.on_ood == "fallback":
+            executed = guard.fallback(obs)
+            fallback_used = executed is not None
+        elif self.on_ood == "noop":
+            executed = self.noop_action
+        else:
+            executed = None
+        if self.metrics is not None:
+            self.metrics.observe_one(d.reason, d.energy, fallback_used)
+            self.metrics.observe_transition(transition, alarm_new, observer=observer)
+        if executed is not None and d.reason not in _UNREADABLE:
+            st.observation, st.action = np.asarray(obs, np.float32), int(executed)
+        else:
+            st.observation = st.action = st.estimate = None
+        return StepRecord(
+            d.energy, d.threshold, d.in_distribution, d.reason, want, executed, fallback_used,
+            transition, observer, alarm, alarm_new,
+            None if guard.transition is None or guard.transition.observer_gain is None
+            else st.estimate, None if st.cusum is None else tuple(st.cusum.tolist()),
+        )  # fmt: skip
+
+
+class BatchStepRecord(NamedTuple):
+    """:class:`StepRecord` of B streams as arrays: actions int64 (-1 = abstain / none), scores
+    float64 (NaN = none), ``alarm`` bool [B] or None without an alarm."""
+
+    energy: np.ndarray
+    threshold: float
+    in_distribution: np.ndarray
+    reason: np.ndarray
+    requested_action: np.ndarray
+    executed_action: np.ndarray
+    fallback_used: np.ndarray
+    transition_score: np.ndarray
+    observer_score: np.ndarray
+    alarm: np.ndarray | None
+    alarm_new: np.ndarray | None
+
+    def to_info(self) -> dict[str, Any]:
+        """``infos["uaq"]`` of the vector wrapper: the fields of :meth:`StepRecord.to_info`,
+        each an array over the sub-envs."""
+        return {k: getattr(self, k) for k in StepRecord(*[None] * 13).to_info()}
+
+    def __getitem__(self, i: int) -> StepRecord:
+        def opt(v: float) -> float | None:
+            return None if np.isnan(v) else float(v)
+
+        def act(v: int) -> int | None:
+            return None if v < 0 else int(v)
+
+        return StepRecord(
+            float(self.energy[i]), self.threshold, bool(self.in_distribution[i]),
+            str(self.reason[i]), act(self.requested_action[i]), act(self.executed_action[i]),
+            bool(self.fallback_used[i]), opt(self.transition_score[i]),
+            opt(self.observer_score[i]), None if self.alarm is None else bool(self.alarm[i]),
+            False if self.alarm_new is None else bool(self.alarm_new[i]), None, None,
+        )  # fmt: skip
+
+
+class GuardStreams:
+    """B streams stepped together (a vector env): one batched Guard call, one batched
+    transition call and one array update of the alarms per step; the same rule as
+    :class:`GuardStream`, row by row.
+
+    ``step(obs [B, ...], requested [B] or None, starts=None)``: ``starts`` (bool [B]) marks the
+    streams whose observation begins an episode (they are reset first). A fallback that is
+    None (an abstaining Guard) is -1 in ``executed_action``; a vector env must step every
+    sub-env, so :class:`~uaq_monitor.wrappers.GuardedVectorEnv` refuses such a Guard.
+    """
+
+    def __init__(
+        self,
+        guard: Guard,
+        n: int,
+        *,
+        on_ood: str = DEFAULT_ON_OOD,
+        on_alarm: str | None = None,
+        noop_action: int | None = None,
+        metrics=None,
+    ) -> None:
+        on_alarm = default_on_alarm(guard) if on_alarm is None else on_alarm
+        check_modes(guard, on_ood, on_alarm, noop_action)
+        self.guard, self.n, self.on_ood, self.on_alarm = guard, int(n), on_ood, on_alarm
+        self.noop_action = None if noop_action is None else int(noop_action)
+        self.metrics = metrics
+        self._alarm = _alarm_of(guard)
+        self.reset()
+
+    def reset(self, rows=None) -> None:
+        """Start the streams ``rows`` (all by default) again."""
+        if rows is None:
+            d = int(np.prod(self.guard.artifact.obs_shape))
+            self._prev = np.full((self.n, d), np.nan, np.float32)
+            self._prev_action = np.full(self.n, -1, np.int64)
+            self._estimate = np.full((self.n, d), np.nan, np.float32)
+            p = 0 if self._alarm is None else len(self._alarm.parts)
+            self._cusum = np.zeros((self.n, p))
+            self._fired = np.zeros(self.n, bool)
+            return
+        rows = np.asarray(rows)
+        self._prev[rows] = np.nan
+        self._prev_action[rows] = -1
+        self._estimate[rows] = np.nan
+        self._cusum[rows] = 0.0
+        self._fired[rows] = False
+
+    def _fallbacks(self, obs: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        g = self.guard
+        if g.fallback_policy is None:
+            return np.full(rows.size, -1 if g.fallback_action is None else g.fallback_action)
+        return np.array([-1 if (a := g.fallback(obs[i])) is None else a for i in rows], np.int64)
+
+    def step(self, obs, requested=None, starts=None) -> BatchStepRecord:
+        g = self.guard
+        if starts is not None and np.any(starts):
+            self.reset(np.flatnonzero(starts))
+        b = g.decide_batch(obs)
+        x = np.asarray(obs, np.float32).reshape(self.n, -1)
+        # the transitions into obs: streams with a previous observation
+        trans = np.full(self.n, np.nan)
+        observer = np.full(self.n, np.nan)
+        has_prev = self._prev_action >= 0
+        monitor = g.transition
+        if monitor is not None and has_prev.any():
+            ok = has_prev & np.isfinite(x).all(axis=1)
+            new_est = np.full_like(self._estimate, np.nan)
+            if ok.any():
+                one, obs_s, est = monitor.step_batch(self._estimate[ok], self._prev[ok],
+                                                     self._prev_action[ok], x[ok])  # fmt: skip
+                trans[ok] = one
+                if obs_s is not None:
+                    observer[ok], new_est[ok] = obs_s, est
+            bad = has_prev & ~ok  # a non-finite observation: NaN scores, the estimate restarts
+            trans[bad] = np.nan
+            if monitor.observer_gain is not None:
+                observer[bad] = np.nan
+            self._estimate = new_est
+        scored_t = has_prev & (monitor is not None)
+        scored_o = scored_t & (monitor is not None and monitor.observer_gain is not None)
+        alarm = alarm_new = None
+        if self._alarm is not None:
+            a = self._alarm
+            cols = {"energy": (b.energy, np.ones(self.n, bool)),
+                    "transition": (trans, scored_t), "observer": (observer, scored_o)}  # fmt: skip
+            scores = np.stack([cols[p][0] for p in a.parts], axis=1)
+            present = np.stack([cols[p][1] for p in a.parts], axis=1)
+            new = cusum_step(self._cusum, scores, a.mu, a.sigma, a.k, a.max_z)
+            self._cusum = np.where(present, new, self._cusum)
+            was = self._fired
+            self._fired = was | (self._cusum > a.h).any(axis=1)
+            alarm, alarm_new = self._fired.copy(), self._fired & ~was
+        want = b.requested_action.copy() if requested is None else np.asarray(requested, np.int64)
+        executed = want.copy()
+        fallback_used = np.zeros(self.n, bool)
+        ood = ~b.in_distribution
+        rows = np.flatnonzero(ood)
+        if self.on_ood == "fallback":
+            executed[rows] = self._fallbacks(x, rows)
+            fallback_used[rows] = True
+        elif self.on_ood == "noop":
+            executed[rows] = self.noop_action
+        elif self.on_ood == "abstain":
+            executed[rows] = -1
+        else:  # report: where the model could not act, the fallback
+            missing = np.flatnonzero(executed < 0)
+            executed[missing] = self._fallbacks(x, missing)
+            fallback_used[missing] = True
+        if alarm is not None and self.on_alarm != "report":
+            rows = np.flatnonzero(alarm)
+            executed[rows] = self._fallbacks(x, rows) if self.on_alarm == "fallback" else -1
+            fallback_used[rows] = self.on_alarm == "fallback"
+        fallback_used &= executed >= 0
+        if self.metrics is not None:
+            self.metrics.observe(b.reason, b.energy, fallback_used)
+            for i in range(self.n):
+                self.metrics.observe_transition(
+                    None if not scored_t[i] else float(trans[i]),
+                    bool(alarm_new is not None and alarm_new[i]),
+                    observer=None if not scored_o[i] else float(observer[i]),
+                )
+        keep = (executed >= 0) & ~np.isin(b.reason, _UNREADABLE)
+        self._prev = np.where(keep[:, None], x, np.nan).astype(np.float32)
+        self._prev_action = np.where(keep, executed, -1)
+        if monitor is not None:
+            self._estimate[~keep] = np.nan
+        return BatchStepRecord(
+            b.energy, b.threshold, b.in_distribution, b.reason, want, executed, fallback_used,
+            np.where(scored_t, trans, np.nan), np.where(scored_o, observer, np.nan), alarm,
+            alarm_new,
+        )  # fmt: skip
