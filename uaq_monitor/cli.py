@@ -308,6 +308,19 @@ def calibrate(
         Path | None,
         typer.Option(help="dynamics model ONNX for the alarm (default: fit one, extra train)"),
     ] = None,
+    on_ood: Annotated[
+        str,
+        typer.Option(
+            help="how the guard will run, for the alarm's rollouts: report (the "
+            "default: per-state decisions only reported) | fallback | noop"
+        ),
+    ] = "report",
+    fallback_action: Annotated[
+        int | None, typer.Option(help="the deployment's fallback action (with --on-ood fallback)")
+    ] = None,
+    noop_action: Annotated[
+        int | None, typer.Option(help="the deployment's no-op action (with --on-ood noop)")
+    ] = None,
 ) -> None:
     """Calibrate the OOD threshold at a target TPR on in-distribution states; report the OOD
     set given and the generic sensor faults (vector observations).
@@ -331,7 +344,8 @@ def calibrate(
         if alarm and env is not None:
             cal.alarm, notes = lib.calibrate_alarm(
                 artifact, env, episodes=alarm_episodes, seed=seed, rate_per_1000=alarm_rate,
-                out_dir=out.resolve().parent, transition_model=transition_model,
+                out=out, calibration=cal, transition_model=transition_model, on_ood=on_ood,
+                fallback_action=fallback_action, noop_action=noop_action,
             )  # fmt: skip
         cal.save(out)
     except (UAQError, OSError) as exc:
@@ -471,6 +485,7 @@ def evaluate(
     try:
         cal = Calibration.load(calibration)
         artifact = load_artifact(model, score=cal.score_output)
+        cal.check_model(artifact.sha256, artifact.name)  # in every mode, before any work
         ids, source = _id_states(artifact, lib, env, episodes, seed, id_states)
         oods, _ = _ood_states(lib, ood_states, ood_scenario, ood_seed)
         faults = _sensor_faults(artifact, ids, seed, cal.threshold)

@@ -136,7 +136,10 @@ def test_batch_decisions_match_single_ones():
                    for o in obs.tolist()]  # fmt: skip
         assert {d["in_distribution"] for d in batch} == {True, False}  # both kinds present
         for d, s in zip(batch, singles, strict=True):
-            assert d.keys() == s.keys() and d["reason"] == s["reason"]
+            # a single observation is a stream: its fields come on top of the decision's
+            assert set(s) - set(d) <= {"transition_score", "observer_score", "estimate",
+                                       "alarm", "cusum"}  # fmt: skip
+            assert d.keys() <= s.keys() and d["reason"] == s["reason"]
             assert d["action"] == s["action"] and d["energy"] == pytest.approx(s["energy"], 1e-5)
         scores = c.post("/v1/score", json={"observations": obs.tolist()}).json()["energies"]
         assert scores == pytest.approx([d["energy"] for d in batch], rel=1e-6)

@@ -77,3 +77,48 @@ def rollout(
         env.close()
     return RolloutResult(returns, lengths, np.stack(states), seeds, np.asarray(actions),
                          np.stack(nexts))  # fmt: skip
+
+
+@dataclass
+class GuardedEpisode:
+    """One episode stepped by a :class:`~uaq_monitor.runtime.stream.GuardStream`: the record
+    of every observation acted on, the return, and whether the stream ended it (nothing to
+    execute: an abstaining step)."""
+
+    records: list
+    ret: float
+    ended_by_guard: bool = False
+
+    @property
+    def length(self) -> int:
+        return len(self.records)
+
+    def column(self, name: str) -> np.ndarray:
+        """One field of the records as float64 [T] (None -> NaN)."""
+        return np.array([np.nan if (v := getattr(r, name)) is None else v for r in self.records],
+                        dtype=float)  # fmt: skip
+
+    def first_alarm(self) -> int | None:
+        """The step at which the shift alarm fired, or None."""
+        hits = [t for t, r in enumerate(self.records) if r.alarm]
+        return hits[0] if hits else None
+
+
+def guarded_episode(stream, env, seed: int | None, policy: Callable | None = None,
+                    options: dict | None = None) -> GuardedEpisode:  # fmt: skip
+    """Play one episode of ``env`` (reset with ``seed``) under ``stream``, exactly as
+    :class:`~uaq_monitor.wrappers.GuardedEnv` does: each observation acted on is one
+    ``stream.step(obs, policy(obs))`` (``policy`` None: the model's greedy action) and the
+    record's ``executed_action`` is executed; a None ends the episode."""
+    obs, _ = env.reset(seed=seed, options=options)
+    stream.reset()
+    records, total = [], 0.0
+    while True:
+        rec = stream.step(obs, None if policy is None else int(policy(obs)))
+        records.append(rec)
+        if rec.executed_action is None:
+            return GuardedEpisode(records, total, ended_by_guard=True)
+        obs, reward, terminated, truncated, _ = env.step(rec.executed_action)
+        total += float(reward)
+        if terminated or truncated:
+            return GuardedEpisode(records, total)

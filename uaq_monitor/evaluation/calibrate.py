@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
-from uaq_monitor.errors import CalibrationError, require
-from uaq_monitor.runtime.calibration import Calibration, accepts, calibrate_scores
+from uaq_monitor.errors import CalibrationError, ConfigError, require
+from uaq_monitor.runtime.calibration import (
+    Calibration,
+    accepts,
+    calibrate_scores,
+    observation_bounds,
+)
 from uaq_monitor.runtime.metrics import auroc, detection_metrics, fpr_at_tpr
 from uaq_monitor.runtime.scoring import greedy_policy, score_states
 
@@ -71,7 +77,14 @@ ALARM_SEED_OFFSET = 10_000
 FIT_SEED_OFFSET = 20_000
 #: Share of random actions in the dynamics fit's episodes (coverage of the transitions).
 FIT_EPSILON = 0.1
-DYNAMICS_FILE = "dynamics.onnx"
+
+
+def dynamics_path(calibration_path: str | Path) -> Path:
+    """Where the dynamics model fit for a calibration file is written: beside it, named after
+    it (``cal.json`` -> ``cal.dynamics.onnx``), so that two calibrations in one folder keep
+    their own."""
+    p = Path(calibration_path)
+    return p.with_name(p.stem + ".dynamics.onnx")
 
 
 def _per_episode(values: np.ndarray, lengths: list[int]) -> list[np.ndarray]:
@@ -85,22 +98,38 @@ def calibrate_alarm(
     episodes: int,
     seed: int,
     rate_per_1000: float,
-    out_dir: str | Path,
+    out: str | Path,
+    calibration: Calibration | None = None,
     transition_model: str | Path | None = None,
     fit_episodes: int = 50,
+    on_ood: str = "report",
+    fallback_action: int | None = None,
+    fallback_policy=None,
+    noop_action: int | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Calibrate the episode-level shift alarm (:class:`~uaq_monitor.runtime.alarm.ShiftAlarm`)
-    on ``episodes`` nominal greedy episodes of ``env_id`` for ``rate_per_1000`` false alarms
-    per 1,000 steps. The transition part needs a dynamics model: ``transition_model`` (an ONNX
-    file from :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal
-    episodes with 10% random actions (extra ``train``) and written to ``out_dir``. Without
-    either (torch missing) the alarm watches the energy only, and a note says so.
+    on ``episodes`` nominal episodes of ``env_id`` for ``rate_per_1000`` false alarms per
+    1,000 steps, played the way deployment plays them: each step is the guarded step
+    (:class:`~uaq_monitor.runtime.stream.GuardStream`) with ``calibration``'s threshold and
+    bounds, the deployment's ``on_ood`` ('report': the policy's actions; 'fallback' / 'noop'
+    ... as the wrappers) and its fallback; the scores the alarm is calibrated on are the
+    stream's own. Until the alarm fires its own setting does not change what is executed, so
+    the rate holds for the deployment that uses this ``on_ood``.
+
+    The transition part needs a dynamics model: ``transition_model`` (an ONNX file from
+    :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal episodes
+    with 10% random actions (extra ``train``) and written to :func:`dynamics_path` of
+    ``out`` (the calibration file). Without either (torch missing) the alarm watches the
+    energy only, and a note says so.
 
     Returns the calibration's ``alarm`` record and notes for the user.
     """
-    from uaq_monitor.envs.rollouts import rollout
+    from uaq_monitor.envs import make_env
+    from uaq_monitor.envs.rollouts import guarded_episode, rollout
     from uaq_monitor.errors import DependencyNotInstalled
     from uaq_monitor.runtime.alarm import ShiftAlarm
+    from uaq_monitor.runtime.guard import Guard
+    from uaq_monitor.runtime.stream import GuardStream
     from uaq_monitor.runtime.transition import TransitionMonitor
 
     if episodes < 2:
@@ -108,8 +137,7 @@ def calibrate_alarm(
     if not rate_per_1000 > 0:
         raise CalibrationError(f"--alarm-rate must be > 0, got {rate_per_1000}")
     notes: list[str] = []
-    out_dir = Path(out_dir)
-    policy = greedy_policy(artifact)
+    out = Path(out)
     monitor = None
     if transition_model is None and len(artifact.obs_shape) != 1:
         notes.append("note: the dynamics model is for vector observations; on "
@@ -121,33 +149,59 @@ def calibrate_alarm(
         except DependencyNotInstalled as exc:
             notes.append(f"note: the alarm watches the energy only ({exc})")
         else:
-            fit = rollout(policy, env_id, fit_episodes, seed + FIT_SEED_OFFSET, FIT_EPSILON)
+            fit = rollout(greedy_policy(artifact), env_id, fit_episodes, seed + FIT_SEED_OFFSET,
+                          FIT_EPSILON)  # fmt: skip
             model, record = fit_dynamics(fit.states, fit.actions, fit.next_states,
                                          artifact.n_actions, seed=seed)  # fmt: skip
-            transition_model = out_dir / DYNAMICS_FILE
+            transition_model = dynamics_path(out)
             export_dynamics(model, transition_model, env_id=env_id, fit=record)
             notes.append(f"wrote {transition_model} (dynamics model, {record['n_transitions']} "
                          "nominal transitions)")  # fmt: skip
     if transition_model is not None:
         monitor = TransitionMonitor.load(transition_model)
-    r = rollout(policy, env_id, episodes, seed + ALARM_SEED_OFFSET)
-    energy = _per_episode(score_states(artifact, r.states), r.lengths)
+    # the deployment's guarded step, without an alarm yet: its scores are what it will watch
+    has_fallback = fallback_action is not None or fallback_policy is not None
+    threshold = calibration.threshold if calibration is not None else None
+    if threshold is None:
+        raise CalibrationError("the alarm is calibrated after the threshold: give calibration=")
+    bare = dataclasses.replace(calibration, alarm=None)
+    guard = Guard(artifact, threshold, calibration=bare,
+                  on_ood="fallback" if has_fallback else "abstain",
+                  fallback_action=fallback_action, fallback_policy=fallback_policy)  # fmt: skip
+    guard.transition = monitor
+    try:
+        stream = GuardStream(guard, on_ood=on_ood, on_alarm="report", noop_action=noop_action)
+    except ConfigError as exc:
+        raise CalibrationError(f"the deployment to calibrate for: {exc}") from exc
+    env = make_env(env_id)
+    seeds = [seed + ALARM_SEED_OFFSET + i for i in range(episodes)]
+    try:
+        played = [guarded_episode(stream, env, s) for s in seeds]
+    finally:
+        env.close()
+    energy = [ep.column("energy") for ep in played]
+    # a stream's first step has no transition: the part's sum is left alone there
     trans = observer = None
     if monitor is not None:
-        runs = np.split(np.arange(len(r.states)), np.cumsum(r.lengths)[:-1])
-        per = [monitor.episode_scores(r.states[i], r.actions[i], r.next_states[i]) for i in runs]
-        trans = [one for one, _ in per]
-        observer = None if monitor.observer_gain is None else [o for _, o in per]
+        trans = [ep.column("transition_score")[1:] for ep in played]
+        if monitor.observer_gain is not None:
+            observer = [ep.column("observer_score")[1:] for ep in played]
     alarm = ShiftAlarm.calibrate(energy, trans, rate_per_1000, observer_episodes=observer)
     tm = None
     if monitor is not None:
         path = Path(transition_model).resolve()
         # relative to the calibration file where it lies beside it, else absolute
-        inside = path.is_relative_to(out_dir.resolve())
-        tm = {"file": str(path.relative_to(out_dir.resolve()) if inside else path),
+        inside = path.is_relative_to(out.resolve().parent)
+        tm = {"file": str(path.relative_to(out.resolve().parent) if inside else path),
               "sha256": monitor.sha256}  # fmt: skip
+    deployment = {"on_ood": on_ood, "fallback_action": fallback_action,
+                  "noop_action": noop_action,
+                  "fallback_policy": None if fallback_policy is None else getattr(
+                      fallback_policy, "__qualname__", repr(fallback_policy))}  # fmt: skip
     record = {"settings": alarm.to_dict(), "rate_per_1000": float(rate_per_1000),
-              "episodes": episodes, "seeds": r.seeds, "transition_model": tm}  # fmt: skip
+              "episodes": episodes, "seeds": seeds, "transition_model": tm,
+              "deployment": deployment,
+              "mean_return": float(np.mean([ep.ret for ep in played]))}  # fmt: skip
     return record, notes
 
 
@@ -209,6 +263,7 @@ def calibrate_model(
         # rule, recorded (and warned about by the CLI) as the weaker guarantee it is
         cal = fit(None)
         cal.source = {**cal.source, "episode_bound": "not attainable with these episodes"}
+    cal.bounds = observation_bounds(id_states)
     if ood_states is not None:
         ood = score_states(artifact, ood_states)
         m = detection_metrics(scores, ood)

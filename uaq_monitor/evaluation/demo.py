@@ -14,8 +14,9 @@ Alarms are given three ways: per state (the Guard's own decision: calibrated to 
 states), windowed (``WindowAlarm``: at least 3 of the last 5 states OOD) and the episode-level
 shift alarm (``ShiftAlarm``: a CUSUM on the energy, the transition or the observer score,
 latched; from the calibration, or calibrated here on 50 nominal episodes for 0.1 false alarms
-per 1,000 steps when the calibration has none). The guarded run's fallback follows the per-state
-decision; the shift alarm is reported beside it.
+per 1,000 steps when the calibration has none). The guarded run is the product's default
+guarded step (:mod:`uaq_monitor.runtime.stream`): every per-state decision reported, the
+fallback taken once the shift alarm fires.
 """
 
 from __future__ import annotations
@@ -26,14 +27,15 @@ from pathlib import Path
 
 import numpy as np
 
+from uaq_monitor.envs.fallbacks import cartpole_balance
+from uaq_monitor.envs.rollouts import guarded_episode
 from uaq_monitor.envs.shifts import SCENARIOS, ShiftedCartPole
 from uaq_monitor.runtime.alarm import WindowAlarm
 from uaq_monitor.runtime.guard import Guard
+from uaq_monitor.runtime.stream import GuardStream
 
-
-def balance_controller(obs: np.ndarray) -> int:
-    """A fallback that needs no model: push the cart towards where the pole is falling."""
-    return int(obs[2] + 0.5 * obs[3] > 0.0)
+#: The demo's fallback (a balancing controller that needs no model).
+balance_controller = cartpole_balance
 
 
 @dataclass
@@ -52,43 +54,30 @@ def _first_alarm(flags: list[bool], onset: int) -> int | None:
 
 
 def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 500) -> EpisodeTrace:
+    """One episode played twice from ``seed``: by the agent alone (the stream in shadow mode:
+    nothing executed differs) and under the product's default guarded step
+    (:class:`~uaq_monitor.runtime.stream.GuardStream`: per-state decisions reported, the
+    fallback once the shift alarm fires)."""
     import gymnasium as gym
 
     tr = EpisodeTrace()
     for guarded in (False, True):
         env = ShiftedCartPole(gym.make("CartPole-v1", max_episode_steps=max_steps), scenario,
                               onset, seed=seed)  # fmt: skip
-        obs, _ = env.reset(seed=seed)
-        alarm, total, done = WindowAlarm(), 0.0, False
-        shift, track, prev = guard.new_alarm(), guard.new_track(), None
-        while not done:
-            d = guard.decide(obs)
-            policy_action = d.requested_action
-            if policy_action is None:  # the model could not act on this observation
-                policy_action = balance_controller(np.nan_to_num(obs))
-            if guarded:
-                tr.energy.append(d.energy)
-                tr.ood.append(not d.in_distribution)
-                tr.window.append(alarm.update(not d.in_distribution))
-                if shift is not None:
-                    scores = (None, None)
-                    if prev is not None and track is not None:
-                        scores = track.update(*prev, obs)
-                    tr.shift.append(shift.update(d.energy, *scores))
-                action = (
-                    policy_action if d.in_distribution else balance_controller(np.nan_to_num(obs))
-                )
-            else:
-                action = policy_action
-            prev = (np.asarray(obs, np.float32), int(action))
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
+        modes = {} if guarded else {"on_ood": "report", "on_alarm": "report"}
+        ep = guarded_episode(GuardStream(guard, **modes), env, seed)
         env.close()
-        if guarded:
-            tr.guarded_return = total
-        else:
-            tr.plain_return = total
+        if not guarded:
+            tr.plain_return = ep.ret
+            continue
+        tr.guarded_return = ep.ret
+        window = WindowAlarm()
+        for r in ep.records:
+            tr.energy.append(r.energy)
+            tr.ood.append(not r.in_distribution)
+            tr.window.append(window.update(not r.in_distribution))
+            if r.alarm is not None:
+                tr.shift.append(r.alarm)
     return tr
 
 
@@ -129,7 +118,7 @@ def run_demo(
     """Run the demo; returns the rows and the table (markdown) and writes the PNG.
 
     ``calibration`` is the model's calibration file (a bundled model brings its own)."""
-    guard = Guard.load(model, calibration, on_ood="abstain")
+    guard = Guard.load(model, calibration, fallback_policy=balance_controller)
     if guard.artifact.metadata["env_id"] not in ("CartPole-v0", "CartPole-v1"):
         raise ValueError(f"the demo drives CartPole; {model} was trained on "
                          f"{guard.artifact.metadata['env_id']}")  # fmt: skip
@@ -252,7 +241,8 @@ def _calibrate_alarm_into(guard: Guard, out_dir: Path, seed: int) -> None:
     from uaq_monitor.runtime.transition import TransitionMonitor
 
     record, _ = calibrate_alarm(guard.artifact, "CartPole-v1", episodes=50, seed=seed,
-                                rate_per_1000=0.1, out_dir=out_dir)  # fmt: skip
+                                rate_per_1000=0.1, out=out_dir / "calibration.json",
+                                calibration=guard.calibration)  # fmt: skip
     guard.calibration = copy.copy(guard.calibration)
     guard.calibration.alarm = record
     tm = record["transition_model"]

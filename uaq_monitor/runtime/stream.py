@@ -108,9 +108,11 @@ class StepRecord(NamedTuple):
             "alarm": self.alarm,
         }
 
-    def to_json(self) -> dict[str, Any]:
-        """A ``/v1/act`` decision: JSON values, non-finite numbers as null; the stream's
-        state (``estimate``, ``cusum``) where there is one."""
+    def to_json(self, transitions: bool = True) -> dict[str, Any]:
+        """A ``/v1/act`` decision: JSON values, non-finite numbers as null. The stream's
+        fields where the Guard has them: ``transition_score`` and ``observer_score`` with a
+        dynamics model (``transitions``), ``estimate`` with an observer, ``alarm`` and
+        ``cusum`` with a shift alarm."""
         out = {
             "action": self.executed_action,
             "requested_action": self.requested_action,
@@ -118,13 +120,14 @@ class StepRecord(NamedTuple):
             "in_distribution": self.in_distribution,
             "fallback_used": self.fallback_used,
             "reason": self.reason,
-            "transition_score": _finite_or_none(self.transition_score),
-            "observer_score": _finite_or_none(self.observer_score),
-            "alarm": self.alarm,
         }
+        if transitions:
+            out["transition_score"] = _finite_or_none(self.transition_score)
+            out["observer_score"] = _finite_or_none(self.observer_score)
         if self.estimate is not None:
             out["estimate"] = self.estimate.tolist() if np.isfinite(self.estimate).all() else None
         if self.cusum is not None:
+            out["alarm"] = self.alarm
             out["cusum"] = list(self.cusum)
         return out
 
@@ -347,6 +350,19 @@ class BatchStepRecord(NamedTuple):
         each an array over the sub-envs."""
         return {k: getattr(self, k) for k in StepRecord(*[None] * 13).to_info()}
 
+    def to_json(self) -> list[dict[str, Any]]:
+        """The rows as ``/v1/act`` decisions of a batch (independent observations: no stream
+        fields), built from whole columns."""
+        cols = zip(self.executed_action.tolist(), self.requested_action.tolist(),
+                   self.energy.tolist(), self.in_distribution.tolist(),
+                   self.fallback_used.tolist(), self.reason.tolist(), strict=True)  # fmt: skip
+        return [
+            {"action": None if a < 0 else a, "requested_action": None if r < 0 else r,
+             "energy": e if math.isfinite(e) else None, "in_distribution": i,
+             "fallback_used": f, "reason": why}
+            for a, r, e, i, f, why in cols
+        ]  # fmt: skip
+
     def __getitem__(self, i: int) -> StepRecord:
         def opt(v: float) -> float | None:
             return None if np.isnan(v) else float(v)
@@ -421,7 +437,7 @@ class GuardStreams:
         if starts is not None and np.any(starts):
             self.reset(np.flatnonzero(starts))
         b = g.decide_batch(obs)
-        x = np.asarray(obs, np.float32).reshape(self.n, -1)
+        x = np.asarray(obs, np.float32).reshape(self.n, self._prev.shape[1])
         # the transitions into obs: streams with a previous observation
         trans = np.full(self.n, np.nan)
         observer = np.full(self.n, np.nan)
@@ -478,10 +494,11 @@ class GuardStreams:
         fallback_used &= executed >= 0
         if self.metrics is not None:
             self.metrics.observe(b.reason, b.energy, fallback_used)
-            for i in range(self.n):
+            new = np.zeros(self.n, bool) if alarm_new is None else alarm_new
+            for i in np.flatnonzero(scored_t | new):
                 self.metrics.observe_transition(
                     None if not scored_t[i] else float(trans[i]),
-                    bool(alarm_new is not None and alarm_new[i]),
+                    bool(new[i]),
                     observer=None if not scored_o[i] else float(observer[i]),
                 )
         keep = (executed >= 0) & ~np.isin(b.reason, _UNREADABLE)

@@ -42,15 +42,23 @@ log = logging.getLogger("uaq_monitor.serve")
 
 
 def load_guard(settings: Settings) -> Guard:
-    return Guard.load(
+    """The served Guard; its stream modes (``settings.on_ood`` / ``on_alarm``) are checked
+    here, so that a setting that cannot be served fails the start."""
+    from uaq_monitor.runtime.stream import GuardStream
+
+    report = settings.on_ood == "report"
+    guard = Guard.load(
         settings.model,
         settings.calibration,
         name=settings.model_name,
         threshold=settings.threshold,
-        on_ood=settings.on_ood,
+        on_ood="fallback" if report and settings.fallback_action is not None else
+        ("abstain" if report else settings.on_ood),
         fallback_action=settings.fallback_action,
         intra_op_threads=settings.intra_op_threads,
-    )
+    )  # fmt: skip
+    GuardStream(guard, on_ood=settings.on_ood, on_alarm=settings.on_alarm)  # validates
+    return guard
 
 
 @dataclass(frozen=True)
@@ -108,8 +116,10 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         ref = _model_ref(guard).model_dump()
         tail = f', "threshold": {json.dumps(guard.threshold)}, "model": {json.dumps(ref)}}}'
         a, batch = guard.artifact, settings.max_batch
-        n_actions = a.n_actions if guard.transition is not None else None
-        parsers = {"/v1/act": S.ActParser(a.obs_shape, batch, n_actions, act=True),
+        parts = len(guard.new_alarm().part_names) if guard.new_alarm() is not None else 0
+        n_actions = a.n_actions if guard.transition is not None or parts else None
+        parsers = {"/v1/act": S.ActParser(a.obs_shape, batch, n_actions, act=True,
+                                          n_parts=parts),
                    "/v1/score": S.ActParser(a.obs_shape, batch, None, act=False)}  # fmt: skip
         state.served = Served(guard, ref, tail.encode(), parsers)
 

@@ -29,6 +29,8 @@ OUTCOME_OF = {
     "in_distribution": "in_distribution",
     "below_threshold": "ood",
     "non_finite_observation": "ood",
+    "float32_overflow": "ood",
+    "out_of_bounds": "ood",
     "non_finite_output": "error",
     "inference_error": "error",
 }

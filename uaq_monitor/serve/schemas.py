@@ -65,16 +65,19 @@ def to_array(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
 ACT_FIELDS = frozenset({"observation", "observations"})
 #: /v1/act only: the transition into the observation, for the transition score.
 PREVIOUS = "previous"
-PREVIOUS_KEYS = frozenset({"observation", "action", "estimate"})
+PREVIOUS_KEYS = frozenset({"observation", "action", "estimate", "cusum", "alarm"})
 
 
 class Previous(NamedTuple):
-    """The previous observation and the action executed on it (``"previous"`` in /v1/act),
-    and the observer's estimate the previous answer returned (None: the stream starts)."""
+    """The stream's state (``"previous"`` in /v1/act): the previous observation and the action
+    executed on it, and what the previous answer returned: the observer's ``estimate`` (None:
+    the stream starts), the alarm's ``cusum`` sums (None: at 0) and ``alarm`` (latched)."""
 
     observation: Any
     action: int
     estimate: Any = None
+    cusum: Any = None
+    alarm: bool = False
 
 
 def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Previous | None]:
@@ -111,7 +114,11 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
     action = prev["action"]
     if not isinstance(action, int) or isinstance(action, bool):
         raise ObservationError(f"'previous.action' must be an integer, got {action!r}")
-    return one, False, Previous(prev["observation"], action, prev.get("estimate"))
+    alarm = prev.get("alarm", False)
+    if not isinstance(alarm, bool):
+        raise ObservationError(f"'previous.alarm' must be true or false, got {alarm!r:.40}")
+    return one, False, Previous(prev["observation"], action, prev.get("estimate"),
+                                prev.get("cusum"), alarm)  # fmt: skip
 
 
 def _observation_type(obs_shape: tuple[int, ...], description: str) -> Any:
@@ -126,7 +133,7 @@ _STRICT = ConfigDict(extra="forbid")
 
 @functools.lru_cache(maxsize=32)
 def _request_adapter(
-    obs_shape: tuple[int, ...], max_batch: int, n_actions: int | None
+    obs_shape: tuple[int, ...], max_batch: int, n_actions: int | None, n_parts: int = 0
 ) -> TypeAdapter:
     """The body's pydantic type: one observation (with ``previous`` where ``n_actions`` is
     given: /v1/act with a dynamics model) or a batch."""
@@ -142,6 +149,12 @@ def _request_adapter(
                                          description="the action executed on it")], ...),
             estimate=(_observation_type(obs_shape, "the 'estimate' of the previous answer "
                       "(absent: the stream starts at 'observation')") | None, None),
+            cusum=(Annotated[list[Annotated[float, Field(strict=True, ge=0)]],
+                             Field(min_length=n_parts, max_length=n_parts,
+                                   description="the 'cusum' of the previous answer: the shift "
+                                   "alarm's sums (absent: at 0)")] | None, None),
+            alarm=(Annotated[bool, Field(strict=True, description="the 'alarm' of the "
+                             "previous answer (latched)")], False),
         )  # fmt: skip
         one[PREVIOUS] = (
             prev | None,
@@ -173,10 +186,12 @@ class ActParser:
     """
 
     def __init__(self, obs_shape: tuple[int, ...], max_batch: int, n_actions: int | None,
-                 act: bool) -> None:  # fmt: skip
+                 act: bool, n_parts: int = 0) -> None:  # fmt: skip
         self.obs_shape, self.max_batch, self.act = tuple(obs_shape), int(max_batch), act
         self.n_actions = n_actions if act else None
-        self.adapter = _request_adapter(self.obs_shape, self.max_batch, self.n_actions)
+        self.n_parts = int(n_parts) if act else 0
+        self.adapter = _request_adapter(self.obs_shape, self.max_batch, self.n_actions,
+                                        self.n_parts)  # fmt: skip
 
     def schema(self) -> dict:
         """The body's JSON schema, self-contained (no ``$defs``: it is placed inside the
@@ -206,7 +221,8 @@ class ActParser:
         prev = fields.get(PREVIOUS)
         if prev is not None:
             est = None if prev.estimate is None else _floats(prev.estimate)
-            prev = Previous(_floats(prev.observation), prev.action, est)
+            cusum = None if prev.cusum is None else np.asarray(prev.cusum, np.float64)
+            prev = Previous(_floats(prev.observation), prev.action, est, cusum, prev.alarm)
         return _floats(req.observation), False, prev
 
     def _explain(self, raw: bytes, exc: ValidationError) -> Exception:
@@ -221,8 +237,8 @@ class ActParser:
             if previous is not None:
                 if self.n_actions is None:
                     return ObservationError(
-                        "'previous' needs a calibration with a dynamics model (uaq calibrate "
-                        "--env ... fits one); this model's calibration has none"
+                        "'previous' needs a calibration with a shift alarm or a dynamics model "
+                        "(uaq calibrate --env ... makes both); this model's calibration has none"
                     )
                 vectors = [("observation", previous.observation)]
                 if previous.estimate is not None:  # optional
@@ -234,6 +250,16 @@ class ActParser:
                         return ObservationError(f"'previous.{name}': {err}")
                 if not 0 <= previous.action < self.n_actions:
                     return ObservationError(f"'previous.action' must be in 0..{self.n_actions - 1}")
+                c = previous.cusum
+                if c is not None and not (
+                    isinstance(c, list) and len(c) == self.n_parts
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0
+                            for v in c)
+                ):  # fmt: skip
+                    return ObservationError(
+                        f"'previous.cusum' must be the {self.n_parts} non-negative numbers the "
+                        "previous answer's 'cusum' returned"
+                    )
         except ObservationError as err:
             return err
         first = exc.errors()[0]
@@ -261,8 +287,15 @@ class DecisionOut(BaseModel):
         None, description="with 'previous': the observer score, higher = nominal dynamics"
     )
     estimate: list[float] | None = Field(
-        None, description="with 'previous': the observer's estimate of this observation; send "
-        "it back as 'previous.estimate' with the next one",
+        None, description="the observer's estimate of this observation (with a dynamics model); "
+        "send it back as 'previous.estimate' with the next one",
+    )  # fmt: skip
+    alarm: bool | None = Field(
+        None, description="the stream's shift alarm, latched (null: the calibration has none)"
+    )
+    cusum: list[float] | None = Field(
+        None, description="the alarm's sums after this observation; send them back as "
+        "'previous.cusum' with the next one",
     )  # fmt: skip
 
 

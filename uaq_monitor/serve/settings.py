@@ -24,7 +24,16 @@ class Settings(BaseSettings):
     )
     calibration: Path | None = Field(None, description="calibration JSON (bundled: its own)")
     threshold: float | None = Field(None, description="explicit threshold, overrides calibration")
-    on_ood: Literal["fallback", "abstain"] = "abstain"
+    on_ood: Literal["fallback", "abstain", "report"] = Field(
+        "abstain",
+        description="on an OOD decision: the fallback action, no action (abstain), or report "
+        "only (shadow mode: the policy's action, the decision and its scores reported)",
+    )
+    on_alarm: Literal["report", "fallback", "abstain"] = Field(
+        "report",
+        description="once a stream's shift alarm fired ('previous' carries the stream): report "
+        "it only, the fallback action, or no action",
+    )
     fallback_action: int | None = Field(None, description="action taken on OOD states")
     max_batch: int = Field(1024, ge=1, description="observations per request at most")
     max_body_bytes: int | None = Field(

@@ -9,20 +9,16 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-import numpy as np
 import orjson
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 
-from uaq_monitor.runtime.guard import BatchDecision, Guard
+from uaq_monitor.runtime.stream import GuardStream, GuardStreams, StreamState
 from uaq_monitor.serve import schemas as S
 from uaq_monitor.serve.asgi import HotHandler
 
 if TYPE_CHECKING:
     from uaq_monitor.serve.app import Served, State
-
-#: _guarded's transition fields where the request had no 'previous'.
-_NO_PREVIOUS = object()
 
 
 def router(
@@ -36,72 +32,50 @@ def router(
     the app's ``state`` (its served model, swapped on reload, and its metrics)."""
     v1 = APIRouter(prefix="/v1", tags=["v1"])
 
-    def _guarded(path: str, body: bytes, authorization: str | None, batched_answer,
-                 one_answer, decisions: bool = True):  # fmt: skip
-        """The hot requests: token, body (the served model's parser for ``path``), the
-        decision(s), the metrics (``decisions=False``, /v1/score: the energies only, no
-        decision counted). Returns ``*_answer(decision(s), transition fields or
-        _NO_PREVIOUS)``, the serving guard's pre-encoded JSON tail (threshold and model) and
-        the start time."""
+    def _parse(path: str, body: bytes, authorization: str | None):
         t0 = time.perf_counter()
         authorize_header(authorization)
         served = current()
-        guard = served.guard
-        x, batched, previous = served.parsers[path].parse(body)
-        m = state.metrics
-        t1 = time.perf_counter()
-        d = guard.decide_batch(x) if batched else guard.decide(x)
-        transition = _NO_PREVIOUS
-        if previous is not None:
-            transition = _transition(guard, previous, x)
-            m.observe_transition(transition["transition_score"],
-                                 observer=transition.get("observer_score"))  # fmt: skip
-        m.inference_seconds.observe(time.perf_counter() - t1)
-        if decisions:
-            (m.observe if batched else m.observe_one)(d.reason, d.energy, d.fallback_used)
-        else:
-            m.observe_energies(d.energy if batched else [d.energy])
-        head = batched_answer(d) if batched else one_answer(d, transition)
-        return head, served.tail, t0
-
-    def _transition(guard: Guard, previous: S.Previous, x: np.ndarray) -> dict:
-        """The transition fields of previous -> x (validated by the parser, which accepts
-        'previous' only with a dynamics model): ``transition_score``, and with an observer
-        ``observer_score`` and ``estimate``; non-finite values as null."""
-        est = None if previous.estimate is None else previous.estimate.reshape(1, -1)
-        one, obs_score, new = guard.transition.step_batch(
-            est, previous.observation.reshape(1, -1), [previous.action], x.reshape(1, -1)
-        )
-        out = {"transition_score": _finite(float(one[0]))}
-        if obs_score is not None:
-            finite = np.isfinite(new).all()
-            out.update(observer_score=_finite(float(obs_score[0])),
-                       estimate=new[0].tolist() if finite else None)  # fmt: skip
-        return out
+        return (t0, served, *served.parsers[path].parse(body))
 
     def _finite(e: float) -> float | None:
         return e if math.isfinite(e) else None
 
-    def _one_act(d, transition) -> list[dict]:
-        out = d.to_json()
-        if transition is not _NO_PREVIOUS:  # the keys only where the client sent 'previous'
-            out.update(transition)
-        return [out]
-
     def hot_act(body: bytes, authorization: str | None) -> bytes:
-        decisions, tail, t0 = _guarded("/v1/act", body, authorization, BatchDecision.to_json,
-                                       _one_act)  # fmt: skip
-        out = b'{"decisions": ' + orjson.dumps(decisions) + tail
-        state.metrics.request_timer("/v1/act").observe(time.perf_counter() - t0)
+        """The guarded step (:mod:`uaq_monitor.runtime.stream`), stateless: one observation
+        is a stream whose state comes in ``previous`` (the previous observation, the action
+        executed on it, the estimate and the alarm's sums the previous answer returned) and
+        goes back in the answer; a batch is independent observations."""
+        t0, served, x, batched, previous = _parse("/v1/act", body, authorization)
+        guard, m, s = served.guard, state.metrics, state.settings
+        t1 = time.perf_counter()
+        if batched:
+            streams = GuardStreams(guard, len(x), on_ood=s.on_ood, on_alarm=s.on_alarm,
+                                   metrics=m)  # fmt: skip
+            decisions = streams.step(x).to_json()
+        else:
+            st = StreamState() if previous is None else StreamState(
+                previous.observation, previous.action, previous.estimate, previous.cusum,
+                previous.alarm)  # fmt: skip
+            stream = GuardStream(guard, on_ood=s.on_ood, on_alarm=s.on_alarm, metrics=m,
+                                 state=st)  # fmt: skip
+            decisions = [stream.step(x).to_json(transitions=guard.transition is not None)]
+        m.inference_seconds.observe(time.perf_counter() - t1)
+        out = b'{"decisions": ' + orjson.dumps(decisions) + served.tail
+        m.request_timer("/v1/act").observe(time.perf_counter() - t0)
         return out
 
     def hot_score(body: bytes, authorization: str | None) -> bytes:
-        energies, tail, t0 = _guarded(
-            "/v1/score", body, authorization, lambda b: [_finite(e) for e in b.energy.tolist()],
-            lambda d, _: [_finite(d.energy)], decisions=False,
-        )  # fmt: skip
-        out = b'{"energies": ' + orjson.dumps(energies) + tail
-        state.metrics.request_timer("/v1/score").observe(time.perf_counter() - t0)
+        """The energies only: no decision counted, no stream."""
+        t0, served, x, batched, _ = _parse("/v1/score", body, authorization)
+        guard, m = served.guard, state.metrics
+        t1 = time.perf_counter()
+        d = guard.decide_batch(x) if batched else guard.decide(x)
+        m.inference_seconds.observe(time.perf_counter() - t1)
+        energies = d.energy.tolist() if batched else [d.energy]
+        m.observe_energies(energies)
+        out = b'{"energies": ' + orjson.dumps([_finite(e) for e in energies]) + served.tail
+        m.request_timer("/v1/score").observe(time.perf_counter() - t0)
         return out
 
     hot = {"/v1/act": hot_act, "/v1/score": hot_score}
@@ -142,7 +116,8 @@ def router(
             "model": served.ref,
             "metadata": guard.artifact.metadata,
             "threshold": guard.threshold,
-            "on_ood": guard.on_ood,
+            "on_ood": state.settings.on_ood,
+            "on_alarm": state.settings.on_alarm,
             "calibration": None
             if cal is None
             else {
