@@ -26,8 +26,11 @@ and with a CUSUM. Per scenario and detector: episodes detected (an alarm at or a
 onset), median and 90th-percentile delay in steps, false alarms per 1,000 nominal steps
 (alarm rising edges on the nominal row), and the per-step AUROC with the steps from the
 onset on as positives, sign-aware (the detector's own OOD direction, no max(AUROC, 1-AUROC)).
-Returns: the agent alone, and under the per-state Guard and the recommended alarm with a
-balancing controller as the fallback.
+Returns: the agent alone, and under the per-state Guard and the default guarded step (the
+fallback once the recommended alarm fires) with a balancing controller as the fallback; on
+the nominal row, the price of guarding and the alarm's false alarms in both modes (and
+with an alarm calibrated on per-state-fallback episodes: calibration as deployed). Every
+episode is played by the product's `GuardStream` (`uaq_monitor.runtime.stream`).
 """
 
 from __future__ import annotations
@@ -95,34 +98,6 @@ def play(act, variant: str, scenario: str, seed: int, onset: int, eps: float = 0
     return ep
 
 
-def play_guarded(guard, track, alarm, variant, scenario, seed, onset, mode) -> float:
-    """Return of one episode where the fallback (a balancing controller) takes over on the
-    per-state Guard's OOD decisions (mode 'state') or once the recommended alarm
-    (``ShiftAlarm``, with the stream's ``TransitionTrack``) fired."""
-    from uaq_monitor.evaluation.demo import balance_controller
-
-    env = make_env(variant, scenario, onset, seed)
-    obs, _ = env.reset(seed=seed)
-    alarm.reset()
-    track.reset()
-    total, done, prev, prev_a = 0.0, False, None, None
-    while not done:
-        d = guard.decide(obs)
-        if mode == "state":
-            use_fallback = not d.in_distribution
-        else:
-            scores = (None, None) if prev is None else track.update(prev, prev_a, obs)
-            use_fallback = alarm.update(d.energy, *scores)
-        a = balance_controller(np.nan_to_num(obs)) if use_fallback else d.requested_action
-        if a is None:
-            a = balance_controller(np.nan_to_num(obs))
-        prev, prev_a = np.asarray(obs, np.float32), int(a)
-        obs, r, term, trunc, _ = env.step(a)
-        total += float(r)
-        done = term or trunc
-    return total
-
-
 def onset_of(rng: np.random.Generator) -> int:
     return int(rng.integers(ONSET[0], ONSET[1] + 1))
 
@@ -144,19 +119,36 @@ def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float(roc_auc_score(y, np.r_[pos, neg]))
 
 
+def part_statistic(values: np.ndarray, c, first_missing: bool) -> np.ndarray:
+    """The CUSUM path of one part's scores along an episode, by the product's rule: a missing
+    score (a transition score on the first step) leaves the sum alone; a NaN elsewhere is a
+    score the model could not give (the largest step)."""
+    v = np.asarray(values, float)
+    out = np.zeros(len(v))
+    start = 1 if first_missing else 0
+    out[start:] = c.statistic(v[start:], c.mu, c.sigma, c.k, c.max_z)
+    return out
+
+
 def run_variant(args: tuple) -> dict:
     variant, scenarios, episodes, fit_eps, cal_eps, rate, eval_seed, cache = args
-    path = Path(cache) / f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}-{eval_seed}.json"
+    path = Path(cache) / f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}-{eval_seed}-v2.json"
     if path.is_file():
         return json.loads(path.read_text())
+    import dataclasses
+
     from sklearn.neighbors import NearestNeighbors
 
     from uaq_monitor import Guard
     from uaq_monitor.artifact import load_artifact
-    from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm, WindowAlarm
-    from uaq_monitor.runtime.calibration import calibrate_scores
-    from uaq_monitor.runtime.scoring import greedy_policy, score_states
-    from uaq_monitor.runtime.transition import TransitionMonitor, TransitionTrack
+    from uaq_monitor.envs.fallbacks import cartpole_balance
+    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.evaluation.calibrate import calibrate_stream_alarm
+    from uaq_monitor.runtime.alarm import CusumAlarm, WindowAlarm
+    from uaq_monitor.runtime.calibration import calibrate_scores, observation_bounds
+    from uaq_monitor.runtime.scoring import greedy_policy
+    from uaq_monitor.runtime.stream import GuardStream
+    from uaq_monitor.runtime.transition import TransitionMonitor
     from uaq_monitor.train.dynamics import export_dynamics, fit_dynamics
 
     t0 = time.perf_counter()
@@ -177,67 +169,93 @@ def run_variant(args: tuple) -> dict:
     monitor = TransitionMonitor.load(dyn_path)
     knn = NearestNeighbors(n_neighbors=5).fit(x)
 
-    def scores(ep: Episode) -> dict[str, np.ndarray]:
-        s = np.stack(ep.obs[:-1])  # the states acted on, [T, 4]
-        nxt = np.stack(ep.obs[1:])
-        e = score_states(art, s)
-        # the transition into state t (t >= 1); t = 0 has none: neutral (NaN -> skipped)
-        one, obs_score = monitor.episode_scores(s[:-1], ep.actions[:-1], nxt[:-1])
-        kn = -knn.kneighbors(s)[0].mean(axis=1)
-        return {"energy": e, "transition": np.r_[np.nan, one],
-                "observer": np.r_[np.nan, obs_score], "kNN": kn}  # fmt: skip
+    # --- calibrate on nominal episodes, played by the product's guarded step ---
+    def nominal_env():
+        return make_env(variant, "none", 10**6, CAL_SEED)
 
-    # --- calibrate on nominal episodes ---
-    cal = [scores(play(act, variant, "none", CAL_SEED + i, 0)) for i in range(cal_eps)]
+    cal_seeds = [CAL_SEED + i for i in range(cal_eps)]
+    shadow = Guard(art, 0.0, on_ood="abstain")  # the threshold does not change what is played
+    shadow.transition = monitor
+    played = [guarded_episode(GuardStream(shadow, on_ood="report", on_alarm="report"),
+                              nominal_env(), sd) for sd in cal_seeds]  # fmt: skip
+    states = np.concatenate([np.stack(ep.observations) for ep in played])
+    labels = np.concatenate([np.full(ep.length, i) for i, ep in enumerate(played)])
+    energy_cal = calibrate_scores(np.concatenate([ep.column("energy") for ep in played]),
+                                  model_sha256=art.sha256, episodes=labels)  # fmt: skip
+    energy_cal.bounds = observation_bounds(states)
+    guard = Guard(art, energy_cal.threshold, calibration=energy_cal,
+                  fallback_policy=cartpole_balance)  # fmt: skip
+    guard.transition = monitor
+    recommended, _ = calibrate_stream_alarm(guard, nominal_env, cal_seeds, rate)
+    # the alarm for a deployment that falls back on every per-state OOD decision
+    as_deployed, _ = calibrate_stream_alarm(guard, nominal_env, cal_seeds, rate,
+                                            on_ood="fallback")  # fmt: skip
+
+    def with_alarm(alarm) -> Guard:
+        g = Guard(art, energy_cal.threshold, fallback_policy=cartpole_balance,
+                  calibration=dataclasses.replace(energy_cal, alarm={
+                      "settings": alarm.to_dict(), "rate_per_1000": rate}))  # fmt: skip
+        g.transition = monitor
+        return g
+
+    product, product_fb = with_alarm(recommended), with_alarm(as_deployed)
+
+    def scores(ep) -> dict[str, np.ndarray]:
+        s = np.stack(ep.observations)
+        return {"energy": ep.column("energy"), "transition": ep.column("transition_score"),
+                "observer": ep.column("observer_score"),
+                "kNN": -knn.kneighbors(s)[0].mean(axis=1)}  # fmt: skip
+
+    cal = [scores(ep) for ep in played]
     thr, cusum = {}, {}
     for key in KINDS:
         per_ep = [c[key][np.isfinite(c[key])] for c in cal]
-        labels = np.concatenate([np.full(len(v), i) for i, v in enumerate(per_ep)])
+        lab = np.concatenate([np.full(len(v), i) for i, v in enumerate(per_ep)])
         thr[key] = calibrate_scores(np.concatenate(per_ep), model_sha256="-",
-                                    episodes=labels).threshold  # fmt: skip
+                                    episodes=lab).threshold  # fmt: skip
         cusum[key] = CusumAlarm.calibrate(per_ep, rate)
-    recommended = ShiftAlarm.calibrate(
-        *([c[k][np.isfinite(c[k])] for c in cal] for k in ("energy", "transition")), rate,
-        observer_episodes=[c["observer"][np.isfinite(c["observer"])] for c in cal],
-    )  # fmt: skip
 
-    def alarms(sc: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    def alarms(sc: dict[str, np.ndarray], ep) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """detector -> (alarm flags [T], OOD statistic [T], higher = more OOD)."""
         out = {}
         for key in KINDS:
             v = sc[key]
-            flags = np.where(np.isfinite(v), v < thr[key], False)
-            out[key] = (flags, -v)
-            c = cusum[key]
-            stat = CusumAlarm.statistic(np.where(np.isfinite(v), v, c.mu), c.mu, c.sigma, c.k)
-            out[f"{key} CUSUM"] = (np.maximum.accumulate(stat > c.h), stat)
+            out[key] = (np.where(np.isfinite(v), v < thr[key], False), -v)
+            stat = part_statistic(v, cusum[key], key in ("transition", "observer"))
+            out[f"{key} CUSUM"] = (np.maximum.accumulate(stat > cusum[key].h), stat)
         w = WindowAlarm()
         out["energy 3-of-5"] = (np.array([w.update(f) for f in out["energy"][0]]),
                                 -sc["energy"])  # fmt: skip
-        # the product's alarm, part by part (each latched; the alarm fires with the first)
-        fired, stat = np.zeros(len(sc["energy"]), bool), np.zeros(len(sc["energy"]))
-        for key in ShiftAlarm.PARTS:
-            c, v = getattr(recommended, key), sc[key]
-            s = CusumAlarm.statistic(np.where(np.isfinite(v), v, c.mu), c.mu, c.sigma, c.k)
-            fired, stat = fired | (s > c.h), np.maximum(stat, s / c.h)
-        out["recommended"] = (np.maximum.accumulate(fired), stat)
+        # the product's alarm, as the shadow stream raised it; its statistic: the largest
+        # part's sum over its threshold
+        stat = np.zeros(len(sc["energy"]))
+        for part in ("energy", "transition", "observer"):
+            c = getattr(recommended, part)
+            stat = np.maximum(stat, part_statistic(sc[part], c, part != "energy") / c.h)
+        out["recommended"] = (ep.column("alarm") > 0, stat)
         return out
 
-    guard = Guard(art, thr["energy"], on_ood="abstain")
     rows = {}
     for sc_name in scenarios:
         rng = np.random.default_rng(eval_seed)
         per = {d: {"detected": [], "delay": [], "pos": [], "neg": [], "edges": 0}
                for d in DETECTORS}  # fmt: skip
         rets, steps, g_state, g_rec = [], 0, [], []
+        fa = {"per-state (alarm for report)": [0, 0], "per-state (alarm as deployed)": [0, 0]}
         for i in range(episodes):
             seed = eval_seed + i
             onset = onset_of(rng) if sc_name != "none" else 10**9
-            ep = play(act, variant, sc_name, seed, min(onset, 10**6))
+            start = min(onset, 10**6)
+
+            def env():
+                return make_env(variant, sc_name, start, seed)  # noqa: B023
+
+            ep = guarded_episode(GuardStream(product, on_ood="report", on_alarm="report"),
+                                 env(), seed)  # fmt: skip
             rets.append(ep.ret)
             sc = scores(ep)
-            steps += len(ep.actions)
-            for det, (flags, stat) in alarms(sc).items():
+            steps += ep.length
+            for det, (flags, stat) in alarms(sc, ep).items():
                 p = per[det]
                 if sc_name == "none":
                     p["edges"] += rising_edges(flags)
@@ -248,14 +266,22 @@ def run_variant(args: tuple) -> dict:
                     p["delay"].append(int(hit[0]))
                 p["pos"].append(stat[onset:])
                 p["neg"].append(stat[:onset])
-            alarm = ShiftAlarm.from_dict(recommended.to_dict())
-            args_g = (guard, TransitionTrack(monitor), alarm, variant, sc_name, seed,
-                      min(onset, 10**6))  # fmt: skip
-            g_state.append(play_guarded(*args_g, "state"))
-            g_rec.append(play_guarded(*args_g, "recommended"))
+            st = guarded_episode(GuardStream(product, on_ood="fallback", on_alarm="report"),
+                                 env(), seed)  # fmt: skip
+            g_state.append(st.ret)
+            g_rec.append(guarded_episode(GuardStream(product), env(), seed).ret)
+            if sc_name == "none":
+                st_fb = guarded_episode(GuardStream(product_fb, on_ood="fallback",
+                                                    on_alarm="report"), env(), seed)  # fmt: skip
+                for key, e in (("per-state (alarm for report)", st),
+                               ("per-state (alarm as deployed)", st_fb)):  # fmt: skip
+                    fa[key][0] += e.first_alarm() is not None
+                    fa[key][1] += e.length
         row = {"return": float(np.mean(rets)), "return_guarded_state": float(np.mean(g_state)),
                "return_guarded_recommended": float(np.mean(g_rec)), "steps": steps,
                "detectors": {}}  # fmt: skip
+        if sc_name == "none":
+            row["false_alarms_guarded"] = {k: 1000.0 * n / t for k, (n, t) in fa.items()}
         for det, p in per.items():
             if sc_name == "none":
                 row["detectors"][det] = {"false_alarms_per_1000": 1000.0 * p["edges"] / steps}
@@ -274,6 +300,7 @@ def run_variant(args: tuple) -> dict:
               f"recommended: {row['detectors']['recommended']}", flush=True)  # fmt: skip
     result = {"variant": variant, "rows": rows, "thresholds": thr,
               "cusum": {k: c.to_dict() for k, c in cusum.items()},
+              "recommended": recommended.to_dict(), "as_deployed": as_deployed.to_dict(),
               "fit": record, "seconds": time.perf_counter() - t0}  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=1))
@@ -294,10 +321,13 @@ def tables(results: list[dict], a) -> str:
         f"seeds {CAL_SEED}.. "
         f"({a.cal_episodes} nominal episodes), dynamics fit seeds {FIT_SEED}.. "
         f"({a.fit_episodes} nominal episodes, 10% random actions). CUSUM alarms calibrated for "
-        f"{a.rate} false alarms per 1,000 nominal steps (the recommended alarm: a third each). "
+        f"{a.rate} false alarms per 1,000 nominal steps (the recommended alarm: the product's "
+        "`ShiftAlarm`, its parts calibrated jointly on episodes played by the guarded step, "
+        "raised by a shadow `GuardStream`: exactly what the product does). "
         "Cells: episodes detected (median delay in steps); the nominal row: false alarms per "
-        "1,000 steps. Returns: the agent alone / under the per-state Guard / under the "
-        "recommended alarm (fallback: a balancing controller).",
+        "1,000 steps. Returns: the agent alone / with the fallback on every per-state OOD "
+        "decision / under the default guarded step (per-state decisions reported, the "
+        "fallback once the alarm fires); fallback: `cartpole_balance`.",
     ]
     for res in results:
         lines += ["", f"## Nominal variant: {res['variant']}", "",
@@ -326,6 +356,22 @@ def tables(results: list[dict], a) -> str:
             cells = [f"{f(dets[d]['auroc'], '.3f')} (p90 {f(dets[d]['delay_p90'], '.0f')})"
                      for d in DETECTORS]  # fmt: skip
             lines.append(f"| {sc} | " + " | ".join(cells) + " |")
+        none = res["rows"].get("none")
+        if none is not None:
+            alone = none["return"]
+            fa = none["false_alarms_guarded"]
+            lines += ["", "The price of guarding on nominal episodes: return "
+                      f"{none['return_guarded_recommended']:.1f} under the default guarded step "
+                      f"({none['return_guarded_recommended'] / alone:.1%} of {alone:.1f} "
+                      f"alone), {none['return_guarded_state']:.1f} with the per-state fallback "
+                      f"({none['return_guarded_state'] / alone:.1%}). The alarm's false alarms "
+                      "per 1,000 nominal steps: "
+                      f"{none['detectors']['recommended']['false_alarms_per_1000']:.2f} with "
+                      "nothing intervening before it (shadow mode and the default), "
+                      f"{fa['per-state (alarm for report)']:.2f} under the per-state fallback "
+                      "with that same alarm, "
+                      f"{fa['per-state (alarm as deployed)']:.2f} with an alarm calibrated "
+                      "on episodes played with the per-state fallback (as deployed)."]  # fmt: skip
         lines.append(f"\nRun time {res['seconds']:.0f} s.")
     lines += ["", "## Targets", "", *target_lines(results)]
     return "\n".join(lines) + "\n"

@@ -201,7 +201,7 @@ def test_guard_wrapper_and_service_on_frame_stacks(pong_run, pong_onnx):
     noise = np.random.default_rng(0).integers(0, 256, (4, 84, 84), dtype=np.uint8)
     assert guard.decide(noise).energy != pytest.approx(d.energy)
 
-    env = GuardedEnv(make_env(PONG), guard)
+    env = GuardedEnv(make_env(PONG), guard, on_ood="fallback")
     obs, _ = env.reset(seed=0)
     for _ in range(20):
         want = guard.decide(obs)

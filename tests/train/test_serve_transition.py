@@ -43,8 +43,9 @@ def test_act_with_previous_returns_the_transition_score(calibration):
         body["previous"]["action"] = 1 - a
         worse = c.post("/v1/act", json=body).json()["decisions"][0]["transition_score"]
         assert worse < want - 1.0
-        assert "transition_score" not in c.post("/v1/act", json={"observation": ID}).json()[
-            "decisions"][0]  # fmt: skip
+        # a stream's first observation: no transition yet
+        assert c.post("/v1/act", json={"observation": ID}).json()["decisions"][0][
+            "transition_score"] is None  # fmt: skip
         text = c.get("/metrics").text
         assert "uaq_transition_score_count 2.0" in text
         for bad, needle in (
@@ -62,7 +63,9 @@ def test_act_with_previous_returns_the_transition_score(calibration):
 
 
 def test_previous_without_a_dynamics_model_is_a_clear_422():
-    with TestClient(create_app(Settings(fallback_action=0, on_ood="fallback"))) as c:
+    # an explicit threshold, no calibration: no alarm, no dynamics model
+    settings = Settings(threshold=113.0, fallback_action=0, on_ood="fallback")
+    with TestClient(create_app(settings)) as c:
         r = c.post("/v1/act", json={"observation": ID,
                                     "previous": {"observation": ID, "action": 0}})  # fmt: skip
         assert r.status_code == 422 and "dynamics model" in r.text

@@ -33,8 +33,8 @@ def run(env, policy):
 def test_calibration_carries_the_alarm_and_its_dynamics_model(calibrated):
     cal = Calibration.load(calibrated)
     assert cal.alarm["rate_per_1000"] == 0.1 and cal.alarm["episodes"] == 40
-    assert cal.alarm["transition_model"]["file"] == "dynamics.onnx"
-    assert (calibrated.parent / "dynamics.onnx").is_file()
+    assert cal.alarm["transition_model"]["file"] == "calibration.dynamics.onnx"
+    assert (calibrated.parent / "calibration.dynamics.onnx").is_file()
     guard = Guard.load("cartpole-energy-dqn", calibrated, fallback_action=0)
     assert guard.transition is not None and guard.new_alarm().transition is not None
 
@@ -74,14 +74,15 @@ def test_a_changed_dynamics_model_is_refused(calibrated, tmp_path):
     import shutil
 
     shutil.copy(calibrated, tmp_path / "calibration.json")
-    (tmp_path / "dynamics.onnx").write_bytes((calibrated.parent / "dynamics.onnx").read_bytes()
-                                             + b"\0")  # fmt: skip
+    dyn = "calibration.dynamics.onnx"
+    (tmp_path / dyn).write_bytes((calibrated.parent / dyn).read_bytes() + b"\0")
     with pytest.raises(CalibrationError):
         Guard.load("cartpole-energy-dqn", tmp_path / "calibration.json", fallback_action=0)
 
 
 def test_no_alarm_without_one_in_the_calibration():
-    guard = Guard.load("cartpole-energy-dqn", fallback_action=0)  # bundled: format 1
+    # an explicit threshold instead of the bundled calibration: no alarm
+    guard = Guard.load("cartpole-energy-dqn", threshold=113.0, fallback_action=0)
     assert guard.new_alarm() is None
     env = GuardedEnv(gym.make("CartPole-v1"), guard)
     _, info = env.reset(seed=0)
@@ -109,7 +110,7 @@ def test_guarded_policy_runs_the_alarm_across_calls_and_resets(calibrated):
         t, done = t + 1, term or trunc
     assert first is not None and 60 <= first <= 100
     pol.reset()
-    assert pol.alarm.fired is False
+    assert pol.alarm is False
 
 
 def test_vector_env_keeps_one_alarm_stream_per_sub_env(calibrated):

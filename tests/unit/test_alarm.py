@@ -66,19 +66,38 @@ def test_cusum_latches_treats_nan_as_a_large_step_and_validates():
         CusumAlarm(mu=0.0, sigma=1.0, h=-1.0)
 
 
-def test_shift_alarm_splits_the_budget_over_its_parts_and_reads_older_records():
+def _fires(alarm, episodes) -> int:
+    """Episodes on which the alarm fires (fed the same scores to every part)."""
+    n = 0
+    for parts in zip(*episodes, strict=True):
+        alarm.reset()
+        n += any(alarm.update(*step) for step in zip(*parts, strict=True))
+    return n
+
+
+def test_shift_alarm_spends_the_budget_on_the_union_of_its_parts_and_reads_older_records():
     import numpy as np
 
     from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm
 
     rng = np.random.default_rng(0)
-    eps = [rng.normal(0, 1, 300) for _ in range(400)]
-    three = ShiftAlarm.calibrate(eps, eps, 0.3, observer_episodes=eps)
-    assert three.observer.h == CusumAlarm.calibrate(eps, 0.1).h  # a third of 0.3 each
-    two = ShiftAlarm.calibrate(eps, eps, 0.3)
-    assert two.observer is None and two.transition.h == CusumAlarm.calibrate(eps, 0.15).h
+
+    def nominal(n):
+        return [[rng.normal(0, 1, 300) for _ in range(n)] for _ in range(3)]
+
+    cal, fresh = nominal(200), nominal(200)
+    # 0.3 per 1,000 steps of 300-step episodes: 9% of episodes, 18 of 200, may alarm
+    three = ShiftAlarm.calibrate(cal[0], cal[1], 0.3, observer_episodes=cal[2])
+    assert 14 <= _fires(three, cal) <= 18
+    assert 0.04 <= _fires(three, fresh) / 200 <= 0.15
+    # one score watched three times: the union is one part, and gets the whole budget
+    same = ShiftAlarm.calibrate(cal[0], cal[0], 0.3, observer_episodes=cal[0])
+    assert same.energy.h == same.transition.h == CusumAlarm.calibrate(cal[0], 0.3).h
+    two = ShiftAlarm.calibrate(cal[0], cal[1], 0.3)
+    assert two.observer is None and 14 <= _fires(two, cal[:2]) <= 18
     # any part fires the alarm; a part whose score is None (no transition yet) waits
     a = ShiftAlarm.from_dict(three.to_dict())
+    a.reset()
     assert not a.update(0.0, None, None)
     assert a.update(0.0, 0.0, -1e9) and a.observer.fired and not a.transition.fired
     a.reset()

@@ -7,7 +7,7 @@ the same code evaluates a torch network, an exported ONNX model or a guarded pol
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -88,6 +88,8 @@ class GuardedEpisode:
     records: list
     ret: float
     ended_by_guard: bool = False
+    #: the observations acted on, one per record
+    observations: list = field(default_factory=list)
 
     @property
     def length(self) -> int:
@@ -112,13 +114,15 @@ def guarded_episode(stream, env, seed: int | None, policy: Callable | None = Non
     record's ``executed_action`` is executed; a None ends the episode."""
     obs, _ = env.reset(seed=seed, options=options)
     stream.reset()
-    records, total = [], 0.0
+    ep = GuardedEpisode([], 0.0)
     while True:
         rec = stream.step(obs, None if policy is None else int(policy(obs)))
-        records.append(rec)
+        ep.records.append(rec)
+        ep.observations.append(obs)
         if rec.executed_action is None:
-            return GuardedEpisode(records, total, ended_by_guard=True)
+            ep.ended_by_guard = True
+            return ep
         obs, reward, terminated, truncated, _ = env.step(rec.executed_action)
-        total += float(reward)
+        ep.ret += float(reward)
         if terminated or truncated:
-            return GuardedEpisode(records, total)
+            return ep

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from pathlib import Path
 from typing import Any
@@ -125,17 +126,17 @@ def calibrate_alarm(
     Returns the calibration's ``alarm`` record and notes for the user.
     """
     from uaq_monitor.envs import make_env
-    from uaq_monitor.envs.rollouts import guarded_episode, rollout
+    from uaq_monitor.envs.rollouts import rollout
     from uaq_monitor.errors import DependencyNotInstalled
-    from uaq_monitor.runtime.alarm import ShiftAlarm
     from uaq_monitor.runtime.guard import Guard
-    from uaq_monitor.runtime.stream import GuardStream
     from uaq_monitor.runtime.transition import TransitionMonitor
 
     if episodes < 2:
         raise CalibrationError(f"the alarm needs at least 2 nominal episodes, got {episodes}")
     if not rate_per_1000 > 0:
         raise CalibrationError(f"--alarm-rate must be > 0, got {rate_per_1000}")
+    if calibration is None:
+        raise CalibrationError("the alarm is calibrated after the threshold: give calibration=")
     notes: list[str] = []
     out = Path(out)
     monitor = None
@@ -159,34 +160,16 @@ def calibrate_alarm(
                          "nominal transitions)")  # fmt: skip
     if transition_model is not None:
         monitor = TransitionMonitor.load(transition_model)
-    # the deployment's guarded step, without an alarm yet: its scores are what it will watch
     has_fallback = fallback_action is not None or fallback_policy is not None
-    threshold = calibration.threshold if calibration is not None else None
-    if threshold is None:
-        raise CalibrationError("the alarm is calibrated after the threshold: give calibration=")
-    bare = dataclasses.replace(calibration, alarm=None)
-    guard = Guard(artifact, threshold, calibration=bare,
+    guard = Guard(artifact, calibration.threshold,
+                  calibration=dataclasses.replace(calibration, alarm=None),
                   on_ood="fallback" if has_fallback else "abstain",
                   fallback_action=fallback_action, fallback_policy=fallback_policy)  # fmt: skip
     guard.transition = monitor
-    try:
-        stream = GuardStream(guard, on_ood=on_ood, on_alarm="report", noop_action=noop_action)
-    except ConfigError as exc:
-        raise CalibrationError(f"the deployment to calibrate for: {exc}") from exc
-    env = make_env(env_id)
     seeds = [seed + ALARM_SEED_OFFSET + i for i in range(episodes)]
-    try:
-        played = [guarded_episode(stream, env, s) for s in seeds]
-    finally:
-        env.close()
-    energy = [ep.column("energy") for ep in played]
-    # a stream's first step has no transition: the part's sum is left alone there
-    trans = observer = None
-    if monitor is not None:
-        trans = [ep.column("transition_score")[1:] for ep in played]
-        if monitor.observer_gain is not None:
-            observer = [ep.column("observer_score")[1:] for ep in played]
-    alarm = ShiftAlarm.calibrate(energy, trans, rate_per_1000, observer_episodes=observer)
+    alarm, played = calibrate_stream_alarm(guard, lambda: make_env(env_id), seeds,
+                                           rate_per_1000, on_ood=on_ood,
+                                           noop_action=noop_action)  # fmt: skip
     tm = None
     if monitor is not None:
         path = Path(transition_model).resolve()
@@ -203,6 +186,44 @@ def calibrate_alarm(
               "deployment": deployment,
               "mean_return": float(np.mean([ep.ret for ep in played]))}  # fmt: skip
     return record, notes
+
+
+def calibrate_stream_alarm(
+    guard, make_env, seeds: list[int], rate_per_1000: float, *, on_ood: str = "report",
+    noop_action: int | None = None, k: float = 0.5,
+):  # fmt: skip
+    """The shift alarm of ``guard`` (its threshold, bounds and dynamics model; any alarm it
+    has is ignored) calibrated for ``rate_per_1000`` on nominal episodes of ``make_env()``
+    (one per seed) played by the guarded step with the deployment's ``on_ood``. The scores
+    are the stream's own, so the alarm watches exactly what it was calibrated on. Returns
+    the :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` and the played episodes."""
+    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+    from uaq_monitor.runtime.stream import GuardStream
+
+    bare = copy.copy(guard)
+    if guard.calibration is not None:
+        bare.calibration = dataclasses.replace(guard.calibration, alarm=None)
+    bare.__dict__.pop("_stream_alarm", None)
+    try:
+        stream = GuardStream(bare, on_ood=on_ood, on_alarm="report", noop_action=noop_action)
+    except ConfigError as exc:
+        raise CalibrationError(f"the deployment to calibrate for: {exc}") from exc
+    env = make_env()
+    try:
+        played = [guarded_episode(stream, env, s) for s in seeds]
+    finally:
+        env.close()
+    energy = [ep.column("energy") for ep in played]
+    # a stream's first step has no transition: the part's sum is left alone there
+    trans = observer = None
+    monitor = guard.transition
+    if monitor is not None:
+        trans = [ep.column("transition_score")[1:] for ep in played]
+        if monitor.observer_gain is not None:
+            observer = [ep.column("observer_score")[1:] for ep in played]
+    alarm = ShiftAlarm.calibrate(energy, trans, rate_per_1000, k, observer_episodes=observer)
+    return alarm, played
 
 
 #: How ``uaq calibrate`` picks the threshold rule.

@@ -10,6 +10,7 @@ false-alarm rate.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -30,6 +31,16 @@ def cusum_step(s, score, mu, sigma, k, max_z):
     with np.errstate(invalid="ignore", over="ignore"):
         z = np.where(np.isfinite(score), (mu - score) / sigma, max_z)
     return np.maximum(0.0, s + np.minimum(z, max_z) - k)
+
+
+def upper_rank(values: np.ndarray, p: float) -> float:
+    """The threshold t among m nominal ``values`` (episode maxima) that a fresh nominal value
+    exceeds with probability at most ``p``: the k-th smallest with ``k = ceil((1 - p)(m +
+    1))`` (exchangeable values: ``P(fresh > t) = (m + 1 - k) / (m + 1) <= p``); the largest
+    where m is too small for ``p`` (then the rate is about 1 / (m + 1), above the ask)."""
+    v = np.sort(np.asarray(values, float))
+    k = math.ceil((1.0 - p) * (len(v) + 1) - 1e-9)
+    return float(v[min(max(k, 1), len(v)) - 1])
 
 
 class WindowAlarm:
@@ -108,27 +119,35 @@ class CusumAlarm:
         The alarm latches, so a nominal episode false-alarms at most once: ``h`` is the
         ``1 - p`` quantile of the episode maxima of S (DEXTER's calibration: Nasvytis et al.,
         2024) with ``p = rate_per_1000 * mean episode length / 1000``, the share of nominal
-        episodes allowed to alarm. Its precision is that of a quantile of len(episodes)
-        maxima: ask for p >= 1 / len(episodes).
+        episodes allowed to alarm, by :func:`upper_rank` (a fresh episode exceeds ``h`` with
+        probability at most p). Ask for p >= 1 / (len(episodes) + 1).
         """
+        mu, sigma, maxima = cls.nominal_maxima(episodes, k)
+        lengths = [len(e) for e in episodes if len(e)]
+        p = float(np.clip(rate_per_1000 * np.mean(lengths) / 1000.0, 0.0, 1.0))
+        return cls(mu, sigma, max(upper_rank(maxima, p), 1e-9), k)
+
+    @classmethod
+    def nominal_maxima(cls, episodes: list[np.ndarray], k: float = 0.5):
+        """``(mu, sigma, maxima [m])``: the nominal score's median and robust scale, and the
+        maximum of S over each of the m non-empty episodes."""
         eps = [np.asarray(e, float) for e in episodes if len(e)]
         if len(eps) < 2:
             raise ValueError(f"need at least 2 nominal episodes, got {len(eps)}")
         allv = np.concatenate(eps)
         allv = allv[np.isfinite(allv)]
+        if allv.size == 0:
+            raise ValueError("the nominal episodes hold no finite score")
         mu = float(np.median(allv))
         sigma = float(1.4826 * np.median(np.abs(allv - mu))) or float(allv.std()) or 1.0
-        maxima = np.array([cls.statistic(e, mu, sigma, k).max() for e in eps])
-        p = float(np.clip(rate_per_1000 * np.mean([len(e) for e in eps]) / 1000.0, 0.0, 1.0))
-        h = float(np.quantile(maxima, 1.0 - p, method="higher")) if p > 0 else maxima.max()
-        return cls(mu, sigma, max(h, 1e-9), k)
+        return mu, sigma, np.array([cls.statistic(e, mu, sigma, k).max() for e in eps])
 
 
 class ShiftAlarm:
     """The recommended episode-level alarm (``benchmarks/shifts.py``): a CUSUM on the energy
     OR on the one-step transition score OR on the observer score
-    (:mod:`uaq_monitor.train.dynamics`), the false-alarm budget split evenly between the parts
-    there are.
+    (:mod:`uaq_monitor.train.dynamics`), calibrated jointly for the false-alarm budget of the
+    whole (:meth:`calibrate`).
 
     ``update(energy, transition_score=None, observer_score=None) -> alarm``; a transition
     score is None on the first step of an episode (no transition yet) or without a transition
@@ -207,9 +226,39 @@ class ShiftAlarm:
         k: float = 0.5,
         observer_episodes: list[np.ndarray] | None = None,
     ) -> ShiftAlarm:
-        """Each part's CUSUM at ``rate_per_1000`` / the number of parts."""
+        """The parts' CUSUMs, calibrated together so that the alarm as a whole (any part)
+        fires on a share ``p = rate_per_1000 * mean episode length / 1000`` of nominal
+        episodes at most.
+
+        Each part's thresholds sit at one common quantile level ``u`` of its own episode
+        maxima: with ``F_j`` part j's empirical distribution of maxima, episode i fires iff
+        ``U_i = max_j F_j(M_ij) > u``, so ``u`` is the ``1 - p`` quantile of the U_i. This
+        spends the whole budget on the union (the parts' maxima are correlated, so an even
+        split, p / parts each, is conservative, and on 100 episodes a split of 5 episodes
+        into thirds is not resolved). The episodes must be the same ones for every part
+        (same count; a part's scores may be empty where an episode has no transition).
+        Precision: that of a quantile of len(episodes) values; ask for p >= 1 / episodes.
+        """
         eps = {"energy": energy_episodes, "transition": transition_episodes,
                "observer": observer_episodes}  # fmt: skip
         given = {name: e for name, e in eps.items() if e is not None}
-        rate = rate_per_1000 / len(given)
-        return cls(**{name: CusumAlarm.calibrate(e, rate, k) for name, e in given.items()})
+        m = len(energy_episodes)
+        if any(len(e) != m for e in given.values()):
+            raise ValueError("every part needs the same nominal episodes")
+        keep = [i for i in range(m) if all(len(e[i]) for e in given.values())]
+        fits = {name: CusumAlarm.nominal_maxima([e[i] for i in keep], k)
+                for name, e in given.items()}  # fmt: skip
+        maxima = np.array([f[2] for f in fits.values()])  # [parts, episodes]
+        n = maxima.shape[1]
+        # F_j(M_ij): the share of part j's maxima at or below episode i's
+        ranks = (maxima[:, :, None] >= maxima[:, None, :]).sum(axis=2) / n
+        levels = ranks.max(axis=0)  # U_i
+        mean_len = np.mean([len(energy_episodes[i]) for i in keep])
+        p = float(np.clip(rate_per_1000 * mean_len / 1000.0, 0.0, 1.0))
+        u = upper_rank(levels, p)
+        parts = {}
+        for j, (name, (mu, sigma, _)) in enumerate(fits.items()):
+            below = maxima[j][ranks[j] <= u]
+            h = float(below.max()) if below.size else float(maxima[j].min())
+            parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k)
+        return cls(**parts)

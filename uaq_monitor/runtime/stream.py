@@ -110,9 +110,9 @@ class StepRecord(NamedTuple):
 
     def to_json(self, transitions: bool = True) -> dict[str, Any]:
         """A ``/v1/act`` decision: JSON values, non-finite numbers as null. The stream's
-        fields where the Guard has them: ``transition_score`` and ``observer_score`` with a
-        dynamics model (``transitions``), ``estimate`` with an observer, ``alarm`` and
-        ``cusum`` with a shift alarm."""
+        fields where the Guard has them: ``transition_score``, ``observer_score`` and
+        ``estimate`` (null without an observer, or before its first transition) with a
+        dynamics model (``transitions``), ``alarm`` and ``cusum`` with a shift alarm."""
         out = {
             "action": self.executed_action,
             "requested_action": self.requested_action,
@@ -124,8 +124,8 @@ class StepRecord(NamedTuple):
         if transitions:
             out["transition_score"] = _finite_or_none(self.transition_score)
             out["observer_score"] = _finite_or_none(self.observer_score)
-        if self.estimate is not None:
-            out["estimate"] = self.estimate.tolist() if np.isfinite(self.estimate).all() else None
+            e = self.estimate
+            out["estimate"] = e.tolist() if e is not None and np.isfinite(e).all() else None
         if self.cusum is not None:
             out["alarm"] = self.alarm
             out["cusum"] = list(self.cusum)

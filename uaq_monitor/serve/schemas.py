@@ -6,7 +6,7 @@
 OpenAPI schema. A body the model refuses is explained by the hand-written checks
 (:func:`parse_act`, :func:`to_array`), which name what was expected in one line. null / NaN /
 Infinity components and numbers beyond float32 reach the Guard (a ``non_finite_observation``
-decision) instead of failing validation."""
+or ``float32_overflow`` decision) instead of failing validation."""
 
 from __future__ import annotations
 
@@ -173,8 +173,9 @@ def _request_adapter(
 
 
 def _floats(value: Any) -> np.ndarray:
-    with np.errstate(over="ignore"):  # beyond float32 -> inf, like NaN a non-finite decision
-        return np.array(value, dtype=np.float64).astype(np.float32)  # null -> NaN
+    """JSON numbers as float64 (null -> NaN): the Guard casts to the model's float32 and
+    tells a number beyond float32's range (``float32_overflow``) from a NaN."""
+    return np.array(value, dtype=np.float64)
 
 
 class ActParser:
