@@ -1,7 +1,7 @@
 """Render the generated Kubernetes objects of uaq-monitor to stdout:
 
-* ConfigMap ``uaq-monitor-model``: ``model.onnx`` (binaryData) and ``calibration.json`` of a
-  model directory (default: the bundled ``cartpole-energy-dqn``), mounted at /models by
+* ConfigMap ``uaq-monitor-model``: ``model.onnx`` and the calibration's dynamics model
+  (binaryData) and ``calibration.json`` of a model directory (default: the bundled ``cartpole-energy-dqn``), mounted at /models by
   deployment.yaml; ConfigMaps hold at most 1 MiB, so larger models belong on a volume;
 * PrometheusRule ``uaq-monitor`` (prometheus-operator): the groups of
   deploy/prometheus/rules/*.yml, unchanged.
@@ -25,16 +25,22 @@ CONFIGMAP_LIMIT = 1024 * 1024
 
 
 def model_configmap(model_dir: Path) -> dict:
+    sys.path.insert(0, str(ROOT))  # the package, from a source checkout too
+    from uaq_monitor.runtime.calibration import calibration_files
+
     onnx = (model_dir / "model.onnx").read_bytes()
-    calibration = (model_dir / "calibration.json").read_text(encoding="utf-8")
-    if len(onnx) + len(calibration) > CONFIGMAP_LIMIT:
+    cal_path, *extra = calibration_files(model_dir / "calibration.json")
+    calibration = cal_path.read_text(encoding="utf-8")
+    # the alarm's dynamics model goes with the calibration that names it
+    binary = {"model.onnx": onnx, **{f.name: f.read_bytes() for f in extra}}
+    if sum(map(len, binary.values())) + len(calibration) > CONFIGMAP_LIMIT:
         raise SystemExit(f"{model_dir}: over 1 MiB; mount the model from a volume instead")
     return {
         "apiVersion": "v1",
         "kind": "ConfigMap",
         "metadata": {"name": "uaq-monitor-model", "labels": LABELS},
         "data": {"calibration.json": calibration},
-        "binaryData": {"model.onnx": base64.b64encode(onnx).decode("ascii")},
+        "binaryData": {k: base64.b64encode(v).decode("ascii") for k, v in binary.items()},
     }
 
 

@@ -132,8 +132,9 @@ def test_the_deployment_environment_serves_the_configmap_model(tmp_path):
     model_dir = mounts["/models"]
     for key, text in cm["data"].items():
         (model_dir / key).write_text(text)
-    onnx = base64.b64decode(cm["binaryData"]["model.onnx"])
-    (model_dir / "model.onnx").write_bytes(onnx)
+    for key, data in cm["binaryData"].items():  # the model and the alarm's dynamics model
+        (model_dir / key).write_bytes(base64.b64decode(data))
+    onnx = (model_dir / "model.onnx").read_bytes()
     env = {e["name"]: local(e["value"]) for e in c["env"] if "value" in e}
     env["UAQ_HOST"] = "127.0.0.1"
     # A previous run's metrics file in the emptyDir (a restarted container keeps it): a

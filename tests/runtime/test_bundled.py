@@ -40,7 +40,8 @@ def test_far_states_fool_vanilla_dqn_but_not_ours():
     ours = Guard.load("cartpole-energy-dqn", on_ood="abstain").decide(far)
     vanilla = Guard.load("cartpole-dqn", on_ood="abstain").decide(far)
     assert not ours.in_distribution and ours.energy < 0
-    assert vanilla.in_distribution and vanilla.energy > vanilla.threshold
+    assert vanilla.energy > vanilla.threshold  # the score is fooled ...
+    assert not vanilla.in_distribution and vanilla.reason == "out_of_bounds"  # the guard not
 
 
 def test_chain_model_separates_the_paper_states():

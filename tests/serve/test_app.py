@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+from calibration_copy import copy_calibration
 from fastapi.testclient import TestClient
 
 from uaq_monitor.artifact import bundled_dir
@@ -38,7 +39,8 @@ def test_act_single_and_batch(client):
     r = client.post("/v1/act", json={"observations": [ID, FAR]})
     far = r.json()["decisions"][1]
     assert (far["in_distribution"], far["fallback_used"], far["action"]) == (False, True, 0)
-    assert far["reason"] == "below_threshold" and far["energy"] < body["threshold"]
+    # [5, 5, 5, 5] is far outside the bundled calibration's bounds, and scores low too
+    assert far["reason"] == "out_of_bounds" and far["energy"] < body["threshold"]
 
 
 def test_non_finite_components_are_fallback_decisions_not_errors(client):
@@ -187,7 +189,7 @@ def test_hot_reload_rejects_a_bad_pair_and_keeps_serving(tmp_path):
     model = tmp_path / "model.onnx"
     model.write_bytes((bundled_dir() / "cartpole-energy-dqn" / "model.onnx").read_bytes())
     cal = tmp_path / "calibration.json"
-    cal.write_text((bundled_dir() / "cartpole-energy-dqn" / "calibration.json").read_text())
+    copy_calibration(bundled_dir() / "cartpole-energy-dqn" / "calibration.json", cal)
     s = Settings(model=str(model), calibration=cal, api_key="k", admin_reload=True)
     auth = {"Authorization": "Bearer k"}
     with TestClient(create_app(s)) as c:
@@ -258,8 +260,8 @@ def test_a_calibration_whose_threshold_is_not_a_number_is_a_409_on_reload(tmp_pa
 
     model, cal = tmp_path / "model.onnx", tmp_path / "calibration.json"
     model.write_bytes((bundled_dir() / "cartpole-energy-dqn" / "model.onnx").read_bytes())
-    good = (bundled_dir() / "cartpole-energy-dqn" / "calibration.json").read_text()
-    cal.write_text(good)
+    copy_calibration(bundled_dir() / "cartpole-energy-dqn" / "calibration.json", cal)
+    good = cal.read_text()
     s = Settings(model=str(model), calibration=cal, api_key="k", admin_reload=True)
     auth = {"Authorization": "Bearer k"}
     with TestClient(create_app(s)) as c:
@@ -287,7 +289,7 @@ def test_a_reload_moves_the_energy_histogram_to_the_new_models_buckets(tmp_path)
 
     def put(name):
         model.write_bytes((bundled_dir() / name / "model.onnx").read_bytes())
-        cal.write_text((bundled_dir() / name / "calibration.json").read_text())
+        copy_calibration(bundled_dir() / name / "calibration.json", cal)
 
     def edges(c) -> set[float]:
         text = c.get("/metrics").text

@@ -34,8 +34,9 @@ def _outcome(f, *args):
 @given(value=JSON_VALUES, batched=st.booleans(), width=st.integers(0, 4))
 @settings(max_examples=400, deadline=None)
 def test_the_pydantic_parser_agrees_with_the_hand_written_reading(value, batched, width):
-    """For any JSON value as the observation(s): the same array (NaN where null, inf beyond
-    float32) or an ObservationError with the hand-written message."""
+    """For any JSON value as the observation(s): the same float64 array (NaN where null, inf
+    beyond float64; the Guard tells float32 overflow apart) or an ObservationError with the
+    hand-written message."""
     shape = (width,)
     raw = json.dumps({"observations" if batched else "observation": value}).encode()
     parsed = _outcome(ActParser(shape, 10**6, None, act=False).parse, raw)
@@ -50,16 +51,18 @@ def test_the_pydantic_parser_agrees_with_the_hand_written_reading(value, batched
     else:
         got, got_batched, prev = parsed
         assert got_batched == batched and prev is None
-        assert got.dtype == np.float32 and got.shape == exact.shape
+        assert got.dtype == np.float64 and got.shape == exact.shape
         np.testing.assert_array_equal(got, exact)  # NaN == NaN here
 
 
-def test_numbers_beyond_float32_are_non_finite_observations():
+def test_numbers_beyond_float32_have_their_own_reason():
     with TestClient(create_app(Settings(fallback_action=0, on_ood="fallback"))) as c:
         raw = b'{"observations": [[1e39, 0, 0, 0], [%d, 0, 0, 0]]}' % 10**400
         r = c.post("/v1/act", content=raw, headers={"content-type": "application/json"})
         assert r.status_code == 200
-        assert [d["reason"] for d in r.json()["decisions"]] == ["non_finite_observation"] * 2
+        # finite in JSON, beyond float32: its own reason; beyond float64 too: not finite
+        reasons = [d["reason"] for d in r.json()["decisions"]]
+        assert reasons == ["float32_overflow", "non_finite_observation"]
 
 
 @pytest.mark.parametrize(

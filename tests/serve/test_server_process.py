@@ -5,6 +5,7 @@ import signal
 import time
 
 import pytest
+from calibration_copy import copy_calibration
 from live_server import request, start, stop
 
 ID = [0.0, 0.1, 0.0, 0.0]
@@ -83,7 +84,7 @@ def test_sighup_reloads_and_a_bad_pair_keeps_the_old_one(tmp_path):
 
     def put(name):
         model.write_bytes((bundled_dir() / name / "model.onnx").read_bytes())
-        cal.write_text((bundled_dir() / name / "calibration.json").read_text())
+        copy_calibration(bundled_dir() / name / "calibration.json", cal)
 
     def served_sha(base):
         return json.loads(request(base + "/v1/act", {"observation": ID})[1])["model"]["sha256"]
@@ -125,7 +126,7 @@ def test_two_workers_report_only_the_model_they_serve_after_a_reload(tmp_path):
 
     def put(name):
         model.write_bytes((bundled_dir() / name / "model.onnx").read_bytes())
-        cal.write_text((bundled_dir() / name / "calibration.json").read_text())
+        copy_calibration(bundled_dir() / name / "calibration.json", cal)
 
     def served(base):  # sha256 -> value of the uaq_model_info rows, summed over workers
         rows: dict[str, float] = {}

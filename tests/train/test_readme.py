@@ -33,8 +33,7 @@ SKIPPED = {
         "needs a Docker daemon; tests/deploy checks the Dockerfile and the serve-only install",
     "docker compose -f deploy/compose.yaml up --build":
         "needs a Docker daemon; tests/deploy checks the compose file and runs its Prometheus",
-    "uaq serve --port 8000 --fallback-action 0 --on-ood fallback &  # prints the address it "
-    "serves on":
+    "uaq serve --port 8000 --on-ood report &  # shadow mode; prints the address it serves on":
         "starts a long-running server; tests/serve/test_app.py sends these bodies and "
         "tests/serve/test_tritonclient.py a real V2 client to a real server",
     "uaq serve --port 8000 &":

@@ -32,7 +32,7 @@ def same(a: dict, b: dict) -> bool:
     for k in FIELDS:
         x, y = a[k], b[k]
         if isinstance(x, float) or isinstance(y, float):
-            if not (x == pytest.approx(y, rel=1e-6, abs=1e-6)):
+            if x != pytest.approx(y, rel=1e-6, abs=1e-6):
                 return False
         elif x != y:
             return False
@@ -61,7 +61,7 @@ def test_every_path_gives_the_same_records_along_one_episode(guard):
     policy.reset()
     chosen = []
     while not done:
-        a = policy(obs)
+        policy(obs)
         chosen.append(dict(policy.last))
         obs, _, term, trunc, info = env.step(env.stream.guard.decide(obs).requested_action)
         infos.append(info["uaq"])
@@ -107,8 +107,13 @@ def test_a_stateless_client_of_v1_act_gets_the_same_records(guard):
             for k in ("transition_score", "observer_score"):
                 v = getattr(want, k)
                 assert (d[k] is None) == (v is None) and (v is None or d[k] == pytest.approx(v))
-            previous = {"observation": obs.tolist(), "action": d["action"],
-                        "estimate": d["estimate"], "cusum": d["cusum"], "alarm": d["alarm"]}
+            previous = {
+                "observation": obs.tolist(),
+                "action": d["action"],
+                "estimate": d["estimate"],
+                "cusum": d["cusum"],
+                "alarm": d["alarm"],
+            }
             obs, _, term, trunc, _ = env.step(d["action"])
             if term or trunc:
                 break

@@ -262,6 +262,17 @@ def observation_bounds(states) -> dict[str, Any]:
     return {"low": low, "high": high, "margin": BOUNDS_MARGIN}
 
 
+def calibration_files(path: str | Path) -> list[Path]:
+    """The files a calibration needs, the JSON first: with an alarm whose dynamics model
+    lies beside it (a relative path), that file too. What to copy or mount together."""
+    p = Path(path)
+    cal = Calibration.load(p)
+    tm = (cal.alarm or {}).get("transition_model")
+    if not tm or Path(tm["file"]).is_absolute():
+        return [p]
+    return [p, p.parent / tm["file"]]
+
+
 def calibrate_scores(
     scores,
     *,

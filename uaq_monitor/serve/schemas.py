@@ -43,23 +43,22 @@ def _flatten(value: Any, depth: int, out: list[float]) -> tuple[int, ...]:
 
 
 def to_array(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
-    """JSON value -> float32 array [*shape] or [B, *shape], element by element, or the
-    :class:`ObservationError` that names what is wrong; null -> NaN; numbers beyond float32's
-    range -> +-inf (a ``non_finite_observation`` decision, like NaN)."""
+    """JSON value -> float64 array [*shape] or [B, *shape], element by element, or the
+    :class:`ObservationError` that names what is wrong; null -> NaN; integers beyond
+    float64's range -> +-inf (a ``non_finite_observation`` decision, like NaN)."""
     out: list[float] = []
     depth = len(shape) + int(batched)
     got = _flatten(value, depth, out)
     want = shape if not batched else (got[0] if got else 0, *shape)
     if batched and got and got[0] == 0:
-        return np.zeros((0, *shape), np.float32)
+        return np.zeros((0, *shape), np.float64)
     if got != want:
         what = "observations" if batched else "observation"
         raise ObservationError(
             f"{what} must have shape {list(want if not batched else ['B', *shape])}, "
             f"got {list(got)}"
         )
-    with np.errstate(over="ignore"):
-        return np.asarray(out, dtype=np.float32).reshape(want)
+    return np.asarray(out, dtype=np.float64).reshape(want)
 
 
 ACT_FIELDS = frozenset({"observation", "observations"})
