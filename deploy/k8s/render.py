@@ -2,7 +2,8 @@
 
 * ConfigMap ``uaq-monitor-model``: ``model.onnx`` and the calibration's dynamics model
   (binaryData) and ``calibration.json`` of a model directory (default: the bundled
-  ``cartpole-energy-dqn``), mounted at /models by deployment.yaml; ConfigMaps hold at most 1 MiB, so larger models belong on a volume;
+  ``cartpole-energy-dqn``), mounted at /models by deployment.yaml; ConfigMaps hold at most
+  1 MiB, so larger models belong on a volume;
 * PrometheusRule ``uaq-monitor`` (prometheus-operator): the groups of
   deploy/prometheus/rules/*.yml, unchanged.
 
