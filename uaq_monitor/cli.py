@@ -368,7 +368,8 @@ def calibrate(
         a = cal.alarm
         watches = " + ".join(k for k, v in a["settings"].items() if v)
         typer.echo(f"shift alarm: CUSUM on {watches}, calibrated on {a['episodes']} nominal "
-                   f"episodes for {a['rate_per_1000']} false alarms per 1,000 steps")  # fmt: skip
+                   f"episodes for {a['rate_per_1000']} false alarms per 1,000 steps, played "
+                   f"as deployed with on_ood={a['deployment']['on_ood']}")  # fmt: skip
     if cal.heldout:
         typer.echo(f"held-out TPR: {cal.heldout['realised_tpr']:.4f} on {cal.heldout['n']} states")
     if cal.ood:
@@ -559,12 +560,21 @@ def serve(
     workers: Annotated[int | None, typer.Option(help="worker processes")] = None,
     on_ood: Annotated[
         str | None,
-        typer.Option(help="abstain (the default: the server knows no safe action) | fallback"),
+        typer.Option(
+            help="abstain (the default: the server knows no safe action) | fallback "
+            "| report (shadow mode: the policy's action, everything reported)"
+        ),
+    ] = None,
+    on_alarm: Annotated[
+        str | None,
+        typer.Option(
+            help="once a stream's shift alarm fired: report (default) | fallback | abstain"
+        ),
     ] = None,
     fallback_action: Annotated[int | None, typer.Option(help="action on OOD states")] = None,
 ) -> None:
     """Serve the guarded model over HTTP; on an OOD state it abstains (action null) unless
-    --on-ood fallback with a --fallback-action (the in-process Guard.load falls back).
+    --on-ood fallback with a --fallback-action, or --on-ood report (shadow mode).
 
     Default model: the bundled cartpole-energy-dqn. Settings come from UAQ_* environment
     variables; flags override them.
@@ -581,7 +591,7 @@ def serve(
     except (ImportError, DependencyNotInstalled) as exc:
         raise _fail(DependencyNotInstalled("fastapi/uvicorn", "serve")) from exc
     flags = dict(model=model, calibration=calibration, host=host, port=port, workers=workers,
-                 on_ood=on_ood, fallback_action=fallback_action)  # fmt: skip
+                 on_ood=on_ood, on_alarm=on_alarm, fallback_action=fallback_action)  # fmt: skip
     try:
         settings = Settings(**{k: v for k, v in flags.items() if v is not None})
         run_server(settings, announce=lambda line: typer.echo(line, err=True))
