@@ -195,6 +195,16 @@ class Observed(NamedTuple):
     alarm: bool | None
     alarm_new: bool
 
+    def to_info(self) -> dict[str, Any]:
+        """The record's fields before an action is chosen: the model's own action as the
+        requested one, none executed yet (``reset``'s info)."""
+        d = self.decision
+        return StepRecord(
+            d.energy, d.threshold, d.in_distribution, d.reason, d.requested_action, None,
+            False, self.transition_score, self.observer_score, self.alarm, self.alarm_new,
+            None, None,
+        ).to_info()  # fmt: skip
+
 
 class GuardStream:
     """One stream of guarded steps: ``step(obs, requested=None) -> StepRecord``.

@@ -123,18 +123,8 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._obs = obs
         self._seen = self.stream.observe(obs)
         info = dict(info)
-        info["uaq"] = self._preview(self._seen)
+        info["uaq"] = self._seen.to_info()
         return obs, info
-
-    @staticmethod
-    def _preview(seen) -> dict[str, Any]:
-        d = seen.decision
-        return {
-            "energy": d.energy, "threshold": d.threshold, "in_distribution": d.in_distribution,
-            "requested_action": d.requested_action, "executed_action": None,
-            "fallback_used": False, "reason": d.reason, "transition_score": None,
-            "observer_score": None, "alarm": seen.alarm,
-        }  # fmt: skip
 
     def step(self, action):
         if self._obs is None:
