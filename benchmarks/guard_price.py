@@ -79,8 +79,11 @@ def main() -> None:
         ]  # fmt: skip
         if fb_name == "cartpole_balance":
             plan.append(("shadow (report / report)", guard, "report", "report", "on_ood=report"))
+        alone = None  # the agent alone: one run, shared by the rows
         for label, g, on_ood, on_alarm, cal_for in plan:
-            r = price_of_guarding(g, make_env, seeds, on_ood=on_ood, on_alarm=on_alarm)
+            r = price_of_guarding(g, make_env, seeds, on_ood=on_ood, on_alarm=on_alarm,
+                                  alone=alone)  # fmt: skip
+            alone = r["alone"] if g is guard else alone
             rows.append((label, fb_name, cal_for, r))
             print(f"  {label:40s} {fb_name:16s} ratio {r['return_ratio']:.3f}", flush=True)
     seconds = time.perf_counter() - t0

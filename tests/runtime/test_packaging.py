@@ -18,7 +18,8 @@ def test_wheel_ships_the_bundled_models(tmp_path):
     (wheel,) = tmp_path.glob("uaq_monitor-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     for model in ("cartpole-energy-dqn", "cartpole-dqn", "chain-energy-dqn"):
-        for f in ("model.onnx", "calibration.json", "card.md"):
+        # the calibration's shift alarm needs its dynamics model
+        for f in ("model.onnx", "calibration.json", "calibration.dynamics.onnx", "card.md"):
             assert f"uaq_monitor/bundled/{model}/{f}" in names
     assert not any(n.startswith(("tests/", "benchmarks/", "runs/")) for n in names)
     # Every module of the source tree is in the wheel (the package list is explicit).

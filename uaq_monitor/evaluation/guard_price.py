@@ -26,12 +26,14 @@ def price_of_guarding(
     on_ood: str = "report",
     on_alarm: str | None = None,
     noop_action: int | None = None,
+    alone: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Play ``seeds`` nominal episodes of ``make_env()`` alone and guarded (see the module).
 
     Returns ``alone`` and ``guarded``: each ``returns`` (per episode), ``mean_return``,
     ``steps``, ``alarms`` (episodes whose alarm fired) and ``false_alarms_per_1000``; and
-    ``return_ratio`` (guarded / alone mean return) and the modes.
+    ``return_ratio`` (guarded / alone mean return) and the modes. ``alone``: a previous
+    result's ``alone`` for the same guard, env and seeds, reused instead of played again.
     """
     from uaq_monitor.envs.rollouts import guarded_episode
     from uaq_monitor.runtime.stream import GuardStream
@@ -42,6 +44,9 @@ def price_of_guarding(
     }
     out: dict[str, Any] = {"on_ood": on_ood, "on_alarm": runs["guarded"].on_alarm,
                            "episodes": len(seeds), "seeds": [seeds[0], seeds[-1]]}  # fmt: skip
+    if alone is not None:
+        out["alone"] = alone
+        del runs["alone"]
     for name, stream in runs.items():
         env = make_env()
         try:
