@@ -303,7 +303,9 @@ def calibrate(
     alarm_rate: Annotated[
         float, typer.Option(help="the alarm's false alarms per 1,000 nominal steps")
     ] = 0.1,
-    alarm_episodes: Annotated[int, typer.Option(help="nominal episodes for the alarm")] = 100,
+    alarm_episodes: Annotated[
+        int, typer.Option(help="nominal episodes for the alarm (its rate's precision)")
+    ] = 300,
     transition_model: Annotated[
         Path | None,
         typer.Option(help="dynamics model ONNX for the alarm (default: fit one, extra train)"),

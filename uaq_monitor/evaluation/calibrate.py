@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
@@ -170,6 +171,14 @@ def calibrate_alarm(
     alarm, played = calibrate_stream_alarm(guard, lambda: make_env(env_id), seeds,
                                            rate_per_1000, on_ood=on_ood,
                                            noop_action=noop_action)  # fmt: skip
+    share = rate_per_1000 * np.mean([ep.length for ep in played]) / 1000.0
+    if share * (episodes + 1) < 1.0:
+        notes.append(
+            f"warning: {rate_per_1000} false alarms per 1,000 steps is {share:.2%} of these "
+            f"episodes, finer than {episodes} episodes resolve: the alarm's threshold is their "
+            f"largest sum and it may alarm on about 1 in {episodes + 1} nominal episodes; "
+            f"calibrate on --alarm-episodes {math.ceil(1.0 / share)} or more"
+        )
     tm = None
     if monitor is not None:
         path = Path(transition_model).resolve()
