@@ -14,9 +14,10 @@ Alarms are given three ways: per state (the Guard's own decision: calibrated to 
 states), windowed (``WindowAlarm``: at least 3 of the last 5 states OOD) and the episode-level
 shift alarm (``ShiftAlarm``: a CUSUM on the energy, the transition or the observer score,
 latched; from the calibration, or calibrated here on 50 nominal episodes for 0.1 false alarms
-per 1,000 steps when the calibration has none). The guarded run is the product's default
-guarded step (:mod:`uaq_monitor.runtime.stream`): every per-state decision reported, the
-fallback taken once the shift alarm fires.
+per 1,000 steps when the calibration has none), read on the agent-alone run (a shadow
+stream: what the monitor sees of the shift, before any intervention changes the states). The
+guarded run is the product's default guarded step (:mod:`uaq_monitor.runtime.stream`): every
+per-state decision reported, the fallback taken once the shift alarm fires.
 """
 
 from __future__ import annotations
@@ -55,9 +56,10 @@ def _first_alarm(flags: list[bool], onset: int) -> int | None:
 
 def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 500) -> EpisodeTrace:
     """One episode played twice from ``seed``: by the agent alone (the stream in shadow mode:
-    nothing executed differs) and under the product's default guarded step
+    nothing executed differs; its records are what the monitor sees of the shift, so the
+    alarms are read there) and under the product's default guarded step
     (:class:`~uaq_monitor.runtime.stream.GuardStream`: per-state decisions reported, the
-    fallback once the shift alarm fires)."""
+    fallback once the shift alarm fires), for the return."""
     import gymnasium as gym
 
     tr = EpisodeTrace()
@@ -67,10 +69,10 @@ def play(guard: Guard, scenario: str, seed: int, onset: int, max_steps: int = 50
         modes = {} if guarded else {"on_ood": "report", "on_alarm": "report"}
         ep = guarded_episode(GuardStream(guard, **modes), env, seed)
         env.close()
-        if not guarded:
-            tr.plain_return = ep.ret
+        if guarded:
+            tr.guarded_return = ep.ret
             continue
-        tr.guarded_return = ep.ret
+        tr.plain_return = ep.ret
         window = WindowAlarm()
         for r in ep.records:
             tr.energy.append(r.energy)
@@ -188,8 +190,9 @@ def format_table(rows: list[dict], guard: Guard, episodes: int, onset: int, seed
 
 
 def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: str | Path) -> None:
-    """Energy over time of each scenario's first guarded episode: the threshold, the onset,
-    the steps the Guard flagged (red ticks) and the 3-of-5 window alarm (shaded). The y axis
+    """Energy over time of each scenario's first episode (the agent alone, monitored): the
+    threshold, the onset, the steps the Guard flagged (red ticks) and the 3-of-5 window alarm
+    (shaded). The y axis
     is sized to the in-distribution band above the threshold so that the margin shows;
     energies far below it are drawn at the bottom edge."""
     import matplotlib
@@ -221,7 +224,7 @@ def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: s
         if fired.size:
             ax.axvline(fired[0], color="tab:purple", lw=1.5, label="shift alarm (CUSUM)")
         ax.set_ylim(lo, hi)
-        ax.set_title(f"{sc} (guarded run)", fontsize=10)
+        ax.set_title(f"{sc} (the agent alone, monitored)", fontsize=10)
         ax.set_xlabel("step")
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
