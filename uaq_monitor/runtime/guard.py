@@ -30,7 +30,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -72,19 +72,6 @@ class Decision(NamedTuple):
     fallback_used: bool
     reason: str
 
-    def to_json(self) -> dict[str, Any]:
-        """The decision as JSON values (the service's ``decisions`` items): the energy None
-        where it is not finite."""
-        e = self.energy
-        return {
-            "action": self.action,
-            "requested_action": self.requested_action,
-            "energy": e if math.isfinite(e) else None,
-            "in_distribution": self.in_distribution,
-            "fallback_used": self.fallback_used,
-            "reason": self.reason,
-        }
-
 
 @dataclass(frozen=True)
 class BatchDecision:
@@ -104,29 +91,6 @@ class BatchDecision:
 
     def __len__(self) -> int:
         return len(self.action)
-
-    def to_json(self) -> list[dict[str, Any]]:
-        """``[Decision.to_json()]`` of each row, built from whole columns (fast for large B)."""
-        cols = zip(
-            self.action.tolist(),
-            self.requested_action.tolist(),
-            self.energy.tolist(),
-            self.in_distribution.tolist(),
-            self.fallback_used.tolist(),
-            self.reason.tolist(),
-            strict=True,
-        )
-        return [
-            {
-                "action": None if a < 0 else a,
-                "requested_action": None if r < 0 else r,
-                "energy": e if math.isfinite(e) else None,
-                "in_distribution": i,
-                "fallback_used": f,
-                "reason": why,
-            }
-            for a, r, e, i, f, why in cols
-        ]
 
     def __getitem__(self, i: int) -> Decision:
         a, r = int(self.action[i]), int(self.requested_action[i])
