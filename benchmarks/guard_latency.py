@@ -7,7 +7,10 @@ latency of ``InferenceSession.run(["action", "energy"])`` on a session with the 
 options, against ``guard.decide``. Batches of 4096: observations/s of the raw run against
 ``guard.decide_batch``. The ensemble: a 10-member Bootstrapped DQN with the same 256x256
 members, trained briefly (its weights do not change its cost) and exported, under the same
-Guard. Prints medians over repeats and the ratios:
+Guard. The guarded step: ``GuardStream.step`` built per call (as ``/v1/act`` builds one per
+request), first of a stream and with a previous observation (the transition, the observer
+and the alarm), and ``GuardStreams`` over a batch. Prints medians over repeats and the
+ratios:
 
 * guard p50 / raw p50 (target <= 1.3x);
 * guard batch throughput / raw (target >= 0.9x);
@@ -78,8 +81,25 @@ def main() -> None:
     def raw(x):
         return sess.run(["action", "energy"], {"obs": x})
 
-    runs = {"raw run": (raw, one_b, batch), "guard": (guard.decide, one, None)}
-    batch_fns = {"raw run": raw, "guard": guard.decide_batch}
+    from uaq_monitor.runtime.stream import GuardStream, GuardStreams, StreamState
+
+    prev = rng.normal(0, 0.05, 4).astype(np.float32)
+
+    def stream_first(x):  # /v1/act without 'previous': a stream that starts here
+        return GuardStream(guard, on_alarm="report").step(x)
+
+    def stream_next(x):  # /v1/act with 'previous': transition, observer and alarm
+        state = StreamState(prev, 0, None, np.zeros(3))
+        return GuardStream(guard, on_alarm="report", state=state).step(x)
+
+    def streams_batch(x):  # a vector env's step: B streams at once
+        return GuardStreams(guard, len(x), on_alarm="report").step(x)
+
+    runs = {"raw run": (raw, one_b, batch), "guard": (guard.decide, one, None),
+            "stream step, first": (stream_first, one, None),
+            "stream step, with previous": (stream_next, one, None)}  # fmt: skip
+    batch_fns = {"raw run": raw, "guard": guard.decide_batch,
+                 "stream step, first": streams_batch}  # fmt: skip
     if not a.no_ensemble:
         tmp = Path(tempfile.mkdtemp())
         ens = Guard.load(ensemble_model(tmp), threshold=-1e9, fallback_action=0)
@@ -106,13 +126,20 @@ def main() -> None:
         "|---|---|---|---|",
     ]
     for k in runs:
-        lines.append(f"| {k} | {med(p50[k]):.1f} | {med(p99[k]):.1f} | {med(tput[k]):,.0f} |")
+        tp = f"{med(tput[k]):,.0f}" if k in tput else "-"
+        lines.append(f"| {k} | {med(p50[k]):.1f} | {med(p99[k]):.1f} | {tp} |")
     lines += [
         "",
         f"- guard p50 / raw run p50: {med(p50['guard']) / med(p50['raw run']):.2f}x "
         "(target <= 1.3x)",
         f"- guard batch throughput / raw: {med(tput['guard']) / med(tput['raw run']):.2f}x "
         "(target >= 0.9x)",
+        f"- the guarded step (`GuardStream`, what `/v1/act` runs) / guard p50: first of a "
+        f"stream {med(p50['stream step, first']) / med(p50['guard']):.2f}x, with a previous "
+        f"observation (dynamics model, observer, alarm) "
+        f"{med(p50['stream step, with previous']) / med(p50['guard']):.2f}x; batch "
+        f"(`GuardStreams`, 4096 streams) / guard batch throughput "
+        f"{med(tput['stream step, first']) / med(tput['guard']):.2f}x",
     ]
     if "ensemble guard" in runs:
         lines.append(
