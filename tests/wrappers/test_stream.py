@@ -194,6 +194,16 @@ def test_service_reasons_for_far_and_overflowing_numbers():
             assert d["reason"] == reason and d["in_distribution"] is False
 
 
+def test_a_deployment_the_alarm_was_not_calibrated_for_is_warned_about(guard):
+    with pytest.warns(UserWarning, match="calibrated on episodes played with on_ood='report'"):
+        GuardedEnv(gym.make("CartPole-v1"), guard, on_ood="fallback")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        GuardedEnv(gym.make("CartPole-v1"), guard)  # the default: what it was calibrated for
+
+
 def test_modes_are_checked_where_the_stream_is_built():
     abstaining = Guard.load("cartpole-energy-dqn", on_ood="abstain")
     assert GuardStream(abstaining).on_alarm == "report"  # nothing to fall back on

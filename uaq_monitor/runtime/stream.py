@@ -162,6 +162,21 @@ def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | Non
         )
 
 
+def deployment_mismatch(guard: Guard, on_ood: str) -> str | None:
+    """A one-line warning when the calibration's alarm was calibrated on episodes played
+    with another ``on_ood`` than this deployment's (its false-alarm rate then does not hold:
+    other behaviour, other episodes); None when they agree or nothing is recorded."""
+    alarm = None if guard.calibration is None else guard.calibration.alarm
+    calibrated = ((alarm or {}).get("deployment") or {}).get("on_ood")
+    if calibrated is None or calibrated == on_ood:
+        return None
+    return (
+        f"the shift alarm was calibrated on episodes played with on_ood={calibrated!r}; with "
+        f"on_ood={on_ood!r} its false-alarm rate does not hold: recalibrate with "
+        f"`uaq calibrate ... --on-ood {on_ood}`"
+    )
+
+
 class _Alarm:
     """The calibration's alarm as arrays: its parts' names and ``(mu, sigma, h, k, max_z)``."""
 

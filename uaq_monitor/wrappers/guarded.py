@@ -21,6 +21,7 @@ extra ``serve``): the service's Prometheus metrics, counted in-process.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -29,7 +30,12 @@ import numpy as np
 
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.guard import Guard
-from uaq_monitor.runtime.stream import DEFAULT_ON_OOD, GuardStream, GuardStreams
+from uaq_monitor.runtime.stream import (
+    DEFAULT_ON_OOD,
+    GuardStream,
+    GuardStreams,
+    deployment_mismatch,
+)
 
 #: What to do on an OOD observation: report only (the default), execute the Guard's fallback,
 #: a no-op action, or end the episode.
@@ -44,6 +50,13 @@ def _stream_mode(mode: str | None, allowed: tuple[str, ...], what: str) -> str |
     if mode is not None and mode not in allowed:
         raise ConfigError(f"{what} must be one of {allowed}, got {mode!r}")
     return "abstain" if mode == "terminate" else mode
+
+
+def _warn_mismatch(guard: Guard, on_ood: str) -> None:
+    stream_mode = _stream_mode(on_ood, ON_OOD, "on_ood")
+    message = deployment_mismatch(guard, stream_mode)
+    if message is not None:
+        warnings.warn(message, UserWarning, stacklevel=3)
 
 
 def _check_actions(guard: Guard, n_actions: int) -> None:
@@ -100,6 +113,7 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             noop_action=noop_action,
             metrics=metrics,
         )
+        _warn_mismatch(guard, on_ood)
         gym.utils.RecordConstructorArgs.__init__(
             self, guard=guard, on_ood=on_ood, noop_action=noop_action, on_alarm=on_alarm
         )
@@ -174,6 +188,7 @@ class GuardedPolicy:
             noop_action=noop_action,
             metrics=metrics,
         )
+        _warn_mismatch(guard, on_ood)
         self.guard = guard
         self.policy = policy
         self.on_ood = on_ood
@@ -241,6 +256,7 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
             noop_action=noop_action,
             metrics=metrics,
         )
+        _warn_mismatch(guard, on_ood)
         self.guard = guard
         self.on_ood = on_ood
         self.on_alarm = on_alarm
