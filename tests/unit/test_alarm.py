@@ -107,3 +107,18 @@ def test_shift_alarm_spends_the_budget_on_the_union_of_its_parts_and_reads_older
     assert ShiftAlarm.from_dict(old).observer is None
     with pytest.raises(ValueError, match="malformed alarm settings"):
         ShiftAlarm.from_dict({"transition": None})
+
+
+def test_cusum_step_is_one_recursion_for_floats_and_arrays():
+    import numpy as np
+
+    from uaq_monitor.runtime.alarm import cusum_step
+
+    rng = np.random.default_rng(0)
+    scores = np.r_[rng.normal(0, 2, 200), np.nan, np.inf, -np.inf, 1e300]
+    params = (0.1, 0.7, 0.5, 50.0)  # mu, sigma, k, max_z
+    s_float, s_array = 0.0, np.zeros(1)
+    for v in scores:
+        s_float = cusum_step(s_float, float(v), params[0], params[1], params[2], params[3])
+        s_array = cusum_step(s_array, np.array([v]), params[0], params[1], params[2], params[3])
+        assert isinstance(s_float, float) and s_float == pytest.approx(float(s_array[0]))

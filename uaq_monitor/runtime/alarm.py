@@ -27,6 +27,9 @@ def cusum_step(s, score, mu, sigma, k, max_z):
     *missing* (no transition yet: a stream's first step) is not a score: callers leave the
     part's sum as it is (:meth:`ShiftAlarm.update`, :class:`~uaq_monitor.runtime.stream`).
     """
+    if type(score) is float and type(s) is float:  # one stream's part: no numpy overhead
+        z = (mu - score) / sigma if math.isfinite(score) else max_z
+        return max(0.0, s + min(z, max_z) - k)
     score = np.asarray(score, float)
     with np.errstate(invalid="ignore", over="ignore"):
         z = np.where(np.isfinite(score), (mu - score) / sigma, max_z)

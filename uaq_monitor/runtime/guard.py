@@ -154,6 +154,11 @@ class Guard:
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
         self._low, self._high = _bounds(calibration, self._obs_shape)
+        # small observations: the bounds as Python floats (a loop beats three numpy calls)
+        small = self._low is not None and len(self._obs_shape) == 1 and self._obs_shape[0] <= 16
+        self._bounds_py = (list(zip(np.broadcast_to(self._low, self._obs_shape).tolist(),
+                                    np.broadcast_to(self._high, self._obs_shape).tolist(),
+                                    strict=True)) if small else None)  # fmt: skip
         #: the dynamics model of the calibration's shift alarm (None: energy only, or none)
         self.transition: TransitionMonitor | None = None
 
@@ -285,7 +290,11 @@ class Guard:
             if self.strict:
                 raise UAQError(f"model returned a non-finite score {e!r}")
             return self._ood(x, a, e, "non_finite_output")
-        if self._low is not None and self.out_of_bounds(x):
+        if self._low is not None and (
+            any(not lo <= v <= hi for v, (lo, hi) in zip(x.tolist(), self._bounds_py, strict=True))
+            if self._bounds_py is not None
+            else self.out_of_bounds(x)
+        ):
             return self._ood(x, a, e, "out_of_bounds")
         if accepts(e, self.threshold):
             self._count("in_distribution")

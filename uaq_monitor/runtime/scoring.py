@@ -13,7 +13,11 @@ def check_observations(obs, shape: tuple[int, ...], *, batched: bool) -> np.ndar
     (``batched``); the one shape check of the runtime. Raises :class:`ObservationError`
     naming the expected and the received shape."""
     try:
-        x = np.asarray(obs, dtype=np.float32)
+        if isinstance(obs, np.ndarray) and obs.dtype == np.float32:
+            x = obs  # the common case: no cast, and no errstate to pay for
+        else:
+            with np.errstate(over="ignore"):  # beyond float32 -> inf: the Guard says which
+                x = np.asarray(obs, dtype=np.float32)
     except (TypeError, ValueError) as exc:
         raise ObservationError(f"observation is not numeric: {exc}") from exc
     if batched:

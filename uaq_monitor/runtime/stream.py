@@ -141,7 +141,8 @@ class StreamState:
     observation: np.ndarray | None = None
     action: int | None = None
     estimate: np.ndarray | None = None
-    cusum: np.ndarray | None = None
+    #: the alarm's sums, one per part (a list or an array of floats)
+    cusum: Any = None
     fired: bool = False
 
 
@@ -183,7 +184,9 @@ class _Alarm:
     def __init__(self, alarm: ShiftAlarm) -> None:
         self.parts = alarm.part_names
         self.mu, self.sigma, self.h, self.k, self.max_z = alarm.params()
-        self.index = {p: i for i, p in enumerate(self.parts)}
+        #: per part, (name, mu, sigma, h, k, max_z) as Python floats: one stream's update
+        self.rows = [(p, *map(float, col)) for p, col in
+                     zip(self.parts, alarm.params().T, strict=True)]  # fmt: skip
 
 
 def _alarm_of(guard: Guard) -> _Alarm | None:
@@ -256,7 +259,7 @@ class GuardStream:
         self._alarm = _alarm_of(guard)
         self.state = state if state is not None else StreamState()
         if self._alarm is not None and self.state.cusum is None:
-            self.state.cusum = np.zeros(len(self._alarm.parts))
+            self.state.cusum = [0.0] * len(self._alarm.parts)
 
     @property
     def has_alarm(self) -> bool:
@@ -269,7 +272,7 @@ class GuardStream:
     def reset(self) -> None:
         """The stream starts again (a new episode): no previous observation, sums at 0."""
         self.state = StreamState(
-            cusum=None if self._alarm is None else np.zeros(len(self._alarm.parts))
+            cusum=None if self._alarm is None else [0.0] * len(self._alarm.parts)
         )
 
     def forget_previous(self) -> None:
@@ -297,13 +300,14 @@ class GuardStream:
         if a is None:
             return None, False
         given = {"energy": energy, "transition": transition, "observer": observer}
-        scores = np.array([np.nan if given[p] is None else given[p] for p in a.parts])
-        present = np.array([given[p] is not None for p in a.parts])
-        new = cusum_step(st.cusum, scores, a.mu, a.sigma, a.k, a.max_z)
-        st.cusum = np.where(present, new, st.cusum)
-        was = st.fired
-        st.fired = was or bool((st.cusum > a.h).any())
-        return st.fired, st.fired and not was
+        sums, fired = list(st.cusum), st.fired
+        for i, (part, mu, sigma, h, k, max_z) in enumerate(a.rows):
+            score = given[part]
+            if score is not None:  # a missing score leaves the part's sum alone
+                sums[i] = cusum_step(float(sums[i]), float(score), mu, sigma, k, max_z)
+                fired = fired or sums[i] > h
+        was, st.cusum, st.fired = st.fired, sums, fired
+        return fired, fired and not was
 
     def step(self, obs, requested: int | None = None) -> StepRecord:
         """:meth:`observe` then :meth:`act`: the whole guarded step."""
@@ -350,7 +354,7 @@ class GuardStream:
             d.energy, d.threshold, d.in_distribution, d.reason, want, executed, fallback_used,
             transition, observer, alarm, alarm_new,
             None if guard.transition is None or guard.transition.observer_gain is None
-            else st.estimate, None if st.cusum is None else tuple(st.cusum.tolist()),
+            else st.estimate, None if st.cusum is None else tuple(map(float, st.cusum)),
         )  # fmt: skip
 
 
@@ -462,7 +466,8 @@ class GuardStreams:
         if starts is not None and np.any(starts):
             self.reset(np.flatnonzero(starts))
         b = g.decide_batch(obs)
-        x = np.asarray(obs, np.float32).reshape(self.n, self._prev.shape[1])
+        with np.errstate(over="ignore"):  # float32 overflow: the decision's reason says so
+            x = np.asarray(obs, np.float32).reshape(self.n, self._prev.shape[1])
         # the transitions into obs: streams with a previous observation
         trans = np.full(self.n, np.nan)
         observer = np.full(self.n, np.nan)

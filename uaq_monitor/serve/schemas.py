@@ -16,7 +16,15 @@ import math
 from typing import Annotated, Any, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, create_model
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    create_model,
+)
 from starlette.exceptions import HTTPException
 
 from uaq_monitor.errors import ObservationError
@@ -110,7 +118,7 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
             '"estimate": [...]: the observation before this one, the action executed on it '
             "and the estimate the previous answer returned"
         )
-    action = prev["action"]
+    action = _integral(prev["action"])
     if not isinstance(action, int) or isinstance(action, bool):
         raise ObservationError(f"'previous.action' must be an integer, got {action!r}")
     alarm = prev.get("alarm", False)
@@ -118,6 +126,12 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
         raise ObservationError(f"'previous.alarm' must be true or false, got {alarm!r:.40}")
     return one, False, Previous(prev["observation"], action, prev.get("estimate"),
                                 prev.get("cusum"), alarm)  # fmt: skip
+
+
+def _integral(v: Any) -> Any:
+    """An integral JSON number written as a float (``1.0``) as the integer it is (JSON
+    Schema's "integer" admits it); anything else unchanged, for the strict check."""
+    return int(v) if type(v) is float and v.is_integer() else v
 
 
 def _observation_type(obs_shape: tuple[int, ...], description: str) -> Any:
@@ -145,7 +159,8 @@ def _request_adapter(
             __config__=_STRICT,
             observation=(_observation_type(obs_shape, "the observation before this one"), ...),
             action=(Annotated[int, Field(strict=True, ge=0, le=n_actions - 1,
-                                         description="the action executed on it")], ...),
+                                         description="the action executed on it"),
+                              BeforeValidator(_integral)], ...),
             estimate=(_observation_type(obs_shape, "the 'estimate' of the previous answer "
                       "(absent: the stream starts at 'observation')") | None, None),
             cusum=(Annotated[list[Annotated[float, Field(strict=True, ge=0)]],
