@@ -265,20 +265,11 @@ class GuardStream:
     def has_alarm(self) -> bool:
         return self._alarm is not None
 
-    @property
-    def alarm_parts(self) -> tuple[str, ...]:
-        return () if self._alarm is None else self._alarm.parts
-
     def reset(self) -> None:
         """The stream starts again (a new episode): no previous observation, sums at 0."""
         self.state = StreamState(
             cusum=None if self._alarm is None else [0.0] * len(self._alarm.parts)
         )
-
-    def forget_previous(self) -> None:
-        """The next observation does not follow the last one (the episode was cut, an action
-        was not executed): no transition is scored into it; the alarm keeps its sums."""
-        self.state.observation = self.state.action = self.state.estimate = None
 
     def _transition(self, obs) -> tuple[float | None, float | None]:
         st, monitor = self.state, self.guard.transition
