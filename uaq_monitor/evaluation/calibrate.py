@@ -207,7 +207,6 @@ def calibrate_stream_alarm(
     are the stream's own, so the alarm watches exactly what it was calibrated on. Returns
     the :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` and the played episodes."""
     from uaq_monitor.envs.rollouts import guarded_episode
-    from uaq_monitor.runtime.alarm import ShiftAlarm
     from uaq_monitor.runtime.stream import GuardStream
 
     bare = copy.copy(guard)
@@ -223,16 +222,23 @@ def calibrate_stream_alarm(
         played = [guarded_episode(stream, env, s) for s in seeds]
     finally:
         env.close()
+    return alarm_from_episodes(played, guard.transition, rate_per_1000, k), played
+
+
+def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5):
+    """The :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` of nominal episodes already played
+    by a guarded step (``GuardedEpisode``s): the parts ``monitor`` (the dynamics model, or
+    None) scores, at ``rate_per_1000``."""
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+
     energy = [ep.column("energy") for ep in played]
     # a stream's first step has no transition: the part's sum is left alone there
     trans = observer = None
-    monitor = guard.transition
     if monitor is not None:
         trans = [ep.column("transition_score")[1:] for ep in played]
         if monitor.observer_gain is not None:
             observer = [ep.column("observer_score")[1:] for ep in played]
-    alarm = ShiftAlarm.calibrate(energy, trans, rate_per_1000, k, observer_episodes=observer)
-    return alarm, played
+    return ShiftAlarm.calibrate(energy, trans, rate_per_1000, k, observer_episodes=observer)
 
 
 #: How ``uaq calibrate`` picks the threshold rule.

@@ -106,11 +106,11 @@ class CusumAlarm:
     @staticmethod
     def statistic(scores: np.ndarray, mu: float, sigma: float, k: float, max_z: float = 50.0):
         """The CUSUM path S_t of one episode's scores [T] (float64 [T])."""
-        scores = np.asarray(scores, float)
-        out = np.empty(len(scores))
+        values = np.asarray(scores, float).tolist()  # Python floats: cusum_step's scalar path
+        out = np.empty(len(values))
         s = 0.0
-        for t in range(len(scores)):
-            s = out[t] = cusum_step(s, scores[t], mu, sigma, k, max_z)
+        for t, v in enumerate(values):
+            s = out[t] = cusum_step(s, v, float(mu), float(sigma), float(k), float(max_z))
         return out
 
     @classmethod

@@ -240,6 +240,11 @@ class Guard:
             guard.transition = _load_transition(cal_dir / tm["file"], tm["sha256"])
         return guard
 
+    @property
+    def has_fallback(self) -> bool:
+        """Whether an OOD decision has something to execute: a fallback action or policy."""
+        return self.fallback_action is not None or self.fallback_policy is not None
+
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         del state["_lock"], state["_run"]

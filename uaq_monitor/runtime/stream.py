@@ -56,12 +56,26 @@ DEFAULT_ON_OOD = "report"
 def default_on_alarm(guard: Guard) -> str:
     """The default once the alarm fires: the Guard's fallback where it has one, else
     'report' (an abstaining Guard has nothing to execute instead)."""
-    has = guard.fallback_action is not None or guard.fallback_policy is not None
-    return "fallback" if has else "report"
+    return "fallback" if guard.has_fallback else "report"
 
 
 #: Reasons whose observation cannot start a transition (it did not reach the model).
 _UNREADABLE = ("non_finite_observation", "float32_overflow")
+
+
+#: The fields of ``info["uaq"]`` (:meth:`StepRecord.to_info`, :meth:`BatchStepRecord.to_info`).
+INFO_FIELDS = (
+    "energy",
+    "threshold",
+    "in_distribution",
+    "requested_action",
+    "executed_action",
+    "fallback_used",
+    "reason",
+    "transition_score",
+    "observer_score",
+    "alarm",
+)
 
 
 def _finite_or_none(v: float | None) -> float | None:
@@ -94,19 +108,8 @@ class StepRecord(NamedTuple):
     cusum: tuple[float, ...] | None
 
     def to_info(self) -> dict[str, Any]:
-        """``info["uaq"]`` of the wrappers."""
-        return {
-            "energy": self.energy,
-            "threshold": self.threshold,
-            "in_distribution": self.in_distribution,
-            "requested_action": self.requested_action,
-            "executed_action": self.executed_action,
-            "fallback_used": self.fallback_used,
-            "reason": self.reason,
-            "transition_score": self.transition_score,
-            "observer_score": self.observer_score,
-            "alarm": self.alarm,
-        }
+        """``info["uaq"]`` of the wrappers: the :data:`INFO_FIELDS`."""
+        return {k: getattr(self, k) for k in INFO_FIELDS}
 
     def to_json(self, transitions: bool = True) -> dict[str, Any]:
         """A ``/v1/act`` decision: JSON values, non-finite numbers as null. The stream's
@@ -156,7 +159,7 @@ def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | Non
     if on_ood == "noop" and (noop_action is None or not 0 <= int(noop_action) < n):
         raise ConfigError(f"on_ood='noop' needs noop_action in 0..{n - 1}, got {noop_action!r}")
     needs = [m for m, v in (("on_ood", on_ood), ("on_alarm", on_alarm)) if v == "fallback"]
-    if needs and guard.fallback_action is None and guard.fallback_policy is None:
+    if needs and not guard.has_fallback:
         raise ConfigError(
             f"{needs[0]}='fallback' needs a Guard with a fallback_action or fallback_policy "
             f"(Guard.load(..., fallback_policy=...)); or {needs[0]}='report' (shadow mode)"
@@ -183,10 +186,10 @@ class _Alarm:
 
     def __init__(self, alarm: ShiftAlarm) -> None:
         self.parts = alarm.part_names
-        self.mu, self.sigma, self.h, self.k, self.max_z = alarm.params()
+        params = alarm.params()
+        self.mu, self.sigma, self.h, self.k, self.max_z = params
         #: per part, (name, mu, sigma, h, k, max_z) as Python floats: one stream's update
-        self.rows = [(p, *map(float, col)) for p, col in
-                     zip(self.parts, alarm.params().T, strict=True)]  # fmt: skip
+        self.rows = [(p, *col) for p, col in zip(self.parts, params.T.tolist(), strict=True)]
 
 
 def _alarm_of(guard: Guard) -> _Alarm | None:
@@ -275,16 +278,9 @@ class GuardStream:
         st, monitor = self.state, self.guard.transition
         if monitor is None or st.observation is None:
             return None, None
-        x = np.asarray(st.observation, np.float32).reshape(1, -1)
-        y = np.asarray(obs, np.float32).reshape(1, -1)
-        observer = monitor.observer_gain is not None
-        if not (np.isfinite(x).all() and np.isfinite(y).all()):
-            st.estimate = None
-            return math.nan, (math.nan if observer else None)
-        est = None if st.estimate is None else np.asarray(st.estimate, np.float32).reshape(1, -1)
-        one, obs_score, new = monitor.step_batch(est, x, [int(st.action)], y)
-        st.estimate = None if new is None else new[0]
-        return float(one[0]), (None if obs_score is None else float(obs_score[0]))
+        one, obs_score, st.estimate = monitor.step_one(st.estimate, st.observation, st.action,
+                                                       obs)  # fmt: skip
+        return one, obs_score
 
     def _update_alarm(self, energy: float, transition, observer) -> tuple[bool | None, bool]:
         a, st = self._alarm, self.state
@@ -368,7 +364,7 @@ class BatchStepRecord(NamedTuple):
     def to_info(self) -> dict[str, Any]:
         """``infos["uaq"]`` of the vector wrapper: the fields of :meth:`StepRecord.to_info`,
         each an array over the sub-envs."""
-        return {k: getattr(self, k) for k in StepRecord(*[None] * 13).to_info()}
+        return {k: getattr(self, k) for k in INFO_FIELDS}
 
     def to_json(self) -> list[dict[str, Any]]:
         """The rows as ``/v1/act`` decisions of a batch (independent observations: no stream

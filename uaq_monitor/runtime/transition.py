@@ -120,6 +120,22 @@ class TransitionMonitor:
         b = len(x)
         return one[:b].astype(np.float64), obs_score[b:].astype(np.float64), mean[b:]
 
+    def step_one(self, estimate, obs, action: int, next_obs):
+        """One stream's transition ``obs --action--> next_obs``: ``(transition_score,
+        observer_score, estimate')`` from the observer's ``estimate`` of ``obs`` (None: the
+        stream starts here). A non-finite observation gives NaN scores and no estimate (the
+        observer restarts at the next finite one); the observer's parts are None for a
+        schema 1 model."""
+        x = np.asarray(obs, np.float32).reshape(1, -1)
+        y = np.asarray(next_obs, np.float32).reshape(1, -1)
+        observer = self.observer_gain is not None
+        if not (np.isfinite(x).all() and np.isfinite(y).all()):
+            return float("nan"), (float("nan") if observer else None), None
+        est = None if estimate is None else np.asarray(estimate, np.float32).reshape(1, -1)
+        one, obs_score, new = self.step_batch(est, x, [int(action)], y)
+        return (float(one[0]), None if obs_score is None else float(obs_score[0]),
+                None if new is None else new[0])  # fmt: skip
+
     def episode_scores(self, obs, actions, next_obs) -> tuple[np.ndarray, np.ndarray | None]:
         """The one-step and the observer scores float64 [T] along one run of T consecutive
         transitions (an episode); the observer's are None for a schema 1 model."""
@@ -155,13 +171,6 @@ class TransitionTrack:
         self.estimate = None
 
     def update(self, obs, action: int, next_obs) -> tuple[float, float | None]:
-        x = np.asarray(obs, np.float32).reshape(1, -1)
-        y = np.asarray(next_obs, np.float32).reshape(1, -1)
-        observer = self.monitor.observer_gain is not None
-        if not (np.isfinite(x).all() and np.isfinite(y).all()):
-            self.estimate = None
-            return float("nan"), (float("nan") if observer else None)
-        est = None if self.estimate is None else self.estimate[None]
-        one, obs_score, new = self.monitor.step_batch(est, x, [int(action)], y)
-        self.estimate = None if new is None else new[0]
-        return float(one[0]), (None if obs_score is None else float(obs_score[0]))
+        one, obs_score, self.estimate = self.monitor.step_one(self.estimate, obs, action,
+                                                              next_obs)  # fmt: skip
+        return one, obs_score

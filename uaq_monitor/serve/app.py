@@ -116,7 +116,8 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         ref = _model_ref(guard).model_dump()
         tail = f', "threshold": {json.dumps(guard.threshold)}, "model": {json.dumps(ref)}}}'
         a, batch = guard.artifact, settings.max_batch
-        parts = len(guard.new_alarm().part_names) if guard.new_alarm() is not None else 0
+        alarm = guard.new_alarm()
+        parts = 0 if alarm is None else len(alarm.part_names)
         n_actions = a.n_actions if guard.transition is not None or parts else None
         parsers = {"/v1/act": S.ActParser(a.obs_shape, batch, n_actions, act=True,
                                           n_parts=parts),

@@ -52,9 +52,8 @@ def _stream_mode(mode: str | None, allowed: tuple[str, ...], what: str) -> str |
     return "abstain" if mode == "terminate" else mode
 
 
-def _warn_mismatch(guard: Guard, on_ood: str) -> None:
-    stream_mode = _stream_mode(on_ood, ON_OOD, "on_ood")
-    message = deployment_mismatch(guard, stream_mode)
+def _warn_mismatch(stream) -> None:
+    message = deployment_mismatch(stream.guard, stream.on_ood)
     if message is not None:
         warnings.warn(message, UserWarning, stacklevel=3)
 
@@ -113,7 +112,7 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             noop_action=noop_action,
             metrics=metrics,
         )
-        _warn_mismatch(guard, on_ood)
+        _warn_mismatch(self.stream)
         gym.utils.RecordConstructorArgs.__init__(
             self, guard=guard, on_ood=on_ood, noop_action=noop_action, on_alarm=on_alarm
         )
@@ -188,7 +187,7 @@ class GuardedPolicy:
             noop_action=noop_action,
             metrics=metrics,
         )
-        _warn_mismatch(guard, on_ood)
+        _warn_mismatch(self.stream)
         self.guard = guard
         self.policy = policy
         self.on_ood = on_ood
@@ -256,7 +255,7 @@ class GuardedVectorEnv(gym.vector.VectorWrapper):
             noop_action=noop_action,
             metrics=metrics,
         )
-        _warn_mismatch(guard, on_ood)
+        _warn_mismatch(self.streams)
         self.guard = guard
         self.on_ood = on_ood
         self.on_alarm = on_alarm
