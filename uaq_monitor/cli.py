@@ -92,7 +92,7 @@ def train(
             sensor_fault_report,
         )
         from uaq_monitor.train import train as run_training
-        from uaq_monitor.train.config import preset
+        from uaq_monitor.train.config import preset, preset_source
     except DependencyNotInstalled as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
@@ -109,6 +109,11 @@ def train(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     out_dir = out or Path("runs") / f"{algo}-{env.replace('/', '_')}-s{seed}"
+    typer.echo(
+        f"hyperparameters: {preset_source(env)}"
+        + (f"; --set {', '.join(sorted(overrides))}" if overrides else ""),
+        err=True,
+    )
     try:
         result = run_training(config, out_dir, progress=progress, resume=resume)
     except UAQError as exc:
@@ -304,8 +309,19 @@ def calibrate(
         float, typer.Option(help="the alarm's false alarms per 1,000 nominal steps")
     ] = 0.1,
     alarm_episodes: Annotated[
-        int, typer.Option(help="nominal episodes for the alarm (its rate's precision)")
-    ] = 300,
+        int | None,
+        typer.Option(
+            help="nominal episodes for the alarm (default: as many as --alarm-rate "
+            "needs to be resolved, 100 to 3000)"
+        ),
+    ] = None,
+    check_episodes: Annotated[
+        int,
+        typer.Option(
+            help="fresh nominal episodes to check the alarm's realised false alarms "
+            "on (0: no check)"
+        ),
+    ] = 100,
     transition_model: Annotated[
         Path | None,
         typer.Option(help="dynamics model ONNX for the alarm (default: fit one, extra train)"),
@@ -348,6 +364,7 @@ def calibrate(
                 artifact, env, episodes=alarm_episodes, seed=seed, rate_per_1000=alarm_rate,
                 out=out, calibration=cal, transition_model=transition_model, on_ood=on_ood,
                 fallback_action=fallback_action, noop_action=noop_action,
+                check_episodes=check_episodes,
             )  # fmt: skip
         cal.save(out)
     except (UAQError, OSError) as exc:
@@ -372,6 +389,20 @@ def calibrate(
         typer.echo(f"shift alarm: CUSUM on {watches}, calibrated on {a['episodes']} nominal "
                    f"episodes for {a['rate_per_1000']} false alarms per 1,000 steps, played "
                    f"as deployed with on_ood={a['deployment']['on_ood']}")  # fmt: skip
+        if a.get("check"):
+            c = a["check"]
+            lo, hi = c["interval_per_1000"]
+            verdict = (
+                "holds"
+                if c["per_1000"] <= c["asked_per_1000"]
+                else (
+                    "within its interval" if lo <= c["asked_per_1000"] else "ABOVE the asked rate"
+                )
+            )
+            typer.echo(f"shift alarm check on {c['episodes']} fresh nominal episodes "
+                       f"({c['steps']} steps): {c['alarmed']} alarmed, {c['per_1000']:.3f} false "
+                       f"alarms per 1,000 steps (95% interval {lo:.3f} to {hi:.3f}; asked "
+                       f"{c['asked_per_1000']}): {verdict}")  # fmt: skip
     if cal.heldout:
         typer.echo(f"held-out TPR: {cal.heldout['realised_tpr']:.4f} on {cal.heldout['n']} states")
     if cal.ood:

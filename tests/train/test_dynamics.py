@@ -106,7 +106,7 @@ def test_the_observer_catches_a_slow_change_that_sensor_noise_hides_from_one_ste
     with torch.no_grad():
         for t in range(3):
             blend = est + record["observer_gain"] * (x[t] - est)
-            mean, _, _, want = model(torch.from_numpy(blend[None]), torch.tensor([a[t]]),
+            mean, _, _, want, _ = model(torch.from_numpy(blend[None]), torch.tensor([a[t]]),
                                      torch.from_numpy(y[t : t + 1]))  # fmt: skip
             est = mean[0].numpy()
             assert obs_n[t] == pytest.approx(float(want[0]), rel=1e-4, abs=1e-5)

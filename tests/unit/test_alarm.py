@@ -86,14 +86,24 @@ def test_shift_alarm_spends_the_budget_on_the_union_of_its_parts_and_reads_older
         return [[rng.normal(0, 1, 300) for _ in range(n)] for _ in range(3)]
 
     cal, fresh = nominal(200), nominal(200)
+    lower = ("energy", "transition", "observer")
+
+    def scores(c):
+        return dict(zip(("energy", "transition", "observer"), c, strict=False))
+
     # 0.3 per 1,000 steps of 300-step episodes: 9% of episodes, 18 of 200, may alarm
-    three = ShiftAlarm.calibrate(cal[0], cal[1], 0.3, observer_episodes=cal[2])
+    three = ShiftAlarm.calibrate(scores(cal), 0.3, parts=lower)
+    assert three.part_names == lower
     assert 14 <= _fires(three, cal) <= 18
     assert 0.04 <= _fires(three, fresh) / 200 <= 0.15
+    # every part the scores support: the transition score's upper side too, same budget
+    four = ShiftAlarm.calibrate(scores(cal), 0.3)
+    assert four.part_names == (*lower, "transition_upper")
+    assert four.transition_upper.side == "upper"
     # one score watched three times: the union is one part, and gets the whole budget
-    same = ShiftAlarm.calibrate(cal[0], cal[0], 0.3, observer_episodes=cal[0])
+    same = ShiftAlarm.calibrate(scores([cal[0]] * 3), 0.3, parts=lower)
     assert same.energy.h == same.transition.h == CusumAlarm.calibrate(cal[0], 0.3).h
-    two = ShiftAlarm.calibrate(cal[0], cal[1], 0.3)
+    two = ShiftAlarm.calibrate(scores(cal[:2]), 0.3, parts=lower)
     assert two.observer is None and 14 <= _fires(two, cal[:2]) <= 18
     # any part fires the alarm; a part whose score is None (no transition yet) waits
     a = ShiftAlarm.from_dict(three.to_dict())
@@ -102,9 +112,13 @@ def test_shift_alarm_spends_the_budget_on_the_union_of_its_parts_and_reads_older
     assert a.update(0.0, 0.0, -1e9) and a.observer.fired and not a.transition.fired
     a.reset()
     assert not a.fired
-    # a record written before the observer existed loads without it
-    old = {"energy": three.energy.to_dict(), "transition": three.transition.to_dict()}
+    # a record written before the observer (and the sides) existed loads without them
+    old = {k: three.energy.to_dict() if k == "energy" else three.transition.to_dict()
+           for k in ("energy", "transition")}  # fmt: skip
+    for v in old.values():
+        v.pop("side")
     assert ShiftAlarm.from_dict(old).observer is None
+    assert ShiftAlarm.from_dict(old).transition.side == "lower"
     with pytest.raises(ValueError, match="malformed alarm settings"):
         ShiftAlarm.from_dict({"transition": None})
 

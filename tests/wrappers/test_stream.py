@@ -104,13 +104,14 @@ def test_a_stateless_client_of_v1_act_gets_the_same_records(guard):
             assert d["reason"] == want.reason and d["alarm"] == want.alarm
             assert d["energy"] == pytest.approx(want.energy, rel=1e-6)
             assert d["action"] == want.executed_action == want.requested_action  # shadow
-            for k in ("transition_score", "observer_score"):
+            for k in ("transition_score", "observer_score", "whiteness"):
                 v = getattr(want, k)
                 assert (d[k] is None) == (v is None) and (v is None or d[k] == pytest.approx(v))
             previous = {
                 "observation": obs.tolist(),
                 "action": d["action"],
                 "estimate": d["estimate"],
+                "innovation": d["innovation"],
                 "cusum": d["cusum"],
                 "alarm": d["alarm"],
             }

@@ -24,6 +24,9 @@ def register_envs() -> None:
             max_episode_steps=50,
             reward_threshold=1.0,  # every episode ends at an end of the chain with reward 1
         )
+    from uaq_monitor.envs import peers
+
+    peers.register()
 
 
 def is_atari(env_id: str) -> bool:

@@ -74,11 +74,28 @@ def rollout_states(
 
 
 #: Nominal episodes of the alarm calibration start at seed + ALARM_SEED_OFFSET, those of the
-#: dynamics fit at seed + FIT_SEED_OFFSET: apart from the threshold's episodes.
+#: dynamics fit at seed + FIT_SEED_OFFSET, the fresh check's at seed + CHECK_SEED_OFFSET:
+#: apart from the threshold's episodes and from each other.
 ALARM_SEED_OFFSET = 10_000
 FIT_SEED_OFFSET = 20_000
+CHECK_SEED_OFFSET = 30_000
 #: Share of random actions in the dynamics fit's episodes (coverage of the transitions).
 FIT_EPSILON = 0.1
+#: The alarm's nominal episodes when their number follows from the asked rate: at least
+#: MIN_ALARM_EPISODES, and enough that about RESOLVE_EPISODES of them lie above the
+#: threshold (p * m >= RESOLVE_EPISODES: the threshold is then an inner order statistic of
+#: the maxima, not their largest), at most MAX_ALARM_EPISODES (a warning says when that
+#: binds).
+MIN_ALARM_EPISODES = 100
+RESOLVE_EPISODES = 3
+MAX_ALARM_EPISODES = 3000
+
+
+def alarm_episodes_needed(rate_per_1000: float, mean_length: float) -> int:
+    """Nominal episodes that resolve ``rate_per_1000`` false alarms per 1,000 steps on
+    episodes of ``mean_length`` steps (see :data:`RESOLVE_EPISODES`), uncapped."""
+    share = rate_per_1000 * mean_length / 1000.0
+    return max(MIN_ALARM_EPISODES, math.ceil(RESOLVE_EPISODES / max(share, 1e-12)))
 
 
 def dynamics_path(calibration_path: str | Path) -> Path:
@@ -97,7 +114,7 @@ def calibrate_alarm(
     artifact: ModelArtifact,
     env_id: str,
     *,
-    episodes: int,
+    episodes: int | None,
     seed: int,
     rate_per_1000: float,
     out: str | Path,
@@ -108,17 +125,25 @@ def calibrate_alarm(
     fallback_action: int | None = None,
     fallback_policy=None,
     noop_action: int | None = None,
+    check_episodes: int = 100,
 ) -> tuple[dict[str, Any], list[str]]:
     """Calibrate the episode-level shift alarm (:class:`~uaq_monitor.runtime.alarm.ShiftAlarm`)
-    on ``episodes`` nominal episodes of ``env_id`` for ``rate_per_1000`` false alarms per
-    1,000 steps, played the way deployment plays them: each step is the guarded step
+    on nominal episodes of ``env_id`` for ``rate_per_1000`` false alarms per 1,000 steps,
+    played the way deployment plays them: each step is the guarded step
     (:class:`~uaq_monitor.runtime.stream.GuardStream`) with ``calibration``'s threshold and
     bounds, the deployment's ``on_ood`` ('report': the policy's actions; 'fallback' / 'noop'
     ... as the wrappers) and its fallback; the scores the alarm is calibrated on are the
     stream's own. Until the alarm fires its own setting does not change what is executed, so
     the rate holds for the deployment that uses this ``on_ood``.
 
-    The transition part needs a dynamics model: ``transition_model`` (an ONNX file from
+    ``episodes``: how many nominal episodes; None: as many as the rate needs
+    (:func:`alarm_episodes_needed` on the mean length of the first
+    :data:`MIN_ALARM_EPISODES`, at most :data:`MAX_ALARM_EPISODES`). Then
+    ``check_episodes`` fresh nominal episodes (other seeds) are played with the calibrated
+    alarm: the realised false alarms per 1,000 steps, with a 95% interval, go into the
+    record's ``check`` (0: no check).
+
+    The transition parts need a dynamics model: ``transition_model`` (an ONNX file from
     :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal episodes
     with 10% random actions (extra ``train``) and written to :func:`dynamics_path` of
     ``out`` (the calibration file). Without either (torch missing) the alarm watches the
@@ -132,10 +157,12 @@ def calibrate_alarm(
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.transition import TransitionMonitor
 
-    if episodes < 2:
+    if episodes is not None and episodes < 2:
         raise CalibrationError(f"the alarm needs at least 2 nominal episodes, got {episodes}")
     if not rate_per_1000 > 0:
         raise CalibrationError(f"--alarm-rate must be > 0, got {rate_per_1000}")
+    if check_episodes < 0:
+        raise CalibrationError(f"--check-episodes must be >= 0, got {check_episodes}")
     if calibration is None:
         raise CalibrationError("the alarm is calibrated after the threshold: give calibration=")
     notes: list[str] = []
@@ -158,7 +185,8 @@ def calibrate_alarm(
             transition_model = dynamics_path(out)
             export_dynamics(model, transition_model, env_id=env_id, fit=record)
             notes.append(f"wrote {transition_model} (dynamics model, {record['n_transitions']} "
-                         "nominal transitions)")  # fmt: skip
+                         f"nominal transitions, observer gain "
+                         f"{record['observer_gain']})")  # fmt: skip
     if transition_model is not None:
         monitor = TransitionMonitor.load(transition_model)
     has_fallback = fallback_action is not None or fallback_policy is not None
@@ -167,17 +195,38 @@ def calibrate_alarm(
                   on_ood="fallback" if has_fallback else "abstain",
                   fallback_action=fallback_action, fallback_policy=fallback_policy)  # fmt: skip
     guard.transition = monitor
-    seeds = [seed + ALARM_SEED_OFFSET + i for i in range(episodes)]
-    alarm, played = calibrate_stream_alarm(guard, lambda: make_env(env_id), seeds,
+    first = seed + ALARM_SEED_OFFSET
+    pilot = list(range(first, first + (episodes or MIN_ALARM_EPISODES)))
+    alarm, played = calibrate_stream_alarm(guard, lambda: make_env(env_id), pilot,
                                            rate_per_1000, on_ood=on_ood,
-                                           noop_action=noop_action)  # fmt: skip
-    share = rate_per_1000 * np.mean([ep.length for ep in played]) / 1000.0
-    if share * (episodes + 1) < 1.0:
+                                           noop_action=noop_action, notes=notes)  # fmt: skip
+    if episodes is None:
+        mean_len = float(np.mean([ep.length for ep in played]))
+        needed = alarm_episodes_needed(rate_per_1000, mean_len)
+        want = min(needed, MAX_ALARM_EPISODES)
+        if want > len(played):
+            more = list(range(first + len(played), first + want))
+            played += play_nominal(guard, lambda: make_env(env_id), more, on_ood=on_ood,
+                                   noop_action=noop_action)  # fmt: skip
+            alarm = alarm_from_episodes(played, monitor, rate_per_1000, notes=notes)
+        if needed > MAX_ALARM_EPISODES:
+            notes.append(
+                f"warning: {rate_per_1000} false alarms per 1,000 steps on {mean_len:.0f}-step "
+                f"episodes needs {needed} nominal episodes to resolve; calibrated on "
+                f"{MAX_ALARM_EPISODES}, so the realised rate may be up to about 1 in "
+                f"{MAX_ALARM_EPISODES + 1} episodes; ask for a larger --alarm-rate or give "
+                f"--alarm-episodes {needed}"
+            )
+    n_played = len(played)
+    mean_len = float(np.mean([ep.length for ep in played]))
+    share = rate_per_1000 * mean_len / 1000.0
+    if episodes is not None and share * (n_played + 1) < 1.0:
         notes.append(
             f"warning: {rate_per_1000} false alarms per 1,000 steps is {share:.2%} of these "
-            f"episodes, finer than {episodes} episodes resolve: the alarm's threshold is their "
-            f"largest sum and it may alarm on about 1 in {episodes + 1} nominal episodes; "
-            f"calibrate on --alarm-episodes {math.ceil(1.0 / share)} or more"
+            f"episodes, finer than {n_played} episodes resolve: the alarm's threshold is their "
+            f"largest sum and it may alarm on about 1 in {n_played + 1} nominal episodes; "
+            f"calibrate on --alarm-episodes {alarm_episodes_needed(rate_per_1000, mean_len)} "
+            "or more (or leave it out: as many as the rate needs)"
         )
     tm = None
     if monitor is not None:
@@ -191,54 +240,94 @@ def calibrate_alarm(
                   "fallback_policy": None if fallback_policy is None else getattr(
                       fallback_policy, "__qualname__", repr(fallback_policy))}  # fmt: skip
     record = {"settings": alarm.to_dict(), "rate_per_1000": float(rate_per_1000),
-              "episodes": episodes, "seeds": seeds, "transition_model": tm,
-              "deployment": deployment,
+              "episodes": n_played, "seeds": [first, first + n_played - 1],
+              "transition_model": tm, "deployment": deployment,
               "mean_return": float(np.mean([ep.ret for ep in played]))}  # fmt: skip
+    if check_episodes:
+        check_seeds = list(range(seed + CHECK_SEED_OFFSET, seed + CHECK_SEED_OFFSET
+                                 + check_episodes))  # fmt: skip
+        checked = dataclasses.replace(calibration, alarm=record)
+        g = copy.copy(guard)
+        g.calibration = checked
+        g.__dict__.pop("_stream_alarm", None)
+        fresh = play_nominal(g, lambda: make_env(env_id), check_seeds, on_ood=on_ood,
+                             noop_action=noop_action)  # fmt: skip
+        record["check"] = false_alarm_check(fresh, rate_per_1000, check_seeds)
     return record, notes
+
+
+def false_alarm_check(played, rate_per_1000: float, seeds: list[int]) -> dict[str, Any]:
+    """The realised false alarms of an alarm on nominal episodes it was not calibrated on
+    (``GuardedEpisode``s played with it): per 1,000 steps, with a 95% Clopper-Pearson
+    interval on the share of episodes that alarmed (at most once each: it latches), scaled
+    by the mean episode length."""
+    from scipy.stats import binomtest
+
+    fired = sum(ep.first_alarm() is not None for ep in played)
+    steps = sum(ep.length for ep in played)
+    per = 1000.0 * len(played) / steps  # episodes per 1,000 steps
+    ci = binomtest(fired, len(played)).proportion_ci(0.95)
+    return {"episodes": len(played), "seeds": [seeds[0], seeds[-1]], "steps": int(steps),
+            "alarmed": int(fired), "per_1000": 1000.0 * fired / steps,
+            "interval_per_1000": [float(ci.low * per), float(ci.high * per)],
+            "asked_per_1000": float(rate_per_1000)}  # fmt: skip
+
+
+def play_nominal(guard, make_env, seeds: list[int], *, on_ood: str = "report",
+                 noop_action: int | None = None) -> list:  # fmt: skip
+    """Nominal episodes of ``make_env()`` (one per seed) played by ``guard``'s guarded step
+    with the deployment's ``on_ood`` and the alarm only reported (``GuardedEpisode``s)."""
+    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.runtime.stream import GuardStream
+
+    try:
+        stream = GuardStream(guard, on_ood=on_ood, on_alarm="report", noop_action=noop_action)
+    except ConfigError as exc:
+        raise CalibrationError(f"the deployment to calibrate for: {exc}") from exc
+    env = make_env()
+    try:
+        return [guarded_episode(stream, env, s) for s in seeds]
+    finally:
+        env.close()
 
 
 def calibrate_stream_alarm(
     guard, make_env, seeds: list[int], rate_per_1000: float, *, on_ood: str = "report",
-    noop_action: int | None = None, k: float = 0.5,
+    noop_action: int | None = None, k: float = 0.5, notes: list[str] | None = None,
 ):  # fmt: skip
     """The shift alarm of ``guard`` (its threshold, bounds and dynamics model; any alarm it
     has is ignored) calibrated for ``rate_per_1000`` on nominal episodes of ``make_env()``
     (one per seed) played by the guarded step with the deployment's ``on_ood``. The scores
     are the stream's own, so the alarm watches exactly what it was calibrated on. Returns
     the :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` and the played episodes."""
-    from uaq_monitor.envs.rollouts import guarded_episode
-    from uaq_monitor.runtime.stream import GuardStream
-
     bare = copy.copy(guard)
     if guard.calibration is not None:
         bare.calibration = dataclasses.replace(guard.calibration, alarm=None)
     bare.__dict__.pop("_stream_alarm", None)
-    try:
-        stream = GuardStream(bare, on_ood=on_ood, on_alarm="report", noop_action=noop_action)
-    except ConfigError as exc:
-        raise CalibrationError(f"the deployment to calibrate for: {exc}") from exc
-    env = make_env()
-    try:
-        played = [guarded_episode(stream, env, s) for s in seeds]
-    finally:
-        env.close()
-    return alarm_from_episodes(played, guard.transition, rate_per_1000, k), played
+    played = play_nominal(bare, make_env, seeds, on_ood=on_ood, noop_action=noop_action)
+    return alarm_from_episodes(played, guard.transition, rate_per_1000, k, notes), played
 
 
-def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5):
+def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
+                        notes: list[str] | None = None):  # fmt: skip
     """The :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` of nominal episodes already played
     by a guarded step (``GuardedEpisode``s): the parts ``monitor`` (the dynamics model, or
-    None) scores, at ``rate_per_1000``."""
+    None) scores, at ``rate_per_1000``; a part left out is said in ``notes``."""
     from uaq_monitor.runtime.alarm import ShiftAlarm
 
-    energy = [ep.column("energy") for ep in played]
-    # a stream's first step has no transition: the part's sum is left alone there
-    trans = observer = None
+    def present(field: str) -> list[np.ndarray]:
+        # a missing score (a stream's first steps) leaves the part's sum alone: not a score
+        return [np.array([v for r in ep.records if (v := getattr(r, field)) is not None],
+                         float) for ep in played]  # fmt: skip
+
+    episodes = {"energy": [ep.column("energy") for ep in played]}
     if monitor is not None:
-        trans = [ep.column("transition_score")[1:] for ep in played]
+        episodes["transition"] = present("transition_score")
         if monitor.observer_gain is not None:
-            observer = [ep.column("observer_score")[1:] for ep in played]
-    return ShiftAlarm.calibrate(energy, trans, rate_per_1000, k, observer_episodes=observer)
+            episodes["observer"] = present("observer_score")
+        if monitor.has_innovation:
+            episodes["whiteness"] = present("whiteness")
+    return ShiftAlarm.calibrate(episodes, rate_per_1000, k, notes=notes)
 
 
 #: How ``uaq calibrate`` picks the threshold rule.

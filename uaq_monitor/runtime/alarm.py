@@ -69,43 +69,61 @@ class WindowAlarm:
         return self._n >= self.min_ood
 
 
+#: The sides of a CUSUM: 'lower' alarms when the score runs below its nominal level (the
+#: energy, the residual scores: higher = nominal), 'upper' when it runs above.
+SIDES = ("lower", "upper")
+
+
 class CusumAlarm:
-    """``update(score) -> alarm``: a one-sided CUSUM (Page, 1954) on a score that is higher
-    for in-distribution (energy, transition score), latched once it fires:
+    """``update(score) -> alarm``: a one-sided CUSUM (Page, 1954), latched once it fires:
 
         z_t = (mu - score_t) / sigma,   S_t = max(0, S_{t-1} + z_t - k),   alarm: S_t > h
 
-    ``mu`` and ``sigma`` standardise the nominal score (its median and a robust scale); ``k``
-    is the drift allowed per step, in nominal scales; ``h`` is calibrated by
-    :meth:`calibrate` for a false-alarm rate on nominal episodes. A non-finite score counts
-    as ``z = max_z`` (the largest step, so a NaN cannot hide a shift or reset the sum).
+    on the ``'lower'`` side (a score that is higher for in-distribution, running low: the
+    energy, the transition score); ``'upper'`` flips the sign, ``z_t = (score_t - mu) /
+    sigma`` (a residual that is too small, a correlation that runs high). ``mu`` and
+    ``sigma`` standardise the nominal score (its median and a robust scale); ``k`` is the
+    drift allowed per step, in nominal scales; ``h`` is calibrated by :meth:`calibrate` for
+    a false-alarm rate on nominal episodes. A non-finite score counts as ``z = max_z`` (the
+    largest step, so a NaN cannot hide a shift or reset the sum).
     """
 
-    def __init__(self, mu: float, sigma: float, h: float, k: float = 0.5, max_z: float = 50.0):
+    def __init__(self, mu: float, sigma: float, h: float, k: float = 0.5, max_z: float = 50.0,
+                 side: str = "lower"):  # fmt: skip
         if not (np.isfinite(mu) and np.isfinite(sigma) and sigma > 0):
             raise ValueError(f"need a finite mu and sigma > 0, got mu={mu}, sigma={sigma}")
         if not (np.isfinite(h) and h > 0 and k >= 0 and max_z > 0):
             raise ValueError(f"need h > 0, k >= 0, max_z > 0; got h={h}, k={k}, max_z={max_z}")
+        if side not in SIDES:
+            raise ValueError(f"side must be one of {SIDES}, got {side!r}")
         self.mu, self.sigma, self.h, self.k, self.max_z = (
             float(mu), float(sigma), float(h), float(k), float(max_z))  # fmt: skip
+        self.side = side
         self.s = 0.0
         self.fired = False
+
+    @property
+    def signed_sigma(self) -> float:
+        """sigma with the side's sign: what :func:`cusum_step` takes (``(mu - score) /
+        -sigma`` is the upper side's step)."""
+        return self.sigma if self.side == "lower" else -self.sigma
 
     def reset(self) -> None:
         self.s, self.fired = 0.0, False
 
     def update(self, score: float) -> bool:
-        self.s = float(cusum_step(self.s, score, self.mu, self.sigma, self.k, self.max_z))
+        self.s = float(cusum_step(self.s, score, self.mu, self.signed_sigma, self.k, self.max_z))
         self.fired = self.fired or self.s > self.h
         return self.fired
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, float | str]:
         return {"mu": self.mu, "sigma": self.sigma, "h": self.h, "k": self.k,
-                "max_z": self.max_z}  # fmt: skip
+                "max_z": self.max_z, "side": self.side}  # fmt: skip
 
     @staticmethod
     def statistic(scores: np.ndarray, mu: float, sigma: float, k: float, max_z: float = 50.0):
-        """The CUSUM path S_t of one episode's scores [T] (float64 [T])."""
+        """The CUSUM path S_t of one episode's scores [T] (float64 [T]); ``sigma`` signed as
+        :attr:`signed_sigma`."""
         values = np.asarray(scores, float).tolist()  # Python floats: cusum_step's scalar path
         out = np.empty(len(values))
         s = 0.0
@@ -115,8 +133,9 @@ class CusumAlarm:
 
     @classmethod
     def calibrate(
-        cls, episodes: list[np.ndarray], rate_per_1000: float, k: float = 0.5
-    ) -> CusumAlarm:
+        cls, episodes: list[np.ndarray], rate_per_1000: float, k: float = 0.5,
+        side: str = "lower",
+    ) -> CusumAlarm:  # fmt: skip
         """Fit ``mu``, ``sigma`` and ``h`` on nominal episodes (each an array of scores).
 
         The alarm latches, so a nominal episode false-alarms at most once: ``h`` is the
@@ -125,15 +144,16 @@ class CusumAlarm:
         episodes allowed to alarm, by :func:`upper_rank` (a fresh episode exceeds ``h`` with
         probability at most p). Ask for p >= 1 / (len(episodes) + 1).
         """
-        mu, sigma, maxima = cls.nominal_maxima(episodes, k)
+        mu, sigma, maxima = cls.nominal_maxima(episodes, k, side)
         lengths = [len(e) for e in episodes if len(e)]
         p = float(np.clip(rate_per_1000 * np.mean(lengths) / 1000.0, 0.0, 1.0))
-        return cls(mu, sigma, max(upper_rank(maxima, p), 1e-9), k)
+        return cls(mu, sigma, max(upper_rank(maxima, p), 1e-9), k, side=side)
 
     @classmethod
-    def nominal_maxima(cls, episodes: list[np.ndarray], k: float = 0.5):
+    def nominal_maxima(cls, episodes: list[np.ndarray], k: float = 0.5, side: str = "lower"):
         """``(mu, sigma, maxima [m])``: the nominal score's median and robust scale, and the
-        maximum of S over each of the m non-empty episodes."""
+        maximum of S over each of the m non-empty episodes. Raises ValueError where the
+        episodes hold no finite score, or no spread to scale it by."""
         eps = [np.asarray(e, float) for e in episodes if len(e)]
         if len(eps) < 2:
             raise ValueError(f"need at least 2 nominal episodes, got {len(eps)}")
@@ -142,37 +162,68 @@ class CusumAlarm:
         if allv.size == 0:
             raise ValueError("the nominal episodes hold no finite score")
         mu = float(np.median(allv))
-        sigma = float(1.4826 * np.median(np.abs(allv - mu))) or float(allv.std()) or 1.0
-        return mu, sigma, np.array([cls.statistic(e, mu, sigma, k).max() for e in eps])
+        sigma = float(1.4826 * np.median(np.abs(allv - mu))) or float(allv.std())
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise ValueError("the nominal score does not vary: there is no scale to watch it on")
+        signed = sigma if side == "lower" else -sigma
+        return mu, sigma, np.array([cls.statistic(e, mu, signed, k).max() for e in eps])
+
+
+#: The parts a shift alarm can have, in this order: name -> (the score it watches, the side
+#: that alarms). Scores: ``energy`` (every step), ``transition`` and ``observer`` (the
+#: dynamics model's one-step and observer scores), ``whiteness`` (the lag-1 correlation of
+#: its innovations, :func:`~uaq_monitor.runtime.transition.whiteness`). The energy and the
+#: residual scores alarm low (a state or a transition unlike nominal); the one-step score
+#: also alarms high (residuals persistently *smaller* than nominal: autocorrelated
+#: observation noise, a frozen sensor), and the whiteness on both sides (the innovations'
+#: correlation changed: DEXTER's anomalies keep the variance and change the correlation).
+PARTS: dict[str, tuple[str, str]] = {
+    "energy": ("energy", "lower"),
+    "transition": ("transition", "lower"),
+    "observer": ("observer", "lower"),
+    "transition_upper": ("transition", "upper"),
+    "whiteness_lower": ("whiteness", "lower"),
+    "whiteness_upper": ("whiteness", "upper"),
+}
+#: The scores the parts watch, in the order of :data:`PARTS`' first use.
+SCORES = tuple(dict.fromkeys(score for score, _ in PARTS.values()))
 
 
 class ShiftAlarm:
-    """The recommended episode-level alarm (``benchmarks/shifts.py``): a CUSUM on the energy
-    OR on the one-step transition score OR on the observer score
-    (:mod:`uaq_monitor.train.dynamics`), calibrated jointly for the false-alarm budget of the
-    whole (:meth:`calibrate`).
+    """The recommended episode-level alarm (``benchmarks/shifts.py``): a CUSUM per part of
+    :data:`PARTS` that the scores given support (the energy always; the residual and
+    whiteness parts with a dynamics model), any part firing fires the alarm; calibrated
+    jointly for the false-alarm budget of the whole (:meth:`calibrate`).
 
-    ``update(energy, transition_score=None, observer_score=None) -> alarm``; a transition
-    score is None on the first step of an episode (no transition yet) or without a transition
-    model. Latched until :meth:`reset`. One instance per stream (episode, robot, client): it
-    holds that stream's sums.
+    ``update(energy, transition_score=None, observer_score=None, whiteness=None) -> alarm``;
+    a score is None where it is missing (a stream's first steps, no dynamics model): the
+    parts that watch it keep their sums. Latched until :meth:`reset`. One instance per
+    stream (episode, robot, client): it holds that stream's sums. A part is also an
+    attribute (``alarm.observer``: its :class:`CusumAlarm`, or None).
     """
 
-    PARTS = ("energy", "transition", "observer")
+    PARTS = tuple(PARTS)
 
     def __init__(
         self,
         energy: CusumAlarm,
         transition: CusumAlarm | None = None,
         observer: CusumAlarm | None = None,
+        **more: CusumAlarm | None,
     ) -> None:
-        self.energy, self.transition, self.observer = energy, transition, observer
+        unknown = set(more) - set(PARTS)
+        if unknown:
+            raise ValueError(f"unknown alarm parts {sorted(unknown)}; known: {list(PARTS)}")
+        given = {"energy": energy, "transition": transition, "observer": observer, **more}
+        self.parts: dict[str, CusumAlarm] = {n: given[n] for n in PARTS if given.get(n) is not None}
 
-    def _parts(self) -> list[CusumAlarm]:
-        return [c for c in (self.energy, self.transition, self.observer) if c is not None]
+    def __getattr__(self, name: str):
+        if name in PARTS:
+            return self.__dict__.get("parts", {}).get(name)
+        raise AttributeError(name)
 
     def reset(self) -> None:
-        for c in self._parts():
+        for c in self.parts.values():
             c.reset()
 
     def update(
@@ -180,88 +231,113 @@ class ShiftAlarm:
         energy: float,
         transition_score: float | None = None,
         observer_score: float | None = None,
+        whiteness: float | None = None,
     ) -> bool:
-        self.energy.update(energy)
-        for c, v in ((self.transition, transition_score), (self.observer, observer_score)):
-            if c is not None and v is not None:
+        given = {"energy": energy, "transition": transition_score,
+                 "observer": observer_score, "whiteness": whiteness}  # fmt: skip
+        for name, c in self.parts.items():
+            v = given[PARTS[name][0]]
+            if v is not None:
                 c.update(v)
         return self.fired
 
     @property
     def fired(self) -> bool:
-        return any(c.fired for c in self._parts())
+        return any(c.fired for c in self.parts.values())
 
     @property
     def part_names(self) -> tuple[str, ...]:
-        """The parts this alarm has, in :attr:`PARTS` order."""
-        parts = (self.energy, self.transition, self.observer)
-        return tuple(n for n, c in zip(self.PARTS, parts, strict=True) if c is not None)
+        """The parts this alarm has, in :data:`PARTS` order."""
+        return tuple(self.parts)
+
+    @property
+    def part_scores(self) -> tuple[str, ...]:
+        """The score each part watches (:data:`PARTS`), in :attr:`part_names` order."""
+        return tuple(PARTS[n][0] for n in self.parts)
 
     def params(self) -> np.ndarray:
-        """The parts' ``(mu, sigma, h, k, max_z)`` as float64 [5, P] (P parts, in
+        """The parts' ``(mu, signed sigma, h, k, max_z)`` as float64 [5, P] (P parts, in
         :attr:`part_names` order): what a stream of :func:`cusum_step` calls needs."""
-        return np.array([[c.mu, c.sigma, c.h, c.k, c.max_z] for c in self._parts()], float).T
+        return np.array([[c.mu, c.signed_sigma, c.h, c.k, c.max_z]
+                         for c in self.parts.values()], float).T  # fmt: skip
 
     def to_dict(self) -> dict:
-        parts = (self.energy, self.transition, self.observer)
-        return {
-            k: None if c is None else c.to_dict() for k, c in zip(self.PARTS, parts, strict=True)
-        }
+        return {n: c.to_dict() for n, c in self.parts.items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> ShiftAlarm:
-        """From :meth:`to_dict`'s record (one without ``observer``, written before the
-        observer existed, loads without it)."""
+        """From :meth:`to_dict`'s record (records written before a part existed load
+        without it; a part set to None is absent)."""
         try:
-            parts = {k: d.get(k) for k in cls.PARTS}
-            if parts["energy"] is None:
+            if not isinstance(d, dict) or d.get("energy") is None:
                 raise KeyError("energy")
-            return cls(**{k: None if v is None else CusumAlarm(**v) for k, v in parts.items()})
+            unknown = set(d) - set(PARTS)
+            if unknown:
+                raise KeyError(f"unknown parts {sorted(unknown)}")
+            return cls(**{k: CusumAlarm(**v) for k, v in d.items() if v is not None})
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ValueError(f"malformed alarm settings: {exc}") from exc
 
     @classmethod
     def calibrate(
         cls,
-        energy_episodes: list[np.ndarray],
-        transition_episodes: list[np.ndarray] | None,
+        episodes: dict[str, list[np.ndarray]],
         rate_per_1000: float,
         k: float = 0.5,
-        observer_episodes: list[np.ndarray] | None = None,
+        notes: list[str] | None = None,
+        parts: tuple[str, ...] | None = None,
     ) -> ShiftAlarm:
-        """The parts' CUSUMs, calibrated together so that the alarm as a whole (any part)
-        fires on a share ``p = rate_per_1000 * mean episode length / 1000`` of nominal
-        episodes at most.
+        """The parts' CUSUMs on nominal ``episodes`` (score name of :data:`SCORES` -> one
+        array of scores per episode; ``energy`` required), calibrated together so that the
+        alarm as a whole (any part) fires on a share ``p = rate_per_1000 * mean episode
+        length / 1000`` of nominal episodes at most.
 
         Each part's thresholds sit at one common quantile level ``u`` of its own episode
         maxima: with ``F_j`` part j's empirical distribution of maxima, episode i fires iff
         ``U_i = max_j F_j(M_ij) > u``, so ``u`` is the ``1 - p`` quantile of the U_i. This
         spends the whole budget on the union (the parts' maxima are correlated, so an even
-        split, p / parts each, is conservative, and on 100 episodes a split of 5 episodes
-        into thirds is not resolved). The episodes must be the same ones for every part
-        (same count; a part's scores may be empty where an episode has no transition).
-        Precision: that of a quantile of len(episodes) values; ask for p >= 1 / episodes.
+        split, p / parts each, is conservative). The episodes must be the same ones for
+        every score (same count; a score may be empty where an episode has none). A part
+        whose nominal scores are all missing or constant is left out, with a line in
+        ``notes`` (the energy's is an error). ``parts``: only these of :data:`PARTS`
+        (default: every part the scores support). Precision: that of a quantile of
+        len(episodes) values; ask for p >= 1 / episodes.
         """
-        eps = {"energy": energy_episodes, "transition": transition_episodes,
-               "observer": observer_episodes}  # fmt: skip
-        given = {name: e for name, e in eps.items() if e is not None}
-        m = len(energy_episodes)
+        if parts is not None and (set(parts) - set(PARTS) or "energy" not in parts):
+            raise ValueError(f"parts must include 'energy' and be among {list(PARTS)}, "
+                             f"got {list(parts)}")  # fmt: skip
+        if "energy" not in episodes or episodes["energy"] is None:
+            raise ValueError("the alarm needs the energy's nominal episodes")
+        given = {n: e for n, e in episodes.items() if e is not None}
+        unknown = set(given) - set(SCORES)
+        if unknown:
+            raise ValueError(f"unknown scores {sorted(unknown)}; known: {list(SCORES)}")
+        m = len(given["energy"])
         if any(len(e) != m for e in given.values()):
-            raise ValueError("every part needs the same nominal episodes")
+            raise ValueError("every score needs the same nominal episodes")
         keep = [i for i in range(m) if all(len(e[i]) for e in given.values())]
-        fits = {name: CusumAlarm.nominal_maxima([e[i] for i in keep], k)
-                for name, e in given.items()}  # fmt: skip
+        fits = {}
+        for name, (score, side) in PARTS.items():
+            if score not in given or (parts is not None and name not in parts):
+                continue
+            try:
+                fits[name] = CusumAlarm.nominal_maxima([given[score][i] for i in keep], k, side)
+            except ValueError as exc:
+                if name == "energy":
+                    raise
+                if notes is not None:
+                    notes.append(f"note: the alarm leaves out its {name} part: {exc}")
         maxima = np.array([f[2] for f in fits.values()])  # [parts, episodes]
         n = maxima.shape[1]
         # F_j(M_ij): the share of part j's maxima at or below episode i's
         ranks = (maxima[:, :, None] >= maxima[:, None, :]).sum(axis=2) / n
         levels = ranks.max(axis=0)  # U_i
-        mean_len = np.mean([len(energy_episodes[i]) for i in keep])
+        mean_len = np.mean([len(given["energy"][i]) for i in keep])
         p = float(np.clip(rate_per_1000 * mean_len / 1000.0, 0.0, 1.0))
         u = upper_rank(levels, p)
         parts = {}
         for j, (name, (mu, sigma, _)) in enumerate(fits.items()):
             below = maxima[j][ranks[j] <= u]
             h = float(below.max()) if below.size else float(maxima[j].min())
-            parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k)
+            parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k, side=PARTS[name][1])
         return cls(**parts)

@@ -44,6 +44,7 @@ import numpy as np
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.alarm import ShiftAlarm, cusum_step
 from uaq_monitor.runtime.guard import Guard
+from uaq_monitor.runtime.transition import whiteness
 
 #: What to execute on a per-state OOD decision (before the alarm fires).
 ON_OOD = ("report", "fallback", "noop", "abstain")
@@ -74,6 +75,7 @@ INFO_FIELDS = (
     "reason",
     "transition_score",
     "observer_score",
+    "whiteness",
     "alarm",
 )
 
@@ -86,11 +88,15 @@ class StepRecord(NamedTuple):
     """What one guarded step decided and saw. Scores: higher = in-distribution / nominal.
 
     ``transition_score`` / ``observer_score``: of the transition into this observation (None
-    on a stream's first step or without a dynamics model). ``alarm``: the shift alarm,
-    latched (None without one); ``alarm_new``: it fired at this step. ``estimate`` and
+    on a stream's first step or without a dynamics model); ``whiteness``: the correlation of
+    its innovation with the previous transition's (None before the second transition, or
+    with a dynamics model without innovations). ``alarm``: the shift alarm, latched (None
+    without one); ``alarm_new``: it fired at this step. ``estimate``, ``innovation`` and
     ``cusum``: the stream's state after the step (the observer's estimate of this
-    observation, the alarm's sums in ``ShiftAlarm.part_names`` order), what a stateless
-    client sends back with its next observation.
+    observation, the innovation of the transition into it, the alarm's sums in
+    ``ShiftAlarm.part_names`` order), what a stateless client sends back with its next
+    observation. ``observer_restarted``: the observer's estimate diverged at this step and
+    restarts from the next observation.
     """
 
     energy: float
@@ -106,6 +112,9 @@ class StepRecord(NamedTuple):
     alarm_new: bool
     estimate: np.ndarray | None
     cusum: tuple[float, ...] | None
+    whiteness: float | None = None
+    innovation: np.ndarray | None = None
+    observer_restarted: bool = False
 
     def to_info(self) -> dict[str, Any]:
         """``info["uaq"]`` of the wrappers: the :data:`INFO_FIELDS`."""
@@ -127,8 +136,12 @@ class StepRecord(NamedTuple):
         if transitions:
             out["transition_score"] = _finite_or_none(self.transition_score)
             out["observer_score"] = _finite_or_none(self.observer_score)
-            e = self.estimate
-            out["estimate"] = e.tolist() if e is not None and np.isfinite(e).all() else None
+            out["whiteness"] = _finite_or_none(self.whiteness)
+            for name in ("estimate", "innovation"):
+                e = getattr(self, name)
+                out[name] = e.tolist() if e is not None and np.isfinite(e).all() else None
+            if self.observer_restarted:
+                out["observer_restarted"] = True
         if self.cusum is not None:
             out["alarm"] = self.alarm
             out["cusum"] = list(self.cusum)
@@ -138,8 +151,8 @@ class StepRecord(NamedTuple):
 @dataclass
 class StreamState:
     """A stream's state between steps: the previous observation and the action executed on
-    it (None: the stream starts), the observer's estimate of that observation, the alarm's
-    sums and whether it fired."""
+    it (None: the stream starts), the observer's estimate of that observation, the
+    innovation of the transition into it, the alarm's sums and whether it fired."""
 
     observation: np.ndarray | None = None
     action: int | None = None
@@ -147,6 +160,7 @@ class StreamState:
     #: the alarm's sums, one per part (a list or an array of floats)
     cusum: Any = None
     fired: bool = False
+    innovation: np.ndarray | None = None
 
 
 def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | None) -> None:
@@ -186,10 +200,13 @@ class _Alarm:
 
     def __init__(self, alarm: ShiftAlarm) -> None:
         self.parts = alarm.part_names
+        #: the score each part watches
+        self.scores = alarm.part_scores
         params = alarm.params()
         self.mu, self.sigma, self.h, self.k, self.max_z = params
-        #: per part, (name, mu, sigma, h, k, max_z) as Python floats: one stream's update
-        self.rows = [(p, *col) for p, col in zip(self.parts, params.T.tolist(), strict=True)]
+        #: per part, (score, mu, signed sigma, h, k, max_z) as Python floats: one stream's
+        #: update
+        self.rows = [(p, *col) for p, col in zip(self.scores, params.T.tolist(), strict=True)]
 
 
 def _alarm_of(guard: Guard) -> _Alarm | None:
@@ -215,6 +232,8 @@ class Observed(NamedTuple):
     observer_score: float | None
     alarm: bool | None
     alarm_new: bool
+    whiteness: float | None = None
+    restarted: bool = False
 
     def to_info(self) -> dict[str, Any]:
         """The record's fields before an action is chosen: the model's own action as the
@@ -223,7 +242,7 @@ class Observed(NamedTuple):
         return StepRecord(
             d.energy, d.threshold, d.in_distribution, d.reason, d.requested_action, None,
             False, self.transition_score, self.observer_score, self.alarm, self.alarm_new,
-            None, None,
+            None, None, self.whiteness,
         ).to_info()  # fmt: skip
 
 
@@ -274,19 +293,23 @@ class GuardStream:
             cusum=None if self._alarm is None else [0.0] * len(self._alarm.parts)
         )
 
-    def _transition(self, obs) -> tuple[float | None, float | None]:
+    def _transition(self, obs):
+        """The transition into ``obs``: ``(transition, observer, whiteness, restarted)``
+        scores (None where missing); updates the observer's estimate and the innovation."""
         st, monitor = self.state, self.guard.transition
         if monitor is None or st.observation is None:
-            return None, None
-        one, obs_score, st.estimate = monitor.step_one(st.estimate, st.observation, st.action,
-                                                       obs)  # fmt: skip
-        return one, obs_score
+            return None, None, None, False
+        r = monitor.step_one(st.estimate, st.observation, st.action, obs)
+        w = None
+        if r.innovation is not None and st.innovation is not None:
+            w = float(whiteness(r.innovation[None], st.innovation[None, None])[0, 0])
+        st.estimate, st.innovation = r.estimate, r.innovation
+        return r.transition_score, r.observer_score, w, bool(r.restarted)
 
-    def _update_alarm(self, energy: float, transition, observer) -> tuple[bool | None, bool]:
+    def _update_alarm(self, given: dict[str, float | None]) -> tuple[bool | None, bool]:
         a, st = self._alarm, self.state
         if a is None:
             return None, False
-        given = {"energy": energy, "transition": transition, "observer": observer}
         sums, fired = list(st.cusum), st.fired
         for i, (part, mu, sigma, h, k, max_z) in enumerate(a.rows):
             score = given[part]
@@ -304,15 +327,17 @@ class GuardStream:
         """The part of the step that does not depend on the action: the decision, the
         transition into ``obs`` and the alarm. Follow each call with one :meth:`act`."""
         d = self.guard.decide(obs)
-        transition, observer = self._transition(obs)
-        alarm, alarm_new = self._update_alarm(d.energy, transition, observer)
-        return Observed(obs, d, transition, observer, alarm, alarm_new)
+        transition, observer, white, restarted = self._transition(obs)
+        scores = {"energy": d.energy, "transition": transition, "observer": observer,
+                  "whiteness": white}  # fmt: skip
+        alarm, alarm_new = self._update_alarm(scores)
+        return Observed(obs, d, transition, observer, alarm, alarm_new, white, restarted)
 
     def act(self, seen: Observed, requested: int | None = None) -> StepRecord:
         """The action to execute on :meth:`observe`'s observation, given the caller's own
         ``requested`` action (None: the model's); the stream takes it as executed."""
         guard, st = self.guard, self.state
-        obs, d, transition, observer, alarm, alarm_new = seen
+        obs, d, transition, observer, alarm, alarm_new, white, restarted = seen
         want = d.requested_action if requested is None else int(requested)
         fallback_used = False
         if alarm and self.on_alarm != "report":
@@ -336,12 +361,14 @@ class GuardStream:
         if executed is not None and d.reason not in _UNREADABLE:
             st.observation, st.action = np.asarray(obs, np.float32), int(executed)
         else:
-            st.observation = st.action = st.estimate = None
+            st.observation = st.action = st.estimate = st.innovation = None
+        monitor = guard.transition
         return StepRecord(
             d.energy, d.threshold, d.in_distribution, d.reason, want, executed, fallback_used,
             transition, observer, alarm, alarm_new,
-            None if guard.transition is None or guard.transition.observer_gain is None
-            else st.estimate, None if st.cusum is None else tuple(map(float, st.cusum)),
+            None if monitor is None or monitor.observer_gain is None else st.estimate,
+            None if st.cusum is None else tuple(map(float, st.cusum)), white,
+            st.innovation, restarted,
         )  # fmt: skip
 
 
@@ -360,6 +387,7 @@ class BatchStepRecord(NamedTuple):
     observer_score: np.ndarray
     alarm: np.ndarray | None
     alarm_new: np.ndarray | None
+    whiteness: np.ndarray | None = None
 
     def to_info(self) -> dict[str, Any]:
         """``infos["uaq"]`` of the vector wrapper: the fields of :meth:`StepRecord.to_info`,
@@ -392,6 +420,7 @@ class BatchStepRecord(NamedTuple):
             bool(self.fallback_used[i]), opt(self.transition_score[i]),
             opt(self.observer_score[i]), None if self.alarm is None else bool(self.alarm[i]),
             False if self.alarm_new is None else bool(self.alarm_new[i]), None, None,
+            None if self.whiteness is None else opt(self.whiteness[i]),
         )  # fmt: skip
 
 
@@ -431,6 +460,7 @@ class GuardStreams:
             self._prev = np.full((self.n, d), np.nan, np.float32)
             self._prev_action = np.full(self.n, -1, np.int64)
             self._estimate = np.full((self.n, d), np.nan, np.float32)
+            self._innov = np.full((self.n, d), np.nan, np.float32)
             p = 0 if self._alarm is None else len(self._alarm.parts)
             self._cusum = np.zeros((self.n, p))
             self._fired = np.zeros(self.n, bool)
@@ -439,6 +469,7 @@ class GuardStreams:
         self._prev[rows] = np.nan
         self._prev_action[rows] = -1
         self._estimate[rows] = np.nan
+        self._innov[rows] = np.nan
         self._cusum[rows] = 0.0
         self._fired[rows] = False
 
@@ -458,31 +489,39 @@ class GuardStreams:
         # the transitions into obs: streams with a previous observation
         trans = np.full(self.n, np.nan)
         observer = np.full(self.n, np.nan)
+        white = np.full(self.n, np.nan)
         has_prev = self._prev_action >= 0
         monitor = g.transition
         if monitor is not None and has_prev.any():
             ok = has_prev & np.isfinite(x).all(axis=1)
             new_est = np.full_like(self._estimate, np.nan)
+            new_innov = np.full_like(self._innov, np.nan)
             if ok.any():
-                one, obs_s, est = monitor.step_batch(self._estimate[ok], self._prev[ok],
-                                                     self._prev_action[ok], x[ok])  # fmt: skip
-                trans[ok] = one
-                if obs_s is not None:
-                    observer[ok], new_est[ok] = obs_s, est
+                r = monitor.step_batch(self._estimate[ok], self._prev[ok], self._prev_action[ok],
+                                       x[ok])  # fmt: skip
+                trans[ok] = r.transition_score
+                if r.observer_score is not None:
+                    observer[ok], new_est[ok] = r.observer_score, r.estimate
+                if r.innovation is not None:
+                    with np.errstate(invalid="ignore"):
+                        white[ok] = whiteness(r.innovation, self._innov[ok][:, None, :])[:, 0]
+                    new_innov[ok] = r.innovation
             bad = has_prev & ~ok  # a non-finite observation: NaN scores, the estimate restarts
             trans[bad] = np.nan
             if monitor.observer_gain is not None:
                 observer[bad] = np.nan
-            self._estimate = new_est
+            self._estimate, self._innov = new_est, new_innov
         scored_t = has_prev & (monitor is not None)
         scored_o = scored_t & (monitor is not None and monitor.observer_gain is not None)
+        scored_w = scored_t & np.isfinite(white)  # a lag without an innovation is missing
         alarm = alarm_new = None
         if self._alarm is not None:
             a = self._alarm
             cols = {"energy": (b.energy, np.ones(self.n, bool)),
-                    "transition": (trans, scored_t), "observer": (observer, scored_o)}  # fmt: skip
-            scores = np.stack([cols[p][0] for p in a.parts], axis=1)
-            present = np.stack([cols[p][1] for p in a.parts], axis=1)
+                    "transition": (trans, scored_t), "observer": (observer, scored_o),
+                    "whiteness": (white, scored_w)}  # fmt: skip
+            scores = np.stack([cols[p][0] for p in a.scores], axis=1)
+            present = np.stack([cols[p][1] for p in a.scores], axis=1)
             new = cusum_step(self._cusum, scores, a.mu, a.sigma, a.k, a.max_z)
             self._cusum = np.where(present, new, self._cusum)
             was = self._fired
@@ -523,8 +562,9 @@ class GuardStreams:
         self._prev_action = np.where(keep, executed, -1)
         if monitor is not None:
             self._estimate[~keep] = np.nan
+            self._innov[~keep] = np.nan
         return BatchStepRecord(
             b.energy, b.threshold, b.in_distribution, b.reason, want, executed, fallback_used,
             np.where(scored_t, trans, np.nan), np.where(scored_o, observer, np.nan), alarm,
-            alarm_new,
+            alarm_new, np.where(scored_w, white, np.nan),
         )  # fmt: skip

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -21,10 +22,62 @@ from uaq_monitor.errors import ArtifactError, ObservationError
 from uaq_monitor.versioned import parse_versioned
 
 METADATA_KEY = "uaq_monitor_transition"
-#: 2 adds the observer (output ``observer_score``, metadata ``observer_gain``).
-SCHEMA_VERSION = 2
+#: 2 adds the observer (output ``observer_score``, metadata ``observer_gain``); 3 the
+#: innovations (output ``innovation``) and the observer's ``estimate_bounds``.
+SCHEMA_VERSION = 3
 SCORE_OUTPUT = "transition_score"
 OBSERVER_OUTPUT = "observer_score"
+INNOVATION_OUTPUT = "innovation"
+#: The lags of the whiteness scores: the correlation of a stream's innovations with those
+#: 1 and 2 steps before.
+WHITENESS_LAGS = (1, 2)
+#: Innovations are clipped to +-this before the whiteness products, so that one heavy-tailed
+#: residual (a contact, a wall) does not dominate the correlation.
+INNOVATION_CLIP = 4.0
+
+
+class TransitionStep(NamedTuple):
+    """One step of B streams (:meth:`TransitionMonitor.step_batch`): float64 [B] scores, the
+    observer's estimates float32 [B, d] (NaN rows: restarted, see :func:`bound_estimate`),
+    the innovations float32 [B, d] (the whitened one-step residuals: N(0, I) for nominal
+    transitions) and ``restarted`` bool [B]. The observer's and the innovations' parts are
+    None where the model has none (schema 1 / 2)."""
+
+    transition_score: np.ndarray
+    observer_score: np.ndarray | None
+    estimate: np.ndarray | None
+    innovation: np.ndarray | None
+    restarted: np.ndarray | None
+
+
+def bound_estimate(estimate: np.ndarray, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """The observer's rule against divergence, the one place it is written: an estimate row
+    that is not finite or leaves ``bounds`` (``(low [d], high [d])``, the fit's range widened,
+    or None) is a restart, NaN, and the stream's next observation starts the estimate again.
+    Returns ``(estimate [B, d], restarted bool [B])``."""
+    est = np.asarray(estimate, np.float32)
+    with np.errstate(invalid="ignore"):
+        bad = ~np.isfinite(est).all(axis=1)
+        if bounds is not None:
+            lo, hi = bounds
+            bad |= ((est < lo) | (est > hi)).any(axis=1)
+    if bad.any():
+        est = est.copy()
+        est[bad] = np.nan
+    return est, bad
+
+
+def whiteness(innovation: np.ndarray, history: np.ndarray) -> np.ndarray:
+    """The whiteness scores of B streams: for each lag L in :data:`WHITENESS_LAGS`, the mean
+    over dimensions of ``clip(z_t) * clip(z_{t-L})`` (z the innovations; nominal: the
+    innovations' own lag-L correlation). ``innovation`` [B, d]; ``history`` [B, len(lags), d]
+    the streams' earlier innovations (lag 1 first; NaN: none yet). float64 [B, len(lags)], NaN
+    where a lag has no innovation yet (a missing score). Higher is not "more nominal" here:
+    the alarm watches both sides."""
+    c = INNOVATION_CLIP
+    z = np.clip(np.asarray(innovation, np.float64), -c, c)
+    h = np.clip(np.asarray(history, np.float64), -c, c)
+    return (z[:, None, :] * h).mean(axis=2)
 
 
 @dataclass
@@ -53,7 +106,7 @@ class TransitionMonitor:
         if raw is None:
             raise ArtifactError(f"{p} is not a uaq-monitor transition model (no {METADATA_KEY!r})")
         meta = parse_versioned(raw, f"{p}: the {METADATA_KEY!r} metadata",
-                               version=(1, SCHEMA_VERSION), error=ArtifactError,
+                               version=tuple(range(1, SCHEMA_VERSION + 1)), error=ArtifactError,
                                version_key="schema_version")  # fmt: skip
         return cls(p, meta, hashlib.sha256(data).hexdigest(), sess)
 
@@ -79,6 +132,19 @@ class TransitionMonitor:
         g = self.metadata.get("observer_gain")
         return None if g is None else float(g)
 
+    @cached_property
+    def has_innovation(self) -> bool:
+        """The graph gives the innovations (schema 3): the whiteness scores can be had."""
+        return INNOVATION_OUTPUT in {o.name for o in self.session.get_outputs()}
+
+    @property
+    def estimate_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The observer's bounds (schema 3), ``(low [d], high [d])`` float32; None before."""
+        b = self.metadata.get("estimate_bounds")
+        if b is None:
+            return None
+        return np.asarray(b[0], np.float32), np.asarray(b[1], np.float32)
+
     def _check(self, obs, actions, next_obs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = np.asarray(obs, np.float32)
         y = np.asarray(next_obs, np.float32)
@@ -103,38 +169,52 @@ class TransitionMonitor:
         """One-step transition scores float64 [B] (higher = nominal) of B transitions."""
         return self.outputs([SCORE_OUTPUT], obs, actions, next_obs)[0].astype(np.float64)
 
-    def step_batch(self, estimates, obs, actions, next_obs):
-        """One step of B streams: ``(transition_score [B], observer_score [B], estimates'
-        [B, d])`` from the observer's estimates [B, d] of ``obs`` (None, or NaN rows: streams
-        that start here, estimated by their observation). One graph call of 2B rows; the
-        observer's parts are None for a schema 1 model."""
+    def step_batch(self, estimates, obs, actions, next_obs) -> TransitionStep:
+        """One step of B streams from the observer's estimates [B, d] of ``obs`` (None, or
+        NaN rows: streams that start here, estimated by their observation): one graph call
+        of 2B rows. A new estimate that diverges restarts (:func:`bound_estimate`), so no
+        NaN or inf ever comes from finite observations."""
         x, a, y = self._check(obs, actions, next_obs)
         g = self.observer_gain
+        innov = self.has_innovation
+        names = [SCORE_OUTPUT] + ([INNOVATION_OUTPUT] if innov else [])
         if g is None:
-            return self.score_batch(x, a, y), None, None
+            out = self.outputs(names, x, a, y)
+            return TransitionStep(out[0].astype(np.float64), None, None,
+                                  out[1] if innov else None, None)  # fmt: skip
         est = x if estimates is None else np.asarray(estimates, np.float32)
         est = np.where(np.isfinite(est), est, x)
         rows = np.concatenate([x, est + g * (x - est)])
-        mean, one, obs_score = self.outputs(["pred_mean", SCORE_OUTPUT, OBSERVER_OUTPUT], rows,
-                                            np.r_[a, a], np.concatenate([y, y]))  # fmt: skip
+        out = self.outputs(["pred_mean", OBSERVER_OUTPUT, *names], rows, np.r_[a, a],
+                           np.concatenate([y, y]))  # fmt: skip
         b = len(x)
-        return one[:b].astype(np.float64), obs_score[b:].astype(np.float64), mean[b:]
+        new, restarted = bound_estimate(out[0][b:], self.estimate_bounds)
+        obs_score = out[1][b:].astype(np.float64)
+        # a diverged estimate's score is the worst finite one, never NaN or inf
+        obs_score = np.where(np.isfinite(obs_score), obs_score, np.finfo(np.float32).min)
+        return TransitionStep(out[2][:b].astype(np.float64), obs_score, new,
+                              out[3][:b] if innov else None, restarted)  # fmt: skip
 
-    def step_one(self, estimate, obs, action: int, next_obs):
-        """One stream's transition ``obs --action--> next_obs``: ``(transition_score,
-        observer_score, estimate')`` from the observer's ``estimate`` of ``obs`` (None: the
-        stream starts here). A non-finite observation gives NaN scores and no estimate (the
-        observer restarts at the next finite one); the observer's parts are None for a
-        schema 1 model."""
+    def step_one(self, estimate, obs, action: int, next_obs) -> TransitionStep:
+        """One stream's transition ``obs --action--> next_obs`` from the observer's
+        ``estimate`` of ``obs`` (None: the stream starts here): :meth:`step_batch`'s fields
+        for one row (floats, a [d] estimate and innovation). A non-finite observation gives
+        NaN scores and no estimate (the observer restarts at the next finite one)."""
         x = np.asarray(obs, np.float32).reshape(1, -1)
         y = np.asarray(next_obs, np.float32).reshape(1, -1)
         observer = self.observer_gain is not None
         if not (np.isfinite(x).all() and np.isfinite(y).all()):
-            return float("nan"), (float("nan") if observer else None), None
+            nan = float("nan")
+            return TransitionStep(nan, nan if observer else None, None, None, None)
         est = None if estimate is None else np.asarray(estimate, np.float32).reshape(1, -1)
-        one, obs_score, new = self.step_batch(est, x, [int(action)], y)
-        return (float(one[0]), None if obs_score is None else float(obs_score[0]),
-                None if new is None else new[0])  # fmt: skip
+        r = self.step_batch(est, x, [int(action)], y)
+        new = None if r.estimate is None or not np.isfinite(r.estimate[0]).all() else r.estimate[0]
+        return TransitionStep(
+            float(r.transition_score[0]),
+            None if r.observer_score is None else float(r.observer_score[0]), new,
+            None if r.innovation is None else r.innovation[0],
+            None if r.restarted is None else bool(r.restarted[0]),
+        )  # fmt: skip
 
     def episode_scores(self, obs, actions, next_obs) -> tuple[np.ndarray, np.ndarray | None]:
         """The one-step and the observer scores float64 [T] along one run of T consecutive
@@ -171,6 +251,6 @@ class TransitionTrack:
         self.estimate = None
 
     def update(self, obs, action: int, next_obs) -> tuple[float, float | None]:
-        one, obs_score, self.estimate = self.monitor.step_one(self.estimate, obs, action,
-                                                              next_obs)  # fmt: skip
-        return one, obs_score
+        r = self.monitor.step_one(self.estimate, obs, action, next_obs)
+        self.estimate = r.estimate
+        return r.transition_score, r.observer_score

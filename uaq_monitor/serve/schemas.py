@@ -72,19 +72,21 @@ def to_array(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
 ACT_FIELDS = frozenset({"observation", "observations"})
 #: /v1/act only: the transition into the observation, for the transition score.
 PREVIOUS = "previous"
-PREVIOUS_KEYS = frozenset({"observation", "action", "estimate", "cusum", "alarm"})
+PREVIOUS_KEYS = frozenset({"observation", "action", "estimate", "cusum", "alarm", "innovation"})
 
 
 class Previous(NamedTuple):
     """The stream's state (``"previous"`` in /v1/act): the previous observation and the action
     executed on it, and what the previous answer returned: the observer's ``estimate`` (None:
-    the stream starts), the alarm's ``cusum`` sums (None: at 0) and ``alarm`` (latched)."""
+    the stream starts), the alarm's ``cusum`` sums (None: at 0), ``alarm`` (latched) and the
+    ``innovation`` of the transition into the previous observation (None: none yet)."""
 
     observation: Any
     action: int
     estimate: Any = None
     cusum: Any = None
     alarm: bool = False
+    innovation: Any = None
 
 
 def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Previous | None]:
@@ -125,7 +127,7 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
     if not isinstance(alarm, bool):
         raise ObservationError(f"'previous.alarm' must be true or false, got {alarm!r:.40}")
     return one, False, Previous(prev["observation"], action, prev.get("estimate"),
-                                prev.get("cusum"), alarm)  # fmt: skip
+                                prev.get("cusum"), alarm, prev.get("innovation"))  # fmt: skip
 
 
 def _integral(v: Any) -> Any:
@@ -169,6 +171,8 @@ def _request_adapter(
                                    "alarm's sums (absent: at 0)")] | None, None),
             alarm=(Annotated[bool, Field(strict=True, description="the 'alarm' of the "
                              "previous answer (latched)")], False),
+            innovation=(_observation_type(obs_shape, "the 'innovation' of the previous answer "
+                        "(absent: none yet)") | None, None),
         )  # fmt: skip
         one[PREVIOUS] = (
             prev | None,
@@ -237,7 +241,9 @@ class ActParser:
         if prev is not None:
             est = None if prev.estimate is None else _floats(prev.estimate)
             cusum = None if prev.cusum is None else np.asarray(prev.cusum, np.float64)
-            prev = Previous(_floats(prev.observation), prev.action, est, cusum, prev.alarm)
+            innov = None if prev.innovation is None else _floats(prev.innovation)
+            prev = Previous(_floats(prev.observation), prev.action, est, cusum, prev.alarm,
+                            innov)  # fmt: skip
         return _floats(req.observation), False, prev
 
     def _explain(self, raw: bytes, exc: ValidationError) -> Exception:
@@ -256,8 +262,9 @@ class ActParser:
                         "(uaq calibrate --env ... makes both); this model's calibration has none"
                     )
                 vectors = [("observation", previous.observation)]
-                if previous.estimate is not None:  # optional
-                    vectors.append(("estimate", previous.estimate))
+                for name in ("estimate", "innovation"):  # optional
+                    if getattr(previous, name) is not None:
+                        vectors.append((name, getattr(previous, name)))
                 for name, vector in vectors:
                     try:
                         to_array(vector, self.obs_shape, batched=False)
@@ -301,10 +308,21 @@ class DecisionOut(BaseModel):
     observer_score: float | None = Field(
         None, description="with 'previous': the observer score, higher = nominal dynamics"
     )
+    whiteness: float | None = Field(
+        None, description="with 'previous': the correlation of this transition's innovation "
+        "with the previous one's (the alarm watches both sides)",
+    )  # fmt: skip
     estimate: list[float] | None = Field(
         None, description="the observer's estimate of this observation (with a dynamics model); "
         "send it back as 'previous.estimate' with the next one",
     )  # fmt: skip
+    innovation: list[float] | None = Field(
+        None, description="the whitened residual of the transition into this observation; "
+        "send it back as 'previous.innovation' with the next one",
+    )  # fmt: skip
+    observer_restarted: bool | None = Field(
+        None, description="true where the observer's estimate diverged and restarts"
+    )
     alarm: bool | None = Field(
         None, description="the stream's shift alarm, latched (null: the calibration has none)"
     )

@@ -238,7 +238,48 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     "CartPole-v1": {"ood_source": "gaussian", "ood_std": (2.0, 5.0, 0.2, 5.0)},
     # Seconds on a laptop: the default `uaq train` run.
     "uaq/Chain-v0": {"ood_source": "chain", "total_steps": 10_000},
-}
+    # The RL Baselines3 Zoo's DQN hyperparameters (hyperparams/dqn.yml; "gradient_steps: -1"
+    # is one gradient step per env step, i.e. train_freq; the zoo's default MLP is [64, 64]).
+    "Acrobot-v1": {
+        "total_steps": 150_000, "learning_rate": 2.5e-4, "batch_size": 512,
+        "buffer_size": 100_000, "learning_starts": 0, "gamma": 0.99,
+        "target_update_interval": 5000, "train_freq": 16, "gradient_steps": 4,
+        "exploration_fraction": 0.06, "exploration_final_eps": 0.11, "hidden_sizes": (64, 64),
+    },
+    "LunarLander-v3": {
+        "total_steps": 150_000, "learning_rate": 8.8e-4, "batch_size": 32,
+        "buffer_size": 1_000_000, "learning_starts": 0, "gamma": 0.99,
+        "target_update_interval": 10_000, "train_freq": 16, "gradient_steps": 16,
+        "exploration_fraction": 0.2, "exploration_final_eps": 0.1, "hidden_sizes": (256, 256),
+    },
+    "MountainCar-v0": {
+        "total_steps": 120_000, "learning_rate": 4e-3, "batch_size": 128,
+        "buffer_size": 10_000, "learning_starts": 1000, "gamma": 0.98,
+        "target_update_interval": 5000, "train_freq": 16, "gradient_steps": 8,
+        "exploration_fraction": 0.2, "exploration_final_eps": 0.07, "hidden_sizes": (256, 256),
+    },
+}  # fmt: skip
+ENV_PRESETS["LunarLander-v2"] = ENV_PRESETS["LunarLander-v3"]
+# DEXTER's noisy CartPoles (uaq_monitor.envs.peers): CartPole's settings
+for _kind in ("ARNO", "ARNS"):
+    for _level in ("Light", "Medium", "Strong"):
+        ENV_PRESETS[f"uaq/{_kind}-CartPole-{_level}-v0"] = ENV_PRESETS["CartPole-v1"]
+
+
+def preset_source(env_id: str) -> str:
+    """Which hyperparameters :func:`preset` uses for ``env_id``, in words (``uaq train``
+    prints it)."""
+    if is_atari(env_id):
+        return "the paper's Table 3 Atari settings"
+    if env_id in ("CartPole-v0", "CartPole-v1") or env_id.startswith("uaq/AR"):
+        return "the paper's Table 3 CartPole settings"
+    if env_id == "uaq/Chain-v0":
+        return "the chain world's preset"
+    if env_id in ENV_PRESETS:
+        return f"the {env_id} preset (the RL Baselines3 Zoo's DQN hyperparameters)"
+    return (f"the paper's Table 3 CartPole settings: {env_id} has no preset of its own; "
+            "set its hyperparameters with --set")  # fmt: skip
+
 
 #: Table 3, Atari columns (image observations, Nature CNN).
 ATARI_PRESET: dict[str, Any] = {

@@ -18,9 +18,13 @@ calibrated against nominal noise, not against a perfect fit. Two scores, higher 
   another ratio (gravity x5 under force jitter: ``docs/results/shifts.md``).
 * ``observer_score``, the same form on the residual of a constant-gain state observer
   (Luenberger; observer-based residual generation, Frank 1990): the estimate follows the
-  model, pulled towards each observation by :data:`OBSERVER_GAIN`,
+  model, pulled towards each observation by a gain g,
   ``est_{t+1} = est_t' + mu(est_t', a_t)`` with ``est_t' = est_t + g (s_t - est_t)``, and the
-  residual is ``s_{t+1} - est_{t+1}`` (its own Sigma, from the held-out runs). White
+  residual is ``s_{t+1} - est_{t+1}`` (its own Sigma, from the held-out runs). Iterating a
+  learned model is not stable in every world (LunarLander's contacts), so g is the first of
+  :data:`OBSERVER_GAINS` whose estimate never leaves the fit's range on the held-out runs,
+  and at run time an estimate that does restarts from the next observation
+  (:func:`~uaq_monitor.runtime.transition.bound_estimate`). White
   observation noise averages out along the estimate while a changed world (gravity, a stuck
   sensor) keeps pulling it away, so the observer catches what the one-step residual loses in
   sensor noise. It needs the stream's estimate, which
@@ -28,8 +32,9 @@ calibrated against nominal noise, not against a perfect fit. Two scores, higher 
 
 Exported as its own ONNX graph: inputs ``obs`` [B, d] float32 (s, or the observer's
 ``est_t'``), ``action`` [B] int64, ``next_obs`` [B, d] float32; outputs ``pred_mean`` [B, d]
-(predicted s'), ``pred_var`` [B, d] (diag Sigma), ``transition_score`` [B] and
-``observer_score`` [B]; read at run time by
+(predicted s'), ``pred_var`` [B, d] (diag Sigma), ``transition_score`` [B],
+``observer_score`` [B] and ``innovation`` [B, d] (the whitened one-step residual
+``L^T r``, N(0, I) for nominal transitions: the alarm's whiteness scores); read at run time by
 :class:`uaq_monitor.runtime.transition.TransitionMonitor` (onnxruntime only).
 """
 
@@ -46,11 +51,14 @@ from torch import nn
 
 from uaq_monitor import __version__
 from uaq_monitor.errors import ConfigError, require
+from uaq_monitor.runtime.calibration import observation_bounds
 from uaq_monitor.runtime.transition import (
+    INNOVATION_OUTPUT,
     METADATA_KEY,
     OBSERVER_OUTPUT,
     SCHEMA_VERSION,
     SCORE_OUTPUT,
+    bound_estimate,
 )
 
 #: Ridge penalty on the (standardised) features.
@@ -59,8 +67,15 @@ RIDGE = 1e-3
 HELDOUT = 0.2
 #: Shrinkage of the residual correlation towards the identity (keeps Sigma invertible).
 COV_RIDGE = 1e-5
-#: The observer's gain g: how far each step's estimate is pulled towards the observation.
-OBSERVER_GAIN = 0.3
+#: The observer's gains g (how far each step's estimate is pulled towards the observation),
+#: tried in order on the held-out runs: the first whose estimate never diverges there is
+#: kept. g = 1 is the one-step model itself (the estimate is the prediction from the
+#: observation), stable wherever the one-step prediction is.
+OBSERVER_GAINS = (0.3, 0.5, 0.7, 1.0)
+#: A residual std is at least this share of the observation's own std (a dimension the
+#: model predicts almost exactly, a contact flag that rarely flips, stays invertible
+#: without a score that explodes at its first nominal flip).
+SD_FLOOR = 1e-3
 
 
 class QuadraticDynamics(nn.Module):
@@ -98,9 +113,10 @@ class QuadraticDynamics(nn.Module):
         mean = obs + self.linear(self.features(obs, action))  # [B, d]
         var = self.log_var.exp().expand_as(mean)  # [B, d]
         r = next_obs - mean  # [B, d]
-        score = -torch.log1p((r @ self.whiten).pow(2).mean(dim=1))  # [B], higher = nominal
+        innovation = r @ self.whiten  # [B, d]: N(0, I) for nominal transitions
+        score = -torch.log1p(innovation.pow(2).mean(dim=1))  # [B], higher = nominal
         obs_score = -torch.log1p((r @ self.observer_whiten).pow(2).mean(dim=1))
-        return mean, var, score, obs_score
+        return mean, var, score, obs_score, innovation
 
 
 def _segments(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
@@ -125,31 +141,63 @@ def _heldout(segments: list[np.ndarray], n: int, seed: int) -> np.ndarray:
     return held
 
 
-def _whitening(resid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Residual std [d], correlation [d, d] and L [d, d] with L L^T = Sigma^-1. Sigma gets a
-    small relative ridge (:data:`COV_RIDGE`), so that a dimension the fit predicts exactly (a
-    position integrated from its velocity) or two that move together stay invertible."""
+def _whitening(resid: np.ndarray, floor: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residual std [d], correlation [d, d] and L [d, d] with L L^T = Sigma^-1. Each std is
+    at least ``floor`` [d] and Sigma gets a small relative ridge (:data:`COV_RIDGE`), so that
+    a dimension the fit predicts exactly (a position integrated from its velocity) or two
+    that move together stay invertible."""
     d = resid.shape[1]
-    sd = np.sqrt(np.maximum(resid.var(axis=0), 1e-12))
-    corr = np.corrcoef(resid.T) if len(resid) > 1 else np.eye(d)
-    corr = np.nan_to_num(corr, nan=0.0) * (1.0 - COV_RIDGE) + COV_RIDGE * np.eye(d)
+    sd = np.sqrt(np.maximum(resid.var(axis=0), np.maximum(floor, 1e-6) ** 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = np.corrcoef(resid.T) if len(resid) > 1 else np.eye(d)
+    corr = np.nan_to_num(np.atleast_2d(corr), nan=0.0) * (1.0 - COV_RIDGE) + COV_RIDGE * np.eye(d)
     whiten = np.linalg.cholesky(np.linalg.inv(corr)) / sd[:, None]
     return sd, corr, whiten
 
 
-def observer_residuals(model: QuadraticDynamics, x, a, y) -> np.ndarray:
-    """Residuals [T, d] of the observer along one run of transitions: the estimate starts at
-    obs[0], and each step predicts from it pulled towards the observation,
-    ``est' = mu(est + g (obs - est), a)``; the residual is ``next_obs - est'``."""
+def observer_residuals(model: QuadraticDynamics, x, a, y, gain: float,
+                       bounds) -> tuple[np.ndarray, int]:  # fmt: skip
+    """Residuals [T, d] of the observer along one run of transitions, as the run time steps
+    it (:meth:`~uaq_monitor.runtime.transition.TransitionMonitor.step_batch`): the estimate
+    starts at obs[0], each step predicts from it pulled towards the observation,
+    ``est' = mu(est + g (obs - est), a)``, and the residual is ``next_obs - est'``; an
+    estimate that diverges (:func:`~uaq_monitor.runtime.transition.bound_estimate`)
+    restarts from the next observation. Returns the residuals of the steps that did not
+    diverge and the number of restarts."""
     est = x[0].astype(np.float32)
-    out = np.empty((len(x), x.shape[1]))
+    out, restarts = [], 0
     with torch.no_grad():
         for t in range(len(x)):
-            blend = est + OBSERVER_GAIN * (x[t] - est)
-            est = model(torch.from_numpy(blend[None]), torch.from_numpy(a[t : t + 1]),
-                        torch.from_numpy(y[t : t + 1]))[0][0].numpy()  # fmt: skip
-            out[t] = y[t] - est
-    return out
+            blend = est + gain * (x[t] - est)
+            pred = model(torch.from_numpy(blend[None]), torch.from_numpy(a[t : t + 1]),
+                         torch.from_numpy(y[t : t + 1]))[0].numpy()  # fmt: skip
+            new, bad = bound_estimate(pred, bounds)
+            if bad[0]:
+                restarts += 1
+                est = x[t + 1].astype(np.float32) if t + 1 < len(x) else est
+                continue
+            est = new[0]
+            out.append(y[t] - est)
+    return np.array(out, float).reshape(-1, x.shape[1]), restarts
+
+
+def choose_gain(model: QuadraticDynamics, runs, bounds) -> tuple[float, np.ndarray, dict]:
+    """The first of :data:`OBSERVER_GAINS` whose estimate never diverges along the held-out
+    ``runs`` (``(x, a, y)`` each), its residuals, and a record of the trial (the restarts of
+    every gain tried)."""
+    tried = {}
+    for g in OBSERVER_GAINS:
+        parts = [observer_residuals(model, x, a, y, g, bounds) for x, a, y in runs]
+        resid = np.concatenate([r for r, _ in parts])
+        restarts = sum(n for _, n in parts)
+        tried[str(g)] = restarts
+        if (restarts == 0 and np.isfinite(resid).all()) or g == OBSERVER_GAINS[-1]:
+            reason = ("the smallest gain whose estimate never diverged on the held-out runs"
+                      if restarts == 0 else "no gain was stable on the held-out runs: the "
+                      "largest, with its restarts")  # fmt: skip
+            return g, resid[np.isfinite(resid).all(axis=1)], {"restarts_by_gain": tried,
+                                                              "reason": reason}  # fmt: skip
+    raise AssertionError("unreachable")
 
 
 def fit_dynamics(
@@ -185,7 +233,8 @@ def fit_dynamics(
     f = phi[~held]
     gram = f.T @ f + RIDGE * len(f) * np.diag(np.r_[np.ones(phi.shape[1] - 1), 0.0])
     w = np.linalg.solve(gram, f.T @ target[~held])  # [F + 1, d]
-    sd, corr, whiten = _whitening(target[held] - phi[held] @ w)
+    floor = SD_FLOOR * x[~held].std(axis=0)
+    sd, corr, whiten = _whitening(target[held] - phi[held] @ w, floor)
     with torch.no_grad():
         model.feat_mean.copy_(torch.from_numpy(mean))
         model.feat_scale.copy_(torch.from_numpy(scale))
@@ -193,16 +242,19 @@ def fit_dynamics(
         model.linear.bias.copy_(torch.from_numpy(w[-1]))
         model.log_var.copy_(torch.from_numpy(2.0 * np.log(sd)))
         model.whiten.copy_(torch.from_numpy(whiten))
+    bounds = observation_bounds(np.r_[x, y])
+    bounds = (np.asarray(bounds["low"], np.float32), np.asarray(bounds["high"], np.float32))
     runs = [i[held[i]] for i in segments if held[i].any()]  # held-out runs (or a run's tail)
-    obs_resid = np.concatenate([observer_residuals(model, x[i], a[i], y[i]) for i in runs])
-    obs_sd, obs_corr, obs_whiten = _whitening(obs_resid)
+    gain, obs_resid, trial = choose_gain(model, [(x[i], a[i], y[i]) for i in runs], bounds)
+    obs_sd, obs_corr, obs_whiten = _whitening(obs_resid, floor)
     with torch.no_grad():
         model.observer_whiten.copy_(torch.from_numpy(obs_whiten))
     record = {"n_transitions": int(len(x)), "n_heldout": int(held.sum()),
               "n_runs": len(segments), "residual_std": sd.tolist(),
-              "residual_corr": np.round(corr, 4).tolist(), "observer_gain": OBSERVER_GAIN,
-              "observer_residual_std": obs_sd.tolist(), "ridge": RIDGE,
-              "cov_ridge": COV_RIDGE, "seed": seed}  # fmt: skip
+              "residual_corr": np.round(corr, 4).tolist(), "observer_gain": gain,
+              "observer_gain_choice": trial, "observer_residual_std": obs_sd.tolist(),
+              "estimate_bounds": [bounds[0].tolist(), bounds[1].tolist()], "ridge": RIDGE,
+              "cov_ridge": COV_RIDGE, "sd_floor": SD_FLOOR, "seed": seed}  # fmt: skip
     return model.eval(), record
 
 
@@ -212,7 +264,7 @@ def export_dynamics(
     """Write ``model`` as an ONNX graph with its metadata; returns the metadata."""
     onnx = require("onnx", "train")
     d, n_act = model.obs_dim, model.n_actions
-    names = ["pred_mean", "pred_var", SCORE_OUTPUT, OBSERVER_OUTPUT]
+    names = ["pred_mean", "pred_var", SCORE_OUTPUT, OBSERVER_OUTPUT, INNOVATION_OUTPUT]
     ex = (torch.zeros(1, d), torch.zeros(1, dtype=torch.int64), torch.zeros(1, d))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -231,7 +283,9 @@ def export_dynamics(
         "n_actions": n_act,
         "score_output": SCORE_OUTPUT,
         "observer_output": OBSERVER_OUTPUT,
-        "observer_gain": OBSERVER_GAIN,
+        "observer_gain": fit["observer_gain"],
+        "estimate_bounds": fit["estimate_bounds"],
+        "innovation_output": INNOVATION_OUTPUT,
         "score_direction": "higher_is_in_distribution",
         "fit": fit,
         "package_version": __version__,
