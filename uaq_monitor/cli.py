@@ -109,9 +109,10 @@ def train(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     out_dir = out or Path("runs") / f"{algo}-{env.replace('/', '_')}-s{seed}"
+    given = sorted(_parse_overrides(set_ or []))
     typer.echo(
         f"hyperparameters: {preset_source(env)}"
-        + (f"; --set {', '.join(sorted(overrides))}" if overrides else ""),
+        + (f"; yours: {', '.join(given)}" if given else ""),
         err=True,
     )
     try:

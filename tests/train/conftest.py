@@ -13,7 +13,8 @@ def alarm_calibration(tmp_path_factory):
     from uaq_monitor.cli import app
 
     d = tmp_path_factory.mktemp("alarm-cal")
-    r = CliRunner().invoke(app, ["calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
+    r = CliRunner().invoke(app, ["calibrate", "--check-episodes", "2",
+                                 "cartpole-energy-dqn", "--env", "CartPole-v1",
                                  "--episodes", "10", "--alarm-episodes", "40",
                                  "-o", str(d / "calibration.json")])  # fmt: skip
     assert r.exit_code == 0, r.output

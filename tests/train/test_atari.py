@@ -283,7 +283,8 @@ def test_calibrate_on_atari_rollouts(pong_onnx, tmp_path):
     from uaq_monitor.cli import app
 
     out = tmp_path / "new-folder" / "calibration.json"  # the folder is created
-    r = CliRunner().invoke(app, ["calibrate", str(pong_onnx), "--env", PONG, "--episodes", "2",
+    r = CliRunner().invoke(app, ["calibrate", "--check-episodes", "2",
+                                 str(pong_onnx), "--env", PONG, "--episodes", "2",
                                  "--alarm-episodes", "2", "-o", str(out)])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "the alarm watches the energy only" in r.output

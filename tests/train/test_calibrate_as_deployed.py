@@ -15,7 +15,8 @@ pytest.importorskip("torch")
 
 
 def calibrate(*args: str) -> None:
-    r = CliRunner().invoke(app, ["calibrate", *args, "--env", "CartPole-v1", "--episodes", "6",
+    r = CliRunner().invoke(app, ["calibrate", "--check-episodes", "2",
+                                 *args, "--env", "CartPole-v1", "--episodes", "6",
                                  "--alarm-episodes", "8"])  # fmt: skip
     assert r.exit_code == 0, r.output
     return r.output
@@ -49,6 +50,8 @@ def test_the_alarm_is_calibrated_on_the_deployments_own_episodes(tmp_path):
         app,
         [
             "calibrate",
+            "--check-episodes",
+            "2",
             "cartpole-energy-dqn",
             "--env",
             "CartPole-v1",

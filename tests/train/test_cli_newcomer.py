@@ -24,7 +24,10 @@ def one_line_error(r, needle):
 
 def test_unknown_env_id(tmp_path):
     one_line_error(run("train", "--env", "NoSuchEnv-v3", "--out", str(tmp_path)), "NoSuchEnv-v3")
-    one_line_error(run("calibrate", "cartpole-energy-dqn", "--env", "Nope-v0"), "unknown env id")
+    one_line_error(
+        run("calibrate", "--check-episodes", "2", "cartpole-energy-dqn", "--env", "Nope-v0"),
+        "unknown env id",
+    )
 
 
 def test_unknown_set_field_lists_the_valid_ones(tmp_path):
@@ -49,12 +52,15 @@ def test_missing_gymnasium_extra_names_it(tmp_path):
 
 
 def test_calibrate_episodes(tmp_path):
-    one_line_error(run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
+    one_line_error(run("calibrate", "--check-episodes", "2",
+                       "cartpole-energy-dqn", "--env", "CartPole-v1",
                        "--episodes", "0"), "--episodes must be at least 1")  # fmt: skip
-    r = run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "1",
+    r = run("calibrate", "--check-episodes", "2",
+            "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "1",
             "-o", str(tmp_path / "c.json"))  # fmt: skip
     assert r.exit_code == 0 and "correlated" in r.output and "optimistic" in r.output
-    r = run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "20",
+    r = run("calibrate", "--check-episodes", "2",
+            "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "20",
             "-o", str(tmp_path / "c.json"))  # fmt: skip
     assert r.exit_code == 0 and "correlated" not in r.output
     assert "episode-level: TPR >= 0.95 on fresh episodes" in r.output
@@ -77,7 +83,8 @@ def test_any_box_env_gets_a_report_and_a_warning_when_not_learned(tmp_path):
 def test_calibrate_plot(tmp_path):
     pytest.importorskip("matplotlib")
     png = tmp_path / "cal.png"
-    r = run("calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "10",
+    r = run("calibrate", "--check-episodes", "2",
+            "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "10",
             "--ood-scenario", "cartpole-diagonal", "--plot", str(png),
             "-o", str(tmp_path / "c.json"))  # fmt: skip
     assert r.exit_code == 0, r.output

@@ -18,7 +18,8 @@ def test_train_export_calibrate_evaluate(tmp_path):
     r = run(app, ["export", str(ck), "-o", str(model)])
     assert r.exit_code == 0 and "score energy" in r.output, r.output
 
-    r = run(app, ["calibrate", str(model), "--env", "CartPole-v1", "--episodes", "8",
+    r = run(app, ["calibrate", "--check-episodes", "2",
+                  str(model), "--env", "CartPole-v1", "--episodes", "8",
                   "--ood-scenario", "cartpole-diagonal", "-o", str(cal)])  # fmt: skip
     assert r.exit_code == 0, r.output
     c = Calibration.load(cal)
@@ -28,7 +29,17 @@ def test_train_export_calibrate_evaluate(tmp_path):
     states = tmp_path / "id.npz"
     np.savez(states, states=np.random.default_rng(0).normal(0, 0.05, (300, 4)))
     r = run(
-        app, ["calibrate", str(model), "--states", str(states), "-o", str(tmp_path / "c2.json")]
+        app,
+        [
+            "calibrate",
+            "--check-episodes",
+            "2",
+            str(model),
+            "--states",
+            str(states),
+            "-o",
+            str(tmp_path / "c2.json"),
+        ],
     )
     assert r.exit_code == 0, r.output
 
@@ -53,13 +64,19 @@ def test_train_export_calibrate_evaluate(tmp_path):
 
 
 def test_cli_errors_are_messages_not_tracebacks(tmp_path):
-    r = run(app, ["calibrate", "chain-energy-dqn", "-o", str(tmp_path / "c.json")])
+    r = run(
+        app,
+        ["calibrate", "--check-episodes", "2", "chain-energy-dqn", "-o", str(tmp_path / "c.json")],
+    )
     assert r.exit_code == 2 and "exactly one of --env" in r.output
     bad = tmp_path / "bad.npy"
     bad.write_bytes(b"not numpy")
-    r = run(app, ["calibrate", "chain-energy-dqn", "--states", str(bad)])
+    r = run(app, ["calibrate", "--check-episodes", "2", "chain-energy-dqn", "--states", str(bad)])
     assert r.exit_code == 2 and "cannot read states" in r.output
-    r = run(app, ["calibrate", str(tmp_path / "nope.onnx"), "--env", "CartPole-v1"])
+    r = run(
+        app,
+        ["calibrate", "--check-episodes", "2", str(tmp_path / "nope.onnx"), "--env", "CartPole-v1"],
+    )
     assert r.exit_code == 2 and "no model at" in r.output
     # a calibration of one model cannot evaluate another
     other = bundled_dir() / "cartpole-energy-dqn" / "calibration.json"

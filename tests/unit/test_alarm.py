@@ -136,3 +136,50 @@ def test_cusum_step_is_one_recursion_for_floats_and_arrays():
         s_float = cusum_step(s_float, float(v), params[0], params[1], params[2], params[3])
         s_array = cusum_step(s_array, np.array([v]), params[0], params[1], params[2], params[3])
         assert isinstance(s_float, float) and s_float == pytest.approx(float(s_array[0]))
+
+
+def test_the_upper_side_alarms_on_a_score_that_runs_high_and_round_trips():
+    from uaq_monitor.runtime.alarm import CusumAlarm
+
+    up = CusumAlarm(mu=0.0, sigma=1.0, h=5.0, side="upper")
+    assert not any(up.update(-3.0) for _ in range(50))  # low scores: the other side's business
+    assert any(up.update(2.0) for _ in range(5)) and up.s > 5.0
+    assert CusumAlarm(**up.to_dict()).side == "upper"
+    with pytest.raises(ValueError, match="side"):
+        CusumAlarm(mu=0.0, sigma=1.0, h=1.0, side="both")
+
+
+def test_whiteness_is_about_zero_for_white_innovations_and_follows_their_correlation():
+    import numpy as np
+
+    from uaq_monitor.runtime.transition import WHITENESS_LAGS, push_innovation, whiteness
+
+    rng = np.random.default_rng(0)
+    lags = max(WHITENESS_LAGS)
+
+    def mean_score(z):  # z [T, d]: one stream's innovations
+        hist, out = None, []
+        for t in range(len(z)):
+            if hist is not None and len(hist) == lags:
+                out.append(whiteness(z[t][None], hist[None])[0])
+            hist = push_innovation(hist, z[t])
+        return float(np.mean(out))
+
+    white = rng.normal(size=(4000, 3))
+    ar = np.zeros_like(white)  # AR(1) 0.9 with unit variance: lag 1 0.9, lag 2 0.81
+    for t in range(1, len(ar)):
+        ar[t] = 0.9 * ar[t - 1] + np.sqrt(1 - 0.81) * white[t]
+    assert abs(mean_score(white)) < 0.05
+    assert mean_score(ar) == pytest.approx((0.9 + 0.81) / 2, abs=0.1)
+    assert np.isnan(whiteness(white[:1], np.full((1, lags, 3), np.nan))).all()  # missing
+
+
+def test_a_diverged_estimate_restarts():
+    import numpy as np
+
+    from uaq_monitor.runtime.transition import bound_estimate
+
+    bounds = (np.array([-1.0, -1.0], np.float32), np.array([1.0, 1.0], np.float32))
+    est, bad = bound_estimate(np.array([[0.5, 0.5], [0.5, 3.0], [np.inf, 0.0]]), bounds)
+    assert bad.tolist() == [False, True, True]
+    assert np.isnan(est[1:]).all() and est[0].tolist() == [0.5, 0.5]

@@ -111,7 +111,7 @@ def test_a_stateless_client_of_v1_act_gets_the_same_records(guard):
                 "observation": obs.tolist(),
                 "action": d["action"],
                 "estimate": d["estimate"],
-                "innovation": d["innovation"],
+                "innovations": d["innovations"],
                 "cusum": d["cusum"],
                 "alarm": d["alarm"],
             }

@@ -126,6 +126,7 @@ def calibrate_alarm(
     fallback_policy=None,
     noop_action: int | None = None,
     check_episodes: int = 100,
+    parts: tuple[str, ...] | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Calibrate the episode-level shift alarm (:class:`~uaq_monitor.runtime.alarm.ShiftAlarm`)
     on nominal episodes of ``env_id`` for ``rate_per_1000`` false alarms per 1,000 steps,
@@ -141,7 +142,8 @@ def calibrate_alarm(
     :data:`MIN_ALARM_EPISODES`, at most :data:`MAX_ALARM_EPISODES`). Then
     ``check_episodes`` fresh nominal episodes (other seeds) are played with the calibrated
     alarm: the realised false alarms per 1,000 steps, with a 95% interval, go into the
-    record's ``check`` (0: no check).
+    record's ``check`` (0: no check). ``parts``: only these of the alarm's parts
+    (:data:`~uaq_monitor.runtime.alarm.PARTS`; default: all the scores support).
 
     The transition parts need a dynamics model: ``transition_model`` (an ONNX file from
     :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal episodes
@@ -199,7 +201,8 @@ def calibrate_alarm(
     pilot = list(range(first, first + (episodes or MIN_ALARM_EPISODES)))
     alarm, played = calibrate_stream_alarm(guard, lambda: make_env(env_id), pilot,
                                            rate_per_1000, on_ood=on_ood,
-                                           noop_action=noop_action, notes=notes)  # fmt: skip
+                                           noop_action=noop_action, notes=notes,
+                                           parts=parts)  # fmt: skip
     if episodes is None:
         mean_len = float(np.mean([ep.length for ep in played]))
         needed = alarm_episodes_needed(rate_per_1000, mean_len)
@@ -208,7 +211,8 @@ def calibrate_alarm(
             more = list(range(first + len(played), first + want))
             played += play_nominal(guard, lambda: make_env(env_id), more, on_ood=on_ood,
                                    noop_action=noop_action)  # fmt: skip
-            alarm = alarm_from_episodes(played, monitor, rate_per_1000, notes=notes)
+            alarm = alarm_from_episodes(played, monitor, rate_per_1000, notes=notes,
+                                        parts=parts)  # fmt: skip
         if needed > MAX_ALARM_EPISODES:
             notes.append(
                 f"warning: {rate_per_1000} false alarms per 1,000 steps on {mean_len:.0f}-step "
@@ -294,6 +298,7 @@ def play_nominal(guard, make_env, seeds: list[int], *, on_ood: str = "report",
 def calibrate_stream_alarm(
     guard, make_env, seeds: list[int], rate_per_1000: float, *, on_ood: str = "report",
     noop_action: int | None = None, k: float = 0.5, notes: list[str] | None = None,
+    parts: tuple[str, ...] | None = None,
 ):  # fmt: skip
     """The shift alarm of ``guard`` (its threshold, bounds and dynamics model; any alarm it
     has is ignored) calibrated for ``rate_per_1000`` on nominal episodes of ``make_env()``
@@ -305,11 +310,13 @@ def calibrate_stream_alarm(
         bare.calibration = dataclasses.replace(guard.calibration, alarm=None)
     bare.__dict__.pop("_stream_alarm", None)
     played = play_nominal(bare, make_env, seeds, on_ood=on_ood, noop_action=noop_action)
-    return alarm_from_episodes(played, guard.transition, rate_per_1000, k, notes), played
+    return alarm_from_episodes(played, guard.transition, rate_per_1000, k, notes,
+                               parts), played  # fmt: skip
 
 
 def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
-                        notes: list[str] | None = None):  # fmt: skip
+                        notes: list[str] | None = None,
+                        parts: tuple[str, ...] | None = None):  # fmt: skip
     """The :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` of nominal episodes already played
     by a guarded step (``GuardedEpisode``s): the parts ``monitor`` (the dynamics model, or
     None) scores, at ``rate_per_1000``; a part left out is said in ``notes``."""
@@ -327,7 +334,7 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
             episodes["observer"] = present("observer_score")
         if monitor.has_innovation:
             episodes["whiteness"] = present("whiteness")
-    return ShiftAlarm.calibrate(episodes, rate_per_1000, k, notes=notes)
+    return ShiftAlarm.calibrate(episodes, rate_per_1000, k, notes=notes, parts=parts)
 
 
 #: How ``uaq calibrate`` picks the threshold rule.

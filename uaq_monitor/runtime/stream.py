@@ -44,7 +44,7 @@ import numpy as np
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.alarm import ShiftAlarm, cusum_step
 from uaq_monitor.runtime.guard import Guard
-from uaq_monitor.runtime.transition import whiteness
+from uaq_monitor.runtime.transition import WHITENESS_LAGS, push_innovation, whiteness
 
 #: What to execute on a per-state OOD decision (before the alarm fires).
 ON_OOD = ("report", "fallback", "noop", "abstain")
@@ -89,11 +89,13 @@ class StepRecord(NamedTuple):
 
     ``transition_score`` / ``observer_score``: of the transition into this observation (None
     on a stream's first step or without a dynamics model); ``whiteness``: the correlation of
-    its innovation with the previous transition's (None before the second transition, or
-    with a dynamics model without innovations). ``alarm``: the shift alarm, latched (None
-    without one); ``alarm_new``: it fired at this step. ``estimate``, ``innovation`` and
-    ``cusum``: the stream's state after the step (the observer's estimate of this
-    observation, the innovation of the transition into it, the alarm's sums in
+    its innovation with the previous transitions'
+    (:func:`~uaq_monitor.runtime.transition.whiteness`; None until the stream has had as many
+    transitions as the longest lag, or with a dynamics model without innovations).
+    ``alarm``: the shift alarm, latched (None without one); ``alarm_new``: it fired at this
+    step. ``estimate``, ``innovations`` and ``cusum``: the stream's state after the step
+    (the observer's estimate of this observation, the innovations of the latest transitions,
+    the latest first, the alarm's sums in
     ``ShiftAlarm.part_names`` order), what a stateless client sends back with its next
     observation. ``observer_restarted``: the observer's estimate diverged at this step and
     restarts from the next observation.
@@ -113,7 +115,7 @@ class StepRecord(NamedTuple):
     estimate: np.ndarray | None
     cusum: tuple[float, ...] | None
     whiteness: float | None = None
-    innovation: np.ndarray | None = None
+    innovations: np.ndarray | None = None
     observer_restarted: bool = False
 
     def to_info(self) -> dict[str, Any]:
@@ -137,7 +139,7 @@ class StepRecord(NamedTuple):
             out["transition_score"] = _finite_or_none(self.transition_score)
             out["observer_score"] = _finite_or_none(self.observer_score)
             out["whiteness"] = _finite_or_none(self.whiteness)
-            for name in ("estimate", "innovation"):
+            for name in ("estimate", "innovations"):
                 e = getattr(self, name)
                 out[name] = e.tolist() if e is not None and np.isfinite(e).all() else None
             if self.observer_restarted:
@@ -152,7 +154,8 @@ class StepRecord(NamedTuple):
 class StreamState:
     """A stream's state between steps: the previous observation and the action executed on
     it (None: the stream starts), the observer's estimate of that observation, the
-    innovation of the transition into it, the alarm's sums and whether it fired."""
+    innovations of the latest transitions ([k, d], the latest first), the alarm's sums and
+    whether it fired."""
 
     observation: np.ndarray | None = None
     action: int | None = None
@@ -160,7 +163,7 @@ class StreamState:
     #: the alarm's sums, one per part (a list or an array of floats)
     cusum: Any = None
     fired: bool = False
-    innovation: np.ndarray | None = None
+    innovations: np.ndarray | None = None
 
 
 def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | None) -> None:
@@ -295,15 +298,17 @@ class GuardStream:
 
     def _transition(self, obs):
         """The transition into ``obs``: ``(transition, observer, whiteness, restarted)``
-        scores (None where missing); updates the observer's estimate and the innovation."""
+        scores (None where missing); updates the observer's estimate and the innovations."""
         st, monitor = self.state, self.guard.transition
         if monitor is None or st.observation is None:
             return None, None, None, False
         r = monitor.step_one(st.estimate, st.observation, st.action, obs)
         w = None
-        if r.innovation is not None and st.innovation is not None:
-            w = float(whiteness(r.innovation[None], st.innovation[None, None])[0, 0])
-        st.estimate, st.innovation = r.estimate, r.innovation
+        hist = st.innovations
+        if r.innovation is not None and hist is not None and len(hist) >= max(WHITENESS_LAGS):
+            w = float(whiteness(r.innovation[None], hist[None, : max(WHITENESS_LAGS)])[0])
+        st.estimate = r.estimate
+        st.innovations = None if r.innovation is None else push_innovation(hist, r.innovation)
         return r.transition_score, r.observer_score, w, bool(r.restarted)
 
     def _update_alarm(self, given: dict[str, float | None]) -> tuple[bool | None, bool]:
@@ -361,14 +366,14 @@ class GuardStream:
         if executed is not None and d.reason not in _UNREADABLE:
             st.observation, st.action = np.asarray(obs, np.float32), int(executed)
         else:
-            st.observation = st.action = st.estimate = st.innovation = None
+            st.observation = st.action = st.estimate = st.innovations = None
         monitor = guard.transition
         return StepRecord(
             d.energy, d.threshold, d.in_distribution, d.reason, want, executed, fallback_used,
             transition, observer, alarm, alarm_new,
             None if monitor is None or monitor.observer_gain is None else st.estimate,
             None if st.cusum is None else tuple(map(float, st.cusum)), white,
-            st.innovation, restarted,
+            st.innovations, restarted,
         )  # fmt: skip
 
 
@@ -460,7 +465,7 @@ class GuardStreams:
             self._prev = np.full((self.n, d), np.nan, np.float32)
             self._prev_action = np.full(self.n, -1, np.int64)
             self._estimate = np.full((self.n, d), np.nan, np.float32)
-            self._innov = np.full((self.n, d), np.nan, np.float32)
+            self._innov = np.full((self.n, max(WHITENESS_LAGS), d), np.nan, np.float32)
             p = 0 if self._alarm is None else len(self._alarm.parts)
             self._cusum = np.zeros((self.n, p))
             self._fired = np.zeros(self.n, bool)
@@ -504,8 +509,9 @@ class GuardStreams:
                     observer[ok], new_est[ok] = r.observer_score, r.estimate
                 if r.innovation is not None:
                     with np.errstate(invalid="ignore"):
-                        white[ok] = whiteness(r.innovation, self._innov[ok][:, None, :])[:, 0]
-                    new_innov[ok] = r.innovation
+                        white[ok] = whiteness(r.innovation, self._innov[ok])
+                    new_innov[ok] = np.concatenate([r.innovation[:, None],
+                                                    self._innov[ok][:, :-1]], axis=1)  # fmt: skip
             bad = has_prev & ~ok  # a non-finite observation: NaN scores, the estimate restarts
             trans[bad] = np.nan
             if monitor.observer_gain is not None:

@@ -28,8 +28,8 @@ SCHEMA_VERSION = 3
 SCORE_OUTPUT = "transition_score"
 OBSERVER_OUTPUT = "observer_score"
 INNOVATION_OUTPUT = "innovation"
-#: The lags of the whiteness scores: the correlation of a stream's innovations with those
-#: 1 and 2 steps before.
+#: The lags of the whiteness score: the correlation of a stream's innovations with those
+#: 1 and 2 steps before (AR(2) observation noise moves lag 2 only, ``benchmarks/peers.py``).
 WHITENESS_LAGS = (1, 2)
 #: Innovations are clipped to +-this before the whiteness products, so that one heavy-tailed
 #: residual (a contact, a wall) does not dominate the correlation.
@@ -68,16 +68,27 @@ def bound_estimate(estimate: np.ndarray, bounds) -> tuple[np.ndarray, np.ndarray
 
 
 def whiteness(innovation: np.ndarray, history: np.ndarray) -> np.ndarray:
-    """The whiteness scores of B streams: for each lag L in :data:`WHITENESS_LAGS`, the mean
-    over dimensions of ``clip(z_t) * clip(z_{t-L})`` (z the innovations; nominal: the
-    innovations' own lag-L correlation). ``innovation`` [B, d]; ``history`` [B, len(lags), d]
-    the streams' earlier innovations (lag 1 first; NaN: none yet). float64 [B, len(lags)], NaN
-    where a lag has no innovation yet (a missing score). Higher is not "more nominal" here:
-    the alarm watches both sides."""
+    """The whiteness score of B streams: the mean over the lags L of
+    :data:`WHITENESS_LAGS` and over dimensions of ``clip(z_t) * clip(z_{t-L})`` (z the
+    innovations), a signed portmanteau statistic: about 0 for white innovations, the
+    innovations' own autocorrelation where the nominal ones are not white; it moves when the
+    correlation structure changes (DEXTER's AR(1) noise raises lag 1 and 2, AR(2) noise lag
+    2). ``innovation`` [B, d]; ``history`` [B, len(lags), d] the streams' earlier
+    innovations (lag 1 first; NaN: none yet). float64 [B], NaN where a lag has no
+    innovation yet (a missing score). The alarm watches both sides of it."""
     c = INNOVATION_CLIP
     z = np.clip(np.asarray(innovation, np.float64), -c, c)
     h = np.clip(np.asarray(history, np.float64), -c, c)
-    return (z[:, None, :] * h).mean(axis=2)
+    return (z[:, None, :] * h).mean(axis=(1, 2))
+
+
+def push_innovation(history: np.ndarray | None, innovation: np.ndarray) -> np.ndarray:
+    """One stream's innovation history after a transition: ``innovation`` [d] first, then
+    the earlier ones, :data:`WHITENESS_LAGS`'s longest lag kept (float32 [k, d])."""
+    z = np.asarray(innovation, np.float32)[None]
+    if history is None:
+        return z
+    return np.concatenate([z, np.asarray(history, np.float32)])[: max(WHITENESS_LAGS)]
 
 
 @dataclass

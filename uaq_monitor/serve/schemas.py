@@ -28,6 +28,7 @@ from pydantic import (
 from starlette.exceptions import HTTPException
 
 from uaq_monitor.errors import ObservationError
+from uaq_monitor.runtime.transition import WHITENESS_LAGS
 
 
 def _flatten(value: Any, depth: int, out: list[float]) -> tuple[int, ...]:
@@ -72,21 +73,21 @@ def to_array(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
 ACT_FIELDS = frozenset({"observation", "observations"})
 #: /v1/act only: the transition into the observation, for the transition score.
 PREVIOUS = "previous"
-PREVIOUS_KEYS = frozenset({"observation", "action", "estimate", "cusum", "alarm", "innovation"})
+PREVIOUS_KEYS = frozenset({"observation", "action", "estimate", "cusum", "alarm", "innovations"})
 
 
 class Previous(NamedTuple):
     """The stream's state (``"previous"`` in /v1/act): the previous observation and the action
     executed on it, and what the previous answer returned: the observer's ``estimate`` (None:
     the stream starts), the alarm's ``cusum`` sums (None: at 0), ``alarm`` (latched) and the
-    ``innovation`` of the transition into the previous observation (None: none yet)."""
+    ``innovations`` of the latest transitions (None: none yet)."""
 
     observation: Any
     action: int
     estimate: Any = None
     cusum: Any = None
     alarm: bool = False
-    innovation: Any = None
+    innovations: Any = None
 
 
 def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Previous | None]:
@@ -127,7 +128,7 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
     if not isinstance(alarm, bool):
         raise ObservationError(f"'previous.alarm' must be true or false, got {alarm!r:.40}")
     return one, False, Previous(prev["observation"], action, prev.get("estimate"),
-                                prev.get("cusum"), alarm, prev.get("innovation"))  # fmt: skip
+                                prev.get("cusum"), alarm, prev.get("innovations"))  # fmt: skip
 
 
 def _integral(v: Any) -> Any:
@@ -171,8 +172,10 @@ def _request_adapter(
                                    "alarm's sums (absent: at 0)")] | None, None),
             alarm=(Annotated[bool, Field(strict=True, description="the 'alarm' of the "
                              "previous answer (latched)")], False),
-            innovation=(_observation_type(obs_shape, "the 'innovation' of the previous answer "
-                        "(absent: none yet)") | None, None),
+            innovations=(Annotated[list[_observation_type(obs_shape, "an innovation")],
+                                   Field(min_length=1, max_length=max(WHITENESS_LAGS),
+                                         description="the 'innovations' of the previous "
+                                         "answer (absent: none yet)")] | None, None),
         )  # fmt: skip
         one[PREVIOUS] = (
             prev | None,
@@ -241,7 +244,7 @@ class ActParser:
         if prev is not None:
             est = None if prev.estimate is None else _floats(prev.estimate)
             cusum = None if prev.cusum is None else np.asarray(prev.cusum, np.float64)
-            innov = None if prev.innovation is None else _floats(prev.innovation)
+            innov = None if prev.innovations is None else _floats(prev.innovations)
             prev = Previous(_floats(prev.observation), prev.action, est, cusum, prev.alarm,
                             innov)  # fmt: skip
         return _floats(req.observation), False, prev
@@ -262,9 +265,16 @@ class ActParser:
                         "(uaq calibrate --env ... makes both); this model's calibration has none"
                     )
                 vectors = [("observation", previous.observation)]
-                for name in ("estimate", "innovation"):  # optional
-                    if getattr(previous, name) is not None:
-                        vectors.append((name, getattr(previous, name)))
+                if previous.estimate is not None:  # optional
+                    vectors.append(("estimate", previous.estimate))
+                innov = previous.innovations
+                if innov is not None:
+                    if not isinstance(innov, list) or not 1 <= len(innov) <= max(WHITENESS_LAGS):
+                        return ObservationError(
+                            f"'previous.innovations' must be 1 to {max(WHITENESS_LAGS)} "
+                            "vectors: the 'innovations' the previous answer returned"
+                        )
+                    vectors += [(f"innovations[{i}]", v) for i, v in enumerate(innov)]
                 for name, vector in vectors:
                     try:
                         to_array(vector, self.obs_shape, batched=False)
@@ -316,9 +326,9 @@ class DecisionOut(BaseModel):
         None, description="the observer's estimate of this observation (with a dynamics model); "
         "send it back as 'previous.estimate' with the next one",
     )  # fmt: skip
-    innovation: list[float] | None = Field(
-        None, description="the whitened residual of the transition into this observation; "
-        "send it back as 'previous.innovation' with the next one",
+    innovations: list[list[float]] | None = Field(
+        None, description="the whitened residuals of the latest transitions, the latest first; "
+        "send them back as 'previous.innovations' with the next observation",
     )  # fmt: skip
     observer_restarted: bool | None = Field(
         None, description="true where the observer's estimate diverged and restarts"

@@ -1,0 +1,254 @@
+"""The peers' benchmarks: DEXTER's ARNO / ARNS CartPole (Nasvytis et al., AAMAS 2024).
+
+    python benchmarks/peers.py --kinds ARNO ARNS --levels Light Medium --episodes 100
+
+For each noise kind (ARNO: white noise on the observation; ARNS: on the state) and strength
+(`uaq_monitor.envs.peers`, re-implemented from DEXTER's `src/envs_discrete/cartpole.py`):
+
+* the agent: --agent, by default the bundled `cartpole-energy-dqn` (trained on noise-free
+  CartPole-v1; DEXTER trains PPO agents on the noisy envs: an energy-DQN trained by
+  `uaq train` on ARNO Light returned 40.6 at 100k steps, the bundled agent 142 there);
+* calibrated as `uaq calibrate --env` does (threshold on 20 nominal episodes; the dynamics
+  model and the shift alarm on nominal episodes, as many as 0.1 false alarms per 1,000 steps
+  needs), twice on the same nominal seeds: **before**, the alarm's parts of the previous
+  release (energy, transition and observer, low side), and **after**, every part
+  (`uaq_monitor.runtime.alarm.PARTS`: also the one-step score's upper side and the
+  innovations' whiteness on both sides);
+* DEXTER's protocol: 200-step episodes, --episodes test episodes per anomaly (AR(1) 0.95,
+  AR(2) (0, 0.95) from an injection step drawn as DEXTER's script draws it: uniform in
+  [5, 195) at Light, [5, 145) at Medium, [5, 95) at Strong; an episode that ends within 5 steps
+  of it is redrawn), the agent's greedy actions, nothing intervening (shadow mode);
+* per-step AUROC pooled over the test episodes (labels: steps from the injection on), both as
+  DEXTER reports it, max(AUROC, 1 - AUROC), and one-sided in our score's own direction
+  (higher = nominal; the whiteness has no one direction);
+* the alarm (replayed on the recorded scores, before and after): anomalous episodes detected
+  (an alarm at or after the injection; one before it is a false alarm), median delay in
+  steps, and false alarms per 1,000 steps on --nominal fresh nominal episodes.
+
+DEXTER's numbers beside ours are those quoted in issue 24 from DEXTER's result files (per-step
+AUROC, max(AUROC, 1 - AUROC)); this script does not re-run DEXTER's detector.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from report import emit
+
+CAL_SEED, TEST_SEED, NOMINAL_SEED = 0, 90_000, 95_000
+#: The previous release's parts (the "before" alarm).
+BEFORE = ("energy", "transition", "observer")
+#: DEXTER's best per-step AUROC (max(AUROC, 1 - AUROC)) as quoted in issue 24, where given:
+#: (kind, level) -> (AR(1), AR(2)).
+DEXTER = {("ARNO", "Light"): (0.84, 0.88), ("ARNS", "Light"): (0.78, 0.75)}
+SCORES = ("energy", "transition_score", "observer_score", "whiteness")
+#: The score columns of a record the alarm's update takes, in its argument order.
+ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness")
+
+
+def injection_range(strength: float) -> tuple[int, int]:
+    """DEXTER's draw of the injection step (``train_test_detector_discrete_env.py``)."""
+    if strength <= 1.5:
+        return 5, 195
+    if strength <= 5.0:
+        return 5, 145
+    return 5, 95
+
+
+def first_alarm(settings: dict, records) -> int | None:
+    """The step at which the alarm of ``settings`` fires along recorded steps (the same
+    updates the stream makes: a missing score leaves its parts alone)."""
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+
+    a = ShiftAlarm.from_dict(settings)
+    for t, r in enumerate(records):
+        if a.update(*(getattr(r, k) for k in ALARM_ARGS)):
+            return t
+    return None
+
+
+def auroc_pair(scores: np.ndarray, labels: np.ndarray, oriented: bool) -> tuple[float, float]:
+    """(max(AUROC, 1 - AUROC), one-sided AUROC with low scores as anomalous or NaN)."""
+    from sklearn.metrics import roc_auc_score
+
+    ok = np.isfinite(scores)
+    a = float(roc_auc_score(labels[ok], -scores[ok]))
+    return max(a, 1.0 - a), (a if oriented else float("nan"))
+
+
+def study(kind: str, level: str, args) -> dict:
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.envs import make_env
+    from uaq_monitor.envs.peers import ANOMALIES, STRENGTHS, env_id
+    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.evaluation import calibrate as lib
+    from uaq_monitor.runtime.guard import Guard
+    from uaq_monitor.runtime.stream import GuardStream
+    from uaq_monitor.runtime.transition import TransitionMonitor
+
+    name = env_id(kind, level)
+    art = load_artifact(args.agent)
+    cache = Path(args.cache) / f"{kind}-{level}"
+    cache.mkdir(parents=True, exist_ok=True)
+    states, source = lib.rollout_states(art, name, 20, CAL_SEED)
+    cal = lib.calibrate_model(art, states, source=source, seed=CAL_SEED)
+    notes: list[str] = []
+    alarms = {}
+    dyn = None
+    for label, parts in (("after", None), ("before", BEFORE)):
+        rec, n = lib.calibrate_alarm(art, name, episodes=None, seed=CAL_SEED,
+                                     rate_per_1000=args.rate, out=cache / f"cal-{label}.json",
+                                     calibration=cal, transition_model=dyn, check_episodes=0,
+                                     parts=parts)  # fmt: skip
+        notes += n
+        dyn = cache / "cal-after.dynamics.onnx"
+        alarms[label] = rec
+    cal = dataclasses.replace(cal, alarm=alarms["after"])
+    cal.save(cache / "cal-after.json")
+    guard = Guard(art, cal.threshold, calibration=cal, on_ood="abstain")
+    guard.transition = TransitionMonitor.load(dyn)
+    stream = GuardStream(guard, on_ood="report", on_alarm="report")
+    strength = STRENGTHS[kind][level]
+    lo, hi = injection_range(strength)
+    rng = np.random.default_rng(TEST_SEED)
+    row = {"kind": kind, "level": level, "strength": strength,
+           "alarm_episodes": alarms["after"]["episodes"],
+           "parts": {k: list(v["settings"]) for k, v in alarms.items()},
+           "anomalies": {}}  # fmt: skip
+    # fresh nominal episodes: the false alarms of both alarms
+    env = make_env(name)
+    nominal = [guarded_episode(stream, env, NOMINAL_SEED + i) for i in range(args.nominal)]
+    steps = sum(ep.length for ep in nominal)
+    row["nominal_return"] = float(np.mean([ep.ret for ep in nominal]))
+    row["false_alarms_per_1000"] = {
+        k: 1000.0 * sum(first_alarm(a["settings"], ep.records) is not None for ep in nominal)
+        / steps for k, a in alarms.items()
+    }  # fmt: skip
+    for anomaly, coeffs in ANOMALIES.items():
+        eps, onsets, seed = [], [], TEST_SEED
+        while len(eps) < args.episodes:
+            t0 = int(rng.integers(lo, hi))
+            env = make_env(name, ar=coeffs, injection=t0)
+            ep = guarded_episode(stream, env, seed)
+            seed += 1
+            if ep.length - t0 < 5:  # DEXTER redraws these
+                continue
+            eps.append(ep)
+            onsets.append(t0)
+        pairs = list(zip(eps, onsets, strict=True))
+        labels = np.concatenate([np.arange(ep.length) >= t for ep, t in pairs])
+        out = {"return": float(np.mean([ep.ret for ep in eps])), "auroc": {}}
+        for s in SCORES:
+            col = np.concatenate([ep.column(s) for ep in eps])
+            if np.isfinite(col).sum() == 0:
+                continue
+            # a missing score (the first steps) is not scored
+            out["auroc"][s] = auroc_pair(col, labels, oriented=s != "whiteness")
+        for k, a in alarms.items():
+            hits = [first_alarm(a["settings"], ep.records) for ep in eps]
+            detected = [h - t for h, t in zip(hits, onsets, strict=True)
+                        if h is not None and h >= t]  # fmt: skip
+            early = sum(h is not None and h < t for h, t in zip(hits, onsets, strict=True))
+            out[k] = {"detected": len(detected), "early": early, "n": len(eps),
+                      "median_delay": float(np.median(detected)) if detected else None}  # fmt: skip
+        # the stream's own alarm is the "after" alarm, replayed
+        own = sum(ep.first_alarm() is not None and ep.first_alarm() >= t
+                  for ep, t in zip(eps, onsets, strict=True))  # fmt: skip
+        assert own == out["after"]["detected"], (own, out["after"])
+        row["anomalies"][anomaly] = out
+    row["notes"] = sorted(set(notes))
+    return row
+
+
+def table(rows: list[dict], args, wall: float) -> str:
+    lines = [
+        "# DEXTER's ARNO / ARNS CartPole: per-step AUROC and the shift alarm",
+        "",
+        f"Produced by `python benchmarks/peers.py --agent {args.agent} --kinds "
+        f"{' '.join(args.kinds)} --levels {' '.join(args.levels)} --episodes {args.episodes} "
+        f"--nominal {args.nominal}` ({wall / 60:.1f} min). Agent: `{args.agent}` (greedy). "
+        "Test: DEXTER's protocol (see the script's docstring), "
+        f"{args.episodes} anomalous episodes per row, seeds {TEST_SEED}.., nothing "
+        f"intervening. Alarm: {args.rate} false alarms per 1,000 steps asked, calibrated on "
+        f"nominal seeds {CAL_SEED + 10_000}..; false alarms on {args.nominal} fresh nominal "
+        f"episodes (seeds {NOMINAL_SEED}..). *before*: the parts {', '.join(BEFORE)}; "
+        "*after*: every part.",
+        "",
+        "Per-step AUROC, DEXTER's way max(A, 1 - A) (one-sided in our score's direction in "
+        "brackets; the whiteness is two-sided only):",
+        "",
+        "| env | anomaly | energy | transition | observer | whiteness | best | DEXTER |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        for i, (an, o) in enumerate(r["anomalies"].items()):
+            cells = []
+            for s in SCORES:
+                v = o["auroc"].get(s)
+                if v is None:
+                    cells.append("-")
+                else:
+                    cells.append(f"{v[0]:.3f}" + ("" if np.isnan(v[1]) else f" ({v[1]:.3f})"))
+            best = max(v[0] for v in o["auroc"].values())
+            dexter = DEXTER.get((r["kind"], r["level"]))
+            lines.append(f"| {r['kind']} {r['level']} ({r['strength']}) | {an} | "
+                         + " | ".join(cells) + f" | {best:.3f} | "
+                         + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
+    lines += [
+        "",
+        "The shift alarm (detected of the anomalous episodes; early: alarms before the "
+        "injection; delay: median steps from the injection):",
+        "",
+        "| env | anomaly | return | before: detected | early | delay | after: detected | "
+        "early | delay |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def cell(a):
+        d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
+        return f"{a['detected']}/{a['n']} | {a['early']} | {d}"
+
+    for r in rows:
+        for an, o in r["anomalies"].items():
+            lines.append(f"| {r['kind']} {r['level']} | {an} | {o['return']:.1f} | "
+                         f"{cell(o['before'])} | {cell(o['after'])} |")  # fmt: skip
+    lines += ["", "| env | nominal return | alarm episodes | false alarms / 1,000 steps: "
+              "before | after | parts after |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        fa = r["false_alarms_per_1000"]
+        lines.append(f"| {r['kind']} {r['level']} | {r['nominal_return']:.1f} | "
+                     f"{r['alarm_episodes']} | {fa['before']:.3f} | {fa['after']:.3f} | "
+                     f"{', '.join(r['parts']['after'])} |")  # fmt: skip
+    notes = sorted({n for r in rows for n in r["notes"] if n.startswith(("warning", "note"))})
+    if notes:
+        lines += ["", "Calibration notes:", "", *[f"- {n}" for n in notes]]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--kinds", nargs="+", default=["ARNO", "ARNS"], choices=["ARNO", "ARNS"])
+    ap.add_argument("--levels", nargs="+", default=["Light", "Medium"],
+                    choices=["Light", "Medium", "Strong"])  # fmt: skip
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--nominal", type=int, default=100)
+    ap.add_argument("--rate", type=float, default=0.1)
+    ap.add_argument("--agent", default="cartpole-energy-dqn", help="ONNX file or bundled name")
+    ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/peers"))
+    ap.add_argument("--out", default="docs/results/peers.md")
+    ap.add_argument("--json", default=None, help="also write the rows as JSON")
+    args = ap.parse_args()
+    t = time.perf_counter()
+    rows = [study(k, lv, args) for k in args.kinds for lv in args.levels]
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    emit(table(rows, args, time.perf_counter() - t), args.out)
+
+
+if __name__ == "__main__":
+    main()
