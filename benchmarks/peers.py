@@ -47,8 +47,6 @@ BEFORE = ("energy", "transition", "observer")
 #: (kind, level) -> (AR(1), AR(2)).
 DEXTER = {("ARNO", "Light"): (0.84, 0.88), ("ARNS", "Light"): (0.78, 0.75)}
 SCORES = ("energy", "transition_score", "observer_score", "whiteness")
-#: The score columns of a record the alarm's update takes, in its argument order.
-ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness")
 
 
 def injection_range(strength: float) -> tuple[int, int]:
@@ -60,33 +58,17 @@ def injection_range(strength: float) -> tuple[int, int]:
     return 5, 95
 
 
-def first_alarm(settings: dict, records) -> int | None:
-    """The step at which the alarm of ``settings`` fires along recorded steps (the same
-    updates the stream makes: a missing score leaves its parts alone)."""
-    from uaq_monitor.runtime.alarm import ShiftAlarm
-
-    a = ShiftAlarm.from_dict(settings)
-    for t, r in enumerate(records):
-        if a.update(*(getattr(r, k) for k in ALARM_ARGS)):
-            return t
-    return None
-
-
-def auroc_pair(scores: np.ndarray, labels: np.ndarray, oriented: bool) -> tuple[float, float]:
-    """(max(AUROC, 1 - AUROC), one-sided AUROC with low scores as anomalous or NaN)."""
-    from sklearn.metrics import roc_auc_score
-
-    ok = np.isfinite(scores)
-    a = float(roc_auc_score(labels[ok], -scores[ok]))
-    return max(a, 1.0 - a), (a if oriented else float("nan"))
-
-
 def study(kind: str, level: str, args) -> dict:
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs import make_env
     from uaq_monitor.envs.peers import ANOMALIES, STRENGTHS, env_id
     from uaq_monitor.envs.rollouts import guarded_episode
     from uaq_monitor.evaluation import calibrate as lib
+    from uaq_monitor.evaluation.shift_eval import (
+        alarm_outcome,
+        false_alarms_per_1000,
+        pooled_auroc,
+    )
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
     from uaq_monitor.runtime.transition import TransitionMonitor
@@ -123,12 +105,10 @@ def study(kind: str, level: str, args) -> dict:
     # fresh nominal episodes: the false alarms of both alarms
     env = make_env(name)
     nominal = [guarded_episode(stream, env, NOMINAL_SEED + i) for i in range(args.nominal)]
-    steps = sum(ep.length for ep in nominal)
     row["nominal_return"] = float(np.mean([ep.ret for ep in nominal]))
     row["false_alarms_per_1000"] = {
-        k: 1000.0 * sum(first_alarm(a["settings"], ep.records) is not None for ep in nominal)
-        / steps for k, a in alarms.items()
-    }  # fmt: skip
+        k: false_alarms_per_1000(a["settings"], nominal) for k, a in alarms.items()
+    }
     for anomaly, coeffs in ANOMALIES.items():
         eps, onsets, seed = [], [], TEST_SEED
         while len(eps) < args.episodes:
@@ -140,22 +120,12 @@ def study(kind: str, level: str, args) -> dict:
                 continue
             eps.append(ep)
             onsets.append(t0)
-        pairs = list(zip(eps, onsets, strict=True))
-        labels = np.concatenate([np.arange(ep.length) >= t for ep, t in pairs])
         out = {"return": float(np.mean([ep.ret for ep in eps])), "auroc": {}}
-        for s in SCORES:
-            col = np.concatenate([ep.column(s) for ep in eps])
-            if np.isfinite(col).sum() == 0:
-                continue
-            # a missing score (the first steps) is not scored
-            out["auroc"][s] = auroc_pair(col, labels, oriented=s != "whiteness")
+        for sc in SCORES:
+            if (v := pooled_auroc(eps, onsets, sc)) is not None:
+                out["auroc"][sc] = v
         for k, a in alarms.items():
-            hits = [first_alarm(a["settings"], ep.records) for ep in eps]
-            detected = [h - t for h, t in zip(hits, onsets, strict=True)
-                        if h is not None and h >= t]  # fmt: skip
-            early = sum(h is not None and h < t for h, t in zip(hits, onsets, strict=True))
-            out[k] = {"detected": len(detected), "early": early, "n": len(eps),
-                      "median_delay": float(np.median(detected)) if detected else None}  # fmt: skip
+            out[k] = alarm_outcome(a["settings"], eps, onsets)
         # the stream's own alarm is the "after" alarm, replayed
         own = sum(ep.first_alarm() is not None and ep.first_alarm() >= t
                   for ep, t in zip(eps, onsets, strict=True))  # fmt: skip

@@ -131,8 +131,12 @@ def part_statistic(values: np.ndarray, c, first_missing: bool) -> np.ndarray:
 
 
 def run_variant(args: tuple) -> dict:
-    variant, scenarios, episodes, fit_eps, cal_eps, rate, eval_seed, cache = args
-    path = Path(cache) / f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}-{eval_seed}-v2.json"
+    variant, scenarios, episodes, fit_eps, cal_eps, rate, eval_seed, cache, parts = args
+    tag = "" if parts is None else "-" + "+".join(parts)
+    path = Path(cache) / (
+        f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}-{eval_seed}{tag}"
+        f"-{'_'.join(scenarios)}-v4.json"
+    )
     if path.is_file():
         return json.loads(path.read_text())
     import dataclasses
@@ -186,9 +190,9 @@ def run_variant(args: tuple) -> dict:
     guard = Guard(art, energy_cal.threshold, calibration=energy_cal,
                   fallback_policy=cartpole_balance)  # fmt: skip
     guard.transition = monitor
-    recommended, _ = calibrate_stream_alarm(guard, nominal_env, cal_seeds, rate)
+    recommended, _ = calibrate_stream_alarm(guard, nominal_env, cal_seeds, rate, parts=parts)
     # the alarm for a deployment that falls back on every per-state OOD decision
-    as_deployed, _ = calibrate_stream_alarm(guard, nominal_env, cal_seeds, rate,
+    as_deployed, _ = calibrate_stream_alarm(guard, nominal_env, cal_seeds, rate, parts=parts,
                                             on_ood="fallback")  # fmt: skip
 
     def with_alarm(alarm) -> Guard:
@@ -431,9 +435,12 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--runs-dir", default=str(Path.home() / ".cache/uaq-monitor/shifts"))
     ap.add_argument("--out", default=None)
+    ap.add_argument("--parts", nargs="+", default=None,
+                    help="the recommended alarm's parts (default: all; the previous release's: "
+                    "energy transition observer)")  # fmt: skip
     a = ap.parse_args()
     jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.rate, a.eval_seed,
-             a.runs_dir) for v in a.variants]  # fmt: skip
+             a.runs_dir, a.parts and tuple(a.parts)) for v in a.variants]  # fmt: skip
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(run_variant, jobs))
     emit(tables(results, a), a.out)

@@ -109,6 +109,18 @@ def train(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     out_dir = out or Path("runs") / f"{algo}-{env.replace('/', '_')}-s{seed}"
+    try:  # the env first: the line below is about it
+        from uaq_monitor.envs import make_env
+        from uaq_monitor.train.trainer import check_spaces
+
+        probe = make_env(env)
+        try:
+            check_spaces(probe, env)
+        finally:
+            probe.close()
+    except UAQError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
     given = sorted(_parse_overrides(set_ or []))
     typer.echo(
         f"hyperparameters: {preset_source(env)}"

@@ -168,3 +168,40 @@ def test_the_observer_part_runs_in_every_wrapper_alike(calibrated):
     got = np.array(rows)[1:]  # step t reports the transition into the observation it acted on
     np.testing.assert_allclose(got[:, 0], obs_scores[2:60], rtol=1e-6)
     np.testing.assert_allclose(got[:, 1], got[:, 0], rtol=1e-6)
+
+
+def test_batched_streams_match_single_streams_on_every_part(alarm_calibration):
+    """A fresh calibration has the innovations and every part of the alarm: the vector
+    path's whiteness, sums and alarms are the single streams' ones, row by row."""
+    import gymnasium as gym
+    import numpy as np
+
+    from uaq_monitor import Guard
+    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.envs.shifts import ShiftedCartPole
+    from uaq_monitor.runtime.alarm import PARTS
+    from uaq_monitor.runtime.stream import GuardStream, GuardStreams
+
+    guard = Guard.load("cartpole-energy-dqn", alarm_calibration, on_ood="abstain")
+    assert guard.new_alarm().part_names == tuple(PARTS)
+
+    def envs():
+        return [ShiftedCartPole(gym.make("CartPole-v1"), "ar1-noise", 30, seed=s) for s in (1, 2)]
+
+    singles = [guarded_episode(GuardStream(guard, on_alarm="report"), e, s).records
+               for e, s in zip(envs(), (1, 2), strict=True)]  # fmt: skip
+    assert any(r.whiteness is not None for r in singles[0])
+    streams = GuardStreams(guard, 2, on_alarm="report")
+    es = envs()
+    obs = np.stack([e.reset(seed=s)[0] for e, s in zip(es, (1, 2), strict=True)])
+    for t in range(min(len(r) for r in singles)):
+        b = streams.step(obs, starts=np.full(2, t == 0))
+        for i in range(2):
+            want = singles[i][t]
+            assert b.alarm[i] == want.alarm and b.executed_action[i] == want.executed_action
+            for k in ("transition_score", "observer_score", "whiteness"):
+                got, v = getattr(b, k)[i], getattr(want, k)
+                assert (v is None and np.isnan(got)) or got == pytest.approx(
+                    v, rel=1e-5, abs=1e-6
+                ), (t, k)
+        obs = np.stack([e.step(int(a))[0] for e, a in zip(es, b.executed_action, strict=True)])

@@ -15,7 +15,7 @@ from uaq_monitor.wrappers import GuardedEnv, GuardedPolicy, GuardedVectorEnv
 
 #: The fields every path reports for one step.
 FIELDS = ("energy", "in_distribution", "reason", "requested_action", "executed_action",
-          "fallback_used", "transition_score", "observer_score", "alarm")  # fmt: skip
+          "fallback_used", "transition_score", "observer_score", "whiteness", "alarm")  # fmt: skip
 
 
 @pytest.fixture(scope="module")

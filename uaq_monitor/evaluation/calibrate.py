@@ -12,6 +12,7 @@ import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
 from uaq_monitor.errors import CalibrationError, ConfigError, require
+from uaq_monitor.runtime.alarm import smallest_share
 from uaq_monitor.runtime.calibration import (
     Calibration,
     accepts,
@@ -91,11 +92,13 @@ RESOLVE_EPISODES = 3
 MAX_ALARM_EPISODES = 3000
 
 
-def alarm_episodes_needed(rate_per_1000: float, mean_length: float) -> int:
+def alarm_episodes_needed(rate_per_1000: float, mean_length: float, share: float = 1.0) -> int:
     """Nominal episodes that resolve ``rate_per_1000`` false alarms per 1,000 steps on
-    episodes of ``mean_length`` steps (see :data:`RESOLVE_EPISODES`), uncapped."""
-    share = rate_per_1000 * mean_length / 1000.0
-    return max(MIN_ALARM_EPISODES, math.ceil(RESOLVE_EPISODES / max(share, 1e-12)))
+    episodes of ``mean_length`` steps (see :data:`RESOLVE_EPISODES`), uncapped, where the
+    smallest group of the alarm's parts gets ``share`` of that budget
+    (:func:`~uaq_monitor.runtime.alarm.smallest_share`)."""
+    p = rate_per_1000 * mean_length / 1000.0 * share
+    return max(MIN_ALARM_EPISODES, math.ceil(RESOLVE_EPISODES / max(p, 1e-12)))
 
 
 def dynamics_path(calibration_path: str | Path) -> Path:
@@ -203,9 +206,10 @@ def calibrate_alarm(
                                            rate_per_1000, on_ood=on_ood,
                                            noop_action=noop_action, notes=notes,
                                            parts=parts)  # fmt: skip
+    share = smallest_share(alarm.part_names)
     if episodes is None:
         mean_len = float(np.mean([ep.length for ep in played]))
-        needed = alarm_episodes_needed(rate_per_1000, mean_len)
+        needed = alarm_episodes_needed(rate_per_1000, mean_len, share)
         want = min(needed, MAX_ALARM_EPISODES)
         if want > len(played):
             more = list(range(first + len(played), first + want))
@@ -223,14 +227,15 @@ def calibrate_alarm(
             )
     n_played = len(played)
     mean_len = float(np.mean([ep.length for ep in played]))
-    share = rate_per_1000 * mean_len / 1000.0
-    if episodes is not None and share * (n_played + 1) < 1.0:
+    p = rate_per_1000 * mean_len / 1000.0 * share
+    if episodes is not None and p * (n_played + 1) < 1.0:
+        needed = alarm_episodes_needed(rate_per_1000, mean_len, share)
         notes.append(
-            f"warning: {rate_per_1000} false alarms per 1,000 steps is {share:.2%} of these "
-            f"episodes, finer than {n_played} episodes resolve: the alarm's threshold is their "
-            f"largest sum and it may alarm on about 1 in {n_played + 1} nominal episodes; "
-            f"calibrate on --alarm-episodes {alarm_episodes_needed(rate_per_1000, mean_len)} "
-            "or more (or leave it out: as many as the rate needs)"
+            f"warning: {rate_per_1000} false alarms per 1,000 steps gives the alarm's parts "
+            f"{p:.2%} of these episodes, finer than {n_played} episodes resolve: thresholds "
+            f"at their largest sums, and it may alarm on about 1 in {n_played + 1} nominal "
+            f"episodes; calibrate on --alarm-episodes {needed} or more (or leave it out: as "
+            "many as the rate needs)"
         )
     tm = None
     if monitor is not None:

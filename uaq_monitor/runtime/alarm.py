@@ -189,6 +189,39 @@ PARTS: dict[str, tuple[str, str]] = {
 SCORES = tuple(dict.fromkeys(score for score, _ in PARTS.values()))
 
 
+#: The parts that watch the noise's structure (a residual too small, a correlation that
+#: changed) rather than a state or a transition unlike nominal.
+TEMPORAL = ("transition_upper", "whiteness_lower", "whiteness_upper")
+#: Their share of the false-alarm budget. All parts at one common quantile level raise
+#: every threshold towards the sample maximum of the nominal maxima (on deterministic
+#: CartPole: the paper's OOD states caught in 55% of episodes instead of 100%,
+#: ``benchmarks/shifts.py``); a fixed small share keeps the other parts' thresholds close
+#: to where they were without these parts.
+TEMPORAL_SHARE = 0.2
+
+
+def smallest_share(part_names) -> float:
+    """The smallest share of the false-alarm budget a group of these parts gets
+    (:meth:`ShiftAlarm.calibrate`): what the number of nominal episodes must resolve."""
+    temporal = [n for n in part_names if n in TEMPORAL]
+    return TEMPORAL_SHARE if temporal and len(temporal) < len(part_names) else 1.0
+
+
+def _joint_thresholds(maxima: np.ndarray, p: float) -> list[float]:
+    """Thresholds for parts whose nominal episode maxima are ``maxima`` [parts, episodes]
+    such that any part fires on at most a share ``p`` of nominal episodes: each at one
+    common quantile level of its own maxima (see :meth:`ShiftAlarm.calibrate`)."""
+    n = maxima.shape[1]
+    # F_j(M_ij): the share of part j's maxima at or below episode i's
+    ranks = (maxima[:, :, None] >= maxima[:, None, :]).sum(axis=2) / n
+    u = upper_rank(ranks.max(axis=0), p)
+    out = []
+    for j in range(len(maxima)):
+        below = maxima[j][ranks[j] <= u]
+        out.append(float(below.max()) if below.size else float(maxima[j].min()))
+    return out
+
+
 class ShiftAlarm:
     """The recommended episode-level alarm (``benchmarks/shifts.py``): a CUSUM per part of
     :data:`PARTS` that the scores given support (the energy always; the residual and
@@ -292,16 +325,18 @@ class ShiftAlarm:
         alarm as a whole (any part) fires on a share ``p = rate_per_1000 * mean episode
         length / 1000`` of nominal episodes at most.
 
-        Each part's thresholds sit at one common quantile level ``u`` of its own episode
-        maxima: with ``F_j`` part j's empirical distribution of maxima, episode i fires iff
-        ``U_i = max_j F_j(M_ij) > u``, so ``u`` is the ``1 - p`` quantile of the U_i. This
-        spends the whole budget on the union (the parts' maxima are correlated, so an even
-        split, p / parts each, is conservative). The episodes must be the same ones for
-        every score (same count; a score may be empty where an episode has none). A part
-        whose nominal scores are all missing or constant is left out, with a line in
-        ``notes`` (the energy's is an error). ``parts``: only these of :data:`PARTS`
-        (default: every part the scores support). Precision: that of a quantile of
-        len(episodes) values; ask for p >= 1 / episodes.
+        The budget is split between two groups, the :data:`TEMPORAL` parts getting
+        :data:`TEMPORAL_SHARE` of it (where there are any) and the others the rest (a union
+        bound). Within a group each part's threshold sits at one common quantile level ``u``
+        of its own episode maxima: with ``F_j`` part j's empirical distribution of maxima,
+        episode i fires iff ``U_i = max_j F_j(M_ij) > u``, so ``u`` is the ``1 - p_group``
+        quantile of the U_i. This spends the group's budget on its union (the parts' maxima
+        are correlated, so an even split, p / parts each, is conservative). The episodes
+        must be the same ones for every score (same count; a score may be empty where an
+        episode has none). A part whose nominal scores are all missing or constant is left
+        out, with a line in ``notes`` (the energy's is an error). ``parts``: only these of
+        :data:`PARTS` (default: every part the scores support). Precision: that of a
+        quantile of len(episodes) values; ask for p >= 1 / episodes.
         """
         if parts is not None and (set(parts) - set(PARTS) or "energy" not in parts):
             raise ValueError(f"parts must include 'energy' and be among {list(PARTS)}, "
@@ -327,17 +362,16 @@ class ShiftAlarm:
                     raise
                 if notes is not None:
                     notes.append(f"note: the alarm leaves out its {name} part: {exc}")
-        maxima = np.array([f[2] for f in fits.values()])  # [parts, episodes]
-        n = maxima.shape[1]
-        # F_j(M_ij): the share of part j's maxima at or below episode i's
-        ranks = (maxima[:, :, None] >= maxima[:, None, :]).sum(axis=2) / n
-        levels = ranks.max(axis=0)  # U_i
         mean_len = np.mean([len(given["energy"][i]) for i in keep])
         p = float(np.clip(rate_per_1000 * mean_len / 1000.0, 0.0, 1.0))
-        u = upper_rank(levels, p)
+        groups = [[n for n in fits if n not in TEMPORAL], [n for n in fits if n in TEMPORAL]]
+        shares = [1.0 - TEMPORAL_SHARE, TEMPORAL_SHARE] if all(groups) else [1.0, 1.0]
         parts = {}
-        for j, (name, (mu, sigma, _)) in enumerate(fits.items()):
-            below = maxima[j][ranks[j] <= u]
-            h = float(below.max()) if below.size else float(maxima[j].min())
-            parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k, side=PARTS[name][1])
+        for group, share in zip(groups, shares, strict=True):
+            if not group:
+                continue
+            hs = _joint_thresholds(np.array([fits[n][2] for n in group]), share * p)
+            for name, h in zip(group, hs, strict=True):
+                mu, sigma, _ = fits[name]
+                parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k, side=PARTS[name][1])
         return cls(**parts)

@@ -240,12 +240,9 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     "uaq/Chain-v0": {"ood_source": "chain", "total_steps": 10_000},
     # The RL Baselines3 Zoo's DQN hyperparameters (hyperparams/dqn.yml; "gradient_steps: -1"
     # is one gradient step per env step, i.e. train_freq; the zoo's default MLP is [64, 64]).
-    "Acrobot-v1": {
-        "total_steps": 150_000, "learning_rate": 2.5e-4, "batch_size": 512,
-        "buffer_size": 100_000, "learning_starts": 0, "gamma": 0.99,
-        "target_update_interval": 5000, "train_freq": 16, "gradient_steps": 4,
-        "exploration_fraction": 0.06, "exploration_final_eps": 0.11, "hidden_sizes": (64, 64),
-    },
+    # Acrobot-v1: none. The zoo's (lr 2.5e-4, batch 512, train_freq 16, gradient_steps 4,
+    # target every 5000, [64, 64], 150k steps) left our energy-DQN at -500 (seed 0); a user
+    # reported -78 with Table 3's CartPole settings: it keeps those, and `uaq train` says so.
     "LunarLander-v3": {
         "total_steps": 150_000, "learning_rate": 8.8e-4, "batch_size": 32,
         "buffer_size": 1_000_000, "learning_starts": 0, "gamma": 0.99,

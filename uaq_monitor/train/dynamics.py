@@ -72,10 +72,6 @@ COV_RIDGE = 1e-5
 #: kept. g = 1 is the one-step model itself (the estimate is the prediction from the
 #: observation), stable wherever the one-step prediction is.
 OBSERVER_GAINS = (0.3, 0.5, 0.7, 1.0)
-#: A residual std is at least this share of the observation's own std (a dimension the
-#: model predicts almost exactly, a contact flag that rarely flips, stays invertible
-#: without a score that explodes at its first nominal flip).
-SD_FLOOR = 1e-3
 
 
 class QuadraticDynamics(nn.Module):
@@ -141,13 +137,16 @@ def _heldout(segments: list[np.ndarray], n: int, seed: int) -> np.ndarray:
     return held
 
 
-def _whitening(resid: np.ndarray, floor: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Residual std [d], correlation [d, d] and L [d, d] with L L^T = Sigma^-1. Each std is
-    at least ``floor`` [d] and Sigma gets a small relative ridge (:data:`COV_RIDGE`), so that
-    a dimension the fit predicts exactly (a position integrated from its velocity) or two
-    that move together stay invertible."""
+def _whitening(resid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residual std [d], correlation [d, d] and L [d, d] with L L^T = Sigma^-1. Sigma gets a
+    small relative ridge (:data:`COV_RIDGE`), so that a dimension the fit predicts exactly
+    (a position integrated from its velocity) or two that move together stay invertible.
+    No floor relative to the observation's scale: the exactness of such a dimension is what
+    makes a sensor fault on it stand out (a floor of 1e-3 of the observation's std cost
+    the paper's OOD states on deterministic CartPole 31 of 100 episodes,
+    ``benchmarks/shifts.py``)."""
     d = resid.shape[1]
-    sd = np.sqrt(np.maximum(resid.var(axis=0), np.maximum(floor, 1e-6) ** 2))
+    sd = np.sqrt(np.maximum(resid.var(axis=0), 1e-12))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = np.corrcoef(resid.T) if len(resid) > 1 else np.eye(d)
     corr = np.nan_to_num(np.atleast_2d(corr), nan=0.0) * (1.0 - COV_RIDGE) + COV_RIDGE * np.eye(d)
@@ -233,8 +232,7 @@ def fit_dynamics(
     f = phi[~held]
     gram = f.T @ f + RIDGE * len(f) * np.diag(np.r_[np.ones(phi.shape[1] - 1), 0.0])
     w = np.linalg.solve(gram, f.T @ target[~held])  # [F + 1, d]
-    floor = SD_FLOOR * x[~held].std(axis=0)
-    sd, corr, whiten = _whitening(target[held] - phi[held] @ w, floor)
+    sd, corr, whiten = _whitening(target[held] - phi[held] @ w)
     with torch.no_grad():
         model.feat_mean.copy_(torch.from_numpy(mean))
         model.feat_scale.copy_(torch.from_numpy(scale))
@@ -246,7 +244,7 @@ def fit_dynamics(
     bounds = (np.asarray(bounds["low"], np.float32), np.asarray(bounds["high"], np.float32))
     runs = [i[held[i]] for i in segments if held[i].any()]  # held-out runs (or a run's tail)
     gain, obs_resid, trial = choose_gain(model, [(x[i], a[i], y[i]) for i in runs], bounds)
-    obs_sd, obs_corr, obs_whiten = _whitening(obs_resid, floor)
+    obs_sd, obs_corr, obs_whiten = _whitening(obs_resid)
     with torch.no_grad():
         model.observer_whiten.copy_(torch.from_numpy(obs_whiten))
     record = {"n_transitions": int(len(x)), "n_heldout": int(held.sum()),
@@ -254,7 +252,7 @@ def fit_dynamics(
               "residual_corr": np.round(corr, 4).tolist(), "observer_gain": gain,
               "observer_gain_choice": trial, "observer_residual_std": obs_sd.tolist(),
               "estimate_bounds": [bounds[0].tolist(), bounds[1].tolist()], "ridge": RIDGE,
-              "cov_ridge": COV_RIDGE, "sd_floor": SD_FLOOR, "seed": seed}  # fmt: skip
+              "cov_ridge": COV_RIDGE, "seed": seed}  # fmt: skip
     return model.eval(), record
 
 

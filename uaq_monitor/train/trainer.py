@@ -239,10 +239,22 @@ def train(
         torch.set_flush_denormal(False)
 
 
+def check_spaces(env, env_id: str) -> None:
+    """Raise :class:`ConfigError` unless ``env`` has what DQN needs: Discrete actions, Box
+    observations."""
+    import gymnasium as gym
+
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise ConfigError(
+            f"{env_id} has a {env.action_space} action space; DQN needs a Discrete one"
+        )
+    if not isinstance(env.observation_space, gym.spaces.Box):
+        raise ConfigError(f"{env_id} has a {env.observation_space} observation space; need a Box")
+
+
 def _train(
     config: TrainConfig, out_dir: str | Path | None, progress: bool, resume: bool
 ) -> TrainResult:
-    import gymnasium as gym
 
     from uaq_monitor.train import resume as state
 
@@ -250,15 +262,12 @@ def _train(
     rng = np.random.default_rng(config.seed)
 
     env = make_env(config.env_id, training=True)
-    if not isinstance(env.action_space, gym.spaces.Discrete):
+    try:
+        check_spaces(env, config.env_id)
+    except ConfigError:
         env.close()
-        raise ConfigError(
-            f"{config.env_id} has a {env.action_space} action space; DQN needs a Discrete one"
-        )
+        raise
     space = env.observation_space
-    if not isinstance(space, gym.spaces.Box):
-        env.close()
-        raise ConfigError(f"{config.env_id} has a {space} observation space; need a Box")
     obs_shape, obs_dtype = tuple(space.shape), input_dtype(space.dtype)
     n_actions = int(env.action_space.n)
     image = is_image_space(obs_shape, obs_dtype)

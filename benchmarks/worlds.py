@@ -1,0 +1,133 @@
+"""The shift alarm beyond CartPole: each registered scenario of a world, caught or not.
+
+    python benchmarks/worlds.py --env Acrobot-v1 --agent runs/acrobot/model.onnx --episodes 30
+
+The agent (an ONNX artifact: `uaq export`, or `uaq import sb3`) plays --env greedily. It is
+calibrated as `uaq calibrate --env` does (threshold on 20 nominal episodes; dynamics model and
+shift alarm on nominal episodes, as many as --rate needs; seeds from 0). Then, on seeds the
+calibration never saw: --nominal nominal episodes (false alarms per 1,000 steps, the return),
+and for each scenario of `uaq_monitor.envs.scenarios` for the env, --episodes episodes with
+the scenario switched on at a step drawn uniformly in [--onset, 2 --onset) (an episode that
+ends within 5 steps of it is redrawn): the return under the shift (and whether it is more
+than 10% below nominal: the shifts the target is about), the alarm's detected episodes,
+early alarms and median delay, and the per-step AUROC of each score (one-sided in the
+score's own direction; the whiteness two-sided). Nothing intervenes (shadow mode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+from report import emit
+
+CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
+SCORES = ("energy", "transition_score", "observer_score", "whiteness")
+
+
+def main() -> None:
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.envs import make_env
+    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.envs.scenarios import make_shifted, scenario_names
+    from uaq_monitor.evaluation import calibrate as lib
+    from uaq_monitor.evaluation.shift_eval import (
+        alarm_outcome,
+        false_alarms_per_1000,
+        pooled_auroc,
+    )
+    from uaq_monitor.runtime.guard import Guard
+    from uaq_monitor.runtime.stream import GuardStream
+    from uaq_monitor.runtime.transition import TransitionMonitor
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--env", required=True)
+    ap.add_argument("--agent", required=True, help="ONNX file or bundled name")
+    ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--nominal", type=int, default=50)
+    ap.add_argument("--onset", type=int, default=30)
+    ap.add_argument("--rate", type=float, default=0.1)
+    ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/worlds"))
+    ap.add_argument("--out", default=None, help="default docs/results/worlds-<env>.md")
+    args = ap.parse_args()
+    t_start = time.perf_counter()
+    art = load_artifact(args.agent)
+    cache = Path(args.cache) / args.env.replace("/", "_")
+    cache.mkdir(parents=True, exist_ok=True)
+    states, source = lib.rollout_states(art, args.env, 20, CAL_SEED)
+    cal = lib.calibrate_model(art, states, source=source, seed=CAL_SEED)
+    cal.alarm, notes = lib.calibrate_alarm(art, args.env, episodes=None, seed=CAL_SEED,
+                                           rate_per_1000=args.rate, out=cache / "cal.json",
+                                           calibration=cal, check_episodes=0)  # fmt: skip
+    guard = Guard(art, cal.threshold, calibration=cal, on_ood="abstain")
+    guard.transition = TransitionMonitor.load(lib.dynamics_path(cache / "cal.json"))
+    stream = GuardStream(guard, on_ood="report", on_alarm="report")
+    settings = cal.alarm["settings"]
+    env = make_env(args.env)
+    nominal = [guarded_episode(stream, env, NOMINAL_SEED + i) for i in range(args.nominal)]
+    nominal_return = float(np.mean([ep.ret for ep in nominal]))
+    fa = false_alarms_per_1000(settings, nominal)
+    rng = np.random.default_rng(TEST_SEED)
+    rows = []
+    for name in scenario_names(args.env)[1:]:
+        eps, onsets, seed = [], [], TEST_SEED
+        while len(eps) < args.episodes and seed < TEST_SEED + 20 * args.episodes:
+            t0 = int(rng.integers(args.onset, 2 * args.onset))
+            ep = guarded_episode(stream, make_shifted(args.env, name, t0, seed=seed), seed)
+            seed += 1
+            if ep.length - t0 >= 5:
+                eps.append(ep)
+                onsets.append(t0)
+        if not eps:
+            rows.append({"scenario": name, "n": 0})
+            continue
+        ret = float(np.mean([ep.ret for ep in eps]))
+        drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
+        au = {s: v for s in SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
+        rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
+                     "alarm": alarm_outcome(settings, eps, onsets), "auroc": au})  # fmt: skip
+    wall = time.perf_counter() - t_start
+    parts = ", ".join(settings)
+    lines = [
+        f"# Shifts in {args.env}: `{args.agent}`",
+        "",
+        f"Produced by `python benchmarks/worlds.py --env {args.env} --agent {args.agent} "
+        f"--episodes {args.episodes} --nominal {args.nominal} --onset {args.onset}` "
+        f"({wall / 60:.1f} min). Alarm ({parts}) calibrated for {args.rate} false alarms per "
+        f"1,000 steps on {cal.alarm['episodes']} nominal episodes (seeds "
+        f"{cal.alarm['seeds'][0]}..); nominal: {args.nominal} fresh episodes (seeds "
+        f"{NOMINAL_SEED}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
+        f"steps**; shifted: onset uniform in [{args.onset}, {2 * args.onset}), seeds "
+        f"{TEST_SEED}... Per-step AUROC one-sided (higher score = nominal), the whiteness "
+        "max(A, 1 - A).",
+        "",
+        "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
+        "transition | observer | whiteness |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if not r["n"]:
+            lines.append(f"| {r['scenario']} | 0 (every episode ended within 5 steps of the "
+                         "onset) | | | | | | | | |")  # fmt: skip
+            continue
+        a = r["alarm"]
+        d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
+        cells = []
+        for s in SCORES:
+            v = r["auroc"].get(s)
+            cells.append("-" if v is None else f"{v[0] if np.isnan(v[1]) else v[1]:.3f}")
+        harm = " **>10%**" if r["drop"] > 0.10 else ""
+        lines.append(f"| {r['scenario']} | {r['n']} | {r['return']:.1f} ({r['drop']:+.0%}"
+                     f"{harm}) | {a['detected']}/{a['n']} | {a['early']} | {d} | "
+                     + " | ".join(cells) + " |")  # fmt: skip
+    notes = sorted({n for n in notes if n.startswith(("warning", "note"))})
+    if notes:
+        lines += ["", "Calibration notes:", "", *[f"- {n}" for n in notes]]
+    out = args.out or f"docs/results/worlds-{args.env.replace('/', '_')}.md"
+    emit("\n".join(lines) + "\n", out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""The shift registry beyond CartPole: every scenario of every registered world leaves the
+episode alone before its onset, changes it from the onset on, and is undone by the reset."""
+
+import numpy as np
+import pytest
+
+from uaq_monitor.envs.scenarios import SCENARIOS, ShiftedEnv, make_shifted, scenario_names
+
+pytest.importorskip("gymnasium")
+
+WORLDS = [w for w in SCENARIOS if w != "LunarLander-v2"]
+
+
+def play(env, seed: int, steps: int, actions) -> np.ndarray:
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for t in range(steps):
+        obs, _, term, trunc, _ = env.step(actions[t])
+        out.append(obs)
+        if term or trunc:
+            break
+    return np.array(out)
+
+
+@pytest.mark.parametrize("world", WORLDS)
+def test_each_scenario_waits_for_its_onset_changes_the_episode_and_is_undone(world):
+    if world.startswith("LunarLander"):
+        pytest.importorskip("Box2D")
+    n_act = make_shifted(world, "none", 0).action_space.n
+    actions = np.random.default_rng(0).integers(n_act, size=60)
+    nominal = play(make_shifted(world, "none", 0), 7, 60, actions)
+    for name in scenario_names(world)[1:]:
+        env = make_shifted(world, name, 20, seed=1)
+        shifted = play(env, 7, 60, actions)
+        n = min(len(nominal), len(shifted))
+        assert np.array_equal(shifted[:20], nominal[:20]), name  # nothing before the onset
+        assert not np.allclose(shifted[21:n], nominal[21:n]), name  # something after it
+        again = play(env, 7, 60, actions)  # the reset undid it: same shifted episode again
+        assert np.allclose(again[:20], nominal[:20]), name
+
+
+def test_unknown_scenarios_and_worlds_are_refused_with_the_known_ones():
+    with pytest.raises(ValueError, match="no shift scenarios for 'Pendulum-v1'"):
+        scenario_names("Pendulum-v1")
+    with pytest.raises(ValueError, match="unknown scenario 'nope' for Acrobot-v1"):
+        make_shifted("Acrobot-v1", "nope", 5)
+    assert "sensor-noise" in scenario_names("CartPole-v1")
+    assert isinstance(make_shifted("Acrobot-v1", "actuator", 5), ShiftedEnv)

@@ -1,0 +1,61 @@
+"""Scoring recorded shifted episodes: when an alarm fires along them, and the per-step AUROC
+of each score (the benchmarks' common parts: ``benchmarks/peers.py``, ``benchmarks/
+worlds.py``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: The per-step scores of a record (``StepRecord``) the shift alarm watches, in the order
+#: :meth:`~uaq_monitor.runtime.alarm.ShiftAlarm.update` takes them.
+ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness")
+#: The scores with one direction (higher = nominal); the whiteness has none.
+ORIENTED = ("energy", "transition_score", "observer_score")
+
+
+def first_alarm(settings: dict, records) -> int | None:
+    """The step at which the alarm of ``settings`` (``ShiftAlarm.to_dict()``) fires along
+    recorded steps: the updates the stream makes (a missing score leaves its parts alone),
+    so that several alarms can be replayed on one set of episodes."""
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+
+    a = ShiftAlarm.from_dict(settings)
+    for t, r in enumerate(records):
+        if a.update(*(getattr(r, k) for k in ALARM_ARGS)):
+            return t
+    return None
+
+
+def pooled_auroc(episodes, onsets, score: str) -> tuple[float, float] | None:
+    """The per-step AUROC of ``score`` pooled over ``episodes`` (``GuardedEpisode``s; the
+    steps from each onset on are the positives; missing scores left out): ``(max(A, 1 - A),
+    one-sided A with low scores as shifted, NaN for a score without a direction)``; None
+    where the score is missing throughout or one class is empty."""
+    from sklearn.metrics import roc_auc_score
+
+    col = np.concatenate([ep.column(score) for ep in episodes])
+    pairs = zip(episodes, onsets, strict=True)
+    labels = np.concatenate([np.arange(ep.length) >= t for ep, t in pairs])
+    ok = np.isfinite(col)
+    if not ok.any() or labels[ok].all() or not labels[ok].any():
+        return None
+    a = float(roc_auc_score(labels[ok], -col[ok]))
+    return max(a, 1.0 - a), (a if score in ORIENTED else float("nan"))
+
+
+def alarm_outcome(settings: dict, episodes, onsets) -> dict:
+    """The alarm of ``settings`` replayed on shifted ``episodes``: detected (an alarm at or
+    after the onset), early (before it: a false alarm), the median delay in steps."""
+    hits = [first_alarm(settings, ep.records) for ep in episodes]
+    delays = [h - t for h, t in zip(hits, onsets, strict=True) if h is not None and h >= t]
+    early = sum(h is not None and h < t for h, t in zip(hits, onsets, strict=True))
+    return {"detected": len(delays), "early": early, "n": len(episodes),
+            "median_delay": float(np.median(delays)) if delays else None}  # fmt: skip
+
+
+def false_alarms_per_1000(settings: dict, episodes) -> float:
+    """The alarm of ``settings`` replayed on nominal ``episodes``: alarms per 1,000 steps (at
+    most one an episode: it latches)."""
+    steps = sum(ep.length for ep in episodes)
+    fired = sum(first_alarm(settings, ep.records) is not None for ep in episodes)
+    return 1000.0 * fired / steps
