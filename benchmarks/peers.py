@@ -46,7 +46,7 @@ BEFORE = ("energy", "transition", "observer")
 #: DEXTER's best per-step AUROC (max(AUROC, 1 - AUROC)) as quoted in issue 24, where given:
 #: (kind, level) -> (AR(1), AR(2)).
 DEXTER = {("ARNO", "Light"): (0.84, 0.88), ("ARNS", "Light"): (0.78, 0.75)}
-SCORES = ("energy", "transition_score", "observer_score", "whiteness")
+SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2")
 
 
 def injection_range(strength: float) -> tuple[int, int]:
@@ -152,8 +152,9 @@ def table(rows: list[dict], args, wall: float) -> str:
         "Per-step AUROC, DEXTER's way max(A, 1 - A) (one-sided in our score's direction in "
         "brackets; the whiteness is two-sided only):",
         "",
-        "| env | anomaly | energy | transition | observer | whiteness | best | DEXTER |",
-        "|---|---|---|---|---|---|---|---|",
+        "| env | anomaly | energy | transition | observer | whiteness lag 1 | lag 2 | best | "
+        "DEXTER |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         for i, (an, o) in enumerate(r["anomalies"].items()):

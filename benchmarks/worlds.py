@@ -24,7 +24,7 @@ import numpy as np
 from report import emit
 
 CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
-SCORES = ("energy", "transition_score", "observer_score", "whiteness")
+SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2")
 
 
 def main() -> None:
@@ -104,8 +104,8 @@ def main() -> None:
         "max(A, 1 - A).",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
-        "transition | observer | whiteness |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "transition | observer | whiteness lag 1 | lag 2 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if not r["n"]:

@@ -190,7 +190,7 @@ def test_batched_streams_match_single_streams_on_every_part(alarm_calibration):
 
     singles = [guarded_episode(GuardStream(guard, on_alarm="report"), e, s).records
                for e, s in zip(envs(), (1, 2), strict=True)]  # fmt: skip
-    assert any(r.whiteness is not None for r in singles[0])
+    assert any(r.whiteness is not None and None not in r.whiteness for r in singles[0])
     streams = GuardStreams(guard, 2, on_alarm="report")
     es = envs()
     obs = np.stack([e.reset(seed=s)[0] for e, s in zip(es, (1, 2), strict=True)])
@@ -199,9 +199,13 @@ def test_batched_streams_match_single_streams_on_every_part(alarm_calibration):
         for i in range(2):
             want = singles[i][t]
             assert b.alarm[i] == want.alarm and b.executed_action[i] == want.executed_action
-            for k in ("transition_score", "observer_score", "whiteness"):
-                got, v = getattr(b, k)[i], getattr(want, k)
+            pairs = [
+                (b.transition_score[i], want.transition_score),
+                (b.observer_score[i], want.observer_score),
+                *zip(b.whiteness[i], want.whiteness or (None, None), strict=True),
+            ]
+            for got, v in pairs:
                 assert (v is None and np.isnan(got)) or got == pytest.approx(
                     v, rel=1e-5, abs=1e-6
-                ), (t, k)
+                ), t
         obs = np.stack([e.step(int(a))[0] for e, a in zip(es, b.executed_action, strict=True)])

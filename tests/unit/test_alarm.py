@@ -157,21 +157,25 @@ def test_whiteness_is_about_zero_for_white_innovations_and_follows_their_correla
     rng = np.random.default_rng(0)
     lags = max(WHITENESS_LAGS)
 
-    def mean_score(z):  # z [T, d]: one stream's innovations
+    def mean_scores(z):  # z [T, d]: one stream's innovations -> mean score per lag
         hist, out = None, []
         for t in range(len(z)):
             if hist is not None and len(hist) == lags:
                 out.append(whiteness(z[t][None], hist[None])[0])
             hist = push_innovation(hist, z[t])
-        return float(np.mean(out))
+        return np.mean(out, axis=0)
 
     white = rng.normal(size=(4000, 3))
-    ar = np.zeros_like(white)  # AR(1) 0.9 with unit variance: lag 1 0.9, lag 2 0.81
-    for t in range(1, len(ar)):
-        ar[t] = 0.9 * ar[t - 1] + np.sqrt(1 - 0.81) * white[t]
-    assert abs(mean_score(white)) < 0.05
-    assert mean_score(ar) == pytest.approx((0.9 + 0.81) / 2, abs=0.1)
-    assert np.isnan(whiteness(white[:1], np.full((1, lags, 3), np.nan))).all()  # missing
+    ar2 = np.zeros_like(white)  # x_t = 0.9 x_{t-2} + e: lag 1 uncorrelated, lag 2 0.9
+    for t in range(2, len(ar2)):
+        ar2[t] = 0.9 * ar2[t - 2] + np.sqrt(1 - 0.81) * white[t]
+    assert np.abs(mean_scores(white)).max() < 0.05
+    lag1, lag2 = mean_scores(ar2)
+    assert abs(lag1) < 0.1 and lag2 == pytest.approx(0.9, abs=0.1)
+    missing = np.full((1, lags, 3), np.nan)
+    missing[0, 0] = 1.0  # only the lag-1 innovation is known yet
+    w = whiteness(white[:1], missing)[0]
+    assert np.isfinite(w[0]) and np.isnan(w[1])
 
 
 def test_a_diverged_estimate_restarts():

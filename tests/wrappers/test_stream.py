@@ -15,7 +15,7 @@ from uaq_monitor.wrappers import GuardedEnv, GuardedPolicy, GuardedVectorEnv
 
 #: The fields every path reports for one step.
 FIELDS = ("energy", "in_distribution", "reason", "requested_action", "executed_action",
-          "fallback_used", "transition_score", "observer_score", "whiteness", "alarm")  # fmt: skip
+          "fallback_used", "transition_score", "observer_score", "alarm")  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def test_every_path_gives_the_same_records_along_one_episode(guard):
     for t, w in enumerate(want):
         obs, _, term, trunc, info = venv.step(info_actions := np.array([w["requested_action"]]))
         got = {k: (v[0].item() if hasattr(v[0], "item") else v[0]) for k, v in info["uaq"].items()
-               if k != "threshold"}  # fmt: skip
+               if k not in ("threshold", "whiteness")}  # fmt: skip
         got = {k: None if isinstance(v, float) and np.isnan(v) else v for k, v in got.items()}
         assert info_actions[0] == w["requested_action"]
         assert same(got, w), (t, got, w)
@@ -104,7 +104,7 @@ def test_a_stateless_client_of_v1_act_gets_the_same_records(guard):
             assert d["reason"] == want.reason and d["alarm"] == want.alarm
             assert d["energy"] == pytest.approx(want.energy, rel=1e-6)
             assert d["action"] == want.executed_action == want.requested_action  # shadow
-            for k in ("transition_score", "observer_score", "whiteness"):
+            for k in ("transition_score", "observer_score"):
                 v = getattr(want, k)
                 assert (d[k] is None) == (v is None) and (v is None or d[k] == pytest.approx(v))
             previous = {

@@ -12,7 +12,7 @@ import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
 from uaq_monitor.errors import CalibrationError, ConfigError, require
-from uaq_monitor.runtime.alarm import smallest_share
+from uaq_monitor.runtime.alarm import WHITENESS_SCORES, smallest_share
 from uaq_monitor.runtime.calibration import (
     Calibration,
     accepts,
@@ -338,7 +338,11 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
         if monitor.observer_gain is not None:
             episodes["observer"] = present("observer_score")
         if monitor.has_innovation:
-            episodes["whiteness"] = present("whiteness")
+            for i, name in enumerate(WHITENESS_SCORES):
+                episodes[name] = [np.array([w[i] for r in ep.records
+                                            if (w := r.whiteness) is not None
+                                            and w[i] is not None], float)
+                                  for ep in played]  # fmt: skip
     return ShiftAlarm.calibrate(episodes, rate_per_1000, k, notes=notes, parts=parts)
 
 

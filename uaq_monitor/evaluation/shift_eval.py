@@ -13,6 +13,18 @@ ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness")
 ORIENTED = ("energy", "transition_score", "observer_score")
 
 
+def score_column(episode, score: str) -> np.ndarray:
+    """One per-step score of a ``GuardedEpisode`` as float64 [T] (NaN: missing): a record
+    field, or ``whiteness1`` / ``whiteness2`` (a lag of its ``whiteness``)."""
+    if score.startswith("whiteness"):
+        from uaq_monitor.runtime.alarm import WHITENESS_SCORES
+
+        i = WHITENESS_SCORES.index(score)
+        return np.array([np.nan if r.whiteness is None or r.whiteness[i] is None
+                         else r.whiteness[i] for r in episode.records], float)  # fmt: skip
+    return episode.column(score)
+
+
 def first_alarm(settings: dict, records) -> int | None:
     """The step at which the alarm of ``settings`` (``ShiftAlarm.to_dict()``) fires along
     recorded steps: the updates the stream makes (a missing score leaves its parts alone),
@@ -33,7 +45,7 @@ def pooled_auroc(episodes, onsets, score: str) -> tuple[float, float] | None:
     where the score is missing throughout or one class is empty."""
     from sklearn.metrics import roc_auc_score
 
-    col = np.concatenate([ep.column(score) for ep in episodes])
+    col = np.concatenate([score_column(ep, score) for ep in episodes])
     pairs = zip(episodes, onsets, strict=True)
     labels = np.concatenate([np.arange(ep.length) >= t for ep, t in pairs])
     ok = np.isfinite(col)

@@ -15,6 +15,8 @@ from collections import deque
 
 import numpy as np
 
+from uaq_monitor.runtime.transition import WHITENESS_LAGS
+
 
 def cusum_step(s, score, mu, sigma, k, max_z):
     """One step of Page's one-sided CUSUM on a score that is higher for in-distribution, the
@@ -169,29 +171,30 @@ class CusumAlarm:
         return mu, sigma, np.array([cls.statistic(e, mu, signed, k).max() for e in eps])
 
 
+#: The whiteness scores, one per lag of
+#: :data:`~uaq_monitor.runtime.transition.WHITENESS_LAGS` (``whiteness1``, ``whiteness2``).
+WHITENESS_SCORES = tuple(f"whiteness{lag}" for lag in WHITENESS_LAGS)
 #: The parts a shift alarm can have, in this order: name -> (the score it watches, the side
 #: that alarms). Scores: ``energy`` (every step), ``transition`` and ``observer`` (the
-#: dynamics model's one-step and observer scores), ``whiteness`` (the lag-1 correlation of
-#: its innovations, :func:`~uaq_monitor.runtime.transition.whiteness`). The energy and the
-#: residual scores alarm low (a state or a transition unlike nominal); the one-step score
-#: also alarms high (residuals persistently *smaller* than nominal: autocorrelated
-#: observation noise, a frozen sensor), and the whiteness on both sides (the innovations'
-#: correlation changed: DEXTER's anomalies keep the variance and change the correlation).
+#: dynamics model's one-step and observer scores), ``whiteness1`` / ``whiteness2`` (the
+#: lag-1 / lag-2 correlation of its innovations,
+#: :func:`~uaq_monitor.runtime.transition.whiteness`). The energy and the residual scores
+#: alarm low (a state or a transition unlike nominal); the one-step score also alarms high
+#: (residuals persistently *smaller* than nominal: autocorrelated observation noise, a
+#: frozen sensor), and each whiteness on both sides (the innovations' correlation changed:
+#: DEXTER's anomalies keep the variance and change the correlation).
 PARTS: dict[str, tuple[str, str]] = {
     "energy": ("energy", "lower"),
     "transition": ("transition", "lower"),
     "observer": ("observer", "lower"),
     "transition_upper": ("transition", "upper"),
-    "whiteness_lower": ("whiteness", "lower"),
-    "whiteness_upper": ("whiteness", "upper"),
+    **{f"{w}_{side}": (w, side) for w in WHITENESS_SCORES for side in SIDES},
 }
 #: The scores the parts watch, in the order of :data:`PARTS`' first use.
 SCORES = tuple(dict.fromkeys(score for score, _ in PARTS.values()))
-
-
 #: The parts that watch the noise's structure (a residual too small, a correlation that
 #: changed) rather than a state or a transition unlike nominal.
-TEMPORAL = ("transition_upper", "whiteness_lower", "whiteness_upper")
+TEMPORAL = ("transition_upper", *[n for n in PARTS if n.startswith("whiteness")])
 #: Their share of the false-alarm budget. All parts at one common quantile level raise
 #: every threshold towards the sample maximum of the nominal maxima (on deterministic
 #: CartPole: the paper's OOD states caught in 55% of episodes instead of 100%,
@@ -222,16 +225,26 @@ def _joint_thresholds(maxima: np.ndarray, p: float) -> list[float]:
     return out
 
 
+def whiteness_scores(whiteness) -> dict[str, float | None]:
+    """A record's ``whiteness`` (one value per lag, None / NaN where missing; or None) as the
+    named scores of :data:`WHITENESS_SCORES`."""
+    if whiteness is None:
+        return dict.fromkeys(WHITENESS_SCORES)
+    return {n: None if v is None or v != v else float(v)
+            for n, v in zip(WHITENESS_SCORES, whiteness, strict=True)}  # fmt: skip
+
+
 class ShiftAlarm:
     """The recommended episode-level alarm (``benchmarks/shifts.py``): a CUSUM per part of
     :data:`PARTS` that the scores given support (the energy always; the residual and
     whiteness parts with a dynamics model), any part firing fires the alarm; calibrated
     jointly for the false-alarm budget of the whole (:meth:`calibrate`).
 
-    ``update(energy, transition_score=None, observer_score=None, whiteness=None) -> alarm``;
-    a score is None where it is missing (a stream's first steps, no dynamics model): the
-    parts that watch it keep their sums. Latched until :meth:`reset`. One instance per
-    stream (episode, robot, client): it holds that stream's sums. A part is also an
+    ``update(energy, transition_score=None, observer_score=None, whiteness=None) -> alarm``
+    (``whiteness``: one score per lag, or None); a score is None where it is missing (a
+    stream's first steps, no dynamics model): the parts that watch it keep their sums.
+    Latched until :meth:`reset`. One instance per stream (episode, robot, client): it holds
+    that stream's sums. A part is also an
     attribute (``alarm.observer``: its :class:`CusumAlarm`, or None).
     """
 
@@ -264,10 +277,10 @@ class ShiftAlarm:
         energy: float,
         transition_score: float | None = None,
         observer_score: float | None = None,
-        whiteness: float | None = None,
+        whiteness=None,
     ) -> bool:
-        given = {"energy": energy, "transition": transition_score,
-                 "observer": observer_score, "whiteness": whiteness}  # fmt: skip
+        given = {"energy": energy, "transition": transition_score, "observer": observer_score,
+                 **whiteness_scores(whiteness)}  # fmt: skip
         for name, c in self.parts.items():
             v = given[PARTS[name][0]]
             if v is not None:

@@ -42,7 +42,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from uaq_monitor.errors import ConfigError
-from uaq_monitor.runtime.alarm import ShiftAlarm, cusum_step
+from uaq_monitor.runtime.alarm import WHITENESS_SCORES, ShiftAlarm, cusum_step, whiteness_scores
 from uaq_monitor.runtime.guard import Guard
 from uaq_monitor.runtime.transition import WHITENESS_LAGS, push_innovation, whiteness
 
@@ -89,9 +89,9 @@ class StepRecord(NamedTuple):
 
     ``transition_score`` / ``observer_score``: of the transition into this observation (None
     on a stream's first step or without a dynamics model); ``whiteness``: the correlation of
-    its innovation with the previous transitions'
-    (:func:`~uaq_monitor.runtime.transition.whiteness`; None until the stream has had as many
-    transitions as the longest lag, or with a dynamics model without innovations).
+    its innovation with those of the previous transitions, one per lag
+    (:func:`~uaq_monitor.runtime.transition.whiteness`; a lag's None until the stream has
+    had that many transitions; None with a dynamics model without innovations).
     ``alarm``: the shift alarm, latched (None without one); ``alarm_new``: it fired at this
     step. ``estimate``, ``innovations`` and ``cusum``: the stream's state after the step
     (the observer's estimate of this observation, the innovations of the latest transitions,
@@ -114,7 +114,7 @@ class StepRecord(NamedTuple):
     alarm_new: bool
     estimate: np.ndarray | None
     cusum: tuple[float, ...] | None
-    whiteness: float | None = None
+    whiteness: tuple[float | None, ...] | None = None
     innovations: np.ndarray | None = None
     observer_restarted: bool = False
 
@@ -138,7 +138,8 @@ class StepRecord(NamedTuple):
         if transitions:
             out["transition_score"] = _finite_or_none(self.transition_score)
             out["observer_score"] = _finite_or_none(self.observer_score)
-            out["whiteness"] = _finite_or_none(self.whiteness)
+            w = self.whiteness
+            out["whiteness"] = None if w is None else [_finite_or_none(v) for v in w]
             for name in ("estimate", "innovations"):
                 e = getattr(self, name)
                 out[name] = e.tolist() if e is not None and np.isfinite(e).all() else None
@@ -235,7 +236,7 @@ class Observed(NamedTuple):
     observer_score: float | None
     alarm: bool | None
     alarm_new: bool
-    whiteness: float | None = None
+    whiteness: tuple[float | None, ...] | None = None
     restarted: bool = False
 
     def to_info(self) -> dict[str, Any]:
@@ -305,8 +306,13 @@ class GuardStream:
         r = monitor.step_one(st.estimate, st.observation, st.action, obs)
         w = None
         hist = st.innovations
-        if r.innovation is not None and hist is not None and len(hist) >= max(WHITENESS_LAGS):
-            w = float(whiteness(r.innovation[None], hist[None, : max(WHITENESS_LAGS)])[0])
+        if r.innovation is not None and hist is not None:
+            lags = max(WHITENESS_LAGS)
+            padded = np.full((1, lags, len(r.innovation)), np.nan)
+            padded[0, : len(hist)] = hist[:lags]
+            with np.errstate(invalid="ignore"):
+                w = tuple(None if v != v else v for v in
+                          whiteness(r.innovation[None], padded)[0].tolist())  # fmt: skip
         st.estimate = r.estimate
         st.innovations = None if r.innovation is None else push_innovation(hist, r.innovation)
         return r.transition_score, r.observer_score, w, bool(r.restarted)
@@ -334,7 +340,7 @@ class GuardStream:
         d = self.guard.decide(obs)
         transition, observer, white, restarted = self._transition(obs)
         scores = {"energy": d.energy, "transition": transition, "observer": observer,
-                  "whiteness": white}  # fmt: skip
+                  **whiteness_scores(white)}  # fmt: skip
         alarm, alarm_new = self._update_alarm(scores)
         return Observed(obs, d, transition, observer, alarm, alarm_new, white, restarted)
 
@@ -392,6 +398,7 @@ class BatchStepRecord(NamedTuple):
     observer_score: np.ndarray
     alarm: np.ndarray | None
     alarm_new: np.ndarray | None
+    #: [B, lags]
     whiteness: np.ndarray | None = None
 
     def to_info(self) -> dict[str, Any]:
@@ -425,7 +432,7 @@ class BatchStepRecord(NamedTuple):
             bool(self.fallback_used[i]), opt(self.transition_score[i]),
             opt(self.observer_score[i]), None if self.alarm is None else bool(self.alarm[i]),
             False if self.alarm_new is None else bool(self.alarm_new[i]), None, None,
-            None if self.whiteness is None else opt(self.whiteness[i]),
+            None if self.whiteness is None else tuple(opt(v) for v in self.whiteness[i]),
         )  # fmt: skip
 
 
@@ -494,7 +501,7 @@ class GuardStreams:
         # the transitions into obs: streams with a previous observation
         trans = np.full(self.n, np.nan)
         observer = np.full(self.n, np.nan)
-        white = np.full(self.n, np.nan)
+        white = np.full((self.n, len(WHITENESS_LAGS)), np.nan)
         has_prev = self._prev_action >= 0
         monitor = g.transition
         if monitor is not None and has_prev.any():
@@ -519,13 +526,14 @@ class GuardStreams:
             self._estimate, self._innov = new_est, new_innov
         scored_t = has_prev & (monitor is not None)
         scored_o = scored_t & (monitor is not None and monitor.observer_gain is not None)
-        scored_w = scored_t & np.isfinite(white)  # a lag without an innovation is missing
+        scored_w = scored_t[:, None] & np.isfinite(white)  # a lag without one is missing
         alarm = alarm_new = None
         if self._alarm is not None:
             a = self._alarm
             cols = {"energy": (b.energy, np.ones(self.n, bool)),
                     "transition": (trans, scored_t), "observer": (observer, scored_o),
-                    "whiteness": (white, scored_w)}  # fmt: skip
+                    **{n: (white[:, i], scored_w[:, i])
+                       for i, n in enumerate(WHITENESS_SCORES)}}  # fmt: skip
             scores = np.stack([cols[p][0] for p in a.scores], axis=1)
             present = np.stack([cols[p][1] for p in a.scores], axis=1)
             new = cusum_step(self._cusum, scores, a.mu, a.sigma, a.k, a.max_z)

@@ -68,18 +68,18 @@ def bound_estimate(estimate: np.ndarray, bounds) -> tuple[np.ndarray, np.ndarray
 
 
 def whiteness(innovation: np.ndarray, history: np.ndarray) -> np.ndarray:
-    """The whiteness score of B streams: the mean over the lags L of
-    :data:`WHITENESS_LAGS` and over dimensions of ``clip(z_t) * clip(z_{t-L})`` (z the
-    innovations), a signed portmanteau statistic: about 0 for white innovations, the
-    innovations' own autocorrelation where the nominal ones are not white; it moves when the
-    correlation structure changes (DEXTER's AR(1) noise raises lag 1 and 2, AR(2) noise lag
-    2). ``innovation`` [B, d]; ``history`` [B, len(lags), d] the streams' earlier
-    innovations (lag 1 first; NaN: none yet). float64 [B], NaN where a lag has no
-    innovation yet (a missing score). The alarm watches both sides of it."""
+    """The whiteness scores of B streams, one per lag L of :data:`WHITENESS_LAGS`: the mean
+    over dimensions of ``clip(z_t) * clip(z_{t-L})`` (z the innovations), about 0 for white
+    innovations and the innovations' own lag-L autocorrelation where the nominal ones are
+    not white; it moves when the correlation structure changes (DEXTER's AR(1) noise moves
+    lag 1, AR(2) noise lag 2). ``innovation`` [B, d]; ``history`` [B, len(lags), d] the
+    streams' earlier innovations (lag 1 first; NaN: none yet). float64 [B, len(lags)], NaN
+    where a lag has no innovation yet (a missing score). The alarm watches both sides."""
     c = INNOVATION_CLIP
     z = np.clip(np.asarray(innovation, np.float64), -c, c)
     h = np.clip(np.asarray(history, np.float64), -c, c)
-    return (z[:, None, :] * h).mean(axis=(1, 2))
+    lags = np.asarray(WHITENESS_LAGS) - 1
+    return (z[:, None, :] * h[:, lags]).mean(axis=2)
 
 
 def push_innovation(history: np.ndarray | None, innovation: np.ndarray) -> np.ndarray:

@@ -318,9 +318,9 @@ class DecisionOut(BaseModel):
     observer_score: float | None = Field(
         None, description="with 'previous': the observer score, higher = nominal dynamics"
     )
-    whiteness: float | None = Field(
+    whiteness: list[float | None] | None = Field(
         None, description="with 'previous': the correlation of this transition's innovation "
-        "with the previous one's (the alarm watches both sides)",
+        "with those 1 and 2 transitions before (the alarm watches both sides of each)",
     )  # fmt: skip
     estimate: list[float] | None = Field(
         None, description="the observer's estimate of this observation (with a dynamics model); "
