@@ -1,8 +1,11 @@
 """The shift alarm beyond CartPole: each registered scenario of a world, caught or not.
 
-    python benchmarks/worlds.py --env Acrobot-v1 --agent runs/acrobot/model.onnx --episodes 30
+    python benchmarks/worlds.py --env Acrobot-v1 --algo dqn --steps 100000 --episodes 30
+    python benchmarks/worlds.py --env LunarLander-v3 --agent model.onnx
 
-The agent (an ONNX artifact: `uaq export`, or `uaq import sb3`) plays --env greedily. It is
+The agent plays --env greedily: --agent (an ONNX artifact: `uaq export`, or `uaq import
+sb3`), or one `uaq train --env ENV --algo ALGO --steps STEPS --seed 0` trains (cached in
+--cache, trained here where missing). It is
 calibrated as `uaq calibrate --env` does (threshold on 20 nominal episodes; dynamics model and
 shift alarm on nominal episodes, as many as --rate needs; seeds from 0). Then, on seeds the
 calibration never saw: --nominal nominal episodes (false alarms per 1,000 steps, the return),
@@ -27,6 +30,21 @@ CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
 SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2")
 
 
+def trained(env_id: str, algo: str, steps: int, cache: Path) -> Path:
+    """The agent of `uaq train --env ENV --algo ALGO --steps STEPS --seed 0`, exported;
+    trained here where missing."""
+    out = cache / f"{algo}-s0-{steps}"
+    model = out / "model.onnx"
+    if not model.is_file():
+        from uaq_monitor.train import train
+        from uaq_monitor.train.config import preset
+        from uaq_monitor.train.export import export_onnx
+
+        train(preset(algo, env_id, seed=0, total_steps=steps), out, progress=True)
+        export_onnx(out, model)
+    return model
+
+
 def main() -> None:
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs import make_env
@@ -44,7 +62,9 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", required=True)
-    ap.add_argument("--agent", required=True, help="ONNX file or bundled name")
+    ap.add_argument("--agent", default=None, help="ONNX file or bundled name")
+    ap.add_argument("--algo", default="dqn", help="without --agent: the agent to train")
+    ap.add_argument("--steps", type=int, default=100_000, help="without --agent: its steps")
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--nominal", type=int, default=50)
     ap.add_argument("--onset", type=int, default=30)
@@ -53,9 +73,15 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="default docs/results/worlds-<env>.md")
     args = ap.parse_args()
     t_start = time.perf_counter()
-    art = load_artifact(args.agent)
     cache = Path(args.cache) / args.env.replace("/", "_")
     cache.mkdir(parents=True, exist_ok=True)
+    if args.agent is None:
+        args.agent = str(trained(args.env, args.algo, args.steps, cache))
+        label = f"`uaq train --env {args.env} --algo {args.algo} --steps {args.steps} --seed 0`"
+        cmd = f"--algo {args.algo} --steps {args.steps}"
+    else:
+        label = cmd = f"--agent {args.agent}"
+    art = load_artifact(args.agent)
     states, source = lib.rollout_states(art, args.env, 20, CAL_SEED)
     cal = lib.calibrate_model(art, states, source=source, seed=CAL_SEED)
     cal.alarm, notes = lib.calibrate_alarm(art, args.env, episodes=None, seed=CAL_SEED,
@@ -91,9 +117,9 @@ def main() -> None:
     wall = time.perf_counter() - t_start
     parts = ", ".join(settings)
     lines = [
-        f"# Shifts in {args.env}: `{args.agent}`",
+        f"# Shifts in {args.env}: the agent of {label}",
         "",
-        f"Produced by `python benchmarks/worlds.py --env {args.env} --agent {args.agent} "
+        f"Produced by `python benchmarks/worlds.py --env {args.env} {cmd} "
         f"--episodes {args.episodes} --nominal {args.nominal} --onset {args.onset}` "
         f"({wall / 60:.1f} min). Alarm ({parts}) calibrated for {args.rate} false alarms per "
         f"1,000 steps on {cal.alarm['episodes']} nominal episodes (seeds "

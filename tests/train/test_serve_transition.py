@@ -109,3 +109,46 @@ def test_a_stateless_client_runs_the_observer_by_sending_the_estimate_back(calib
         bad = {"observation": ID, "previous": {"observation": ID, "action": 0, "estimate": [1]}}
         r = c.post("/v1/act", json=bad)
         assert r.status_code == 422 and "'previous.estimate': observation must have shape" in r.text
+
+
+def test_a_stateless_client_sending_everything_back_gets_the_streams_records(calibration):
+    """With every part of the alarm (a fresh calibration), the innovations, sums and alarm
+    each answer returns, sent back in 'previous', give the in-process stream's records."""
+    import gymnasium as gym
+
+    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.envs.shifts import ShiftedCartPole
+    from uaq_monitor.runtime.stream import GuardStream
+
+    guard = Guard.load("cartpole-energy-dqn", calibration, fallback_action=0)
+    assert "whiteness2_upper" in guard.new_alarm().part_names
+
+    def env():
+        return ShiftedCartPole(gym.make("CartPole-v1"), "ar1-noise", 30, seed=2)
+
+    want = guarded_episode(GuardStream(guard, on_ood="report", on_alarm="report"), env(), 2)
+    settings = Settings(calibration=calibration, fallback_action=0, on_ood="report",
+                        on_alarm="report")  # fmt: skip
+    e = env()
+    obs, _ = e.reset(seed=2)
+    with TestClient(create_app(settings)) as c:
+        previous = None
+        for rec in want.records[:80]:
+            body = {"observation": obs.tolist(), **({"previous": previous} if previous else {})}
+            r = c.post("/v1/act", json=body)
+            assert r.status_code == 200, r.text
+            (d,) = r.json()["decisions"]
+            assert d["alarm"] == rec.alarm and d["cusum"] == pytest.approx(list(rec.cusum))
+            w = rec.whiteness
+            assert (d["whiteness"] is None) == (w is None)
+            if w is not None:
+                assert [v is None for v in d["whiteness"]] == [v is None for v in w]
+                assert [v for v in d["whiteness"] if v is not None] == pytest.approx(
+                    [v for v in w if v is not None], rel=1e-5, abs=1e-6)  # fmt: skip
+            previous = {k: d[k] for k in ("estimate", "innovations", "cusum", "alarm")
+                        if d.get(k) is not None}  # fmt: skip
+            previous.update(observation=obs.tolist(), action=d["action"])
+            obs, *_ = e.step(d["action"])
+        bad = dict(previous, innovations=[[0.0] * 4] * 3)
+        r = c.post("/v1/act", json={"observation": obs.tolist(), "previous": bad})
+        assert r.status_code == 422 and "previous.innovations" in r.text
