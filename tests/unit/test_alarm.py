@@ -187,3 +187,39 @@ def test_a_diverged_estimate_restarts():
     est, bad = bound_estimate(np.array([[0.5, 0.5], [0.5, 3.0], [np.inf, 0.0]]), bounds)
     assert bad.tolist() == [False, True, True]
     assert np.isnan(est[1:]).all() and est[0].tolist() == [0.5, 0.5]
+
+
+def test_the_noise_structure_parts_get_their_share_and_the_episode_count_resolves_it():
+    import numpy as np
+
+    from uaq_monitor.evaluation.calibrate import alarm_episodes_needed
+    from uaq_monitor.runtime.alarm import TEMPORAL_SHARE, ShiftAlarm, smallest_share
+
+    rng = np.random.default_rng(1)
+    m = 1500  # 0.1 per 1,000 on 200-step episodes: 2% may alarm; the temporal parts 0.4%
+    eps = {k: [rng.normal(0, 1, 200) for _ in range(m)]
+           for k in ("energy", "transition", "whiteness1")}  # fmt: skip
+    a = ShiftAlarm.calibrate(eps, 0.1)
+    assert smallest_share(a.part_names) == TEMPORAL_SHARE
+    fresh = {k: [rng.normal(0, 1, 200) for _ in range(m)] for k in eps}
+
+    def fires(names):
+        n = 0
+        for i in range(m):
+            parts = [a.parts[p] for p in names]
+            for c in parts:
+                c.reset()
+            score = {"energy": "energy", "transition": "transition",
+                     "transition_upper": "transition"}  # fmt: skip
+            n += any(c.update(v) for p, c in zip(names, parts, strict=True)
+                     for v in fresh[score.get(p, "whiteness1")][i])  # fmt: skip
+        return n / m
+
+    temporal = [p for p in a.part_names if p not in ("energy", "transition")]
+    assert fires(temporal) <= 0.02 * TEMPORAL_SHARE * 2.5  # about 0.4%, not 2%
+    assert 0.01 <= fires(list(a.part_names)) <= 0.03
+    # episodes enough that ~3 lie above the smaller share's threshold; a plain alarm needs
+    # fewer
+    assert alarm_episodes_needed(0.1, 200.0, TEMPORAL_SHARE) == 750
+    assert alarm_episodes_needed(0.1, 200.0) == 150
+    assert alarm_episodes_needed(0.1, 5000.0) == 100  # at least MIN_ALARM_EPISODES
