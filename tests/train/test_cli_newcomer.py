@@ -99,3 +99,15 @@ def test_the_server_and_the_guard_say_their_ood_default_first():
     first = next(line for line in out.splitlines() if "Serve the guarded model" in line)
     assert "abstains" in first
     assert "fallback" in Guard.load.__doc__.split(".")[0]
+
+
+@pytest.mark.parametrize(
+    ("value", "needle"),
+    [("learning_rate=abc", "learning_rate must be a number, got 'abc'"),
+     ("batch_size=1.5", "batch_size must be an integer, got 1.5"),
+     ("hidden_sizes=64,64", "hidden_sizes must be a JSON list of integers"),
+     ("double_dqn=maybe", "double_dqn must be true or false, got 'maybe'")],
+)  # fmt: skip
+def test_set_values_are_checked_against_the_fields_types(tmp_path, value, needle):
+    one_line_error(run("train", "--env", "CartPole-v1", "--set", value, "--out", str(tmp_path)),
+                   needle)  # fmt: skip

@@ -210,6 +210,42 @@ class TrainConfig:
         return cls(**kwargs)
 
 
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_float(v: Any) -> bool:
+    return (isinstance(v, (int, float)) and not isinstance(v, bool)) and v == v
+
+
+#: What each field's annotation admits: the checker and the words for the error.
+_TYPES: dict[str, tuple[Any, str]] = {
+    "int": (_is_int, "an integer"),
+    "float": (_is_float, "a number"),
+    "bool": (lambda v: isinstance(v, bool), "true or false"),
+    "str": (lambda v: isinstance(v, str), "a string"),
+    "str | None": (lambda v: v is None or isinstance(v, str), "a string or null"),
+    "float | None": (lambda v: v is None or _is_float(v), "a number or null"),
+    "tuple[int, ...]": (lambda v: isinstance(v, (list, tuple)) and all(map(_is_int, v)),
+                        "a JSON list of integers, e.g. [64,64]"),
+    "tuple[float, ...] | None": (
+        lambda v: v is None or (isinstance(v, (list, tuple)) and all(map(_is_float, v))),
+        "a JSON list of numbers, e.g. [2.0,5.0], or null"),
+    "dict[str, Any]": (lambda v: isinstance(v, dict), "a JSON object"),
+}  # fmt: skip
+
+
+def check_types(values: dict[str, Any]) -> None:
+    """Raise :class:`ConfigError` naming the first field whose value does not have the
+    field's type (``--set`` values are JSON: ``--set batch_size=64``,
+    ``--set "hidden_sizes=[64,64]"``, ``--set double_dqn=true``)."""
+    types = {f.name: str(f.type) for f in dataclasses.fields(TrainConfig)}
+    for name, value in values.items():
+        check, words = _TYPES.get(types.get(name, ""), (lambda v: True, ""))
+        if not check(value):
+            raise ConfigError(f"{name} must be {words}, got {value!r} ({types[name]})")
+
+
 def check_fields(names) -> None:
     """Raise :class:`ConfigError` naming the valid fields if ``names`` holds an unknown one."""
     known = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -304,6 +340,7 @@ def preset(algo: str, env_id: str = "uaq/Chain-v0", **overrides: Any) -> TrainCo
     if algo not in ALGORITHMS:
         raise ConfigError(f"unknown algorithm {algo!r}; known: {sorted(ALGORITHMS)}")
     check_fields(overrides)
+    check_types(overrides)
     values: dict[str, Any] = {"env_id": env_id, "algo": algo}
     if is_atari(env_id):
         values.update(ATARI_PRESET)
