@@ -111,3 +111,9 @@ def test_the_server_and_the_guard_say_their_ood_default_first():
 def test_set_values_are_checked_against_the_fields_types(tmp_path, value, needle):
     one_line_error(run("train", "--env", "CartPole-v1", "--set", value, "--out", str(tmp_path)),
                    needle)  # fmt: skip
+
+
+def test_a_model_of_another_env_is_refused_naming_both_shapes():
+    r = run("calibrate", "cartpole-energy-dqn", "--env", "Acrobot-v1")
+    one_line_error(r, "the model cartpole-energy-dqn takes observations of shape [4] and has 2 "
+                      "actions; Acrobot-v1 gives [6] and 3 actions")  # fmt: skip

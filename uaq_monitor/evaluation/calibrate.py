@@ -55,6 +55,25 @@ def few_episodes_warning(episodes: int) -> str | None:
     )
 
 
+def check_env_fits(artifact: ModelArtifact, env_id: str) -> None:
+    """Raise :class:`CalibrationError` naming the model, its shapes and the env where the
+    env's observations or actions are not the model's."""
+    from uaq_monitor.envs import make_env
+
+    env = make_env(env_id)
+    try:
+        obs = tuple(int(d) for d in (env.observation_space.shape or ()))
+        n = getattr(env.action_space, "n", None)
+    finally:
+        env.close()
+    if obs != tuple(artifact.obs_shape) or (n is not None and int(n) != artifact.n_actions):
+        raise CalibrationError(
+            f"the model {artifact.name} takes observations of shape {list(artifact.obs_shape)} "
+            f"and has {artifact.n_actions} actions; {env_id} gives {list(obs)} and "
+            f"{'no discrete' if n is None else int(n)} actions: a model trained on another env"
+        )
+
+
 def rollout_states(
     artifact: ModelArtifact, env_id: str, episodes: int, seed: int
 ) -> tuple[np.ndarray, dict]:
@@ -63,7 +82,7 @@ def rollout_states(
 
     if episodes < 1:
         raise CalibrationError(f"--episodes must be at least 1, got {episodes}")
-
+    check_env_fits(artifact, env_id)
     r = rollout(greedy_policy(artifact), env_id, episodes, seed)
     return r.states, {
         "env_id": env_id,
