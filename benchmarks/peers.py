@@ -40,13 +40,14 @@ from pathlib import Path
 import numpy as np
 from report import emit
 
+from uaq_monitor.evaluation.shift_eval import STEP_SCORES
+
 CAL_SEED, TEST_SEED, NOMINAL_SEED = 0, 90_000, 95_000
 #: The previous release's parts (the "before" alarm).
 BEFORE = ("energy", "transition", "observer")
 #: DEXTER's best per-step AUROC (max(AUROC, 1 - AUROC)) as quoted in issue 24, where given:
 #: (kind, level) -> (AR(1), AR(2)).
 DEXTER = {("ARNO", "Light"): (0.84, 0.88), ("ARNS", "Light"): (0.78, 0.75)}
-SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2")
 
 
 def injection_range(strength: float) -> tuple[int, int]:
@@ -121,7 +122,7 @@ def study(kind: str, level: str, args) -> dict:
             eps.append(ep)
             onsets.append(t0)
         out = {"return": float(np.mean([ep.ret for ep in eps])), "auroc": {}}
-        for sc in SCORES:
+        for sc in STEP_SCORES:
             if (v := pooled_auroc(eps, onsets, sc)) is not None:
                 out["auroc"][sc] = v
         for k, a in alarms.items():
@@ -159,7 +160,7 @@ def table(rows: list[dict], args, wall: float) -> str:
     for r in rows:
         for i, (an, o) in enumerate(r["anomalies"].items()):
             cells = []
-            for s in SCORES:
+            for s in STEP_SCORES:
                 v = o["auroc"].get(s)
                 if v is None:
                     cells.append("-")

@@ -27,7 +27,6 @@ import numpy as np
 from report import emit
 
 CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
-SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2")
 
 
 def trained(env_id: str, algo: str, steps: int, cache: Path) -> Path:
@@ -52,6 +51,7 @@ def main() -> None:
     from uaq_monitor.envs.scenarios import make_shifted, scenario_names
     from uaq_monitor.evaluation import calibrate as lib
     from uaq_monitor.evaluation.shift_eval import (
+        STEP_SCORES,
         alarm_outcome,
         false_alarms_per_1000,
         pooled_auroc,
@@ -111,7 +111,7 @@ def main() -> None:
             continue
         ret = float(np.mean([ep.ret for ep in eps]))
         drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
-        au = {s: v for s in SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
+        au = {s: v for s in STEP_SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets), "auroc": au})  # fmt: skip
     wall = time.perf_counter() - t_start
@@ -141,7 +141,7 @@ def main() -> None:
         a = r["alarm"]
         d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
         cells = []
-        for s in SCORES:
+        for s in STEP_SCORES:
             v = r["auroc"].get(s)
             cells.append("-" if v is None else f"{v[0] if np.isnan(v[1]) else v[1]:.3f}")
         harm = " **>10%**" if r["drop"] > 0.10 else ""

@@ -9,6 +9,8 @@ import numpy as np
 #: The per-step scores of a record (``StepRecord``) the shift alarm watches, in the order
 #: :meth:`~uaq_monitor.runtime.alarm.ShiftAlarm.update` takes them.
 ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness")
+#: The per-step scores the benchmarks report, each a :func:`score_column`.
+STEP_SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2")
 #: The scores with one direction (higher = nominal); the whiteness has none.
 ORIENTED = ("energy", "transition_score", "observer_score")
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from uaq_monitor.envs import is_atari
+from uaq_monitor.envs import peers as _peers
 from uaq_monitor.errors import ConfigError
 
 Q_KINDS = ("dqn", "qrdqn", "ensemble")
@@ -294,9 +295,8 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
 }  # fmt: skip
 ENV_PRESETS["LunarLander-v2"] = ENV_PRESETS["LunarLander-v3"]
 # DEXTER's noisy CartPoles (uaq_monitor.envs.peers): CartPole's settings
-for _kind in ("ARNO", "ARNS"):
-    for _level in ("Light", "Medium", "Strong"):
-        ENV_PRESETS[f"uaq/{_kind}-CartPole-{_level}-v0"] = ENV_PRESETS["CartPole-v1"]
+ENV_PRESETS.update({_peers.env_id(kind, level): ENV_PRESETS["CartPole-v1"]
+                    for kind, levels in _peers.STRENGTHS.items() for level in levels})  # fmt: skip
 
 
 def preset_source(env_id: str) -> str:
@@ -304,7 +304,7 @@ def preset_source(env_id: str) -> str:
     prints it)."""
     if is_atari(env_id):
         return "the paper's Table 3 Atari settings"
-    if env_id in ("CartPole-v0", "CartPole-v1") or env_id.startswith("uaq/AR"):
+    if ENV_PRESETS.get(env_id) == ENV_PRESETS["CartPole-v1"]:
         return "the paper's Table 3 CartPole settings"
     if env_id == "uaq/Chain-v0":
         return "the chain world's preset"
