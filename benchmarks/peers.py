@@ -25,8 +25,13 @@ For each noise kind (ARNO: white noise on the observation; ARNS: on the state) a
   (an alarm at or after the injection; one before it is a false alarm), median delay in
   steps, and false alarms per 1,000 steps on --nominal fresh nominal episodes.
 
-DEXTER's numbers beside ours are those quoted in issue 24 from DEXTER's result files (per-step
-AUROC, max(AUROC, 1 - AUROC)); this script does not re-run DEXTER's detector.
+The peers' detectors run beside ours (`benchmarks/peer_detectors.py`: DEXTER's tsfresh
+features and isolation forests, DEEDEE's two statistics, PEDM's ensemble dynamics error),
+fit on --train nominal episodes of their own (seeds 80000..: DEXTER fits on 50 rollouts),
+scored on the same test episodes; `--peers` picks them (DEXTER needs the `peers` extra,
+`pip install -e ".[peers]"`; `--dexter-features minimal` where tsfresh's efficient set is
+too slow). DEXTER's own numbers beside them are those quoted in issue 24 from DEXTER's result
+files (per-step AUROC, max(AUROC, 1 - AUROC)).
 """
 
 from __future__ import annotations
@@ -42,7 +47,9 @@ from report import emit
 
 from uaq_monitor.evaluation.shift_eval import STEP_SCORES
 
-CAL_SEED, TEST_SEED, NOMINAL_SEED = 0, 90_000, 95_000
+CAL_SEED, TEST_SEED, NOMINAL_SEED, PEER_SEED = 0, 90_000, 95_000, 80_000
+#: The peers' detectors (``--peers``), as they are named in the tables.
+PEERS = {"dexter": "DEXTER", "deedee": "DEEDEE", "pedm": "PEDM"}
 #: The previous release's parts (the "before" alarm).
 BEFORE = ("energy", "transition", "observer")
 #: DEXTER's best per-step AUROC (max(AUROC, 1 - AUROC)) as quoted in issue 24, where given:
@@ -110,6 +117,7 @@ def study(kind: str, level: str, args) -> dict:
     row["false_alarms_per_1000"] = {
         k: false_alarms_per_1000(a["settings"], nominal) for k, a in alarms.items()
     }
+    peers = fit_peers(stream, name, art.n_actions, args)
     for anomaly, coeffs in ANOMALIES.items():
         eps, onsets, seed = [], [], TEST_SEED
         while len(eps) < args.episodes:
@@ -127,6 +135,7 @@ def study(kind: str, level: str, args) -> dict:
                 out["auroc"][sc] = v
         for k, a in alarms.items():
             out[k] = alarm_outcome(a["settings"], eps, onsets)
+        out["peers"] = peer_aurocs(peers, eps, onsets)
         # the stream's own alarm is the "after" alarm, replayed
         own = sum(ep.first_alarm() is not None and ep.first_alarm() >= t
                   for ep, t in zip(eps, onsets, strict=True))  # fmt: skip
@@ -136,13 +145,63 @@ def study(kind: str, level: str, args) -> dict:
     return row
 
 
+def fit_peers(stream, name: str, n_actions: int, args) -> dict:
+    """The peers' detectors of ``--peers``, fit on --train nominal episodes of env ``name``
+    played by ``stream`` (seeds PEER_SEED..)."""
+    import peer_detectors as pd_
+
+    from uaq_monitor.envs import make_env
+    from uaq_monitor.envs.rollouts import guarded_episode
+
+    env = make_env(name)
+    train = [guarded_episode(stream, env, PEER_SEED + i) for i in range(args.train)]
+    obs = [np.asarray(ep.observations, float) for ep in train]
+    out = {}
+    if "dexter" in args.peers:
+        out["dexter"] = pd_.Dexter(args.dexter_features).fit(obs)
+    if "deedee" in args.peers:
+        out["deedee"] = pd_.Deedee().fit(obs)
+    if "pedm" in args.peers:
+        from uaq_monitor.runtime.transition import TransitionMonitor
+        from uaq_monitor.train.dynamics import export_dynamics, fit_dynamics
+
+        x = np.concatenate([o[:-1] for o in obs]).astype(np.float32)
+        y = np.concatenate([o[1:] for o in obs]).astype(np.float32)
+        a = np.concatenate([[r.executed_action for r in ep.records][:-1] for ep in train])
+        model, record = fit_dynamics(x, a, y, n_actions, kind="ensemble")
+        path = Path(args.cache) / f"pedm-{name.replace('/', '_')}.onnx"
+        export_dynamics(model, path, env_id=name, fit=record)
+        out["pedm"] = TransitionMonitor.load(path)
+    return out
+
+
+def peer_aurocs(peers: dict, eps, onsets) -> dict:
+    """Each peer's pooled per-step AUROC on the test episodes, as :func:`pooled_auroc`."""
+    import peer_detectors as pd_
+
+    from uaq_monitor.evaluation.shift_eval import columns_auroc
+
+    out = {}
+    for key, det in peers.items():
+        if key == "pedm":
+            cols = [pd_.pedm_scores(det, ep) for ep in eps]
+        else:
+            cols = det.score_many([np.asarray(ep.observations, float) for ep in eps])
+        # the peers' scores are higher = anomalous; columns_auroc wants higher = nominal
+        if (v := columns_auroc([-c for c in cols], onsets)) is not None:
+            out[key] = v
+    return out
+
+
 def table(rows: list[dict], args, wall: float) -> str:
     lines = [
         "# DEXTER's ARNO / ARNS CartPole: per-step AUROC and the shift alarm",
         "",
         f"Produced by `python benchmarks/peers.py --agent {args.agent} --kinds "
         f"{' '.join(args.kinds)} --levels {' '.join(args.levels)} --episodes {args.episodes} "
-        f"--nominal {args.nominal}` ({wall / 60:.1f} min). Agent: `{args.agent}` (greedy). "
+        f"--nominal {args.nominal} --peers {' '.join(args.peers)} --dexter-features "
+        f"{args.dexter_features} --train {args.train}` ({wall / 60:.1f} min). Agent: "
+        f"`{args.agent}` (greedy). "
         "Test: DEXTER's protocol (see the script's docstring), "
         f"{args.episodes} anomalous episodes per row, seeds {TEST_SEED}.., nothing "
         f"intervening. Alarm: {args.rate} false alarms per 1,000 steps asked, calibrated on "
@@ -171,6 +230,30 @@ def table(rows: list[dict], args, wall: float) -> str:
             lines.append(f"| {r['kind']} {r['level']} ({r['strength']}) | {an} | "
                          + " | ".join(cells) + f" | {best:.3f} | "
                          + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
+    peer_keys = [k for k in PEERS if k in args.peers]
+    if peer_keys:
+        names = [PEERS[k] + (f" ({args.dexter_features})" if k == "dexter" else "")
+                 for k in peer_keys]  # fmt: skip
+        lines += [
+            "",
+            f"The peers' detectors re-run here (fit on {args.train} nominal episodes of their "
+            f"own, seeds {PEER_SEED}..; same test episodes), per-step AUROC max(A, 1 - A) "
+            "(one-sided, high score = anomalous, in brackets), beside our best part:",
+            "",
+            "| env | anomaly | " + " | ".join(names) + " | ours (best part) | DEXTER published |",
+            "|---|---|" + "---|" * len(names) + "---|---|",
+        ]
+        for r in rows:
+            for i, (an, o) in enumerate(r["anomalies"].items()):
+                cells = []
+                for k in peer_keys:
+                    v = o["peers"].get(k)
+                    cells.append("-" if v is None else f"{v[0]:.3f} ({v[1]:.3f})")
+                best = max(v[0] for v in o["auroc"].values())
+                dexter = DEXTER.get((r["kind"], r["level"]))
+                lines.append(f"| {r['kind']} {r['level']} | {an} | " + " | ".join(cells)
+                             + f" | {best:.3f} | "
+                             + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
     lines += [
         "",
         "The shift alarm (detected of the anomalous episodes; early: alarms before the "
@@ -214,6 +297,9 @@ def main() -> None:
     ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/peers"))
     ap.add_argument("--out", default="docs/results/peers.md")
     ap.add_argument("--json", default=None, help="also write the rows as JSON")
+    ap.add_argument("--peers", nargs="*", default=list(PEERS), choices=list(PEERS))
+    ap.add_argument("--dexter-features", default="efficient", choices=["efficient", "minimal"])
+    ap.add_argument("--train", type=int, default=50, help="the peers' nominal episodes")
     args = ap.parse_args()
     t = time.perf_counter()
     rows = [study(k, lv, args) for k in args.kinds for lv in args.levels]

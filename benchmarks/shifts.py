@@ -131,11 +131,11 @@ def part_statistic(values: np.ndarray, c, first_missing: bool) -> np.ndarray:
 
 
 def run_variant(args: tuple) -> dict:
-    variant, scenarios, episodes, fit_eps, cal_eps, rate, eval_seed, cache, parts = args
+    variant, scenarios, episodes, fit_eps, cal_eps, rate, eval_seed, cache, parts, dyn = args
     tag = "" if parts is None else "-" + "+".join(parts)
     path = Path(cache) / (
         f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}-{eval_seed}{tag}"
-        f"-{'_'.join(scenarios)}-v4.json"
+        f"-{'_'.join(scenarios)}-{dyn}-v5.json"
     )
     if path.is_file():
         return json.loads(path.read_text())
@@ -167,7 +167,7 @@ def run_variant(args: tuple) -> dict:
     x = np.concatenate([np.stack(e.obs[:-1]) for e in fit])
     a = np.concatenate([np.asarray(e.actions) for e in fit])
     y = np.concatenate([np.stack(e.obs[1:]) for e in fit])
-    model, record = fit_dynamics(x, a, y, art.n_actions)
+    model, record = fit_dynamics(x, a, y, art.n_actions, kind=dyn)
     dyn_path = Path(cache) / f"dynamics-{variant}.onnx"
     export_dynamics(model, dyn_path, env_id="CartPole-v1", fit=record)
     monitor = TransitionMonitor.load(dyn_path)
@@ -320,7 +320,8 @@ def tables(results: list[dict], a) -> str:
         f"# Realistic shifts: {MODEL} on CartPole-v1, {a.episodes} episodes per scenario",
         "",
         f"Produced by `python benchmarks/shifts.py --episodes {a.episodes} --variants "
-        f"{' '.join(a.variants)} --rate {a.rate} --eval-seed {a.eval_seed}`. Onset uniform in "
+        f"{' '.join(a.variants)} --rate {a.rate} --eval-seed {a.eval_seed} --dynamics "
+        f"{a.dynamics}`. Onset uniform in "
         f"[{ONSET[0]}, {ONSET[1]}] per episode; evaluation seeds {a.eval_seed}.., calibration "
         f"seeds {CAL_SEED}.. "
         f"({a.cal_episodes} nominal episodes), dynamics fit seeds {FIT_SEED}.. "
@@ -334,7 +335,11 @@ def tables(results: list[dict], a) -> str:
         "fallback once the alarm fires); fallback: `cartpole_balance`.",
     ]
     for res in results:
+        choice = res["fit"]["model_choice"]
+        liks = ", ".join(f"{k} {v:.2f}" for k, v in choice["heldout_loglik"].items())
         lines += ["", f"## Nominal variant: {res['variant']}", "",
+                  f"Dynamics model: {choice['chosen']} (held-out log-likelihood per "
+                  f"transition: {liks}).", "",
                   "| scenario | " + " | ".join(DETECTORS) + " | return alone / state / rec. |",
                   "|---" * (len(DETECTORS) + 2) + "|"]  # fmt: skip
         for sc, row in res["rows"].items():
@@ -438,9 +443,10 @@ def main() -> None:
     ap.add_argument("--parts", nargs="+", default=None,
                     help="the recommended alarm's parts (default: all; the previous release's: "
                     "energy transition observer)")  # fmt: skip
+    ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble")
     a = ap.parse_args()
     jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.rate, a.eval_seed,
-             a.runs_dir, a.parts and tuple(a.parts)) for v in a.variants]  # fmt: skip
+             a.runs_dir, a.parts and tuple(a.parts), a.dynamics) for v in a.variants]  # fmt: skip
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(run_variant, jobs))
     emit(tables(results, a), a.out)

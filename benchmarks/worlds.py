@@ -69,6 +69,7 @@ def main() -> None:
     ap.add_argument("--nominal", type=int, default=50)
     ap.add_argument("--onset", type=int, default=30)
     ap.add_argument("--rate", type=float, default=0.1)
+    ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble")
     ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/worlds"))
     ap.add_argument("--out", default=None, help="default docs/results/worlds-<env>.md")
     args = ap.parse_args()
@@ -86,7 +87,8 @@ def main() -> None:
     cal = lib.calibrate_model(art, states, source=source, seed=CAL_SEED)
     cal.alarm, notes = lib.calibrate_alarm(art, args.env, episodes=None, seed=CAL_SEED,
                                            rate_per_1000=args.rate, out=cache / "cal.json",
-                                           calibration=cal, check_episodes=0)  # fmt: skip
+                                           calibration=cal, check_episodes=0,
+                                           dynamics=args.dynamics)  # fmt: skip
     guard = Guard(art, cal.threshold, calibration=cal, on_ood="abstain")
     guard.transition = TransitionMonitor.load(lib.dynamics_path(cache / "cal.json"))
     stream = GuardStream(guard, on_ood="report", on_alarm="report")
@@ -115,13 +117,17 @@ def main() -> None:
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets), "auroc": au})  # fmt: skip
     wall = time.perf_counter() - t_start
+    choice = guard.transition.metadata["fit"]["model_choice"]
+    liks = ", ".join(f"{k} {v:.2f}" for k, v in choice["heldout_loglik"].items())
     parts = ", ".join(settings)
     lines = [
         f"# Shifts in {args.env}: the agent of {label}",
         "",
         f"Produced by `python benchmarks/worlds.py --env {args.env} {cmd} "
-        f"--episodes {args.episodes} --nominal {args.nominal} --onset {args.onset}` "
-        f"({wall / 60:.1f} min). Alarm ({parts}) calibrated for {args.rate} false alarms per "
+        f"--episodes {args.episodes} --nominal {args.nominal} --onset {args.onset} "
+        f"--dynamics {args.dynamics}` ({wall / 60:.1f} min). Dynamics model: "
+        f"**{choice['chosen']}** (held-out log-likelihood per transition: {liks}). Alarm "
+        f"({parts}) calibrated for {args.rate} false alarms per "
         f"1,000 steps on {cal.alarm['episodes']} nominal episodes (seeds "
         f"{cal.alarm['seeds'][0]}..); nominal: {args.nominal} fresh episodes (seeds "
         f"{NOMINAL_SEED}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "

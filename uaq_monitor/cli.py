@@ -339,6 +339,13 @@ def calibrate(
         Path | None,
         typer.Option(help="dynamics model ONNX for the alarm (default: fit one, extra train)"),
     ] = None,
+    dynamics: Annotated[
+        str,
+        typer.Option(
+            help="the dynamics model to fit: auto (both; the ensemble where its held-out "
+            "likelihood is clearly higher, else ridge) | ridge | ensemble"
+        ),
+    ] = "auto",
     on_ood: Annotated[
         str,
         typer.Option(
@@ -375,7 +382,8 @@ def calibrate(
         if alarm and env is not None:
             cal.alarm, notes = lib.calibrate_alarm(
                 artifact, env, episodes=alarm_episodes, seed=seed, rate_per_1000=alarm_rate,
-                out=out, calibration=cal, transition_model=transition_model, on_ood=on_ood,
+                out=out, calibration=cal, transition_model=transition_model,
+                dynamics=dynamics, on_ood=on_ood,
                 fallback_action=fallback_action, noop_action=noop_action,
                 check_episodes=check_episodes,
             )  # fmt: skip

@@ -106,3 +106,9 @@ def test_calibrate_writes_the_alarm_and_its_dynamics_model_in_any_world(env, tmp
     assert {"energy", "transition"} <= set(alarm["settings"])
     assert (tmp_path / "cal.dynamics.onnx").is_file()
     assert alarm["check"]["episodes"] == 2 and "shift alarm check on 2 fresh" in r.output
+    # both dynamics models were fit, and the file says which was kept and why
+    from uaq_monitor.runtime.transition import TransitionMonitor
+
+    choice = TransitionMonitor.load(tmp_path / "cal.dynamics.onnx").metadata["fit"]["model_choice"]
+    assert set(choice["heldout_loglik"]) == {"ridge", "ensemble"}
+    assert f"dynamics model: {choice['chosen']}" in r.output

@@ -148,3 +148,63 @@ def test_held_out_transitions_are_whole_runs():
     x, a, y = (np.concatenate(parts) for parts in zip(*runs, strict=True))
     _, record = fit_dynamics(x, a, y, n_actions=2)
     assert record["n_runs"] == 10 and record["n_heldout"] == 200  # two of the ten runs
+
+
+def contact_system(rng, runs, steps=60):
+    """Runs of a 2-d world whose noise depends on the state (a rough floor where s0 > 0.5,
+    a smooth one below) and whose drift is not quadratic: the learned model's case."""
+    xs, acts, ys = [], [], []
+    for _ in range(runs):
+        s = rng.uniform(-1, 1, 2).astype(np.float32)
+        for _ in range(steps):
+            a = int(rng.integers(2))
+            noise = 0.002 + 0.1 * (s[0] > 0.5)
+            nxt = s + 0.15 * np.tanh(3 * s[::-1]) * (2 * a - 1) + rng.normal(0, noise, 2)
+            nxt = np.clip(nxt, -1.5, 1.5).astype(np.float32)
+            xs.append(s), acts.append(a), ys.append(nxt)
+            s = nxt
+    return np.asarray(xs, np.float32), np.asarray(acts), np.asarray(ys, np.float32)
+
+
+def test_the_fit_chooses_by_held_out_likelihood_and_the_ensemble_exports_with_parity(
+    tmp_path, monitor
+):
+    rng = np.random.default_rng(4)
+    x, a, y = contact_system(rng, 80)
+    model, record = fit_dynamics(x, a, y, n_actions=2)
+    choice = record["model_choice"]
+    assert choice["chosen"] == "ensemble" and record["kind"] == "mlp-ensemble-gaussian"
+    assert choice["heldout_loglik"]["ensemble"] > choice["heldout_loglik"]["ridge"] + 1.0
+    # where the world is what the ridge model can write, the ridge model is kept
+    assert monitor[1].metadata["fit"]["model_choice"]["chosen"] == "ridge"
+    export_dynamics(model, tmp_path / "ens.onnx", env_id="test", fit=record)
+    mon = TransitionMonitor.load(tmp_path / "ens.onnx")
+    assert mon.metadata["kind"] == "mlp-ensemble-gaussian"
+    fx, fa, fy = contact_system(rng, 20)
+    got = mon.outputs(["transition_score", "innovation", "pred_var"], fx, fa, fy)
+    with torch.no_grad():
+        want = model(*(torch.from_numpy(v) for v in (fx, fa, fy)))
+    np.testing.assert_allclose(got[0], want[2].numpy(), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(got[1], want[4].numpy(), rtol=1e-3, atol=1e-3)
+    # calibrated: fresh nominal innovations have about unit variance; the predicted
+    # variance follows the state (the rough floor's is far larger)
+    assert 0.6 < got[1].var() < 1.6
+    rough = fx[:, 0] > 0.6
+    assert np.median(got[2][rough, 0]) > 20 * np.median(got[2][fx[:, 0] < 0.4, 0])
+    # a small change on the smooth floor: the state's own variance shows it, the ridge
+    # model's one variance for the world hides it
+    ridge, ridge_record = fit_dynamics(x, a, y, n_actions=2, kind="ridge")
+    export_dynamics(ridge, tmp_path / "ridge.onnx", env_id="test", fit=ridge_record)
+    ridge_mon = TransitionMonitor.load(tmp_path / "ridge.onnx")
+    smooth = fx[:, 0] < 0.4
+    off = fy.copy()
+    off[:, 1] += 0.03
+
+    def drop(m):
+        return np.median(m.score_batch(fx, fa, fy)[smooth]) - np.median(
+            m.score_batch(fx, fa, off)[smooth]
+        )
+
+    assert drop(mon) > 1.0 and drop(mon) > 3 * drop(ridge_mon)
+    with pytest.raises(ConfigError, match="one of auto, ridge, ensemble"):
+        fit_dynamics(x, a, y, n_actions=2, kind="gp")

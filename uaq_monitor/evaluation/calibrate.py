@@ -143,6 +143,7 @@ def calibrate_alarm(
     calibration: Calibration | None = None,
     transition_model: str | Path | None = None,
     fit_episodes: int = 50,
+    dynamics: str = "auto",
     on_ood: str = "report",
     fallback_action: int | None = None,
     fallback_policy=None,
@@ -169,8 +170,9 @@ def calibrate_alarm(
 
     The transition parts need a dynamics model: ``transition_model`` (an ONNX file from
     :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal episodes
-    with 10% random actions (extra ``train``) and written to :func:`dynamics_path` of
-    ``out`` (the calibration file). Without either (torch missing) the alarm watches the
+    with 10% random actions (extra ``train``; ``dynamics``: the model kind,
+    :data:`~uaq_monitor.train.dynamics.DYNAMICS_KINDS`) and written to :func:`dynamics_path`
+    of ``out`` (the calibration file). Without either (torch missing) the alarm watches the
     energy only, and a note says so.
 
     Returns the calibration's ``alarm`` record and notes for the user.
@@ -205,11 +207,14 @@ def calibrate_alarm(
             fit = rollout(greedy_policy(artifact), env_id, fit_episodes, seed + FIT_SEED_OFFSET,
                           FIT_EPSILON)  # fmt: skip
             model, record = fit_dynamics(fit.states, fit.actions, fit.next_states,
-                                         artifact.n_actions, seed=seed)  # fmt: skip
+                                         artifact.n_actions, seed=seed, kind=dynamics)  # fmt: skip
             transition_model = dynamics_path(out)
             export_dynamics(model, transition_model, env_id=env_id, fit=record)
-            notes.append(f"wrote {transition_model} (dynamics model, {record['n_transitions']} "
-                         f"nominal transitions, observer gain "
+            choice = record["model_choice"]
+            liks = ", ".join(f"{k} {v:.2f}" for k, v in choice["heldout_loglik"].items())
+            notes.append(f"wrote {transition_model} (dynamics model: {choice['chosen']}, "
+                         f"held-out log-likelihood per transition {liks}; "
+                         f"{record['n_transitions']} nominal transitions, observer gain "
                          f"{record['observer_gain']})")  # fmt: skip
     if transition_model is not None:
         monitor = TransitionMonitor.load(transition_model)

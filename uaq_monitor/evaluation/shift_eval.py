@@ -45,16 +45,22 @@ def pooled_auroc(episodes, onsets, score: str) -> tuple[float, float] | None:
     steps from each onset on are the positives; missing scores left out): ``(max(A, 1 - A),
     one-sided A with low scores as shifted, NaN for a score without a direction)``; None
     where the score is missing throughout or one class is empty."""
+    cols = [score_column(ep, score) for ep in episodes]
+    return columns_auroc(cols, onsets, oriented=score in ORIENTED)
+
+
+def columns_auroc(columns, onsets, oriented: bool = True) -> tuple[float, float] | None:
+    """:func:`pooled_auroc` of per-step score columns (float [T] each, higher = nominal
+    where ``oriented``; NaN: missing) with their onsets."""
     from sklearn.metrics import roc_auc_score
 
-    col = np.concatenate([score_column(ep, score) for ep in episodes])
-    pairs = zip(episodes, onsets, strict=True)
-    labels = np.concatenate([np.arange(ep.length) >= t for ep, t in pairs])
+    col = np.concatenate(columns)
+    labels = np.concatenate([np.arange(len(c)) >= t for c, t in zip(columns, onsets, strict=True)])
     ok = np.isfinite(col)
     if not ok.any() or labels[ok].all() or not labels[ok].any():
         return None
     a = float(roc_auc_score(labels[ok], -col[ok]))
-    return max(a, 1.0 - a), (a if score in ORIENTED else float("nan"))
+    return max(a, 1.0 - a), (a if oriented else float("nan"))
 
 
 def alarm_outcome(settings: dict, episodes, onsets) -> dict:

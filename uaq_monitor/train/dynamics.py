@@ -2,28 +2,37 @@
 
 "This state is unlike training" is the energy's question; "this world is unlike training" is
 a question about transitions (PEDM, Haider et al. 2023; Danesh & Fern 2021). The model
-predicts the change of the observation after an action,
+predicts the next observation after an action as a Gaussian, ``s' ~ N(mean(s, a),
+var(s, a))``, in one of two kinds (:func:`fit_dynamics` fits both and keeps the one with
+the clearly higher held-out likelihood, recorded in the file):
 
-    s' - s ~ N(mu(s, a), Sigma),   mu(s, a) = W phi(s, a),
-    phi(s, a) = [1, s, onehot(a), s_i s_j (i <= j), s (x) onehot(a)],
+* :class:`QuadraticDynamics`, ``mean = s + W phi(s, a)``, ``phi(s, a) = [1, s, onehot(a),
+  s_i s_j (i <= j), s (x) onehot(a)]``: a ridge regression on quadratic features (closed
+  form, deterministic), with a constant variance. Where the world is smooth and nearly
+  deterministic (CartPole) it predicts to float precision.
+* :class:`EnsembleDynamics`: an ensemble of MLPs with a Gaussian head (PEDM's probabilistic
+  ensemble), inputs and targets standardised per dimension, fit with torch at calibrate
+  time; its variance depends on the state (contacts, velocity limits: Acrobot,
+  LunarLander).
 
-a ridge regression on quadratic features (closed form, deterministic, fast to fit), with the
-residual covariance Sigma estimated on held-out nominal transitions: the monitor is
-calibrated against nominal noise, not against a perfect fit. Two scores, higher = nominal:
+The residual ``z = (s' - mean) / sqrt(var)`` is whitened with its covariance on held-out
+nominal runs: the monitor is calibrated against nominal noise, not against a perfect fit.
+Two scores, higher = nominal:
 
-* ``transition_score = -log(1 + r^T Sigma^-1 r / d)``, ``r = s' - s - mu(s, a)``: the
-  one-step residual. Sigma is full, not diagonal: one noise source often moves several
-  dimensions at once (a jittered push force moves the cart's and the pole's velocities
-  together), and a diagonal Sigma lets that shared noise drown a change that moves them in
-  another ratio (gravity x5 under force jitter: ``docs/results/shifts.md``).
+* ``transition_score = -log(1 + |innovation|^2 / d)``, ``innovation = z L``, ``L L^T =
+  Cov(z)^-1``: the one-step residual. The covariance is full, not diagonal: one noise
+  source often moves several dimensions at once (a jittered push force moves the cart's and
+  the pole's velocities together), and a diagonal one lets that shared noise drown a change
+  that moves them in another ratio (gravity x5 under force jitter:
+  ``docs/results/shifts.md``).
 * ``observer_score``, the same form on the residual of a constant-gain state observer
   (Luenberger; observer-based residual generation, Frank 1990): the estimate follows the
   model, pulled towards each observation by a gain g,
-  ``est_{t+1} = est_t' + mu(est_t', a_t)`` with ``est_t' = est_t + g (s_t - est_t)``, and the
-  residual is ``s_{t+1} - est_{t+1}`` (its own Sigma, from the held-out runs). Iterating a
-  learned model is not stable in every world (LunarLander's contacts), so g is the first of
-  :data:`OBSERVER_GAINS` whose estimate never leaves the fit's range on the held-out runs,
-  and at run time an estimate that does restarts from the next observation
+  ``est_{t+1} = mean(est_t', a_t)`` with ``est_t' = est_t + g (s_t - est_t)``, and the
+  residual is ``s_{t+1} - est_{t+1}`` (its own covariance, from the held-out runs). Iterating
+  a learned model is not stable in every world (LunarLander's contacts), so g is the first
+  of :data:`OBSERVER_GAINS` whose estimate never leaves the fit's range on the held-out
+  runs, and at run time an estimate that does restarts from the next observation
   (:func:`~uaq_monitor.runtime.transition.bound_estimate`). White
   observation noise averages out along the estimate while a changed world (gravity, a stuck
   sensor) keeps pulling it away, so the observer catches what the one-step residual loses in
@@ -32,9 +41,10 @@ calibrated against nominal noise, not against a perfect fit. Two scores, higher 
 
 Exported as its own ONNX graph: inputs ``obs`` [B, d] float32 (s, or the observer's
 ``est_t'``), ``action`` [B] int64, ``next_obs`` [B, d] float32; outputs ``pred_mean`` [B, d]
-(predicted s'), ``pred_var`` [B, d] (diag Sigma), ``transition_score`` [B],
-``observer_score`` [B] and ``innovation`` [B, d] (the whitened one-step residual
-``L^T r``, N(0, I) for nominal transitions: the alarm's whiteness scores); read at run time by
+(predicted s'), ``pred_var`` [B, d] (its variance), ``transition_score`` [B],
+``observer_score`` [B] and ``innovation`` [B, d] (the whitened one-step residual, N(0, I)
+for nominal transitions: the alarm's whiteness scores); the same graph for both kinds, read
+at run time by
 :class:`uaq_monitor.runtime.transition.TransitionMonitor` (onnxruntime only).
 """
 
@@ -72,26 +82,67 @@ COV_RIDGE = 1e-5
 #: kept. g = 1 is the one-step model itself (the estimate is the prediction from the
 #: observation), stable wherever the one-step prediction is.
 OBSERVER_GAINS = (0.3, 0.5, 0.7, 1.0)
+#: The dynamics models :func:`fit_dynamics` can fit; ``auto`` fits both and keeps the ridge
+#: model unless the ensemble is clearly more likely on held-out runs (:data:`ENSEMBLE_MARGIN`).
+DYNAMICS_KINDS = ("auto", "ridge", "ensemble")
+#: The learned model: members, hidden units per layer (two layers), batch, the epochs
+#: through the fit's rows and a cap on the optimiser's steps (calibration stays seconds).
+ENSEMBLE_MEMBERS = 5
+ENSEMBLE_HIDDEN = 128
+ENSEMBLE_BATCH = 256
+ENSEMBLE_EPOCHS = 30
+ENSEMBLE_STEPS = 4000
+#: ``auto`` keeps the ridge model unless the ensemble's held-out log-likelihood is higher by
+#: this much per transition (nats): the simpler, deterministic model where the two tie
+#: (white observation noise dominates both: DEXTER's ARNO CartPole, 0.658 vs 0.651).
+ENSEMBLE_MARGIN = 0.1
 
 
-class QuadraticDynamics(nn.Module):
-    """``(obs [B, d], action [B]) -> predicted next obs [B, d]`` and its variance, plus the
-    transition score of ``next_obs``; weights from :func:`fit_dynamics`."""
+class _Dynamics(nn.Module):
+    """The graph both models share: ``predict(obs, action) -> (mean [B, d], var [B, d])``
+    (the predicted next observation and its per-dimension variance) and the scores of
+    ``next_obs`` from the standardised residual ``z = (next_obs - mean) / sqrt(var)``:
+    ``innovation = z L`` with ``L L^T`` the inverse covariance of z on held-out runs (its
+    correlation and any scale the model's variance misses), the one-step score
+    ``-log(1 + |innovation|^2 / d)`` and the observer's, the same on its own ``L``."""
+
+    KIND = ""
 
     def __init__(self, obs_dim: int, n_actions: int) -> None:
         super().__init__()
         self.obs_dim, self.n_actions = int(obs_dim), int(n_actions)
+        self.register_buffer("eye", torch.eye(self.n_actions))
+        self.register_buffer("whiten", torch.eye(self.obs_dim))  # L, L L^T = Cov(z)^-1
+        self.register_buffer("observer_whiten", torch.eye(self.obs_dim))  # the observer's L
+
+    def predict(self, obs: torch.Tensor, action: torch.Tensor):
+        raise NotImplementedError
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+        mean, var = self.predict(obs, action)  # [B, d], [B, d]
+        z = (next_obs - mean) * torch.rsqrt(var)
+        innovation = z @ self.whiten  # [B, d]: N(0, I) for nominal transitions
+        score = -torch.log1p(innovation.pow(2).mean(dim=1))  # [B], higher = nominal
+        obs_score = -torch.log1p((z @ self.observer_whiten).pow(2).mean(dim=1))
+        return mean, var, score, obs_score, innovation
+
+
+class QuadraticDynamics(_Dynamics):
+    """The ridge model: ``mean = obs + W phi(obs, action)``, a constant variance (the
+    held-out residuals'); weights from :func:`fit_ridge`."""
+
+    KIND = "quadratic-ridge-gaussian-fullcov"
+
+    def __init__(self, obs_dim: int, n_actions: int) -> None:
+        super().__init__(obs_dim, n_actions)
         iu = torch.triu_indices(self.obs_dim, self.obs_dim)
         self.register_buffer("iu0", iu[0].clone())
         self.register_buffer("iu1", iu[1].clone())
         n_feat = self.n_features()
         self.register_buffer("feat_mean", torch.zeros(n_feat))
         self.register_buffer("feat_scale", torch.ones(n_feat))
-        self.register_buffer("eye", torch.eye(self.n_actions))
         self.linear = nn.Linear(n_feat, self.obs_dim)
-        self.register_buffer("log_var", torch.zeros(self.obs_dim))  # diag(Sigma), logged
-        self.register_buffer("whiten", torch.eye(self.obs_dim))  # L, L L^T = Sigma^-1
-        self.register_buffer("observer_whiten", torch.eye(self.obs_dim))  # the observer's L
+        self.register_buffer("log_var", torch.zeros(self.obs_dim))  # residual variance, logged
 
     def n_features(self) -> int:
         d, a = self.obs_dim, self.n_actions
@@ -105,14 +156,56 @@ class QuadraticDynamics(nn.Module):
         phi = torch.cat([obs, onehot, quad, cross], dim=1)
         return (phi - self.feat_mean) / self.feat_scale
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
-        mean = obs + self.linear(self.features(obs, action))  # [B, d]
-        var = self.log_var.exp().expand_as(mean)  # [B, d]
-        r = next_obs - mean  # [B, d]
-        innovation = r @ self.whiten  # [B, d]: N(0, I) for nominal transitions
-        score = -torch.log1p(innovation.pow(2).mean(dim=1))  # [B], higher = nominal
-        obs_score = -torch.log1p((r @ self.observer_whiten).pow(2).mean(dim=1))
-        return mean, var, score, obs_score, innovation
+    def predict(self, obs: torch.Tensor, action: torch.Tensor):
+        mean = obs + self.linear(self.features(obs, action))
+        return mean, self.log_var.exp().expand_as(mean)
+
+
+class EnsembleDynamics(_Dynamics):
+    """The learned model (PEDM, Haider et al. 2023; PETS, Chua et al. 2018): an ensemble of
+    :data:`ENSEMBLE_MEMBERS` MLPs, each a Gaussian over the standardised change of the
+    observation given the standardised observation and the one-hot action; the prediction
+    is the mixture's mean and variance (the members' noise plus their disagreement). The
+    members are batched in one set of weights [K, in, out]; weights from
+    :func:`fit_ensemble`."""
+
+    KIND = "mlp-ensemble-gaussian"
+
+    def __init__(self, obs_dim: int, n_actions: int, members: int = 5, hidden: int = 128):
+        super().__init__(obs_dim, n_actions)
+        d, k = self.obs_dim, int(members)
+        sizes = [d + self.n_actions, hidden, hidden, 2 * d]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+            self.weights.append(nn.Parameter(torch.randn(k, fan_in, fan_out) / fan_in**0.5))
+            self.biases.append(nn.Parameter(torch.zeros(k, 1, fan_out)))
+        # soft bounds on the log-variance (PETS), learnt: far from the data it cannot run off
+        self.max_log_var = nn.Parameter(torch.full((d,), 0.5))
+        self.min_log_var = nn.Parameter(torch.full((d,), -10.0))
+        for name in ("in_mean", "out_mean"):
+            self.register_buffer(name, torch.zeros(d))
+        for name in ("in_scale", "out_scale"):
+            self.register_buffer(name, torch.ones(d))
+
+    def members(self, obs: torch.Tensor, action: torch.Tensor):
+        """Each member's standardised mean and log-variance of the change, [K, B, d] each;
+        ``obs`` [B, d] or [K, B, d] (one batch per member, in training)."""
+        x = torch.cat([(obs - self.in_mean) / self.in_scale, self.eye[action]], dim=-1)
+        n = len(self.weights)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.matmul(x, w) + b
+            if i < n - 1:
+                x = torch.nn.functional.silu(x)
+        mu, raw = x[..., : self.obs_dim], x[..., self.obs_dim :]
+        lv = self.max_log_var - torch.nn.functional.softplus(self.max_log_var - raw)
+        return mu, self.min_log_var + torch.nn.functional.softplus(lv - self.min_log_var)
+
+    def predict(self, obs: torch.Tensor, action: torch.Tensor):
+        mu, lv = self.members(obs, action)
+        m = mu.mean(dim=0)
+        v = lv.exp().mean(dim=0) + (mu - m).pow(2).mean(dim=0)
+        return obs + self.out_mean + self.out_scale * m, v * self.out_scale.pow(2)
 
 
 def _segments(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
@@ -154,33 +247,34 @@ def _whitening(resid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return sd, corr, whiten
 
 
-def observer_residuals(model: QuadraticDynamics, x, a, y, gain: float,
+def observer_residuals(model: _Dynamics, x, a, y, gain: float,
                        bounds) -> tuple[np.ndarray, int]:  # fmt: skip
-    """Residuals [T, d] of the observer along one run of transitions, as the run time steps
-    it (:meth:`~uaq_monitor.runtime.transition.TransitionMonitor.step_batch`): the estimate
-    starts at obs[0], each step predicts from it pulled towards the observation,
-    ``est' = mu(est + g (obs - est), a)``, and the residual is ``next_obs - est'``; an
-    estimate that diverges (:func:`~uaq_monitor.runtime.transition.bound_estimate`)
-    restarts from the next observation. Returns the residuals of the steps that did not
-    diverge and the number of restarts."""
+    """Standardised residuals [T, d] of the observer along one run of transitions, as the
+    run time steps it (:meth:`~uaq_monitor.runtime.transition.TransitionMonitor.step_batch`):
+    the estimate starts at obs[0], each step predicts from it pulled towards the
+    observation, ``est' = mu(est + g (obs - est), a)``, and the residual is ``(next_obs -
+    est') / sqrt(var)``; an estimate that diverges
+    (:func:`~uaq_monitor.runtime.transition.bound_estimate`) restarts from the next
+    observation. Returns the residuals of the steps that did not diverge and the number of
+    restarts."""
     est = x[0].astype(np.float32)
     out, restarts = [], 0
     with torch.no_grad():
         for t in range(len(x)):
             blend = est + gain * (x[t] - est)
-            pred = model(torch.from_numpy(blend[None]), torch.from_numpy(a[t : t + 1]),
-                         torch.from_numpy(y[t : t + 1]))[0].numpy()  # fmt: skip
-            new, bad = bound_estimate(pred, bounds)
+            mean, var = model.predict(torch.from_numpy(blend[None]), torch.from_numpy(a[t : t + 1]))
+            mean, var = mean.numpy(), var.numpy()
+            new, bad = bound_estimate(mean, bounds)
             if bad[0]:
                 restarts += 1
                 est = x[t + 1].astype(np.float32) if t + 1 < len(x) else est
                 continue
             est = new[0]
-            out.append(y[t] - est)
+            out.append((y[t] - est) / np.sqrt(var[0]))
     return np.array(out, float).reshape(-1, x.shape[1]), restarts
 
 
-def choose_gain(model: QuadraticDynamics, runs, bounds) -> tuple[float, np.ndarray, dict]:
+def choose_gain(model: _Dynamics, runs, bounds) -> tuple[float, np.ndarray, dict]:
     """The first of :data:`OBSERVER_GAINS` whose estimate never diverges along the held-out
     ``runs`` (``(x, a, y)`` each), its residuals, and a record of the trial (the restarts of
     every gain tried)."""
@@ -199,14 +293,140 @@ def choose_gain(model: QuadraticDynamics, runs, bounds) -> tuple[float, np.ndarr
     raise AssertionError("unreachable")
 
 
+def fit_ridge(x, a, y, n_actions: int, fit: np.ndarray) -> QuadraticDynamics:
+    """The ridge model on the rows ``fit`` (a mask), its variance from the rows left out."""
+    model = QuadraticDynamics(x.shape[1], n_actions)
+    with torch.no_grad():
+        phi_raw = model.features(torch.from_numpy(x), torch.from_numpy(a)).double().numpy()
+    mean = phi_raw[fit].mean(axis=0)
+    scale = phi_raw[fit].std(axis=0)
+    scale = np.where(scale > 1e-8, scale, 1.0)
+    phi = np.c_[(phi_raw - mean) / scale, np.ones(len(x))]
+    target = (y - x).astype(np.float64)
+    f = phi[fit]
+    gram = f.T @ f + RIDGE * len(f) * np.diag(np.r_[np.ones(phi.shape[1] - 1), 0.0])
+    w = np.linalg.solve(gram, f.T @ target[fit])  # [F + 1, d]
+    sd, _, _ = _whitening(target[~fit] - phi[~fit] @ w)
+    with torch.no_grad():
+        model.feat_mean.copy_(torch.from_numpy(mean))
+        model.feat_scale.copy_(torch.from_numpy(scale))
+        model.linear.weight.copy_(torch.from_numpy(w[:-1].T))
+        model.linear.bias.copy_(torch.from_numpy(w[-1]))
+        model.log_var.copy_(torch.from_numpy(2.0 * np.log(sd)))
+    return model
+
+
+def _std(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and scale (1 where a dimension does not vary)."""
+    sd = v.std(axis=0)
+    return v.mean(axis=0), np.where(sd > 1e-8, sd, 1.0)
+
+
+def fit_ensemble(x, a, y, n_actions: int, fit: np.ndarray, seed: int) -> EnsembleDynamics:
+    """The learned model on the rows ``fit`` (a mask): inputs and targets standardised per
+    dimension on them, each member trained on its own bootstrap batches by Gaussian
+    likelihood (Adam), :data:`ENSEMBLE_STEPS` steps at most, keeping the weights with the
+    best likelihood on a tenth of the rows kept for it."""
+    rows = np.flatnonzero(fit)
+    gen = np.random.default_rng(seed)
+    gen.shuffle(rows)
+    n_val = max(len(rows) // 10, 1)
+    val, train = rows[:n_val], rows[n_val:]
+    threads = torch.get_num_threads()
+    try:  # a small model: one thread is several times faster than contended ones
+        torch.set_num_threads(1)
+        return _train_ensemble(x, a, y, n_actions, train, val, gen, seed)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_ensemble(x, a, y, n_actions: int, train, val, gen, seed: int) -> EnsembleDynamics:
+    d = x.shape[1]
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = EnsembleDynamics(d, n_actions, ENSEMBLE_MEMBERS, ENSEMBLE_HIDDEN)
+        with torch.no_grad():
+            for buf, v in zip((model.in_mean, model.in_scale), _std(x[train]), strict=True):
+                buf.copy_(torch.from_numpy(v.astype(np.float32)))
+            for buf, v in zip((model.out_mean, model.out_scale), _std(y[train] - x[train]),
+                              strict=True):  # fmt: skip
+                buf.copy_(torch.from_numpy(v.astype(np.float32)))
+        xt, at, yt = (torch.from_numpy(v) for v in (x, a, y))
+        target = ((yt - xt) - model.out_mean) / model.out_scale
+
+        def nll(idx: torch.Tensor) -> torch.Tensor:  # idx [K, B]
+            mu, lv = model.members(xt[idx], at[idx])
+            return ((mu - target[idx]).pow(2) * torch.exp(-lv) + lv).mean()
+
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-5)
+        steps = int(np.clip(ENSEMBLE_EPOCHS * len(train) / ENSEMBLE_BATCH, 500, ENSEMBLE_STEPS))
+        k = ENSEMBLE_MEMBERS
+        val_idx = torch.from_numpy(np.tile(val, (k, 1)))
+        best, best_state = float("inf"), None
+        for step in range(steps):
+            idx = torch.from_numpy(gen.choice(train, (k, ENSEMBLE_BATCH)))
+            loss = nll(idx) + 0.01 * (model.max_log_var.sum() - model.min_log_var.sum())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if (step + 1) % 250 == 0 or step == steps - 1:
+                with torch.no_grad():
+                    v = float(nll(val_idx))
+                if v < best:
+                    best = v
+                    best_state = {n: t.detach().clone() for n, t in model.state_dict().items()}
+        model.load_state_dict(best_state)
+    return model.eval()
+
+
+def _standardised(model: _Dynamics, x, a, y) -> tuple[np.ndarray, np.ndarray]:
+    """``(z [n, d], log var [n, d])``: the residuals of the model's prediction over its
+    standard deviation, and its log-variance."""
+    with torch.no_grad():
+        mean, var = model.predict(torch.from_numpy(x), torch.from_numpy(a))
+    mean, var = mean.double().numpy(), var.double().numpy()
+    return (y - mean) / np.sqrt(var), np.log(var)
+
+
+def heldout_loglik(model: _Dynamics, x, a, y, folds: list[np.ndarray]) -> float:
+    """The mean Gaussian log-likelihood per transition of held-out rows under the model as
+    the monitor uses it (its variance, and the residuals' covariance from held-out rows):
+    two-fold over ``folds`` (index arrays), the covariance from one, the likelihood on the
+    other. What :func:`fit_dynamics` chooses the model by."""
+    z, log_var = _standardised(model, x, a, y)
+    d = x.shape[1]
+    total, n = 0.0, 0
+    for i, test in enumerate(folds):
+        other = np.concatenate([f for j, f in enumerate(folds) if j != i])
+        _, _, whiten = _whitening(z[other])
+        logdet = -2.0 * np.log(np.diag(whiten)).sum()  # log det Cov(z)
+        maha = ((z[test] @ whiten) ** 2).sum(axis=1)
+        ll = -0.5 * (d * np.log(2 * np.pi) + log_var[test].sum(axis=1) + logdet + maha)
+        total, n = total + ll.sum(), n + len(test)
+    return float(total / n)
+
+
+def _folds(runs: list[np.ndarray]) -> list[np.ndarray]:
+    """Two folds of the held-out rows: alternate runs, or the halves of the only one."""
+    if len(runs) == 1:
+        half = len(runs[0]) // 2
+        return [runs[0][:half], runs[0][half:]]
+    return [np.concatenate(runs[0::2]), np.concatenate(runs[1::2])]
+
+
 def fit_dynamics(
-    obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, n_actions: int, seed: int = 0
-) -> tuple[QuadraticDynamics, dict[str, Any]]:
+    obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, n_actions: int, seed: int = 0,
+    kind: str = "auto",
+) -> tuple[_Dynamics, dict[str, Any]]:  # fmt: skip
     """Fit the model on nominal transitions (obs [n, d], actions [n], next_obs [n, d]), in
     the order they happened (consecutive transitions of an episode next to each other: the
-    observer's residuals are measured along them). The residual covariances come from held-out
-    runs of about :data:`HELDOUT` of the transitions. Returns the model and a record of the
-    fit."""
+    observer's residuals are measured along them). ``kind``: ``"ridge"``
+    (:class:`QuadraticDynamics`), ``"ensemble"`` (:class:`EnsembleDynamics`) or ``"auto"``:
+    both, and the ensemble where its held-out likelihood (:func:`heldout_loglik`) is higher
+    by more than :data:`ENSEMBLE_MARGIN`, else the ridge model; the
+    residual covariances come from held-out runs of about :data:`HELDOUT` of the
+    transitions. Returns the model and a record of the fit (the choice and each model's
+    held-out likelihood in ``model_choice``)."""
     x = np.asarray(obs, np.float32)
     a = np.asarray(actions, np.int64).reshape(-1)
     y = np.asarray(next_obs, np.float32)
@@ -219,36 +439,42 @@ def fit_dynamics(
         raise ConfigError(f"the dynamics model needs at least 50 transitions, got {len(x)}")
     if a.min() < 0 or a.max() >= n_actions:
         raise ConfigError(f"actions must be in 0..{n_actions - 1}")
-    model = QuadraticDynamics(x.shape[1], n_actions)
+    if kind not in DYNAMICS_KINDS:
+        raise ConfigError(f"the dynamics model is one of {', '.join(DYNAMICS_KINDS)}; got {kind!r}")
     segments = _segments(x, y)
     held = _heldout(segments, len(x), seed)
+    runs = [i[held[i]] for i in segments if held[i].any()]  # held-out runs (or a run's tail)
+    folds = _folds(runs)
+    fits = {"ridge": lambda: fit_ridge(x, a, y, n_actions, ~held),
+            "ensemble": lambda: fit_ensemble(x, a, y, n_actions, ~held, seed)}  # fmt: skip
+    tried = [kind] if kind != "auto" else list(fits)
+    models = {k: fits[k]() for k in tried}
+    lik = {k: heldout_loglik(m, x, a, y, folds) for k, m in models.items()}
+    finite = {k: v if np.isfinite(v) else -np.inf for k, v in lik.items()}
+    if kind == "auto":
+        chosen = "ensemble" if finite["ensemble"] > finite["ridge"] + ENSEMBLE_MARGIN else "ridge"
+    else:
+        chosen = kind
+    model = models[chosen]
+    hx, ha, hy = x[held], a[held], y[held]
+    z, _ = _standardised(model, hx, ha, hy)
+    _, corr, whiten = _whitening(z)
     with torch.no_grad():
-        phi_raw = model.features(torch.from_numpy(x), torch.from_numpy(a)).double().numpy()
-    mean = phi_raw[~held].mean(axis=0)
-    scale = phi_raw[~held].std(axis=0)
-    scale = np.where(scale > 1e-8, scale, 1.0)
-    phi = np.c_[(phi_raw - mean) / scale, np.ones(len(x))]
-    target = (y - x).astype(np.float64)
-    f = phi[~held]
-    gram = f.T @ f + RIDGE * len(f) * np.diag(np.r_[np.ones(phi.shape[1] - 1), 0.0])
-    w = np.linalg.solve(gram, f.T @ target[~held])  # [F + 1, d]
-    sd, corr, whiten = _whitening(target[held] - phi[held] @ w)
-    with torch.no_grad():
-        model.feat_mean.copy_(torch.from_numpy(mean))
-        model.feat_scale.copy_(torch.from_numpy(scale))
-        model.linear.weight.copy_(torch.from_numpy(w[:-1].T))
-        model.linear.bias.copy_(torch.from_numpy(w[-1]))
-        model.log_var.copy_(torch.from_numpy(2.0 * np.log(sd)))
         model.whiten.copy_(torch.from_numpy(whiten))
     bounds = observation_bounds(np.r_[x, y])
     bounds = (np.asarray(bounds["low"], np.float32), np.asarray(bounds["high"], np.float32))
-    runs = [i[held[i]] for i in segments if held[i].any()]  # held-out runs (or a run's tail)
     gain, obs_resid, trial = choose_gain(model, [(x[i], a[i], y[i]) for i in runs], bounds)
     obs_sd, obs_corr, obs_whiten = _whitening(obs_resid)
     with torch.no_grad():
         model.observer_whiten.copy_(torch.from_numpy(obs_whiten))
-    record = {"n_transitions": int(len(x)), "n_heldout": int(held.sum()),
-              "n_runs": len(segments), "residual_std": sd.tolist(),
+    resid = hy - _prediction(model, hx, ha)
+    record = {"kind": model.KIND,
+              "model_choice": {"heldout_loglik": {k: round(v, 4) for k, v in lik.items()},
+                               "chosen": chosen, "asked": kind,
+                               "rule": "the ensemble where its held-out log-likelihood per "
+                                       f"transition is higher by > {ENSEMBLE_MARGIN}, else ridge"},
+              "n_transitions": int(len(x)), "n_heldout": int(held.sum()),
+              "n_runs": len(segments), "residual_std": resid.std(axis=0).tolist(),
               "residual_corr": np.round(corr, 4).tolist(), "observer_gain": gain,
               "observer_gain_choice": trial, "observer_residual_std": obs_sd.tolist(),
               "estimate_bounds": [bounds[0].tolist(), bounds[1].tolist()], "ridge": RIDGE,
@@ -256,8 +482,13 @@ def fit_dynamics(
     return model.eval(), record
 
 
+def _prediction(model: _Dynamics, x, a) -> np.ndarray:
+    with torch.no_grad():
+        return model.predict(torch.from_numpy(x), torch.from_numpy(a))[0].double().numpy()
+
+
 def export_dynamics(
-    model: QuadraticDynamics, out: str | Path, *, env_id: str | None, fit: dict[str, Any]
+    model: _Dynamics, out: str | Path, *, env_id: str | None, fit: dict[str, Any]
 ) -> dict[str, Any]:
     """Write ``model`` as an ONNX graph with its metadata; returns the metadata."""
     onnx = require("onnx", "train")
@@ -275,7 +506,7 @@ def export_dynamics(
         )  # fmt: skip
     meta = {
         "schema_version": SCHEMA_VERSION,
-        "kind": "quadratic-ridge-gaussian-fullcov",
+        "kind": model.KIND,
         "env_id": env_id,
         "obs_dim": d,
         "n_actions": n_act,
