@@ -33,8 +33,9 @@ WINDOW = 10
 
 def windows(obs: np.ndarray) -> np.ndarray:
     """The non-overlapping windows [n, WINDOW, d] of one episode's observations [T, d]."""
+    obs = np.asarray(obs, float)
     n = len(obs) // WINDOW
-    return np.asarray(obs[: n * WINDOW], float).reshape(n, WINDOW, -1)
+    return obs[: n * WINDOW].reshape(n, WINDOW, obs.shape[1])
 
 
 def per_step(window_scores: np.ndarray, length: int) -> np.ndarray:
@@ -75,6 +76,8 @@ class Dexter:
         from sklearn.impute import SimpleImputer
 
         wins = np.concatenate([windows(e) for e in episodes])
+        if not len(wins):
+            raise ValueError(f"no nominal episode is {WINDOW} steps long")
         feats = self._features(wins)
         self.imputers = [SimpleImputer(strategy="mean", keep_empty_features=True).fit(f)
                          for f in feats]  # fmt: skip
