@@ -223,3 +223,27 @@ def test_the_noise_structure_parts_get_their_share_and_the_episode_count_resolve
     assert alarm_episodes_needed(0.1, 200.0, TEMPORAL_SHARE) == 750
     assert alarm_episodes_needed(0.1, 200.0) == 150
     assert alarm_episodes_needed(0.1, 5000.0) == 100  # at least MIN_ALARM_EPISODES
+
+
+def test_short_episodes_without_a_part_score_keep_the_other_parts_calibrated():
+    """A 2-step episode has no lag-2 whiteness: that part's sum never moves there (maximum 0);
+    the episode still counts for the energy, and a part with no score anywhere is left out."""
+    import numpy as np
+
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+
+    rng = np.random.default_rng(5)
+    lengths = rng.integers(2, 12, 300)
+    energy = [rng.normal(0, 1, n) for n in lengths]
+    whiteness2 = [rng.normal(0, 0.3, max(n - 3, 0)) for n in lengths]  # empty when short
+    notes: list[str] = []
+    alarm = ShiftAlarm.calibrate({"energy": energy, "whiteness2": whiteness2}, 5.0, notes=notes)
+    assert {"energy", "whiteness2_lower", "whiteness2_upper"} <= set(alarm.part_names)
+    assert any(n == 0 for n in map(len, whiteness2))
+    # every episode is one of the energy's: its threshold is that of all 300
+    alone = ShiftAlarm.calibrate({"energy": energy}, 5.0)
+    assert alarm.energy.mu == alone.energy.mu and alarm.energy.sigma == alone.energy.sigma
+    never = [np.array([])] * len(energy)
+    alarm = ShiftAlarm.calibrate({"energy": energy, "whiteness2": never}, 5.0, notes=notes)
+    assert alarm.part_names == ("energy",)
+    assert any("whiteness2_lower" in n and "at least 2" in n for n in notes)

@@ -154,12 +154,14 @@ class CusumAlarm:
     @classmethod
     def nominal_maxima(cls, episodes: list[np.ndarray], k: float = 0.5, side: str = "lower"):
         """``(mu, sigma, maxima [m])``: the nominal score's median and robust scale, and the
-        maximum of S over each of the m non-empty episodes. Raises ValueError where the
-        episodes hold no finite score, or no spread to scale it by."""
-        eps = [np.asarray(e, float) for e in episodes if len(e)]
-        if len(eps) < 2:
-            raise ValueError(f"need at least 2 nominal episodes, got {len(eps)}")
-        allv = np.concatenate(eps)
+        maximum of S over each of the m episodes (0 for an episode without a score: the sum
+        never moves there; a short episode has no whiteness). Raises ValueError where fewer
+        than 2 episodes hold a score, none is finite, or there is no spread to scale it by."""
+        eps = [np.asarray(e, float) for e in episodes]
+        scored = [e for e in eps if len(e)]
+        if len(scored) < 2:
+            raise ValueError(f"need at least 2 nominal episodes with a score, got {len(scored)}")
+        allv = np.concatenate(scored)
         allv = allv[np.isfinite(allv)]
         if allv.size == 0:
             raise ValueError("the nominal episodes hold no finite score")
@@ -168,7 +170,8 @@ class CusumAlarm:
         if not (np.isfinite(sigma) and sigma > 0):
             raise ValueError("the nominal score does not vary: there is no scale to watch it on")
         signed = sigma if side == "lower" else -sigma
-        return mu, sigma, np.array([cls.statistic(e, mu, signed, k).max() for e in eps])
+        maxima = [cls.statistic(e, mu, signed, k).max() if len(e) else 0.0 for e in eps]
+        return mu, sigma, np.array(maxima)
 
 
 #: The whiteness scores, one per lag of
@@ -363,7 +366,7 @@ class ShiftAlarm:
         m = len(given["energy"])
         if any(len(e) != m for e in given.values()):
             raise ValueError("every score needs the same nominal episodes")
-        keep = [i for i in range(m) if all(len(e[i]) for e in given.values())]
+        keep = [i for i in range(m) if len(given["energy"][i])]
         fits = {}
         for name, (score, side) in PARTS.items():
             if score not in given or (parts is not None and name not in parts):
