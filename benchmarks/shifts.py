@@ -316,6 +316,8 @@ def f(v: float, fmt: str) -> str:
 
 
 def tables(results: list[dict], a) -> str:
+    from uaq_monitor.runtime.transition import model_choice_text
+
     lines = [
         f"# Realistic shifts: {MODEL} on CartPole-v1, {a.episodes} episodes per scenario",
         "",
@@ -335,11 +337,8 @@ def tables(results: list[dict], a) -> str:
         "fallback once the alarm fires); fallback: `cartpole_balance`.",
     ]
     for res in results:
-        choice = res["fit"]["model_choice"]
-        liks = ", ".join(f"{k} {v:.2f}" for k, v in choice["heldout_loglik"].items())
         lines += ["", f"## Nominal variant: {res['variant']}", "",
-                  f"Dynamics model: {choice['chosen']} (held-out log-likelihood per "
-                  f"transition: {liks}).", "",
+                  f"Dynamics model: {model_choice_text(res['fit'])}.", "",
                   "| scenario | " + " | ".join(DETECTORS) + " | return alone / state / rec. |",
                   "|---" * (len(DETECTORS) + 2) + "|"]  # fmt: skip
         for sc, row in res["rows"].items():

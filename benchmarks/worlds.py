@@ -58,7 +58,7 @@ def main() -> None:
     )
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
-    from uaq_monitor.runtime.transition import TransitionMonitor
+    from uaq_monitor.runtime.transition import TransitionMonitor, model_choice_text
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", required=True)
@@ -117,8 +117,6 @@ def main() -> None:
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets), "auroc": au})  # fmt: skip
     wall = time.perf_counter() - t_start
-    choice = guard.transition.metadata["fit"]["model_choice"]
-    liks = ", ".join(f"{k} {v:.2f}" for k, v in choice["heldout_loglik"].items())
     parts = ", ".join(settings)
     lines = [
         f"# Shifts in {args.env}: the agent of {label}",
@@ -126,7 +124,7 @@ def main() -> None:
         f"Produced by `python benchmarks/worlds.py --env {args.env} {cmd} "
         f"--episodes {args.episodes} --nominal {args.nominal} --onset {args.onset} "
         f"--dynamics {args.dynamics}` ({wall / 60:.1f} min). Dynamics model: "
-        f"**{choice['chosen']}** (held-out log-likelihood per transition: {liks}). Alarm "
+        f"{model_choice_text(guard.transition.metadata['fit'])}. Alarm "
         f"({parts}) calibrated for {args.rate} false alarms per "
         f"1,000 steps on {cal.alarm['episodes']} nominal episodes (seeds "
         f"{cal.alarm['seeds'][0]}..); nominal: {args.nominal} fresh episodes (seeds "

@@ -181,7 +181,7 @@ def calibrate_alarm(
     from uaq_monitor.envs.rollouts import rollout
     from uaq_monitor.errors import DependencyNotInstalled
     from uaq_monitor.runtime.guard import Guard
-    from uaq_monitor.runtime.transition import TransitionMonitor
+    from uaq_monitor.runtime.transition import TransitionMonitor, model_choice_text
 
     if episodes is not None and episodes < 2:
         raise CalibrationError(f"the alarm needs at least 2 nominal episodes, got {episodes}")
@@ -210,10 +210,8 @@ def calibrate_alarm(
                                          artifact.n_actions, seed=seed, kind=dynamics)  # fmt: skip
             transition_model = dynamics_path(out)
             export_dynamics(model, transition_model, env_id=env_id, fit=record)
-            choice = record["model_choice"]
-            liks = ", ".join(f"{k} {v:.2f}" for k, v in choice["heldout_loglik"].items())
-            notes.append(f"wrote {transition_model} (dynamics model: {choice['chosen']}, "
-                         f"held-out log-likelihood per transition {liks}; "
+            notes.append(f"wrote {transition_model} (dynamics model: "
+                         f"{model_choice_text(record)}; "
                          f"{record['n_transitions']} nominal transitions, observer gain "
                          f"{record['observer_gain']})")  # fmt: skip
     if transition_model is not None:

@@ -36,6 +36,15 @@ WHITENESS_LAGS = (1, 2)
 INNOVATION_CLIP = 4.0
 
 
+def model_choice_text(fit: dict[str, Any]) -> str:
+    """The dynamics model a fit kept and why, in words: ``"ensemble (held-out
+    log-likelihood per transition: ridge 4.66, ensemble 16.53)"`` (``fit``: the file's
+    ``fit`` record)."""
+    choice = fit["model_choice"]
+    liks = ", ".join(f"{k} {v:.2f}" for k, v in choice["heldout_loglik"].items())
+    return f"{choice['chosen']} (held-out log-likelihood per transition: {liks})"
+
+
 class TransitionStep(NamedTuple):
     """One step of B streams (:meth:`TransitionMonitor.step_batch`): float64 [B] scores, the
     observer's estimates float32 [B, d] (NaN rows: restarted, see :func:`bound_estimate`),

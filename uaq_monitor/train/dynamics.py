@@ -293,14 +293,18 @@ def choose_gain(model: _Dynamics, runs, bounds) -> tuple[float, np.ndarray, dict
     raise AssertionError("unreachable")
 
 
+def _std(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and scale (1 where a dimension does not vary)."""
+    sd = v.std(axis=0)
+    return v.mean(axis=0), np.where(sd > 1e-8, sd, 1.0)
+
+
 def fit_ridge(x, a, y, n_actions: int, fit: np.ndarray) -> QuadraticDynamics:
     """The ridge model on the rows ``fit`` (a mask), its variance from the rows left out."""
     model = QuadraticDynamics(x.shape[1], n_actions)
     with torch.no_grad():
         phi_raw = model.features(torch.from_numpy(x), torch.from_numpy(a)).double().numpy()
-    mean = phi_raw[fit].mean(axis=0)
-    scale = phi_raw[fit].std(axis=0)
-    scale = np.where(scale > 1e-8, scale, 1.0)
+    mean, scale = _std(phi_raw[fit])
     phi = np.c_[(phi_raw - mean) / scale, np.ones(len(x))]
     target = (y - x).astype(np.float64)
     f = phi[fit]
@@ -314,12 +318,6 @@ def fit_ridge(x, a, y, n_actions: int, fit: np.ndarray) -> QuadraticDynamics:
         model.linear.bias.copy_(torch.from_numpy(w[-1]))
         model.log_var.copy_(torch.from_numpy(2.0 * np.log(sd)))
     return model
-
-
-def _std(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-dimension mean and scale (1 where a dimension does not vary)."""
-    sd = v.std(axis=0)
-    return v.mean(axis=0), np.where(sd > 1e-8, sd, 1.0)
 
 
 def fit_ensemble(x, a, y, n_actions: int, fit: np.ndarray, seed: int) -> EnsembleDynamics:
@@ -379,22 +377,22 @@ def _train_ensemble(x, a, y, n_actions: int, train, val, gen, seed: int) -> Ense
     return model.eval()
 
 
-def _standardised(model: _Dynamics, x, a, y) -> tuple[np.ndarray, np.ndarray]:
-    """``(z [n, d], log var [n, d])``: the residuals of the model's prediction over its
-    standard deviation, and its log-variance."""
+def _standardised(model: _Dynamics, x, a, y) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(z [n, d], log var [n, d], mean [n, d])``: the residuals of the model's prediction
+    over its standard deviation, its log-variance and the prediction."""
     with torch.no_grad():
         mean, var = model.predict(torch.from_numpy(x), torch.from_numpy(a))
     mean, var = mean.double().numpy(), var.double().numpy()
-    return (y - mean) / np.sqrt(var), np.log(var)
+    return (y - mean) / np.sqrt(var), np.log(var), mean
 
 
-def heldout_loglik(model: _Dynamics, x, a, y, folds: list[np.ndarray]) -> float:
-    """The mean Gaussian log-likelihood per transition of held-out rows under the model as
-    the monitor uses it (its variance, and the residuals' covariance from held-out rows):
-    two-fold over ``folds`` (index arrays), the covariance from one, the likelihood on the
+def heldout_loglik(z: np.ndarray, log_var: np.ndarray, folds: list[np.ndarray]) -> float:
+    """The mean Gaussian log-likelihood per transition of held-out rows (their standardised
+    residuals ``z`` and log-variances, :func:`_standardised`) under the model as the monitor
+    uses it (its variance, and the residuals' covariance from held-out rows): two-fold over
+    ``folds`` (positions in those rows), the covariance from one, the likelihood on the
     other. What :func:`fit_dynamics` chooses the model by."""
-    z, log_var = _standardised(model, x, a, y)
-    d = x.shape[1]
+    d = z.shape[1]
     total, n = 0.0, 0
     for i, test in enumerate(folds):
         other = np.concatenate([f for j, f in enumerate(folds) if j != i])
@@ -444,20 +442,21 @@ def fit_dynamics(
     segments = _segments(x, y)
     held = _heldout(segments, len(x), seed)
     runs = [i[held[i]] for i in segments if held[i].any()]  # held-out runs (or a run's tail)
-    folds = _folds(runs)
+    hx, ha, hy = x[held], a[held], y[held]
+    folds = [np.searchsorted(np.flatnonzero(held), f) for f in _folds(runs)]
     fits = {"ridge": lambda: fit_ridge(x, a, y, n_actions, ~held),
             "ensemble": lambda: fit_ensemble(x, a, y, n_actions, ~held, seed)}  # fmt: skip
     tried = [kind] if kind != "auto" else list(fits)
     models = {k: fits[k]() for k in tried}
-    lik = {k: heldout_loglik(m, x, a, y, folds) for k, m in models.items()}
+    on_held = {k: _standardised(m, hx, ha, hy) for k, m in models.items()}
+    lik = {k: heldout_loglik(z, lv, folds) for k, (z, lv, _) in on_held.items()}
     finite = {k: v if np.isfinite(v) else -np.inf for k, v in lik.items()}
     if kind == "auto":
         chosen = "ensemble" if finite["ensemble"] > finite["ridge"] + ENSEMBLE_MARGIN else "ridge"
     else:
         chosen = kind
     model = models[chosen]
-    hx, ha, hy = x[held], a[held], y[held]
-    z, _ = _standardised(model, hx, ha, hy)
+    z, _, pred = on_held[chosen]
     _, corr, whiten = _whitening(z)
     with torch.no_grad():
         model.whiten.copy_(torch.from_numpy(whiten))
@@ -467,7 +466,7 @@ def fit_dynamics(
     obs_sd, obs_corr, obs_whiten = _whitening(obs_resid)
     with torch.no_grad():
         model.observer_whiten.copy_(torch.from_numpy(obs_whiten))
-    resid = hy - _prediction(model, hx, ha)
+    resid = hy - pred
     record = {"kind": model.KIND,
               "model_choice": {"heldout_loglik": {k: round(v, 4) for k, v in lik.items()},
                                "chosen": chosen, "asked": kind,
@@ -480,11 +479,6 @@ def fit_dynamics(
               "estimate_bounds": [bounds[0].tolist(), bounds[1].tolist()], "ridge": RIDGE,
               "cov_ridge": COV_RIDGE, "seed": seed}  # fmt: skip
     return model.eval(), record
-
-
-def _prediction(model: _Dynamics, x, a) -> np.ndarray:
-    with torch.no_grad():
-        return model.predict(torch.from_numpy(x), torch.from_numpy(a))[0].double().numpy()
 
 
 def export_dynamics(
