@@ -8,6 +8,14 @@ from typing import Annotated, Any
 
 import typer
 
+from uaq_monitor.envs.ood_states import DEFAULT_TEST_OOD, TEST_OOD_SETS
+
+#: The --ood-scenario help: the named sets and the envs they are for.
+OOD_SCENARIO_HELP = "named test OOD set: " + "; ".join(
+    f"{name} ({', '.join(e for e, n in DEFAULT_TEST_OOD.items() if n == name)})"
+    for name in TEST_OOD_SETS
+)
+
 app = typer.Typer(
     help="uaq-monitor: energy-based OOD monitoring for deep Q-learning agents.",
     no_args_is_help=True,
@@ -178,6 +186,13 @@ def export(
     out: Annotated[Path, typer.Option("-o", "--out", help="ONNX file to write")] = Path(
         "model.onnx"
     ),
+    weights: Annotated[
+        str,
+        typer.Option(
+            help="float32 | float16 (the large weights stored as float16, the arithmetic "
+            "float32: about half the file; checked against the float32 graph)"
+        ),
+    ] = "float32",
 ) -> None:
     """Export a checkpoint to ONNX (q_values, energy and action computed in the graph), after
     checking the graph and its parity with torch.
@@ -189,12 +204,16 @@ def export(
     try:
         from uaq_monitor.train.export import export_onnx
 
-        meta = export_onnx(checkpoint, out)
+        meta = export_onnx(checkpoint, out, weights=weights)
     except UAQError as exc:
         raise _fail(exc) from exc
     typer.echo(
         f"wrote {out}: {meta['algorithm']} on {meta['env_id']}, score {meta['score_output']}"
     )
+    if "weights" in meta:
+        errs = meta["weights"]["max_abs_error_vs_float32"]
+        typer.echo("float16 weights; largest difference from the float32 graph: "
+                   + ", ".join(f"{k} {v:.2g}" for k, v in errs.items()))  # fmt: skip
 
 
 import_app = typer.Typer(
@@ -240,7 +259,7 @@ def import_sb3(
         errs = ", ".join(f"{k} {v:.2g}" for k, v in parity["max_abs_error"].items())
         typer.echo(
             f"parity with SB3's own policy on {parity['n_states']} states: actions identical, "
-            f"max abs error {errs}"
+            f"largest difference per output: {errs}"
         )
     if "score_note" in meta:
         typer.echo(f"note: {meta['score_note']}")
@@ -302,7 +321,7 @@ def calibrate(
     confidence: Annotated[float, typer.Option(help="P(true TPR >= target)")] = 0.95,
     heldout: Annotated[float, typer.Option(help="fraction held out to report the TPR")] = 0.2,
     ood: Annotated[Path | None, typer.Option(help="OOD states (.npy/.npz) to report on")] = None,
-    ood_scenario: Annotated[str | None, typer.Option(help="named test OOD set")] = None,
+    ood_scenario: Annotated[str | None, typer.Option(help=OOD_SCENARIO_HELP)] = None,
     ood_seed: Annotated[int, typer.Option(help="seed of the named OOD set")] = 20_000,
     score: Annotated[
         str | None,
@@ -372,7 +391,7 @@ def calibrate(
     try:
         artifact = load_artifact(model, score=score)
         id_states, source = _id_states(artifact, lib, env, episodes, seed, states)
-        ood_states, label = _ood_states(lib, ood, ood_scenario, ood_seed)
+        ood_states, label = _ood_states(lib, ood, ood_scenario, ood_seed, artifact, env)
         cal = lib.calibrate_model(
             artifact, id_states, source=source, tpr=tpr, confidence=confidence,
             heldout_fraction=heldout, seed=seed, ood_states=ood_states, ood_label=label,
@@ -433,6 +452,8 @@ def calibrate(
             f"FPR at threshold {o['fpr_at_threshold']:.4f}"
         )
     _print_detection(_sensor_faults(artifact, id_states, seed, cal.threshold), len(id_states))
+    for line in lib.verdict(cal, tpr):
+        typer.echo(line)
     typer.echo(f"wrote {out}")
     if plot is not None:
         from uaq_monitor.runtime.scoring import score_states
@@ -490,7 +511,7 @@ def _id_states(artifact, lib, env, episodes, seed, states):
     return lib.rollout_states(artifact, env, episodes, seed)
 
 
-def _ood_states(lib, ood, scenario, seed):
+def _ood_states(lib, ood, scenario, seed, artifact=None, env: str | None = None):
     from uaq_monitor.envs.ood_states import draw_ood_states
     from uaq_monitor.errors import CalibrationError
 
@@ -498,12 +519,23 @@ def _ood_states(lib, ood, scenario, seed):
         raise CalibrationError("give at most one of --ood FILE or --ood-scenario NAME")
     if ood is not None:
         return lib.load_states(ood), str(ood)
-    if scenario is not None:
-        try:
-            return draw_ood_states(scenario, 10_000, seed), scenario
-        except ValueError as exc:
-            raise CalibrationError(str(exc)) from exc
-    return None, ""
+    if scenario is None:
+        return None, ""
+    try:
+        states = draw_ood_states(scenario, 10_000, seed)
+    except ValueError as exc:
+        raise CalibrationError(str(exc)) from exc
+    target = env or (artifact.metadata.get("env_id") if artifact is not None else None)
+    meant = [e for e, name in DEFAULT_TEST_OOD.items() if name == scenario]
+    if target is not None and meant and target not in meant:
+        raise CalibrationError(f"--ood-scenario {scenario} is the test OOD set of "
+                               f"{', '.join(meant)}, not of {target}; give --ood FILE with "
+                               "OOD states of this env")  # fmt: skip
+    if artifact is not None and states.shape[1:] != tuple(artifact.obs_shape):
+        raise CalibrationError(f"--ood-scenario {scenario} has states of shape "
+                               f"{list(states.shape[1:])}; {artifact.name} takes "
+                               f"{list(artifact.obs_shape)}")  # fmt: skip
+    return states, scenario
 
 
 @app.command()
@@ -515,7 +547,7 @@ def evaluate(
     episodes: Annotated[int, typer.Option(help="episodes to roll out")] = 10,
     seed: Annotated[int, typer.Option(help="first episode seed")] = 1000,
     ood_states: Annotated[Path | None, typer.Option(help="OOD states, .npy or .npz")] = None,
-    ood_scenario: Annotated[str | None, typer.Option(help="named test OOD set")] = None,
+    ood_scenario: Annotated[str | None, typer.Option(help=OOD_SCENARIO_HELP)] = None,
     ood_seed: Annotated[int, typer.Option(help="seed of the named OOD set")] = 20_000,
     intervals: Annotated[
         bool,
@@ -542,7 +574,7 @@ def evaluate(
         artifact = load_artifact(model, score=cal.score_output)
         cal.check_model(artifact.sha256, artifact.name)  # in every mode, before any work
         ids, source = _id_states(artifact, lib, env, episodes, seed, id_states)
-        oods, _ = _ood_states(lib, ood_states, ood_scenario, ood_seed)
+        oods, _ = _ood_states(lib, ood_states, ood_scenario, ood_seed, artifact, env)
         faults = _sensor_faults(artifact, ids, seed, cal.threshold)
         if oods is None and not faults:
             raise CalibrationError("give --ood-states FILE or --ood-scenario NAME")

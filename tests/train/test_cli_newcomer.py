@@ -89,6 +89,38 @@ def test_calibrate_plot(tmp_path):
             "-o", str(tmp_path / "c.json"))  # fmt: skip
     assert r.exit_code == 0, r.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    # it ends with a verdict in words: the threshold's, and no weak-detection advice here
+    verdicts = [x for x in r.output.splitlines() if x.startswith("verdict:")]
+    assert verdicts and verdicts[0].startswith("verdict: the threshold holds"), r.output
+    assert "finetune" not in r.output
+
+
+def test_the_verdict_says_when_the_tpr_misses_or_the_score_is_inverted_or_weak():
+    from types import SimpleNamespace
+
+    from uaq_monitor.evaluation.calibrate import verdict
+
+    def says(tpr, n, auroc):
+        cal = SimpleNamespace(heldout={"n": n, "realised_tpr": tpr},
+                              ood={"auroc": auroc, "source": "their states"})  # fmt: skip
+        return verdict(cal, 0.95)
+
+    noise, inverted = says(0.947, 400, 0.3)
+    assert "within sampling noise" in noise and "includes 0.95" in noise
+    assert "below 0.5" in inverted and "inverted" in inverted and "uaq finetune" in inverted
+    low, weak = says(0.90, 5000, 0.8)
+    assert "below 0.95 beyond its 95% interval" in low
+    assert "weak (AUROC 0.8000 < 0.9)" in weak
+    assert says(0.96, 400, 0.99) == ["verdict: the threshold holds: held-out TPR 0.9600 >= 0.95"]
+
+
+def test_a_named_ood_set_is_listed_and_refused_on_another_env():
+    out = CliRunner().invoke(app, ["calibrate", "--help"], env={"COLUMNS": "200"}).output
+    assert "cartpole-diagonal (CartPole-v0, CartPole-v1)" in out and "chain-outside" in out
+    r = run("calibrate", "chain-energy-dqn", "--env", "uaq/Chain-v0", "--episodes", "3",
+            "--ood-scenario", "cartpole-diagonal")  # fmt: skip
+    one_line_error(r, "--ood-scenario cartpole-diagonal is the test OOD set of CartPole-v0, "
+                      "CartPole-v1, not of uaq/Chain-v0")  # fmt: skip
 
 
 def test_the_server_and_the_guard_say_their_ood_default_first():

@@ -287,6 +287,40 @@ def calibrate_alarm(
     return record, notes
 
 
+def verdict(cal: Calibration, tpr: float) -> list[str]:
+    """What ``uaq calibrate`` concludes, in words, a line each: whether the held-out TPR
+    meets ``tpr`` or lies within its 95% Clopper-Pearson interval (sampling noise of that
+    many held-out states), and, with an OOD set, whether its detection is inverted or weak
+    (then ``uaq finetune``)."""
+    from scipy.stats import binomtest
+
+    out = []
+    if cal.heldout:
+        n, got = int(cal.heldout["n"]), float(cal.heldout["realised_tpr"])
+        ci = binomtest(round(got * n), n).proportion_ci(0.95)
+        if got >= tpr:
+            out.append(f"verdict: the threshold holds: held-out TPR {got:.4f} >= {tpr}")
+        elif ci.high >= tpr:
+            out.append(f"verdict: the threshold holds within sampling noise: held-out TPR "
+                       f"{got:.4f} on {n} states, 95% interval {ci.low:.4f} to {ci.high:.4f} "
+                       f"includes {tpr}")  # fmt: skip
+        else:
+            out.append(f"verdict: the held-out TPR {got:.4f} is below {tpr} beyond its 95% "
+                       f"interval ({ci.low:.4f} to {ci.high:.4f}): the held-out states are not "
+                       "like the calibration's; calibrate on more episodes")  # fmt: skip
+    if cal.ood:
+        auroc = float(cal.ood["auroc"])
+        if auroc < 0.5:
+            out.append(f"verdict: AUROC {auroc:.4f} is below 0.5: the score ranks these OOD "
+                       "states as more in-distribution than the ID states (inverted); consider "
+                       "`uaq finetune` (trains the energy margin into the agent)")  # fmt: skip
+        elif auroc < WEAK_AUROC:
+            out.append(f"verdict: detection of {cal.ood['source']} is weak (AUROC {auroc:.4f}"
+                       f" < {WEAK_AUROC}); consider `uaq finetune` (trains the energy margin "
+                       "into the agent)")  # fmt: skip
+    return out
+
+
 def false_alarm_check(played, rate_per_1000: float, seeds: list[int]) -> dict[str, Any]:
     """The realised false alarms of an alarm on nominal episodes it was not calibrated on
     (``GuardedEpisode``s played with it): per 1,000 steps, with a 95% Clopper-Pearson
@@ -368,6 +402,8 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
     return ShiftAlarm.calibrate(episodes, rate_per_1000, k, notes=notes, parts=parts)
 
 
+#: Below this AUROC on the OOD set given, ``uaq calibrate`` calls the detection weak.
+WEAK_AUROC = 0.9
 #: How ``uaq calibrate`` picks the threshold rule.
 METHODS = ("auto", "episode", "state")
 
