@@ -74,6 +74,8 @@ def study(kind: str, level: str, args) -> dict:
     from uaq_monitor.evaluation import calibrate as lib
     from uaq_monitor.evaluation.shift_eval import (
         alarm_outcome,
+        alarm_statistic,
+        columns_auroc,
         false_alarms_per_1000,
         pooled_auroc,
     )
@@ -136,6 +138,9 @@ def study(kind: str, level: str, args) -> dict:
         for k, a in alarms.items():
             out[k] = alarm_outcome(a["settings"], eps, onsets)
         out["peers"] = peer_aurocs(peers, eps, onsets)
+        # our alarm's own statistic (causal: it sees the past, as the peers' windows do theirs)
+        stat = [-alarm_statistic(alarms["after"]["settings"], ep) for ep in eps]
+        out["alarm_statistic"] = columns_auroc(stat, onsets)
         # the stream's own alarm is the "after" alarm, replayed
         own = sum(ep.first_alarm() is not None and ep.first_alarm() >= t
                   for ep, t in zip(eps, onsets, strict=True))  # fmt: skip
@@ -238,10 +243,15 @@ def table(rows: list[dict], args, wall: float) -> str:
             "",
             f"The peers' detectors re-run here (fit on {args.train} nominal episodes of their "
             f"own, seeds {PEER_SEED}..; same test episodes), per-step AUROC max(A, 1 - A) "
-            "(one-sided, high score = anomalous, in brackets), beside our best part:",
+            "(one-sided, high score = anomalous, in brackets), beside our best part and our "
+            "alarm's own statistic (max over its parts of the CUSUM sum over its threshold: "
+            "a per-step score that sees the episode's past; the peers' window scores see "
+            "their 10-step window, up to 9 steps ahead):",
             "",
-            "| env | anomaly | " + " | ".join(names) + " | ours (best part) | DEXTER published |",
-            "|---|---|" + "---|" * len(names) + "---|---|",
+            "| env | anomaly | "
+            + " | ".join(names)
+            + " | ours (best part) | ours (alarm statistic) | DEXTER published |",
+            "|---|---|" + "---|" * len(names) + "---|---|---|",
         ]
         for r in rows:
             for i, (an, o) in enumerate(r["anomalies"].items()):
@@ -251,8 +261,10 @@ def table(rows: list[dict], args, wall: float) -> str:
                     cells.append("-" if v is None else f"{v[0]:.3f} ({v[1]:.3f})")
                 best = max(v[0] for v in o["auroc"].values())
                 dexter = DEXTER.get((r["kind"], r["level"]))
+                st = o["alarm_statistic"]
+                st = "-" if st is None else f"{st[0]:.3f} ({st[1]:.3f})"
                 lines.append(f"| {r['kind']} {r['level']} | {an} | " + " | ".join(cells)
-                             + f" | {best:.3f} | "
+                             + f" | {best:.3f} | {st} | "
                              + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
     lines += [
         "",

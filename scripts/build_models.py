@@ -36,14 +36,15 @@ MODELS = {
     # The run of benchmarks/atari.py (its checkpoint in the cache is reused when it is there).
     "pong-energy-dqn": dict(algo="energy-dqn", env="PongNoFrameskip-v4", seed=0,
                             steps=200_000, learning_starts=20_000, episodes=10, atari=True,
-                            alarm_episodes=10, price_episodes=10, fallback=None),
+                            alarm_episodes=10, price_episodes=10, fallback=None,
+                            weights="float16"),
 }  # fmt: skip
 #: The shift alarm's asked false-alarm rate (per 1,000 nominal steps) on every bundled model.
 ALARM_RATE = 0.1
 #: Fresh nominal episodes of the price of guarding start at this seed.
 PRICE_SEED = 2_000_000
-#: The largest ONNX file bundled in the package.
-MAX_BUNDLED_BYTES = 8 * 1024 * 1024
+#: The largest ONNX file bundled in the package (Pong: float16 weights to stay under it).
+MAX_BUNDLED_BYTES = 5 * 1024 * 1024
 
 CARD = """# {name}
 
@@ -231,6 +232,7 @@ it is here to serve frame stacks through every path, and its detection numbers d
 | threshold (95% TPR, 95% confidence) | {threshold:.4f} ({rule}) |
 | held-out TPR | {heldout_tpr:.4f} on {heldout_n} states |
 | model SHA-256 | `{sha}` |
+| weights | {weights} |
 {alarm_rows}
 
 Cross-game OOD detection (the paper's Table 1 protocol): ID states of the 10 evaluation games
@@ -246,6 +248,20 @@ by 255); the preprocessing of `uaq_monitor/envs/atari.py`. Rebuild:
 `python benchmarks/atari.py` in the cache when it is there). Calibration ID states: greedy
 games with seeds 0..{last_seed}.
 """
+
+
+def weights_cell(meta: dict) -> str:
+    """The card's weights row: float32, or float16 with its measured difference."""
+    w = meta.get("weights")
+    if w is None:
+        return "float32"
+    errs = ", ".join(f"{k} {v:.2g}" for k, v in w["max_abs_error_vs_float32"].items())
+    states = ", ".join(f"{n} {k}" for k, n in w["checked_on"].items())
+    same = ", ".join(f"{v:.2%} {k}" for k, v in w.get("same_action", {}).items())
+    return (f"float16 (the arithmetic float32; largest difference from the float32 graph: "
+            f"{errs}, on {states} states; the same greedy action on {same}: where two "
+            "actions' values nearly tie they may swap, and one swap changes a whole game, so "
+            "the returns above are this file's own)")  # fmt: skip
 
 
 def build_atari(name: str, spec: dict, root: Path, calibrate_only: bool = False) -> dict:
@@ -270,13 +286,19 @@ def build_atari(name: str, spec: dict, root: Path, calibrate_only: bool = False)
 
         meta = load_artifact(out / "model.onnx").metadata
         cfg = SimpleNamespace(reg_weight=meta["reg_weight"], e_out=meta["e_out"])
+        if spec.get("weights") == "float16":  # a shipped float32 file: halve it in place
+            from uaq_monitor.train.export import halve_weights, parity_inputs
+
+            art = load_artifact(out / "model.onnx")
+            probe = rollout(greedy_policy(art), spec["env"], 1, 0).states
+            halve_weights(out / "model.onnx", parity_inputs(probe, art.obs_shape, True, 0))
     else:
         ck = atari.run_dir(game, spec["algo"], spec["seed"], **budget)
         if not (ck / "config.json").is_file():
             train(atari.run_config(game, spec["algo"], spec["seed"], **budget), ck,
                   progress=True, resume=True)  # fmt: skip
         cfg, _, _ = load_checkpoint(ck)
-        export_onnx(ck, out / "model.onnx")
+        export_onnx(ck, out / "model.onnx", weights=spec.get("weights", "float32"))
     size = (out / "model.onnx").stat().st_size
     if size > MAX_BUNDLED_BYTES:
         raise SystemExit(f"{name}: model.onnx is {size:,} bytes, over {MAX_BUNDLED_BYTES:,}")
@@ -303,6 +325,7 @@ def build_atari(name: str, spec: dict, root: Path, calibrate_only: bool = False)
         ret_std=r.std_return, threshold=cal.threshold, rule=rule(cal, "games"),
         heldout_tpr=cal.heldout["realised_tpr"], heldout_n=cal.heldout["n"], sha=art.sha256,
         rows="\n".join(rows), last_seed=spec["episodes"] - 1, alarm_rows=alarm_rows,
+        weights=weights_cell(art.metadata),
     ))  # fmt: skip
     summary.update(alarm_summary)
     print(json.dumps(summary, indent=2))

@@ -58,3 +58,33 @@ def test_export_fails_loudly_on_parity_and_leaves_no_file(tmp_path):
     with pytest.raises(ArtifactError, match="parity"):
         export_onnx(tmp_path / "ck", tmp_path / "m.onnx", tolerance=-1.0)
     assert not (tmp_path / "m.onnx").exists()
+
+
+def test_float16_weights_halve_the_file_and_stay_within_their_tolerance(tmp_path):
+    from uaq_monitor.errors import ConfigError
+    from uaq_monitor.train.export import HALF_TOLERANCE, halve_weights, parity_inputs
+
+    train(preset("energy-dqn", "CartPole-v1", seed=1, **{**FAST, "hidden_sizes": (256, 256)}),
+          tmp_path / "ck")  # fmt: skip
+    full = export_onnx(tmp_path / "ck", tmp_path / "full.onnx")
+    meta = export_onnx(tmp_path / "ck", tmp_path / "half.onnx", weights="float16")
+    assert "weights" not in full and meta["weights"]["dtype"] == "float16"
+    assert load_artifact(tmp_path / "half.onnx").metadata == meta
+    sizes = [(tmp_path / f).stat().st_size for f in ("full.onnx", "half.onnx")]
+    assert sizes[1] < 0.6 * sizes[0]
+    x = np.random.default_rng(2).normal(0, 2, (400, 4)).astype(np.float32)
+    (e32, a32), (e16, a16) = (
+        ort.InferenceSession(str(tmp_path / f)).run(["energy", "action"], {"obs": x})
+        for f in ("full.onnx", "half.onnx")
+    )
+    assert e16.dtype == np.float32 and np.abs(e16 - e32).max() <= HALF_TOLERANCE
+    assert np.mean(a16 == a32) > 0.95
+    assert max(meta["weights"]["max_abs_error_vs_float32"].values()) <= HALF_TOLERANCE
+    assert set(meta["weights"]["same_action"]) == {"in-distribution", "random"}
+    assert min(meta["weights"]["same_action"].values()) > 0.95
+    # a file already halved stays as it is
+    before = (tmp_path / "half.onnx").read_bytes()
+    halve_weights(tmp_path / "half.onnx", parity_inputs(x, (4,), False, 0))
+    assert (tmp_path / "half.onnx").read_bytes() == before
+    with pytest.raises(ConfigError, match="weights must be one of float32, float16"):
+        export_onnx(tmp_path / "ck", tmp_path / "x.onnx", weights="int8")

@@ -27,17 +27,31 @@ def score_column(episode, score: str) -> np.ndarray:
     return episode.column(score)
 
 
-def first_alarm(settings: dict, records) -> int | None:
-    """The step at which the alarm of ``settings`` (``ShiftAlarm.to_dict()``) fires along
-    recorded steps: the updates the stream makes (a missing score leaves its parts alone),
-    so that several alarms can be replayed on one set of episodes."""
+def replay(settings: dict, records):
+    """The alarm of ``settings`` (``ShiftAlarm.to_dict()``) stepped along recorded steps as
+    the stream steps it (a missing score leaves its parts alone), so that several alarms can
+    be replayed on one set of episodes: yields ``(fired, statistic)`` per step, the
+    statistic ``max_j S_j / h_j`` over its parts (above 1: a part is over its threshold)."""
     from uaq_monitor.runtime.alarm import ShiftAlarm
 
     a = ShiftAlarm.from_dict(settings)
-    for t, r in enumerate(records):
-        if a.update(*(getattr(r, k) for k in ALARM_ARGS)):
-            return t
-    return None
+    parts = list(a.parts.values())
+    for r in records:
+        fired = a.update(*(getattr(r, k) for k in ALARM_ARGS))
+        yield fired, max(c.s / c.h for c in parts)
+
+
+def first_alarm(settings: dict, records) -> int | None:
+    """The step at which the alarm of ``settings`` fires along recorded steps
+    (:func:`replay`), or None."""
+    return next((t for t, (fired, _) in enumerate(replay(settings, records)) if fired), None)
+
+
+def alarm_statistic(settings: dict, episode) -> np.ndarray:
+    """The alarm's statistic at each step of a ``GuardedEpisode`` (float64 [T],
+    :func:`replay`): a causal per-step score that sees the episode's past (the peers'
+    window scores: their window)."""
+    return np.array([stat for _, stat in replay(settings, episode.records)], float)
 
 
 def pooled_auroc(episodes, onsets, score: str) -> tuple[float, float] | None:

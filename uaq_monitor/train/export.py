@@ -38,6 +38,14 @@ from uaq_monitor.train.networks import (
 )
 
 PARITY_TOLERANCE = 1e-4
+#: ``weights="float16"``: the largest difference allowed between the float16-weight graph and
+#: its float32 twin on any output (the action: outside ties within it). Weights are rounded
+#: to float16 (a relative error of 2^-11 each); the arithmetic stays float32.
+HALF_TOLERANCE = 0.02
+#: The weights an exported graph can store.
+WEIGHT_DTYPES = ("float32", "float16")
+#: Initializers with fewer elements than this stay float32 (biases, constants: no size to win).
+HALF_MIN_ELEMENTS = 1024
 
 
 class ExportGraph(nn.Module):
@@ -97,11 +105,13 @@ def export_onnx(
     id_states: np.ndarray | None = None,
     tolerance: float = PARITY_TOLERANCE,
     seed: int = 0,
+    weights: str = "float32",
 ) -> dict[str, Any]:
     """Export ``checkpoint`` to ``out``; returns the metadata written into the file.
 
     ``id_states`` [n, *obs_shape] are used for the parity check; by default 5 greedy episodes
     of the checkpoint's env. Random inputs are drawn from N(0, 3^2) (images: U[0, 255]).
+    ``weights="float16"`` stores the large weights as float16 (:func:`halve_weights`).
     """
     config, q_net, meta = load_checkpoint(checkpoint)
     ensemble = isinstance(q_net, EnsembleQNetwork)
@@ -110,17 +120,19 @@ def export_onnx(
         from uaq_monitor.train.networks import greedy_policy
 
         id_states = rollout(greedy_policy(q_net), config.env_id, 5, seed=seed).states
+    metadata = build_metadata(config, meta, ensemble)
     write_onnx(
         ExportGraph(q_net),
         output_names(ensemble),
-        build_metadata(config, meta, ensemble),
+        metadata,
         out,
         id_states=id_states,
         image=meta["observation"]["dtype"] == "uint8",
         tolerance=tolerance,
         seed=seed,
+        weights=weights,
     )
-    return build_metadata(config, meta, ensemble)
+    return metadata
 
 
 def write_onnx(
@@ -133,14 +145,18 @@ def write_onnx(
     image: bool = False,
     tolerance: float = PARITY_TOLERANCE,
     seed: int = 0,
+    weights: str = "float32",
 ) -> None:
     """Trace ``graph`` (input ``obs`` [B, *shape] -> ``names``) into ``out`` with ``metadata``.
 
     Runs ``onnx.checker`` and compares onnxruntime with torch on ``id_states`` and on 512
     random inputs (N(0, 3^2); images U[0, 255]); any output off by more than ``tolerance``
     (the action: any argmax not explained by a tie within the tolerance) removes the file and
-    raises :class:`ArtifactError`.
+    raises :class:`ArtifactError`. ``weights="float16"``: then :func:`halve_weights` on the
+    same inputs (``metadata`` gains its ``weights`` record).
     """
+    if weights not in WEIGHT_DTYPES:
+        raise ConfigError(f"weights must be one of {', '.join(WEIGHT_DTYPES)}, got {weights!r}")
     onnx = require("onnx", "train")
     ort = require("onnxruntime", "train")
     shape = tuple(metadata["observation"]["shape"])
@@ -170,30 +186,102 @@ def write_onnx(
     onnx.checker.check_model(model, full_check=True)
     onnx.save(model, str(out))
 
-    rng = np.random.default_rng(seed)
-    random = rng.uniform(0, 255, (512, *shape)) if image else rng.normal(0.0, 3.0, (512, *shape))
+    inputs = parity_inputs(id_states, shape, image, seed)
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    for label, x in (("in-distribution", id_states), ("random", random)):
-        x = np.asarray(x, dtype=np.float32)
+    for label, x in inputs.items():
         got = sess.run(names, {"obs": x})
         with torch.no_grad():
             want = [t.numpy() for t in graph(torch.from_numpy(x))]
-        for name, g, w in zip(names, got, want, strict=True):
-            if name == "action":
-                # argmax may differ only where the two best per-action values tie
-                top2 = np.sort(want[0], axis=1)[:, -2:]
-                close = (top2[:, 1] - top2[:, 0]) <= tolerance
-                if ((g != w) & ~close).any():
-                    out.unlink(missing_ok=True)
-                    raise ArtifactError(f"export parity failed: action differs on {label} input")
-                continue
-            err = float(np.max(np.abs(g.astype(np.float64) - w.astype(np.float64))))
-            if not err <= tolerance:
-                out.unlink(missing_ok=True)
-                raise ArtifactError(
-                    f"export parity failed: {name} differs by {err:.3g} > {tolerance} "
-                    f"on {label} input"
-                )
+        try:
+            check_parity(names, got, want, tolerance, label)
+        except ArtifactError:
+            out.unlink(missing_ok=True)
+            raise
+    if weights == "float16":
+        metadata["weights"] = halve_weights(out, inputs)
+
+
+def parity_inputs(id_states, shape, image: bool, seed: int) -> dict[str, np.ndarray]:
+    """The parity check's inputs: the in-distribution states and 512 random ones (N(0, 3^2);
+    images U[0, 255]), float32."""
+    rng = np.random.default_rng(seed)
+    random = rng.uniform(0, 255, (512, *shape)) if image else rng.normal(0.0, 3.0, (512, *shape))
+    return {"in-distribution": np.asarray(id_states, np.float32),
+            "random": np.asarray(random, np.float32)}  # fmt: skip
+
+
+def check_parity(names, got, want, tolerance: float, label: str) -> dict[str, float]:
+    """Raise :class:`ArtifactError` where an output of ``got`` is off ``want`` by more than
+    ``tolerance`` (the action: an argmax not explained by a tie within it); returns the
+    largest difference per output."""
+    errors = {}
+    for name, g, w in zip(names, got, want, strict=True):
+        if name == "action":
+            # argmax may differ only where the two best per-action values tie
+            top2 = np.sort(want[0], axis=1)[:, -2:]
+            close = (top2[:, 1] - top2[:, 0]) <= tolerance
+            if ((g != w) & ~close).any():
+                raise ArtifactError(f"export parity failed: action differs on {label} input")
+            continue
+        err = float(np.max(np.abs(g.astype(np.float64) - w.astype(np.float64))))
+        if not err <= tolerance:
+            raise ArtifactError(
+                f"export parity failed: {name} differs by {err:.3g} > {tolerance} on {label} input"
+            )
+        errors[name] = err
+    return errors
+
+
+def halve_weights(path: str | Path, inputs: dict[str, np.ndarray],
+                  tolerance: float = HALF_TOLERANCE) -> dict[str, Any]:  # fmt: skip
+    """Store the large float32 weights of the ONNX file ``path`` as float16, each read back
+    through a ``Cast`` to float32 (the arithmetic stays float32; about half the file), after
+    checking it against the float32 graph on ``inputs`` (label -> obs batch) within
+    ``tolerance``. Rewrites ``path`` in place, its metadata with a ``weights`` record (the
+    dtype and the largest difference per output); returns that record. A file already
+    halved is left as it is."""
+    onnx = require("onnx", "train")
+    ort = require("onnxruntime", "train")
+    from onnx import TensorProto, helper, numpy_helper
+
+    path = Path(path)
+    model = onnx.load(str(path))
+    meta = json.loads(next(p.value for p in model.metadata_props if p.key == METADATA_KEY))
+    if meta.get("weights", {}).get("dtype") == "float16":
+        return meta["weights"]
+    casts = []
+    for init in model.graph.initializer:
+        if init.data_type != TensorProto.FLOAT or int(np.prod(init.dims)) < HALF_MIN_ELEMENTS:
+            continue
+        half = numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16),
+                                       init.name + "__float16")  # fmt: skip
+        casts.append(helper.make_node("Cast", [half.name], [init.name], to=TensorProto.FLOAT))
+        init.CopyFrom(half)
+    rest = list(model.graph.node)
+    del model.graph.node[:]
+    model.graph.node.extend([*casts, *rest])  # the casts first: the graph stays sorted
+    names = [o.name for o in model.graph.output]
+    full = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    small = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    errors: dict[str, float] = {}
+    same = {}
+    for label, x in inputs.items():
+        got = small.run(names, {"obs": x})
+        want = full.run(names, {"obs": x})
+        for k, v in check_parity(names, got, want, tolerance, f"{label} (float16 weights)").items():
+            errors[k] = max(errors.get(k, 0.0), v)
+        if "action" in names:
+            i = names.index("action")
+            same[label] = float(np.mean(got[i] == want[i]))
+    # near-tied actions may swap: the share of identical greedy actions says how often
+    record = {"dtype": "float16", "max_abs_error_vs_float32": errors, "same_action": same,
+              "checked_on": {k: len(v) for k, v in inputs.items()}}  # fmt: skip
+    meta["weights"] = record
+    entry = next(p for p in model.metadata_props if p.key == METADATA_KEY)
+    entry.value = json.dumps(meta, sort_keys=True)
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+    return record
 
 
 def observation_metadata(space) -> dict[str, Any]:

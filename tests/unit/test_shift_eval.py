@@ -1,0 +1,35 @@
+"""Replaying a calibrated alarm on recorded steps: the benchmarks' alarm outcomes."""
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from uaq_monitor.evaluation.shift_eval import alarm_statistic, columns_auroc, first_alarm
+from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm
+
+
+def record(energy, transition=None):
+    return SimpleNamespace(energy=energy, transition_score=transition, observer_score=None,
+                           whiteness=None)  # fmt: skip
+
+
+def test_the_replay_fires_where_the_statistic_crosses_one_and_keeps_missing_scores_out():
+    settings = ShiftAlarm(CusumAlarm(0.0, 1.0, h=3.0), CusumAlarm(0.0, 1.0, h=2.0)).to_dict()
+    # energy steps of z = 1.5 (its sum +1 a step past k = 0.5, to 3 = its h: not over it);
+    # the transition is missing until step 3 (its sum stays 0), then runs low by z = 3
+    # (+2.5: over its h = 2 at once)
+    recs = [record(-1.5)] * 3 + [record(-0.5, -3.0)] + [record(0.0, 0.0)] * 2
+    stat = alarm_statistic(settings, SimpleNamespace(records=recs))
+    np.testing.assert_allclose(stat[:4], [1 / 3, 2 / 3, 1.0, 2.5 / 2.0])
+    assert len(stat) == len(recs)
+    assert first_alarm(settings, recs) == 3 == int(np.argmax(stat > 1.0))
+    assert first_alarm(settings, recs[:3]) is None  # at h, not over it
+
+
+def test_columns_auroc_counts_the_steps_from_each_onset_as_positives():
+    nominal_then_low = [np.r_[np.zeros(5), -np.ones(5)], np.r_[np.zeros(3), -np.ones(2)]]
+    both, oriented = columns_auroc(nominal_then_low, [5, 3])
+    assert both == 1.0 and oriented == 1.0
+    flipped = columns_auroc([-c for c in nominal_then_low], [5, 3])
+    assert flipped[0] == 1.0 and flipped[1] == 0.0
+    assert columns_auroc([np.zeros(4)], [0]) is None  # one class only
