@@ -658,6 +658,9 @@ def serve(
         ),
     ] = None,
     fallback_action: Annotated[int | None, typer.Option(help="action on OOD states")] = None,
+    access_log: Annotated[
+        bool | None, typer.Option("--access-log/--no-access-log", help="one line per request")
+    ] = None,
 ) -> None:
     """Serve the guarded model over HTTP; on an OOD state it abstains (action null) unless
     --on-ood fallback with a --fallback-action, or --on-ood report (shadow mode).
@@ -677,7 +680,8 @@ def serve(
     except (ImportError, DependencyNotInstalled) as exc:
         raise _fail(DependencyNotInstalled("fastapi/uvicorn", "serve")) from exc
     flags = dict(model=model, calibration=calibration, host=host, port=port, workers=workers,
-                 on_ood=on_ood, on_alarm=on_alarm, fallback_action=fallback_action)  # fmt: skip
+                 on_ood=on_ood, on_alarm=on_alarm, fallback_action=fallback_action,
+                 access_log=access_log)  # fmt: skip
     try:
         settings = Settings(**{k: v for k, v in flags.items() if v is not None})
         run_server(settings, announce=lambda line: typer.echo(line, err=True))

@@ -23,6 +23,23 @@ def test_uaq_serve_alone_serves_the_bundled_model(tmp_path):
         stop(proc)
     out = proc.stdout.read().decode()
     assert f"serving cartpole-energy-dqn on {base} (1 worker)" in out  # the address, once
+    # what is served: its /v2 name, the threshold, the per-state decision, the alarm's parts
+    line = next(x for x in out.splitlines() if "uaq-monitor serving" in x)
+    assert "/v2/models/cartpole-energy-dqn, threshold " in line and "on_ood abstain" in line
+    assert "shift alarm energy + transition + observer" in line
+    assert "POST /v1/act" not in out  # no access log unless asked
+
+
+def test_the_access_log_has_a_line_per_request(tmp_path):
+    proc, base = start(tmp_path, "--access-log")
+    try:
+        assert request(base + "/v1/act", {"observation": ID})[0] == 200
+        assert request(base + "/v1/act", {"observation": [1, 2]})[0] == 422
+    finally:
+        stop(proc)
+    out = proc.stdout.read().decode()
+    assert '"POST /v1/act HTTP/1.1" 200' in out and '"POST /v1/act HTTP/1.1" 422' in out
+    assert "access log on stderr" in out
 
 
 @pytest.mark.parametrize("args,message", [

@@ -8,6 +8,7 @@ supervisor handles the signals (and the metrics use prometheus-client's multipro
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -15,6 +16,7 @@ import tempfile
 import threading
 
 import uvicorn
+import uvicorn.config
 
 from uaq_monitor.serve.settings import Settings
 
@@ -62,21 +64,43 @@ def fresh_multiprocess_dir() -> None:
                 os.unlink(os.path.join(path, name))
 
 
+def startup_line(guard, settings: Settings) -> str:
+    """What ``uaq serve`` says once the model loaded: the name it is served under (``/v2``),
+    the threshold, the shift alarm's parts, the per-state decision, the address."""
+    alarm = guard.new_alarm()
+    watches = "none" if alarm is None else " + ".join(alarm.part_names)
+    n = settings.workers
+    name = guard.artifact.name
+    return (f"uaq-monitor serving {name} on http://{settings.host}:{settings.port} ({n} "
+            f"worker{'s' if n > 1 else ''}): /v2/models/{name}, threshold "
+            f"{guard.threshold:.4f}, on_ood {settings.on_ood}, shift alarm {watches}"
+            + (", access log on stderr" if settings.access_log else ""))  # fmt: skip
+
+
+def log_config(access_log: bool) -> dict:
+    """uvicorn's logging: its own messages at warning, the access log (one line per request,
+    stderr) at info where asked."""
+    config = copy.deepcopy(uvicorn.config.LOGGING_CONFIG)
+    config["loggers"]["uvicorn.error"]["level"] = "WARNING"
+    config["loggers"]["uvicorn.access"]["level"] = "INFO" if access_log else "WARNING"
+    config["handlers"]["access"]["stream"] = "ext://sys.stderr"
+    return config
+
+
 def run_server(settings: Settings, announce=None) -> None:
-    """Serve until stopped; ``announce(line)`` is told the address once the model loaded (a
-    bad model or calibration raises before anything listens)."""
+    """Serve until stopped; ``announce(line)`` is told :func:`startup_line` once the model
+    loaded (a bad model or calibration raises before anything listens)."""
     fresh_multiprocess_dir()
     say = announce or (lambda line: None)
-    where = (f"uaq-monitor serving {settings.model} on http://{settings.host}:{settings.port} "
-             f"({settings.workers} worker{'s' if settings.workers > 1 else ''})")  # fmt: skip
-    common = dict(host=settings.host, port=settings.port, log_level="warning",
+    common = dict(host=settings.host, port=settings.port, log_level=None,
+                  log_config=log_config(settings.access_log), access_log=settings.access_log,
                   timeout_graceful_shutdown=graceful_timeout(settings),
                   timeout_keep_alive=settings.keep_alive_seconds)  # fmt: skip
     if settings.workers > 1:
         from uaq_monitor.serve.app import load_guard
 
-        load_guard(settings)  # fail here, with one error, not in every worker
-        say(where)
+        # fail here, with one error, not in every worker
+        say(startup_line(load_guard(settings), settings))
         os.environ["UAQ_SETTINGS_JSON"] = settings.model_dump_json()
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="uaq-prom-")
@@ -85,6 +109,6 @@ def run_server(settings: Settings, announce=None) -> None:
     from uaq_monitor.serve.app import create_app
 
     app = create_app(settings)
-    say(where)
+    say(startup_line(app.state.uaq.guard, settings))
     server = _DrainingServer(uvicorn.Config(app, **common), app, settings.drain_seconds)
     server.run()

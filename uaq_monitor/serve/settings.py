@@ -69,6 +69,7 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)
     workers: int = Field(1, ge=1)
     drain_seconds: float = Field(5.0, ge=0, description="grace for in-flight requests")
+    access_log: bool = Field(False, description="one line per request on stderr (uvicorn's)")
 
     def body_limit(self, obs_size: int) -> int:
         """``max_body_bytes``, or by default room for ``max_batch`` observations of
