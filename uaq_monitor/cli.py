@@ -287,16 +287,33 @@ def finetune(
 
     Example: `uaq finetune dqn-cartpole.zip --env CartPole-v1 --steps 20000 -o model.onnx`
     """
+    import tempfile
+
     from uaq_monitor.errors import UAQError
 
     overrides = _parse_overrides(set_ or [])
     try:
-        from uaq_monitor.train.finetune import finetune_sb3
+        from uaq_monitor.artifact import load_artifact
+        from uaq_monitor.envs.rollouts import rollout
+        from uaq_monitor.evaluation.detection import detection_aurocs
+        from uaq_monitor.runtime.scoring import greedy_policy
+        from uaq_monitor.train.finetune import finetune_run_dir, finetune_sb3
+        from uaq_monitor.train.sb3 import import_sb3
 
-        result, meta = finetune_sb3(
-            model, env, steps, out, checkpoint=checkpoint, seed=seed, reg_weight=reg_weight,
-            e_out=e_out, overrides=overrides, progress=progress,
-        )  # fmt: skip
+        ckpt = checkpoint or finetune_run_dir(model, seed)
+        with tempfile.TemporaryDirectory() as tmp:  # the agent as it came, to compare
+            import_sb3(model, Path(tmp) / "before.onnx", env_id=env, check_sb3=False)
+            before = load_artifact(Path(tmp) / "before.onnx")
+            if progress:
+                typer.echo("training with exploration on: the bar's returns are not greedy ones",
+                           err=True)  # fmt: skip
+            result, meta = finetune_sb3(
+                model, env, steps, out, checkpoint=ckpt, seed=seed, reg_weight=reg_weight,
+                e_out=e_out, overrides=overrides, progress=progress,
+            )  # fmt: skip
+            after = load_artifact(out)
+            states = rollout(greedy_policy(after), env, 10, 1000).states
+            aurocs = [detection_aurocs(a, states, env, seed) for a in (before, after)]
     except UAQError as exc:
         raise _fail(exc) from exc
     cfg = result.config
@@ -304,7 +321,10 @@ def finetune(
         f"finetuned {cfg.total_steps} steps with lambda {cfg.reg_weight}, E_out {cfg.e_out}: "
         f"return {result.eval_return:.2f} over {cfg.eval_episodes} greedy episodes"
     )
-    typer.echo(f"wrote {out}: {meta['algorithm']} on {meta['env_id']}")
+    pairs = ", ".join(f"{k} {aurocs[0][k]:.3f} -> {v:.3f}" for k, v in aurocs[1].items())
+    typer.echo("detection (AUROC of the energy, before -> after, on the finetuned agent's "
+               f"states of 10 greedy episodes): {pairs}")  # fmt: skip
+    typer.echo(f"wrote {out}: {meta['algorithm']} on {meta['env_id']}; checkpoint {ckpt}")
 
 
 @app.command()

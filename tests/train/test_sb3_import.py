@@ -299,3 +299,24 @@ def test_finetune_refuses_actor_critic_and_non_relu(agents, tmp_path):
 
     with pytest.raises(ArtifactError, match="only DQN / QR-DQN"):
         finetune_sb3(agents["ppo"][0], ENV, 100, tmp_path / "m.onnx", checkpoint=tmp_path / "c")
+
+
+def test_uaq_finetune_reports_detection_before_and_after_and_where_it_wrote(agents, tmp_path):
+    from typer.testing import CliRunner
+
+    from uaq_monitor.cli import app
+
+    zip_path, _ = agents["dqn"]
+    ck = tmp_path / "ck"
+    r = CliRunner().invoke(app, [
+        "finetune", str(zip_path), "--env", ENV, "--steps", "400", "--checkpoint", str(ck),
+        "-o", str(tmp_path / "m.onnx"), "--set", "eval_episodes=1", "--set", "train_freq=50",
+    ])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    line = next(x for x in r.output.splitlines() if x.startswith("detection (AUROC"))
+    # the paper's CartPole set and the generic sensor faults, each before -> after
+    for name in ("cartpole-diagonal", "sensor-noise", "sensor-stuck", "sensor-scaled"):
+        assert f"{name} 0." in line or f"{name} 1." in line, line
+    assert line.split("): ", 1)[1].count(" -> ") == 4
+    assert f"checkpoint {ck}" in r.output and (ck / "config.json").is_file()
+    assert "exploration on" in r.output

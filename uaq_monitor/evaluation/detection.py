@@ -71,6 +71,25 @@ def sensor_fault_report(
     return rows
 
 
+def detection_aurocs(artifact, id_states: np.ndarray, env_id: str, seed: int) -> dict[str, float]:
+    """The AUROC of ``artifact``'s score on ``id_states`` against the env's test OOD set (where
+    it has one, :data:`DEFAULT_TEST_OOD`) and each generic sensor fault
+    (:func:`sensor_fault_report`): set name -> AUROC."""
+    from uaq_monitor.runtime.scoring import score_states
+
+    def score(states):
+        return score_states(artifact, states)
+
+    out = {}
+    name = DEFAULT_TEST_OOD.get(env_id)
+    if name is not None:
+        ood = draw_ood_states(name, N_TEST_OOD, OOD_SEED_OFFSET + seed)
+        out[name] = detection_metrics(score(id_states), score(ood)).auroc
+    for row in sensor_fault_report(score, id_states, OOD_SEED_OFFSET + seed):
+        out[row["ood_set"]] = row["auroc"]
+    return out
+
+
 def random_policy_return(env_id: str, n_actions: int, episodes: int, seed: int) -> float:
     """Mean return of uniformly random actions over the same episode seeds."""
     from uaq_monitor.envs.rollouts import rollout

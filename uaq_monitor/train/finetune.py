@@ -25,6 +25,12 @@ from uaq_monitor.train.trainer import TrainResult, train
 INIT_WEIGHTS = "init.safetensors"
 
 
+def finetune_run_dir(zip_path: str | Path, seed: int) -> Path:
+    """Where :func:`finetune_sb3` writes its checkpoint by default (the working folder's
+    ``runs/``)."""
+    return Path("runs") / f"finetune-{Path(zip_path).stem}-s{seed}"
+
+
 def finetune_sb3(
     zip_path: str | Path,
     env_id: str,
@@ -61,7 +67,7 @@ def finetune_sb3(
         if value is not None:
             values[key] = value
     values.update(overrides or {})
-    ckpt = Path(checkpoint or Path("runs") / f"finetune-{Path(zip_path).stem}-s{seed}")
+    ckpt = Path(checkpoint or finetune_run_dir(zip_path, seed))
     ckpt.mkdir(parents=True, exist_ok=True)
     save_file(state, str(ckpt / INIT_WEIGHTS))
     values["init_weights"] = str(ckpt / INIT_WEIGHTS)
