@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from calibration_copy import copy_calibration
 from fastapi.testclient import TestClient
+from prometheus_client.parser import text_string_to_metric_families
 
 from uaq_monitor.artifact import bundled_dir
 from uaq_monitor.errors import ConfigError
@@ -305,3 +306,35 @@ def test_a_reload_moves_the_energy_histogram_to_the_new_models_buckets(tmp_path)
         assert c.post("/admin/reload", headers={"Authorization": "Bearer k"}).status_code == 200
         second = Calibration.load(cal).threshold
         assert round(second, 6) in edges(c) and round(first, 6) not in edges(c)
+
+
+def test_every_post_is_timed_and_counted_by_status_and_the_edges_label_decodes():
+    """A 422 and a 401 count as much as a 200, V2 infer is timed too, and the energy
+    histogram's edges label has an info series that lists the edges."""
+    with TestClient(create_app(Settings(api_key="k"))) as c:
+        auth = {"Authorization": "Bearer k"}
+        assert c.post("/v1/act", json={"observation": ID}, headers=auth).status_code == 200
+        assert c.post("/v1/act", json={"observation": [1, 2]}, headers=auth).status_code == 422
+        assert c.post("/v1/act", json={"observation": ID}).status_code == 401
+        url = "/v2/models/cartpole-energy-dqn/infer"
+        v2 = {"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "FP32", "data": ID}]}
+        assert c.post(url, json=v2, headers=auth).status_code == 200
+        assert c.post("/v1/nope", json={}, headers=auth).status_code == 404
+
+        def count(endpoint, code):
+            return sample(c, "uaq_requests_total", endpoint=endpoint, code=code)
+
+        assert (count("/v1/act", "200"), count("/v1/act", "422"), count("/v1/act", "401")) == (
+            1.0, 1.0, 1.0)  # fmt: skip
+        assert count("infer", "200") == 1.0 and count("other", "404") == 1.0
+        assert sample(c, "uaq_request_duration_seconds_count", endpoint="/v1/act") == 3.0
+        assert sample(c, "uaq_request_duration_seconds_count", endpoint="infer") == 1.0
+        text = c.get("/metrics").text
+        assert "_created" not in text
+        edges = next(s for f in text_string_to_metric_families(text) for s in f.samples
+                     if s.name == "uaq_energy_edges_info")  # fmt: skip
+        thr = sample(c, "uaq_threshold")
+        assert f"{thr:g}" in edges.labels["buckets"].split(",")
+        bucket_label = next(s for f in text_string_to_metric_families(text) for s in f.samples
+                            if s.name == "uaq_energy_bucket").labels["edges"]  # fmt: skip
+        assert edges.labels["edges"] == bucket_label

@@ -173,6 +173,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     app.max_lag = settings.max_queue_ms / 1000
     app.body_timeout = settings.body_timeout_seconds
     app.on_shed = lambda path: state.metrics.shed(path)
+    app.on_request = lambda path, status, seconds: state.metrics.request(path, status, seconds)
     app.state.uaq = state
 
     # --- errors ------------------------------------------------------------------------

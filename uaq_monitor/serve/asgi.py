@@ -134,22 +134,37 @@ class ServiceApp(FastAPI):
     loop_lag: float = 0.0
     #: called with the path of each shed request (the metrics count them)
     on_shed: Callable[[str], None] = staticmethod(lambda path: None)
+    #: called once per POST request with its path, its status (0: the client went away
+    #: before an answer) and its seconds in the app, whatever answered it (the metrics)
+    on_request: Callable[[str, int, float], None] = staticmethod(lambda path, s, t: None)
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http" or scope["method"] != "POST":
             return await super().__call__(scope, receive, send)
         path = route_path(scope)
-        late = self.loop_lag > self.max_lag and self.in_flight > 0  # a queue, not one slow call
-        if self.in_flight >= self.max_in_flight or late:
-            return await self._shed(path, receive, send)
-        self.in_flight += 1
+        t0 = time.perf_counter()
+        status = 0
+
+        async def sent(message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
         try:
-            handler = self.hot_routes.get(path)
-            if handler is not None:
-                return await self._hot(handler, scope, receive, send)
-            return await super().__call__(scope, receive, send)
+            late = self.loop_lag > self.max_lag and self.in_flight > 0  # a queue, not one call
+            if self.in_flight >= self.max_in_flight or late:
+                return await self._shed(path, receive, sent)
+            self.in_flight += 1
+            try:
+                handler = self.hot_routes.get(path)
+                if handler is not None:
+                    return await self._hot(handler, scope, receive, sent)
+                return await super().__call__(scope, receive, sent)
+            finally:
+                self.in_flight -= 1
         finally:
-            self.in_flight -= 1
+            self.on_request(path, status, time.perf_counter() - t0)
 
     async def watch_lag(self, interval: float = 0.005) -> None:
         """Measure how late the event loop wakes a sleeper (``loop_lag``): under overload the

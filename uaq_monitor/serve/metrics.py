@@ -17,13 +17,18 @@ from prometheus_client import (
     Counter,
     Gauge,
     Histogram,
+    disable_created_metrics,
     generate_latest,
     multiprocess,
 )
 
+# The *_created series (one per counter and histogram child) say when a series began; no
+# dashboard or rule here reads them, and they double the exposition's size.
+disable_created_metrics()
+
 OUTCOMES = ("in_distribution", "ood", "error")
-#: POST routes counted by name when shed (V2 infer as "infer", anything else as "other").
-SHED_ENDPOINTS = ("/v1/act", "/v1/score", "/admin/reload")
+#: POST routes counted by name (V2 infer as "infer", anything else as "other").
+ENDPOINTS = ("/v1/act", "/v1/score", "/admin/reload")
 #: Guard reasons -> decision outcome.
 OUTCOME_OF = {
     "in_distribution": "in_distribution",
@@ -65,6 +70,10 @@ class Metrics:
             "uaq_fallbacks_total", "OOD decisions that executed the fallback.", registry=registry
         )
         self.buckets = tuple(buckets)
+        self.energy_edges = Gauge(
+            "uaq_energy_edges_info", "The uaq_energy bucket edges each edges label stands for.",
+            ["edges", "buckets"], registry=registry, multiprocess_mode="max",
+        )  # fmt: skip
         self.energy = self._energy_histogram(self.buckets)
         self.threshold = Gauge(
             "uaq_threshold", "Calibrated OOD threshold.", registry=registry,
@@ -75,7 +84,8 @@ class Metrics:
             registry=registry, multiprocess_mode="mostrecent",
         )  # fmt: skip
         self.request_seconds = Histogram(
-            "uaq_request_duration_seconds", "HTTP request latency.", ["endpoint"],
+            "uaq_request_duration_seconds", "POST request latency, whatever the status.",
+            ["endpoint"],
             buckets=LATENCY_BUCKETS, registry=registry,
         )  # fmt: skip
         self.inference_seconds = Histogram(
@@ -107,9 +117,14 @@ class Metrics:
             "uaq_requests_shed_total", "Requests answered 503 because max_in_flight were busy.",
             ["endpoint"], registry=registry,
         )  # fmt: skip
+        self.requests = Counter(
+            "uaq_requests_total", "POST requests answered, by endpoint and status code.",
+            ["endpoint", "code"], registry=registry,
+        )  # fmt: skip
         # Children bound once: labels() takes a lock and a dict lookup on every call.
         self._decision = {o: self.decisions.labels(o) for o in OUTCOMES}
-        self._request: dict[str, Histogram] = {}
+        # (endpoint, status) -> (latency child, count child): both bounded
+        self._request: dict[tuple[str, int], tuple] = {}
 
     def _energy_histogram(self, buckets: tuple[float, ...]) -> Histogram:
         """The ``uaq_energy`` series of one bucket layout (label ``edges``: a short hash of
@@ -120,7 +135,10 @@ class Metrics:
             "uaq_energy", "OOD score (energy) of scored observations; higher = ID.", ["edges"],
             buckets=buckets, registry=self.registry,
         )  # fmt: skip
-        return self._energy_parent.labels(edges_label(buckets))
+        label = edges_label(buckets)
+        # what the edges label stands for: the bucket edges themselves (value 1)
+        self.energy_edges.labels(label, ",".join(f"{b:g}" for b in buckets)).set(1)
+        return self._energy_parent.labels(label)
 
     def rebucket(self, buckets: tuple[float, ...]) -> None:
         """After a reload to a model with other energy quantiles: ``uaq_energy`` goes on under
@@ -133,16 +151,21 @@ class Metrics:
 
     def shed(self, path: str) -> None:
         """Count one shed request; the label is the route, never the raw path (unbounded)."""
-        endpoint = (
-            path if path in SHED_ENDPOINTS else "infer" if path.endswith("/infer") else "other"
-        )
-        self.shed_requests.labels(endpoint).inc()
+        self.shed_requests.labels(endpoint_of(path)).inc()
 
-    def request_timer(self, endpoint: str) -> Histogram:
-        child = self._request.get(endpoint)
-        if child is None:
-            child = self._request[endpoint] = self.request_seconds.labels(endpoint)
-        return child
+    def request(self, path: str, status: int, seconds: float) -> None:
+        """One POST request answered (any status: a 422, a 401, a shed 503 alike; 0 where the
+        client went away first): its latency and its count by status."""
+        endpoint = endpoint_of(path)
+        key = (endpoint, status)
+        children = self._request.get(key)
+        if children is None:
+            children = self._request[key] = (
+                self.request_seconds.labels(endpoint),
+                self.requests.labels(endpoint, str(status) if status else "disconnected"),
+            )  # fmt: skip
+        children[0].observe(seconds)
+        children[1].inc()
 
     @classmethod
     def for_guard(cls, guard, registry: CollectorRegistry | None = None) -> Metrics:
@@ -247,6 +270,11 @@ def observe_many(hist: Histogram, values: np.ndarray) -> None:
         if n:
             bucket.inc(n)
     total.inc(float(values.sum()))
+
+
+def endpoint_of(path: str) -> str:
+    """The endpoint label of a POST path: a route name, never the raw path (unbounded)."""
+    return path if path in ENDPOINTS else "infer" if path.endswith("/infer") else "other"
 
 
 def edges_label(buckets: tuple[float, ...]) -> str:

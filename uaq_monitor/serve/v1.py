@@ -33,10 +33,9 @@ def router(
     v1 = APIRouter(prefix="/v1", tags=["v1"])
 
     def _parse(path: str, body: bytes, authorization: str | None):
-        t0 = time.perf_counter()
         authorize_header(authorization)
         served = current()
-        return (t0, served, *served.parsers[path].parse(body))
+        return (served, *served.parsers[path].parse(body))
 
     def _finite(e: float) -> float | None:
         return e if math.isfinite(e) else None
@@ -46,7 +45,7 @@ def router(
         is a stream whose state comes in ``previous`` (the previous observation, the action
         executed on it, the estimate and the alarm's sums the previous answer returned) and
         goes back in the answer; a batch is independent observations."""
-        t0, served, x, batched, previous = _parse("/v1/act", body, authorization)
+        served, x, batched, previous = _parse("/v1/act", body, authorization)
         guard, m, s = served.guard, state.metrics, state.settings
         t1 = time.perf_counter()
         if batched:
@@ -61,22 +60,18 @@ def router(
                                  state=st)  # fmt: skip
             decisions = [stream.step(x).to_json(transitions=guard.transition is not None)]
         m.inference_seconds.observe(time.perf_counter() - t1)
-        out = b'{"decisions": ' + orjson.dumps(decisions) + served.tail
-        m.request_timer("/v1/act").observe(time.perf_counter() - t0)
-        return out
+        return b'{"decisions": ' + orjson.dumps(decisions) + served.tail
 
     def hot_score(body: bytes, authorization: str | None) -> bytes:
         """The energies only: no decision counted, no stream."""
-        t0, served, x, batched, _ = _parse("/v1/score", body, authorization)
+        served, x, batched, _ = _parse("/v1/score", body, authorization)
         guard, m = served.guard, state.metrics
         t1 = time.perf_counter()
         d = guard.decide_batch(x) if batched else guard.decide(x)
         m.inference_seconds.observe(time.perf_counter() - t1)
         energies = d.energy.tolist() if batched else [d.energy]
         m.observe_energies(energies)
-        out = b'{"energies": ' + orjson.dumps([_finite(e) for e in energies]) + served.tail
-        m.request_timer("/v1/score").observe(time.perf_counter() - t0)
-        return out
+        return b'{"energies": ' + orjson.dumps([_finite(e) for e in energies]) + served.tail
 
     hot = {"/v1/act": hot_act, "/v1/score": hot_score}
 
