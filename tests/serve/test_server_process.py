@@ -185,3 +185,24 @@ def test_two_workers_report_only_the_model_they_serve_after_a_reload(tmp_path):
         assert layouts == want
     finally:
         stop(proc)
+
+
+def test_a_wrong_token_is_answered_before_a_body_that_never_comes(tmp_path):
+    """POST /v1/act declaring 1,000 bytes and sending 6, with a wrong token: 401 at once, not
+    408 after the body timeout."""
+    import socket
+    from urllib.parse import urlparse
+
+    proc, base = start(tmp_path, env={"UAQ_API_KEY": "right"})
+    try:
+        u = urlparse(base)
+        with socket.create_connection((u.hostname, u.port), timeout=5) as sock:
+            t0 = time.monotonic()
+            sock.sendall(b"POST /v1/act HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer wrong\r\n"
+                         b"Content-Length: 1000\r\n\r\n{\"obs")  # fmt: skip
+            head = sock.recv(4096).decode("latin-1")
+            waited = time.monotonic() - t0
+        assert head.startswith("HTTP/1.1 401"), head
+        assert waited < 2.0  # the body timeout is 10 s
+    finally:
+        stop(proc)

@@ -231,6 +231,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     v1, app.hot_routes = v1_router(state=state, authorize_header=authorize_header,
                                    authorize=authorize, current=current)  # fmt: skip
+    app.authorize = authorize_header
 
     # --- /v2: Open Inference Protocol subset (serve/v2.py) ----------------------------
 

@@ -137,6 +137,9 @@ class ServiceApp(FastAPI):
     #: called once per POST request with its path, its status (0: the client went away
     #: before an answer) and its seconds in the app, whatever answered it (the metrics)
     on_request: Callable[[str, int, float], None] = staticmethod(lambda path, s, t: None)
+    #: the hot routes' bearer-token check, run on the headers before the body is read (a
+    #: wrong token is answered at once, not after a slow or never-ending body)
+    authorize: Callable[[str | None], None] = staticmethod(lambda header: None)
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http" or scope["method"] != "POST":
@@ -193,6 +196,7 @@ class ServiceApp(FastAPI):
                     _declared_length(value, self.max_body_bytes)
                 elif name == b"authorization" and authorization is None:
                     authorization = value.decode("latin-1")
+            self.authorize(authorization)
             body = await _read_body(receive, self.max_body_bytes, self.body_timeout)
             if len(body) > THREAD_BYTES:  # parsing it would stall every other request
                 out = await asyncio.to_thread(handler, body, authorization)
