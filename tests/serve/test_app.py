@@ -338,3 +338,25 @@ def test_every_post_is_timed_and_counted_by_status_and_the_edges_label_decodes()
         bucket_label = next(s for f in text_string_to_metric_families(text) for s in f.samples
                             if s.name == "uaq_energy_bucket").labels["edges"]  # fmt: skip
         assert edges.labels["edges"] == bucket_label
+
+
+@pytest.mark.parametrize(("inp", "extra", "needle"), [
+    ({"datatype": "INT64", "data": [0.5, 0, 0, 0]}, b"", "datatype INT64 cannot hold 0.5"),
+    ({"datatype": "UINT8", "data": [256, 0, 0, 0]}, b"", "datatype UINT8 cannot hold 256"),
+    ({"datatype": "FP32", "parameters": {"binary_data_size": 16}}, b"\0" * 32,
+     "16 binary bytes after its inputs'"),
+    ({"datatype": "FP32", "data": ID, "parameters": {"binary_data_size": 16}}, b"\0" * 16,
+     "not both"),
+])  # fmt: skip
+def test_v2_refuses_what_triton_refuses(client, inp, extra, needle):
+    header = json.dumps({"inputs": [{"name": "obs", "shape": [1, 4], **inp}]}).encode()
+    headers = {"Inference-Header-Content-Length": str(len(header))} if extra else {}
+    r = client.post("/v2/models/cartpole-energy-dqn/infer", content=header + extra,
+                    headers=headers)  # fmt: skip
+    assert r.status_code == 400 and needle in r.json()["error"], r.text
+
+
+def test_v2_integer_data_that_is_integral_is_taken(client):
+    body = {"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "INT64",
+                        "data": [0.0, 1, 0, 0]}]}  # fmt: skip
+    assert client.post("/v2/models/cartpole-energy-dqn/infer", json=body).status_code == 200

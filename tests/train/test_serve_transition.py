@@ -152,3 +152,19 @@ def test_a_stateless_client_sending_everything_back_gets_the_streams_records(cal
         bad = dict(previous, innovations=[[0.0] * 4] * 3)
         r = c.post("/v1/act", json={"observation": obs.tolist(), "previous": bad})
         assert r.status_code == 422 and "previous.innovations" in r.text
+
+
+@pytest.mark.parametrize("field", ["estimate", "innovations"])
+@pytest.mark.parametrize("value", ["NaN", "Infinity", "1e39"])
+def test_a_returned_vector_the_server_never_sends_is_refused(calibration, field, value):
+    """``previous.estimate`` / ``innovations`` with NaN, Infinity or a number beyond float32:
+    a 422 naming the field, never zeros or a silent restart."""
+    settings = Settings(calibration=calibration, fallback_action=0, on_ood="fallback")
+    vec = f"[0.0, {value}, 0.0, 0.0]"
+    sent = f"[{vec}]" if field == "innovations" else vec
+    body = ('{"observation": [0.0, 0.1, 0.0, 0.0], "previous": {"observation": '
+            f'[0.0, 0.1, 0.0, 0.0], "action": 0, "{field}": {sent}}}}}')  # fmt: skip
+    with TestClient(create_app(settings)) as c:
+        r = c.post("/v1/act", content=body, headers={"content-type": "application/json"})
+        assert r.status_code == 422, r.text
+        assert f"'previous.{field}' must be the finite numbers" in r.text

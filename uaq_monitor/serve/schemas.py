@@ -199,6 +199,21 @@ def _floats(value: Any) -> np.ndarray:
     return np.array(value, dtype=np.float64)
 
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _returned(value: Any, name: str) -> np.ndarray:
+    """A vector of ``previous`` that the server itself returned (``estimate``,
+    ``innovations``): finite float32 numbers, or an :class:`ObservationError` (the server
+    never sends NaN, Infinity or a number beyond float32, so such a value is not its own)."""
+    arr = _floats(value)
+    if not (np.isfinite(arr).all() and (np.abs(arr) <= _FLOAT32_MAX).all()):
+        raise ObservationError(f"'previous.{name}' must be the finite numbers the previous "
+                               f"answer returned; got a NaN, an infinity or a number beyond "
+                               "float32")  # fmt: skip
+    return arr
+
+
 class ActParser:
     """The /v1/act (``act=True``) or /v1/score body of one served model: ``parse(raw) ->
     (observation(s) float32, batched, previous or None)``, and its JSON ``schema``.
@@ -242,9 +257,10 @@ class ActParser:
             return _floats(rows).reshape(len(rows), *self.obs_shape), True, None
         prev = fields.get(PREVIOUS)
         if prev is not None:
-            est = None if prev.estimate is None else _floats(prev.estimate)
+            est = None if prev.estimate is None else _returned(prev.estimate, "estimate")
             cusum = None if prev.cusum is None else np.asarray(prev.cusum, np.float64)
-            innov = None if prev.innovations is None else _floats(prev.innovations)
+            innov = None if prev.innovations is None else _returned(prev.innovations,
+                                                                    "innovations")  # fmt: skip
             prev = Previous(_floats(prev.observation), prev.action, est, cusum, prev.alarm,
                             innov)  # fmt: skip
         return _floats(req.observation), False, prev

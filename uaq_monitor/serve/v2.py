@@ -12,9 +12,12 @@ Server and model health, server and model metadata, and ``POST /v2/models/{name}
 * errors as ``{"error": "..."}`` (the protocol's error body) with 400 for bad requests.
 
 The input is ``obs`` [B, *obs_shape] in any numeric datatype (cast to float32: uint8 frames
-may be sent as UINT8). The outputs are the action values (``q_values``, or ``logits`` for
-actor-critic models), ``energy`` (the served score, higher = in-distribution), ``action``
-(the executed action: the fallback on OOD states, -1 for abstain) and ``in_distribution``.
+may be sent as UINT8); as in Triton, JSON data must fit its datatype (0.5 is no INT64, 256
+no UINT8), an input is given by ``data`` or ``binary_data_size``, not both, and the binary
+section holds the inputs' bytes and nothing more. The outputs are the action values
+(``q_values``, or ``logits`` for actor-critic models), ``energy`` (the served score, higher
+= in-distribution), ``action`` (the executed action: the fallback on OOD states, -1 for
+abstain) and ``in_distribution``.
 The token is checked before the body is read.
 """
 
@@ -93,6 +96,8 @@ def input_array(tensor: dict[str, Any], binary: memoryview, offset: int) -> tupl
     count = math.prod(shape)
     size = (tensor.get("parameters") or {}).get("binary_data_size")
     if size is not None:
+        if "data" in tensor:
+            raise bad(f"input {name!r}: give 'data' or parameters.binary_data_size, not both")
         if not isinstance(size, int) or size != count * dtype.itemsize:
             raise bad(f"input {name!r}: binary_data_size {size!r} is not {count} x "
                       f"{dtype.itemsize} bytes")  # fmt: skip
@@ -104,9 +109,21 @@ def input_array(tensor: dict[str, Any], binary: memoryview, offset: int) -> tupl
     if "data" not in tensor:
         raise bad(f"input {name!r}: give 'data' or parameters.binary_data_size")
     try:
-        arr = np.asarray(tensor["data"], dtype=np.float64 if dtype.kind == "f" else dtype)
+        arr = np.asarray(tensor["data"], dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as exc:
         raise bad(f"input {name!r}: data is not a flat or nested list of numbers ({exc})") from exc
+    if dtype.kind != "f":
+        # as Triton does: the values must be what the datatype can hold, never truncated
+        with np.errstate(invalid="ignore"):
+            fits = np.isfinite(arr) & (arr == np.round(arr))
+            if dtype.kind in "iub":
+                lo, hi = (0, 1) if dtype.kind == "b" else (np.iinfo(dtype).min, np.iinfo(dtype).max)
+                fits &= (arr >= lo) & (arr <= hi)
+        if not fits.all():
+            bad_value = float(arr.reshape(-1)[np.flatnonzero(~fits.reshape(-1))[0]])
+            raise bad(f"input {name!r}: datatype {tensor.get('datatype')} cannot hold "
+                      f"{bad_value:g}")  # fmt: skip
+        arr = arr.astype(dtype)
     if arr.size != count:
         raise bad(f"input {name!r}: {arr.size} values for shape {list(shape)}")
     return arr.reshape(shape), offset
@@ -217,6 +234,8 @@ def router(
         arrays, offset = {}, 0
         for t in inputs:
             arrays[t.get("name")], offset = input_array(t, binary, offset)
+        if offset != len(binary):
+            raise bad(f"the body has {len(binary) - offset} binary bytes after its inputs'")
         if set(arrays) != {"obs"} or len(inputs) != 1:
             raise bad(f"exactly one input 'obs' is required, got {[t.get('name') for t in inputs]}")
         x = arrays["obs"]
