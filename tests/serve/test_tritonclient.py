@@ -44,6 +44,10 @@ def test_health_and_metadata(client):
     assert server["name"] == "uaq-monitor" and "binary_tensor_data" in server["extensions"]
     meta = client.get_model_metadata(MODEL, headers=auth())
     assert meta["inputs"] == [{"name": "obs", "datatype": "FP32", "shape": [-1, 4]}]
+    config = client.get_model_config(MODEL, headers=auth())
+    assert config["max_batch_size"] == 1024 and config["platform"] == "onnxruntime_onnx"
+    assert config["input"] == [{"name": "obs", "data_type": "TYPE_FP32", "dims": [4]}]
+    assert [o["name"] for o in config["output"]] == [o["name"] for o in meta["outputs"]]
 
 
 @pytest.mark.parametrize("binary", [True, False])

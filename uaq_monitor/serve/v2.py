@@ -220,6 +220,30 @@ def router(
             ],  # fmt: skip
         }
 
+    @v2.get("/models/{name}/config", dependencies=auth, responses=problems)
+    def model_config(name: str) -> dict:
+        """The model configuration as Triton writes it (``tritonclient``'s
+        ``get_model_config``): the batch limit, the input and the outputs with their types
+        and per-row dims."""
+        guard = named(name)
+        a = guard.artifact.action_values_output
+        rows = {a: [guard.artifact.n_actions], "energy": [1], "action": [1],
+                "in_distribution": [1]}  # fmt: skip
+        types = {a: "TYPE_FP32", "energy": "TYPE_FP32", "action": "TYPE_INT64",
+                 "in_distribution": "TYPE_BOOL"}  # fmt: skip
+        return {
+            "name": name,
+            "platform": "onnxruntime_onnx",
+            "backend": "uaq-monitor",
+            "max_batch_size": max_batch,
+            "input": [
+                {"name": "obs", "data_type": "TYPE_FP32", "dims": list(guard.artifact.obs_shape)}
+            ],  # fmt: skip
+            "output": [
+                {"name": n, "data_type": types[n], "dims": rows[n]} for n in output_names(guard)
+            ],  # fmt: skip
+        }
+
     @v2.get("/models/{name}/ready", dependencies=auth, responses=problems)
     def model_ready(name: str) -> Response:
         named(name)
