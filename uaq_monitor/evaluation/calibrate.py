@@ -295,7 +295,7 @@ def verdict(cal: Calibration, tpr: float) -> list[str]:
     from scipy.stats import binomtest
 
     out = []
-    if cal.heldout:
+    if cal.heldout and cal.heldout.get("n"):
         n, got = int(cal.heldout["n"]), float(cal.heldout["realised_tpr"])
         ci = binomtest(round(got * n), n).proportion_ci(0.95)
         if got >= tpr:
