@@ -137,8 +137,29 @@ def _integral(v: Any) -> Any:
     return int(v) if type(v) is float and v.is_integer() else v
 
 
-def _observation_type(obs_shape: tuple[int, ...], description: str) -> Any:
-    leaf: Any = Annotated[float | None, Field(strict=True)]
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _returned(value: Any, name: str) -> np.ndarray:
+    """A vector of ``previous`` that the server itself returned (``estimate``,
+    ``innovations``): finite float32 numbers, or an :class:`ObservationError` (the server
+    never sends NaN, Infinity or a number beyond float32, so such a value is not its own)."""
+    arr = _floats(value)
+    if not (np.isfinite(arr).all() and (np.abs(arr) <= _FLOAT32_MAX).all()):
+        raise ObservationError(f"'previous.{name}' must be the finite numbers the previous "
+                               f"answer returned; got a null, NaN, infinity or number beyond "
+                               "float32")  # fmt: skip
+    return arr
+
+
+def _observation_type(obs_shape: tuple[int, ...], description: str,
+                      returned: bool = False) -> Any:  # fmt: skip
+    """A JSON array of the observation's shape: numbers or null (missing); ``returned``: a
+    vector the server itself returned (``previous.estimate`` / ``innovations``), finite
+    float32 numbers only."""
+    leaf: Any = (Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-_FLOAT32_MAX,
+                                        le=_FLOAT32_MAX)] if returned
+                 else Annotated[float | None, Field(strict=True)])  # fmt: skip
     for d in reversed(obs_shape):
         leaf = Annotated[list[leaf], Field(min_length=d, max_length=d)]
     return Annotated[leaf, Field(description=description)]
@@ -165,14 +186,16 @@ def _request_adapter(
                                          description="the action executed on it"),
                               BeforeValidator(_integral)], ...),
             estimate=(_observation_type(obs_shape, "the 'estimate' of the previous answer "
-                      "(absent: the stream starts at 'observation')") | None, None),
+                      "(absent: the stream starts at 'observation')", returned=True) | None,
+                      None),
             cusum=(Annotated[list[Annotated[float, Field(strict=True, ge=0)]],
                              Field(min_length=n_parts, max_length=n_parts,
                                    description="the 'cusum' of the previous answer: the shift "
                                    "alarm's sums (absent: at 0)")] | None, None),
             alarm=(Annotated[bool, Field(strict=True, description="the 'alarm' of the "
                              "previous answer (latched)")], False),
-            innovations=(Annotated[list[_observation_type(obs_shape, "an innovation")],
+            innovations=(Annotated[list[_observation_type(obs_shape, "an innovation",
+                                                          returned=True)],
                                    Field(min_length=1, max_length=max(WHITENESS_LAGS),
                                          description="the 'innovations' of the previous "
                                          "answer (absent: none yet)")] | None, None),
@@ -197,21 +220,6 @@ def _floats(value: Any) -> np.ndarray:
     """JSON numbers as float64 (null -> NaN): the Guard casts to the model's float32 and
     tells a number beyond float32's range (``float32_overflow``) from a NaN."""
     return np.array(value, dtype=np.float64)
-
-
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
-
-
-def _returned(value: Any, name: str) -> np.ndarray:
-    """A vector of ``previous`` that the server itself returned (``estimate``,
-    ``innovations``): finite float32 numbers, or an :class:`ObservationError` (the server
-    never sends NaN, Infinity or a number beyond float32, so such a value is not its own)."""
-    arr = _floats(value)
-    if not (np.isfinite(arr).all() and (np.abs(arr) <= _FLOAT32_MAX).all()):
-        raise ObservationError(f"'previous.{name}' must be the finite numbers the previous "
-                               f"answer returned; got a NaN, an infinity or a number beyond "
-                               "float32")  # fmt: skip
-    return arr
 
 
 class ActParser:
@@ -257,10 +265,9 @@ class ActParser:
             return _floats(rows).reshape(len(rows), *self.obs_shape), True, None
         prev = fields.get(PREVIOUS)
         if prev is not None:
-            est = None if prev.estimate is None else _returned(prev.estimate, "estimate")
+            est = None if prev.estimate is None else _floats(prev.estimate)
             cusum = None if prev.cusum is None else np.asarray(prev.cusum, np.float64)
-            innov = None if prev.innovations is None else _returned(prev.innovations,
-                                                                    "innovations")  # fmt: skip
+            innov = None if prev.innovations is None else _floats(prev.innovations)
             prev = Previous(_floats(prev.observation), prev.action, est, cusum, prev.alarm,
                             innov)  # fmt: skip
         return _floats(req.observation), False, prev
@@ -296,6 +303,8 @@ class ActParser:
                         to_array(vector, self.obs_shape, batched=False)
                     except ObservationError as err:
                         return ObservationError(f"'previous.{name}': {err}")
+                    if name != "observation":  # the server's own: finite float32 only
+                        _returned(vector, name.split("[")[0])
                 if not 0 <= previous.action < self.n_actions:
                     return ObservationError(f"'previous.action' must be in 0..{self.n_actions - 1}")
                 c = previous.cusum
