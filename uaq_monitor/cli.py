@@ -256,10 +256,13 @@ def import_sb3(
     if parity is None:
         typer.echo("parity with SB3's own policy: skipped (stable-baselines3 not installed)")
     else:
-        errs = ", ".join(f"{k} {v:.2g}" for k, v in parity["max_abs_error"].items())
+        actor_critic = "value" in meta["score_outputs"]
+        words = {"per_action": "log-probabilities" if actor_critic else "Q-values",
+                 "value": "V(s)", "neg_entropy": "negative entropy"}  # fmt: skip
+        errs = ", ".join(f"{words.get(k, k)} {v:.2g}" for k, v in parity["max_abs_error"].items())
         typer.echo(
-            f"parity with SB3's own policy on {parity['n_states']} states: actions identical, "
-            f"largest difference per output: {errs}"
+            f"parity with SB3's own policy on {parity['n_states']} states: actions identical; "
+            f"largest absolute difference: {errs}"
         )
     if "score_note" in meta:
         typer.echo(f"note: {meta['score_note']}")
@@ -714,6 +717,14 @@ def serve(
 
 def main() -> None:
     app()
+
+
+def __getattr__(name: str):
+    # ``uaq_monitor.cli.click_command``: the click command behind the typer app, built on
+    # first use (docs/gen_reference.py writes the CLI reference page from it).
+    if name == "click_command":
+        return typer.main.get_command(app)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 if __name__ == "__main__":

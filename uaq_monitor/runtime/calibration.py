@@ -24,6 +24,7 @@ from statistics import NormalDist
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from uaq_monitor.errors import CalibrationError
 from uaq_monitor.versioned import read_versioned
@@ -101,7 +102,9 @@ def _t_quantile(p: float, dof: int) -> float:
     return z + g1 / dof + g2 / dof**2 + g3 / dof**3
 
 
-def episode_threshold(scores, episodes, tpr: float, confidence: float) -> float:
+def episode_threshold(
+    scores: ArrayLike, episodes: ArrayLike, tpr: float, confidence: float
+) -> float:
     """The highest threshold whose pooled TPR on fresh episodes is >= ``tpr`` with
     ``confidence``, treating *episodes*, not states, as the exchangeable unit.
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -45,6 +45,9 @@ from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.alarm import WHITENESS_SCORES, ShiftAlarm, cusum_step, whiteness_scores
 from uaq_monitor.runtime.guard import Guard
 from uaq_monitor.runtime.transition import WHITENESS_LAGS, push_innovation, whiteness
+
+if TYPE_CHECKING:  # the serve extra; the stream only calls its methods
+    from uaq_monitor.serve.metrics import Metrics
 
 #: What to execute on a per-state OOD decision (before the alarm fires).
 ON_OOD = ("report", "fallback", "noop", "abstain")
@@ -274,7 +277,7 @@ class GuardStream:
         on_ood: str = DEFAULT_ON_OOD,
         on_alarm: str | None = None,
         noop_action: int | None = None,
-        metrics=None,
+        metrics: Metrics | None = None,
         state: StreamState | None = None,
     ) -> None:
         on_alarm = default_on_alarm(guard) if on_alarm is None else on_alarm

@@ -64,10 +64,10 @@ class Settings(BaseSettings):
         10.0, gt=0, description="a request body must arrive within this; else 408"
     )
     keep_alive_seconds: float = Field(5.0, gt=0, description="idle keep-alive connections close")
-    intra_op_threads: int = Field(1, ge=1)
-    host: str = "127.0.0.1"
-    port: int = Field(8000, ge=0, le=65535)
-    workers: int = Field(1, ge=1)
+    intra_op_threads: int = Field(1, ge=1, description="onnxruntime threads per model call")
+    host: str = Field("127.0.0.1", description="address to bind (0.0.0.0 in the image)")
+    port: int = Field(8000, ge=0, le=65535, description="port to bind (0: any free port)")
+    workers: int = Field(1, ge=1, description="uvicorn worker processes")
     drain_seconds: float = Field(5.0, ge=0, description="grace for in-flight requests")
     access_log: bool = Field(False, description="one line per request on stderr (uvicorn's)")
 
