@@ -191,8 +191,9 @@ def format_table(rows: list[dict], guard: Guard, episodes: int, onset: int, seed
 
 def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: str | Path) -> None:
     """Energy over time of each scenario's first episode (the agent alone, monitored): the
-    threshold, the onset, the steps the Guard flagged (red ticks) and the 3-of-5 window alarm
-    (shaded). The y axis
+    threshold, the onset, the steps the Guard flagged (red ticks), the 3-of-5 window alarm
+    (shaded) and the shift alarm (a bar along the top from the step it fired, and that step
+    written out). One legend for all panels. The y axis
     is sized to the in-distribution band above the threshold so that the margin shows;
     energies far below it are drawn at the bottom edge."""
     import matplotlib
@@ -221,16 +222,31 @@ def plot(examples: dict[str, EpisodeTrace], threshold: float, onset: int, out: s
         ax.fill_between(t, lo, hi, where=window, color="tab:orange", alpha=0.2, lw=0,
                         label="3-of-5 alarm")  # fmt: skip
         fired = np.flatnonzero(np.asarray(tr.shift, dtype=bool))
-        if fired.size:
-            ax.axvline(fired[0], color="tab:purple", lw=1.5, label="shift alarm (CUSUM)")
+        if fired.size:  # latched from its first step on: a bar along the top, not a line
+            ax.plot([fired[0], len(e) - 1], [hi, hi], color="tab:purple", lw=5,
+                    solid_capstyle="butt", label="shift alarm (latched)")  # fmt: skip
+            ax.plot(fired[0], hi, "v", color="tab:purple", ms=8, clip_on=False)
+            note = f"shift alarm at step {fired[0]} (+{fired[0] - onset})"
+        else:
+            note = "no shift alarm"
+        ax.text(0.99, 0.30, note, transform=ax.transAxes, ha="right", va="top", fontsize=8,
+                color="tab:purple")  # fmt: skip
         ax.set_ylim(lo, hi)
         ax.set_title(f"{sc} (the agent alone, monitored)", fontsize=10)
         ax.set_xlabel("step")
+    for row in axes:
+        row[0].set_ylabel("energy (logsumexp Q)")
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
-    axes[0][0].legend(fontsize=6, loc="lower left")
+    handles, labels = {}, []
+    for ax in axes.flat:  # every kind of mark once, whichever panel has it
+        for h, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, h)
+    labels = list(handles)
+    fig.legend([handles[k] for k in labels], labels, loc="lower center", ncol=len(labels),
+               fontsize=9, frameon=False)  # fmt: skip
     fig.suptitle("Energy over time (higher = in-distribution), first episode of each scenario")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(out, dpi=100)
     plt.close(fig)
 
