@@ -186,6 +186,33 @@ def test_bearer_token(tmp_path):
         assert c.get("/healthz").status_code == 200 and c.get("/metrics").status_code == 200
 
 
+PROBES = ["/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"]
+CLOSED = ["/v2", "/v2/models/cartpole-energy-dqn", "/v1/models", "/docs", "/openapi.json"]
+
+
+@pytest.mark.parametrize("open_paths,open_now", [
+    (None, PROBES),  # the default: the probes answer without the token, nothing else does
+    ([], []),  # closed probes (the Deployment's probes then send the token)
+    (["/healthz", "/docs", "/openapi.json"], ["/healthz", "/docs", "/openapi.json"]),
+])  # fmt: skip
+def test_with_a_key_only_the_open_paths_answer_without_it(open_paths, open_now):
+    extra = {} if open_paths is None else {"open_paths": open_paths}
+    with TestClient(create_app(Settings(api_key="k", **extra))) as c:
+        for path in PROBES + CLOSED:
+            want = 200 if path in open_now else 401
+            assert c.get(path).status_code == want, path
+            assert c.get(path, headers={"Authorization": "Bearer k"}).status_code == 200, path
+        r = c.get("/v2")
+        if r.status_code == 401:  # V2 paths answer in V2's error shape
+            assert r.json() == {"error": "missing or wrong bearer token"}
+            assert r.headers["www-authenticate"] == "Bearer"
+
+
+def test_open_paths_come_from_the_environment(monkeypatch):
+    monkeypatch.setenv("UAQ_OPEN_PATHS", '["/healthz"]')
+    assert Settings().open_paths == ["/healthz"]
+
+
 def test_hot_reload_rejects_a_bad_pair_and_keeps_serving(tmp_path):
     model = tmp_path / "model.onnx"
     model.write_bytes((bundled_dir() / "cartpole-energy-dqn" / "model.onnx").read_bytes())

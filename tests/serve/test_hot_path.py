@@ -85,7 +85,7 @@ def test_bodies_that_are_not_act_requests_are_422(raw, message):
 def test_an_unexpected_error_is_a_logged_json_500_and_the_app_keeps_serving(caplog):
     app = create_app(Settings())
 
-    def broken(body, authorization):
+    def broken(body):
         raise RuntimeError("boom")
 
     act = app.hot_routes["/v1/act"]

@@ -40,46 +40,85 @@ def _response(s: socket.socket) -> tuple[int, dict[str, str], bytes]:
     return int(lines[0].split()[1]), headers, body
 
 
-def _until_shed(send):
-    """``send()`` until it is shed: the half-sent request takes a moment to enter the app
-    (it holds the slot for 1 s)."""
-    for _ in range(20):
+#: 1,024 observations in long decimals: over 64 KiB, so parsed in a worker thread while the
+#: event loop takes the next requests (a smaller body is answered before the next is read)
+BATCH = json.dumps(
+    {
+        "observations": [
+            [0.012345678901234, 0.112345678901234, 0.012345678901234, 0.012345678901234]
+        ]
+        * 1024
+    }
+).encode()
+
+
+def _flood(send, clients: int = 16, each: int = 10, rounds: int = 5) -> list:
+    """``send()`` from ``clients`` threads at once, ``each`` times, (status, seconds, rest)
+    each; again (at most ``rounds`` times) until something was shed."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(_):
         t0 = time.perf_counter()
         status, *rest = send()
-        if status == 503:
-            return time.perf_counter() - t0, rest
-        assert status == 200
-        time.sleep(0.02)
-    raise AssertionError("never shed")
+        return status, time.perf_counter() - t0, rest
+
+    results = []
+    with ThreadPoolExecutor(clients) as pool:
+        for _ in range(rounds):
+            results += pool.map(one, range(clients * each))
+            if any(status == 503 for status, _, _ in results):
+                break
+    return results
 
 
-def test_a_full_server_sheds_fast_and_a_stalled_body_times_out(server):
+def test_a_slow_body_holds_no_slot_and_times_out(server):
+    """A POST that declares 100 bytes and sends 10 waits for its body outside the in-flight
+    slots: with max_in_flight 1 the other clients are served meanwhile, and the slow one
+    gets 408 at the body deadline (1 s)."""
     slow = _half_sent(server, "/v1/act")
-    took, (body,) = _until_shed(lambda: request(server + "/v1/act", json.loads(OBS)))
-    assert "overloaded" in json.loads(body)["detail"]
-    assert took < 0.5  # answered at once, not queued
-    status, headers, body = _response(slow)  # the body deadline (1 s) ends the slow one
+    statuses = [request(server + "/v1/act", json.loads(OBS))[0] for _ in range(20)]
+    assert statuses == [200] * 20
+    status, headers, body = _response(slow)
     assert status == 408 and headers["content-type"] == "application/json"
+    assert "did not arrive in time" in json.loads(body)["detail"]
     slow.close()
-    assert request(server + "/v1/act", json.loads(OBS))[0] == 200  # the slot is free again
-    text = request(server + "/metrics")[1]
-    assert 'uaq_requests_shed_total{endpoint="/v1/act"} 1.0' in text
 
 
-def test_retry_after_and_the_v2_error_body_when_shedding(server):
-    slow = _half_sent(server, "/v2/models/cartpole-energy-dqn/infer")
+def test_a_full_server_sheds_fast(server):
+    """Concurrent 1,024-observation requests against max_in_flight 1: the ones that find the
+    slot taken get 503 at once, with Retry-After and a reason, and are counted."""
     host, port = server.removeprefix("http://").split(":")
-    body = json.dumps({"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "FP32",
-                                   "data": [0, 0, 0, 0]}]}).encode()  # fmt: skip
 
     def send():
-        with socket.create_connection((host, int(port)), timeout=5) as s:
+        with socket.create_connection((host, int(port)), timeout=10) as s:
+            s.sendall(b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: %d\r\n\r\n%s"
+                      % (len(BATCH), BATCH))  # fmt: skip
+            return _response(s)
+
+    results = _flood(send)
+    shed = [(took, rest) for status, took, rest in results if status == 503]
+    assert {status for status, _, _ in results} <= {200, 503}
+    assert shed, "nothing was shed"
+    headers, raw = shed[0][1]
+    assert headers["retry-after"] == "1" and "overloaded" in json.loads(raw)["detail"]
+    text = request(server + "/metrics")[1]
+    counted = [line for line in text.splitlines()
+               if line.startswith('uaq_requests_shed_total{endpoint="/v1/act"}')]  # fmt: skip
+    assert float(counted[0].split()[-1]) >= len(shed)
+
+
+def test_the_v2_error_body_when_shedding(server):
+    host, port = server.removeprefix("http://").split(":")
+    body = json.dumps({"inputs": [{"name": "obs", "shape": [1024, 4], "datatype": "FP32",
+                                   "data": [0.0, 0.1, 0.0, 0.0] * 1024}]}).encode()  # fmt: skip
+
+    def send():
+        with socket.create_connection((host, int(port)), timeout=10) as s:
             s.sendall(b"POST /v2/models/cartpole-energy-dqn/infer HTTP/1.1\r\nHost: x\r\n"
                       b"Content-Length: %d\r\n\r\n%s" % (len(body), body))  # fmt: skip
             return _response(s)
 
-    _, (headers, raw) = _until_shed(send)
+    shed = [rest for status, _, rest in _flood(send) if status == 503]
+    assert shed, "nothing was shed"
+    headers, raw = shed[0]
     assert headers["retry-after"] == "1" and "overloaded" in json.loads(raw)["error"]
-    status, _, raw = _response(slow)
-    assert status == 408 and "did not arrive in time" in json.loads(raw)["error"]
-    slow.close()

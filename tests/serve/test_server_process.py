@@ -206,3 +206,57 @@ def test_a_wrong_token_is_answered_before_a_body_that_never_comes(tmp_path):
         assert waited < 2.0  # the body timeout is 10 s
     finally:
         stop(proc)
+
+
+def _raw(base: str, chunks: list[bytes], pause: float = 0.0, timeout: float = 10.0) -> str:
+    """Send ``chunks`` on one connection (``pause`` seconds apart), return what came back."""
+    import socket
+    from urllib.parse import urlparse
+
+    u = urlparse(base)
+    with socket.create_connection((u.hostname, u.port), timeout=timeout) as sock:
+        try:
+            for chunk in chunks:
+                sock.sendall(chunk)
+                time.sleep(pause)
+        except OSError:  # the server closed the connection on us: read what it said
+            pass
+        out = b""
+        while True:
+            try:
+                data = sock.recv(4096)
+            except OSError:
+                break
+            if not data:
+                break
+            out += data
+    return out.decode("latin-1")
+
+
+def test_a_request_head_that_trickles_in_is_cut_with_408(tmp_path):
+    """One byte every 0.3 s of a request head: 408 with a JSON body once the head deadline
+    (the body timeout setting, here 1 s) passes, and the connection closes."""
+    proc, base = start(tmp_path, env={"UAQ_BODY_TIMEOUT_SECONDS": "1"})
+    try:
+        t0 = time.monotonic()
+        head = b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: " + b"a" * 20
+        answer = _raw(base, [head[i : i + 1] for i in range(len(head))], pause=0.3)
+        waited = time.monotonic() - t0
+        assert answer.startswith("HTTP/1.1 408"), answer
+        assert json.loads(answer.split("\r\n\r\n", 1)[1])["detail"].startswith("the request head")
+        assert waited < 8.0
+        assert request(base + "/healthz")[0] == 200  # the server is fine
+    finally:
+        stop(proc)
+
+
+def test_malformed_framing_gets_a_json_400(tmp_path):
+    proc, base = start(tmp_path)
+    try:
+        answer = _raw(base, [b"POST /v1/act HTTP/1.1\r\nContent-Length: x\r\n\r\n"])
+        assert answer.startswith("HTTP/1.1 400"), answer
+        head, body = answer.split("\r\n\r\n", 1)
+        assert "content-type: application/json" in head.lower()
+        assert json.loads(body) == {"detail": "Invalid HTTP request received."}
+    finally:
+        stop(proc)

@@ -40,7 +40,9 @@ OBS = np.array([[0.0, 0.1, 0.0, 0.0], [3.0, 3.0, 0.3, 3.0], [0.01, -0.2, 0.02, 0
 def test_health_and_metadata(client):
     assert client.is_server_live() and client.is_server_ready()
     assert client.is_model_ready(MODEL, headers=auth())
-    server = client.get_server_metadata()
+    with pytest.raises(InferenceServerException, match="401"):  # only the probes are open
+        client.get_server_metadata()
+    server = client.get_server_metadata(headers=auth())
     assert server["name"] == "uaq-monitor" and "binary_tensor_data" in server["extensions"]
     meta = client.get_model_metadata(MODEL, headers=auth())
     assert meta["inputs"] == [{"name": "obs", "datatype": "FP32", "shape": [-1, 4]}]

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import json
 import logging
 import math
@@ -172,6 +171,8 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     app.max_in_flight = settings.max_in_flight
     app.max_lag = settings.max_queue_ms / 1000
     app.body_timeout = settings.body_timeout_seconds
+    app.api_key = api_key
+    app.open_paths = frozenset(settings.open_paths)
     app.on_shed = lambda path: state.metrics.shed(path)
     app.on_request = lambda path, status, seconds: state.metrics.request(path, status, seconds)
     app.state.uaq = state
@@ -203,20 +204,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     app.add_middleware(BodyLimit, max_bytes=body_limit,
                        timeout=settings.body_timeout_seconds)  # fmt: skip
 
-    # --- auth ---------------------------------------------------------------------------
-
-    def authorize_header(header: str | None, key: str | None = api_key,
-                         what: str = "") -> None:  # fmt: skip
-        """401 unless ``header`` is ``Bearer <key>`` (no key: nothing to check)."""
-        if key is None:
-            return
-        scheme, _, token = (header or "").partition(" ")
-        if scheme.lower() != "bearer" or not hmac.compare_digest(token.encode(), key.encode()):
-            raise HTTPException(401, f"missing or wrong bearer token{what}",
-                                headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
-
-    def authorize(request: Request) -> None:
-        authorize_header(request.headers.get("authorization"))
+    # --- auth: one check on every request head, ahead of everything (ServiceApp) --------
 
     def current() -> Served:
         served = state.served
@@ -229,15 +217,12 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     # --- /v1 (serve/v1.py) --------------------------------------------------------------
 
-    v1, app.hot_routes = v1_router(state=state, authorize_header=authorize_header,
-                                   authorize=authorize, current=current)  # fmt: skip
-    app.authorize = authorize_header
+    v1, app.hot_routes = v1_router(state=state, current=current)
 
     # --- /v2: Open Inference Protocol subset (serve/v2.py) ----------------------------
 
     v2 = v2_router(
         current_guard=current_guard,
-        authorize=authorize,
         draining=lambda: state.guard is None or state.draining,
         max_batch=settings.max_batch,
         metrics=lambda: state.metrics,
@@ -245,8 +230,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     # --- health, metrics, admin (serve/ops.py) ----------------------------------------
 
-    ops = ops_router(state=state, registry=registry, authorize=authorize,
-                     authorize_header=authorize_header, reload=reload)  # fmt: skip
+    ops = ops_router(state=state, registry=registry, reload=reload)
 
     app.include_router(v1)
     app.include_router(v2)

@@ -1,26 +1,30 @@
-"""The service's pure-ASGI parts: the hot POST routes, load shedding, the body limit and read
-deadline, problem responses.
+"""The service's pure-ASGI parts: the bearer-token check, the hot POST routes, load
+shedding, the body limit and read deadline, problem responses.
+
+Every POST goes through ``ServiceApp.__call__`` in this order: the token (on the request
+head: 401 at once), the whole body (within ``body_timeout`` seconds, else 408; at most
+``max_body_bytes``, else 413), then a slot among ``max_in_flight``, then the handler. A
+request holds a slot only while it is worked on, never while its body trickles in, so slow
+clients cannot shut out the others.
 
 ``/v1/act`` and ``/v1/score`` are answered by ``ServiceApp`` before FastAPI's middleware stack
 and router: on a single-observation request that stack costs more than the model call. Their
-handlers take the raw body and the Authorization header and return the JSON body; every
-exception becomes a JSON problem response through the same table as the rest of the app.
+handlers take the raw body and return the JSON body; every exception becomes a JSON problem
+response through the same table as the rest of the app. The other POST routes get the body
+already read (``_replay``).
 
-Load shedding: at most ``max_in_flight`` POST requests are inside the app at once, and none is
+Load shedding: at most ``max_in_flight`` POST requests are worked on at once, and none is
 taken while the event loop runs more than ``max_lag`` seconds late with requests in flight
 (requests queue in the loop before the app sees them; one slow call alone is not a queue);
-others are answered at once with 503 and ``Retry-After: 1`` (after
-their body is read, so that the connection stays usable). uvicorn's own
+others are answered at once with 503 and ``Retry-After: 1``. uvicorn's own
 ``limit_concurrency`` counts open connections, idle keep-alive ones included, and answers
-without Retry-After, so it is not used. A body that does not arrive
-within ``body_timeout`` seconds gets 408 (a client that declares more than it sends cannot
-hold a request open).
+without Retry-After, so it is not used.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
+import hmac
 import json
 import logging
 import time
@@ -45,7 +49,7 @@ ERROR_STATUS: dict[type[Exception], int] = {
 THREAD_BYTES = 64 * 1024
 
 #: (raw body, Authorization header or None) -> JSON response body; raises on a problem.
-HotHandler = Callable[[bytes, "str | None"], bytes]
+HotHandler = Callable[[bytes], bytes]
 
 
 def problem_of(exc: Exception) -> tuple[int, str, dict[str, str]]:
@@ -70,6 +74,17 @@ def problem_body(path: str, detail: str) -> dict[str, str]:
     """The error body: ``{"error": ...}`` on /v2 (the Open Inference Protocol's), else
     ``{"detail": ...}`` (FastAPI's)."""
     return {"error": detail} if path == "/v2" or path.startswith("/v2/") else {"detail": detail}
+
+
+def bearer_ok(header: str | None, key: str) -> bool:
+    """``header`` is ``Bearer <key>`` (compared in constant time)."""
+    scheme, _, token = (header or "").partition(" ")
+    return scheme.lower() == "bearer" and hmac.compare_digest(token.encode(), key.encode())
+
+
+async def send_unauthorized(send, path: str, what: str = "") -> None:
+    await send_problem(send, 401, f"missing or wrong bearer token{what}",
+                       {"WWW-Authenticate": "Bearer"}, path=path)  # fmt: skip
 
 
 async def send_problem(send, status: int, detail: str, headers=None, path: str = "") -> None:
@@ -137,12 +152,31 @@ class ServiceApp(FastAPI):
     #: called once per POST request with its path, its status (0: the client went away
     #: before an answer) and its seconds in the app, whatever answered it (the metrics)
     on_request: Callable[[str, int, float], None] = staticmethod(lambda path, s, t: None)
-    #: the hot routes' bearer-token check, run on the headers before the body is read (a
-    #: wrong token is answered at once, not after a slow or never-ending body)
-    authorize: Callable[[str | None], None] = staticmethod(lambda header: None)
+    #: the bearer token every path but ``open_paths`` and /metrics needs (None: no auth)
+    api_key: str | None = None
+    #: the paths that answer without the token (the probes, by default: settings.open_paths)
+    open_paths: frozenset[str] = frozenset()
+
+    def authorized(self, scope) -> bool:
+        """The one bearer-token check, on the request head before anything else (a wrong
+        token is answered at once, not after a slow or never-ending body, and costs no
+        in-flight slot). /metrics has its own key (``metrics_api_key``, checked there)."""
+        if self.api_key is None:
+            return True
+        path = route_path(scope)
+        if path in self.open_paths or path == "/metrics":
+            return True
+        for name, value in scope["headers"]:
+            if name == b"authorization":
+                return bearer_ok(value.decode("latin-1"), self.api_key)
+        return False
 
     async def __call__(self, scope, receive, send) -> None:
-        if scope["type"] != "http" or scope["method"] != "POST":
+        if scope["type"] != "http":
+            return await super().__call__(scope, receive, send)
+        if scope["method"] != "POST":
+            if not self.authorized(scope):
+                return await send_unauthorized(send, route_path(scope))
             return await super().__call__(scope, receive, send)
         path = route_path(scope)
         t0 = time.perf_counter()
@@ -155,19 +189,33 @@ class ServiceApp(FastAPI):
             await send(message)
 
         try:
+            if not self.authorized(scope):
+                return await send_unauthorized(sent, path)
+            try:  # the whole body first: a slow one waits here, holding no in-flight slot
+                body = await self._body(scope, receive)
+            except HTTPException as exc:
+                return await send_problem(sent, exc.status_code, exc.detail, path=path)
+            except _Disconnected:
+                return
             late = self.loop_lag > self.max_lag and self.in_flight > 0  # a queue, not one call
             if self.in_flight >= self.max_in_flight or late:
-                return await self._shed(path, receive, sent)
+                return await self._shed(path, sent)
             self.in_flight += 1
             try:
                 handler = self.hot_routes.get(path)
                 if handler is not None:
-                    return await self._hot(handler, scope, receive, sent)
-                return await super().__call__(scope, receive, sent)
+                    return await self._hot(handler, body, sent)
+                return await super().__call__(scope, _replay(body, receive), sent)
             finally:
                 self.in_flight -= 1
         finally:
             self.on_request(path, status, time.perf_counter() - t0)
+
+    async def _body(self, scope, receive) -> bytes:
+        for name, value in scope["headers"]:
+            if name == b"content-length":
+                _declared_length(value, self.max_body_bytes)
+        return await _read_body(receive, self.max_body_bytes, self.body_timeout)
 
     async def watch_lag(self, interval: float = 0.005) -> None:
         """Measure how late the event loop wakes a sleeper (``loop_lag``): under overload the
@@ -179,35 +227,37 @@ class ServiceApp(FastAPI):
             await asyncio.sleep(interval)
             self.loop_lag = max(0.0, loop.time() - t - interval)
 
-    async def _shed(self, path: str, receive, send) -> None:
+    async def _shed(self, path: str, send) -> None:
         self.on_shed(path)
-        # the 503 goes out all the same after a bad or slow body (or to nobody after a hang-up)
-        with contextlib.suppress(HTTPException, _Disconnected):
-            await _read_body(receive, self.max_body_bytes, self.body_timeout)
         detail = f"overloaded: {self.max_in_flight} requests in flight; retry shortly"
         await send_problem(send, 503, detail, {"Retry-After": "1"}, path=path)
 
-    async def _hot(self, handler: HotHandler, scope, receive, send) -> None:
+    async def _hot(self, handler: HotHandler, body: bytes, send) -> None:
         status, headers = 200, None
         try:
-            authorization = None
-            for name, value in scope["headers"]:
-                if name == b"content-length":
-                    _declared_length(value, self.max_body_bytes)
-                elif name == b"authorization" and authorization is None:
-                    authorization = value.decode("latin-1")
-            self.authorize(authorization)
-            body = await _read_body(receive, self.max_body_bytes, self.body_timeout)
             if len(body) > THREAD_BYTES:  # parsing it would stall every other request
-                out = await asyncio.to_thread(handler, body, authorization)
+                out = await asyncio.to_thread(handler, body)
             else:
-                out = handler(body, authorization)
-        except _Disconnected:
-            return
+                out = handler(body)
         except Exception as exc:
             status, detail, headers = problem_of(exc)
             out = json.dumps({"detail": detail}).encode()
         await send_json(send, status, out, headers)
+
+
+def _replay(body: bytes, receive):
+    """A ``receive`` that gives the body already read, then the connection's own messages
+    (a disconnect), for the routes behind FastAPI."""
+    sent = False
+
+    async def replay():
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
 
 
 class BodyLimit:

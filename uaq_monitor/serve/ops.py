@@ -7,12 +7,13 @@ from __future__ import annotations
 from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry
 
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.serve import schemas as S
+from uaq_monitor.serve.asgi import bearer_ok
 from uaq_monitor.serve.metrics import render
 
 if TYPE_CHECKING:
@@ -23,8 +24,6 @@ def router(
     *,
     state: State,
     registry: CollectorRegistry,
-    authorize: Callable[[Request], None],
-    authorize_header: Callable[..., None],
     reload: Callable[[], Awaitable[dict]],
 ) -> APIRouter:
     """The health, metrics and admin routes over the app's ``state``."""
@@ -44,8 +43,10 @@ def router(
         return JSONResponse({"ready": True})
 
     def authorize_metrics(request: Request) -> None:
-        authorize_header(request.headers.get("authorization"), settings.metrics_api_key,
-                         " for /metrics")  # fmt: skip
+        key = settings.metrics_api_key
+        if key is not None and not bearer_ok(request.headers.get("authorization"), key):
+            raise HTTPException(401, "missing or wrong bearer token for /metrics",
+                                headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
 
     @ops.get(
         "/metrics",
@@ -61,7 +62,7 @@ def router(
         if settings.resolved_api_key() is None:
             raise ConfigError("admin_reload needs an api_key: the endpoint must be authenticated")
 
-        @ops.post("/admin/reload", dependencies=[Depends(authorize)], tags=["admin"])
+        @ops.post("/admin/reload", tags=["admin"], responses={401: {"model": S.Problem}})
         async def admin_reload() -> dict:
             """Reload model + calibration from the configured paths; a bad pair is rejected and
             the old one keeps serving."""

@@ -18,6 +18,7 @@ import threading
 import uvicorn
 import uvicorn.config
 
+from uaq_monitor.serve.protocol import protocol_for
 from uaq_monitor.serve.settings import Settings
 
 APP_FACTORY = "uaq_monitor.serve.run:app_from_env"
@@ -95,7 +96,8 @@ def run_server(settings: Settings, announce=None) -> None:
     common = dict(host=settings.host, port=settings.port, log_level=None,
                   log_config=log_config(settings.access_log), access_log=settings.access_log,
                   timeout_graceful_shutdown=graceful_timeout(settings),
-                  timeout_keep_alive=settings.keep_alive_seconds)  # fmt: skip
+                  timeout_keep_alive=settings.keep_alive_seconds,
+                  http=protocol_for(settings.body_timeout_seconds))  # fmt: skip
     if settings.workers > 1:
         from uaq_monitor.serve.app import load_guard
 

@@ -41,8 +41,17 @@ class Settings(BaseSettings):
         ge=1024,
         description="request body limit (default: from the model, Settings.body_limit)",
     )
-    api_key: str | None = Field(None, description="bearer token required on /v1 and /v2")
+    api_key: str | None = Field(
+        None, description="bearer token every path needs but open_paths and /metrics"
+    )
     api_key_file: Path | None = Field(None, description="file holding the bearer token")
+    open_paths: list[str] = Field(
+        ["/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"],
+        description="with an API key, the paths that answer without it (the probes: kubelets "
+        "and KServe send no token); every other path but /metrics (its own key) needs it, "
+        "/docs and /openapi.json included. JSON list in UAQ_OPEN_PATHS; [] closes the probes "
+        "too",
+    )
     admin_reload: bool = Field(False, description="enable POST /admin/reload (needs api_key)")
     reload_new_shape: bool = Field(
         False,
@@ -61,7 +70,9 @@ class Settings(BaseSettings):
         20.0, gt=0, description="shed (503) while the event loop runs this many ms late"
     )
     body_timeout_seconds: float = Field(
-        10.0, gt=0, description="a request body must arrive within this; else 408"
+        10.0,
+        gt=0,
+        description="a request head, then its body, must each arrive within this; else 408",
     )
     keep_alive_seconds: float = Field(5.0, gt=0, description="idle keep-alive connections close")
     intra_op_threads: int = Field(1, ge=1, description="onnxruntime threads per model call")

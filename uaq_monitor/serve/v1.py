@@ -10,7 +10,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import orjson
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
 from uaq_monitor.runtime.stream import GuardStream, GuardStreams, StreamState
@@ -24,28 +24,25 @@ if TYPE_CHECKING:
 def router(
     *,
     state: State,
-    authorize_header: Callable[[str | None], None],
-    authorize: Callable[[Request], None],
     current: Callable[[], Served],
 ) -> tuple[APIRouter, dict[str, HotHandler]]:
-    """The /v1 router and the hot handlers (path -> ``(body, authorization) -> JSON``), over
+    """The /v1 router and the hot handlers (path -> ``body -> JSON``), over
     the app's ``state`` (its served model, swapped on reload, and its metrics)."""
     v1 = APIRouter(prefix="/v1", tags=["v1"])
 
-    def _parse(path: str, body: bytes, authorization: str | None):
-        authorize_header(authorization)
+    def _parse(path: str, body: bytes):
         served = current()
         return (served, *served.parsers[path].parse(body))
 
     def _finite(e: float) -> float | None:
         return e if math.isfinite(e) else None
 
-    def hot_act(body: bytes, authorization: str | None) -> bytes:
+    def hot_act(body: bytes) -> bytes:
         """The guarded step (:mod:`uaq_monitor.runtime.stream`), stateless: one observation
         is a stream whose state comes in ``previous`` (the previous observation, the action
         executed on it, the estimate and the alarm's sums the previous answer returned) and
         goes back in the answer; a batch is independent observations."""
-        served, x, batched, previous = _parse("/v1/act", body, authorization)
+        served, x, batched, previous = _parse("/v1/act", body)
         guard, m, s = served.guard, state.metrics, state.settings
         t1 = time.perf_counter()
         if batched:
@@ -62,9 +59,9 @@ def router(
         m.inference_seconds.observe(time.perf_counter() - t1)
         return b'{"decisions": ' + orjson.dumps(decisions) + served.tail
 
-    def hot_score(body: bytes, authorization: str | None) -> bytes:
+    def hot_score(body: bytes) -> bytes:
         """The energies only: no decision counted, no stream."""
-        served, x, batched, _ = _parse("/v1/score", body, authorization)
+        served, x, batched, _ = _parse("/v1/score", body)
         guard, m = served.guard, state.metrics
         t1 = time.perf_counter()
         d = guard.decide_batch(x) if batched else guard.decide(x)
@@ -90,7 +87,7 @@ def router(
 
     def as_route(handle):
         async def endpoint(request: Request) -> Response:
-            raw = handle(await request.body(), request.headers.get("authorization"))
+            raw = handle(await request.body())
             return Response(raw, media_type="application/json")
 
         return endpoint
@@ -102,7 +99,7 @@ def router(
             name=path.strip("/"),
         )  # fmt: skip
 
-    @v1.get("/models", dependencies=[Depends(authorize)])
+    @v1.get("/models", responses={401: {"model": S.Problem}})
     def models() -> dict:
         """The served model's metadata and calibration summary."""
         served = current()

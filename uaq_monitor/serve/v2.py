@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 import orjson
-from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
@@ -170,13 +170,11 @@ def encode_response(head: dict[str, Any], tensors: list[tuple[str, str, np.ndarr
 def router(
     *,
     current_guard: Callable[[], Guard],
-    authorize: Callable[[Request], None],
     draining: Callable[[], bool],
     max_batch: int,
     metrics: Callable[[], Any],
 ) -> APIRouter:
     v2 = APIRouter(prefix=PREFIX, tags=["v2"])
-    auth = [Depends(authorize)]
     problems = {status: {"model": S.ErrorBody} for status in (400, 401, 404, 413)}
 
     @v2.get("")
@@ -201,7 +199,7 @@ def router(
     def output_names(guard: Guard) -> list[str]:
         return [guard.artifact.action_values_output, "energy", "action", "in_distribution"]
 
-    @v2.get("/models/{name}", dependencies=auth, responses=problems)
+    @v2.get("/models/{name}", responses=problems)
     def model_metadata(name: str) -> dict:
         guard = named(name)
         a = guard.artifact.action_values_output
@@ -220,7 +218,7 @@ def router(
             ],  # fmt: skip
         }
 
-    @v2.get("/models/{name}/config", dependencies=auth, responses=problems)
+    @v2.get("/models/{name}/config", responses=problems)
     def model_config(name: str) -> dict:
         """The model configuration as Triton writes it (``tritonclient``'s
         ``get_model_config``): the batch limit, the input and the outputs with their types
@@ -244,7 +242,7 @@ def router(
             ],  # fmt: skip
         }
 
-    @v2.get("/models/{name}/ready", dependencies=auth, responses=problems)
+    @v2.get("/models/{name}/ready", responses=problems)
     def model_ready(name: str) -> Response:
         named(name)
         ok = not draining()
@@ -294,7 +292,6 @@ def router(
     async def infer(name: str, request: Request) -> Response:
         """One batch through the Guard. The body is JSON (any Content-Type), or JSON followed
         by binary tensors with ``Inference-Header-Content-Length`` (module docstring)."""
-        authorize(request)  # before the body is read: no token, no parsing
         guard = named(name)
         raw = await request.body()
         header_length = request.headers.get(HEADER_LENGTH)

@@ -1,0 +1,99 @@
+"""uvicorn's HTTP/1.1 protocol (httptools) with the two things the service needs of it and
+uvicorn does not do: a deadline on the request head, and problem bodies in JSON.
+
+* **A deadline on the request head.** uvicorn bounds a keep-alive connection's idle time but
+  not the time a client takes to send a request's head: a client writing one byte a second
+  holds its connection (and a file descriptor) for ever. Here the head must be complete within
+  ``head_timeout`` seconds of the connection's start or of a request's first byte; else the
+  server answers 408 and closes the connection. The body has its own deadline in the app
+  (``body_timeout_seconds``).
+* **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
+  ``text/plain`` "Invalid HTTP request received."; here the same status with the body every
+  other error of the service has: ``{"detail": ...}``.
+
+Without httptools (it is in the ``serve`` extra) uvicorn's default protocol runs, without
+these two; ``protocol_for`` says which.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+
+try:
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+except ImportError:  # httptools not installed: uvicorn's own choice (h11)
+    HttpToolsProtocol = None  # type: ignore[assignment,misc]
+
+STATUS = {400: b"400 Bad Request", 408: b"408 Request Timeout"}
+
+
+def problem_response(status: int, detail: str, default_headers=()) -> bytes:
+    """A whole HTTP/1.1 response with a JSON problem body that closes the connection."""
+    body = json.dumps({"detail": detail}).encode()
+    head = [b"HTTP/1.1 " + STATUS[status] + b"\r\n"]
+    head += [name + b": " + value + b"\r\n" for name, value in default_headers]
+    head += [b"content-type: application/json\r\n",
+             b"content-length: " + str(len(body)).encode() + b"\r\n",
+             b"connection: close\r\n\r\n"]  # fmt: skip
+    return b"".join(head) + body
+
+
+if HttpToolsProtocol is not None:
+
+    class GuardedHttpProtocol(HttpToolsProtocol):
+        """uvicorn's httptools protocol with a request-head deadline and JSON 400s."""
+
+        def __init__(self, *args, head_timeout: float = 10.0, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            self.head_timeout = head_timeout
+            self._head_timer = None
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            self._arm_head_deadline()
+
+        def connection_lost(self, exc) -> None:
+            self._disarm_head_deadline()
+            super().connection_lost(exc)
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            if self._head_timer is None:  # a keep-alive connection's next request
+                self._arm_head_deadline()
+
+        def on_headers_complete(self) -> None:
+            self._disarm_head_deadline()
+            super().on_headers_complete()
+
+        def send_400_response(self, msg: str) -> None:
+            self._disarm_head_deadline()
+            self.transport.write(problem_response(400, msg, self.server_state.default_headers))
+            self.transport.close()
+
+        def _arm_head_deadline(self) -> None:
+            self._head_timer = self.loop.call_later(self.head_timeout, self._head_too_slow)
+
+        def _disarm_head_deadline(self) -> None:
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+
+        def _head_too_slow(self) -> None:
+            self._head_timer = None
+            if self.transport.is_closing():
+                return
+            if self.cycle is not None and not self.cycle.response_complete:
+                self._arm_head_deadline()  # a pipelined head behind a response in progress
+                return
+            detail = f"the request head did not arrive within {self.head_timeout:g} s"
+            self.transport.write(problem_response(408, detail, self.server_state.default_headers))
+            self.transport.close()
+
+
+def protocol_for(head_timeout: float):
+    """What ``uvicorn.Config(http=...)`` gets: the guarded protocol bound to its deadline
+    (picklable, for uvicorn's worker processes), or ``"auto"`` without httptools."""
+    if HttpToolsProtocol is None:
+        return "auto"
+    return functools.partial(GuardedHttpProtocol, head_timeout=head_timeout)
