@@ -57,15 +57,25 @@ def test_uaq_serve_start_up_failures_are_one_line(args, message):
     assert r.stderr.strip().startswith(message) and len(r.stderr.strip().splitlines()) == 1
 
 
-def test_sigterm_drains_before_stopping(tmp_path):
-    proc, base = start(tmp_path, env={"UAQ_DRAIN_SECONDS": "2"})
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_sigterm_drains_before_stopping(tmp_path, workers):
+    """SIGTERM: every worker answers /readyz 503 for the drain while it keeps serving, each
+    answer closing its connection (clients leave before the server closes them), then the
+    server stops."""
+    import urllib.request
+
+    proc, base = start(tmp_path, "--workers", str(workers), env={"UAQ_DRAIN_SECONDS": "3"})
     try:
         proc.send_signal(signal.SIGTERM)
-        time.sleep(0.5)
-        assert request(base + "/readyz")[0] == 503  # not ready, still answering
-        assert request(base + "/v1/act", {"observation": ID})[0] == 200
+        time.sleep(1.0)
+        for _ in range(4 * workers):  # new connections: each worker answers some
+            assert request(base + "/readyz")[0] == 503  # not ready, still answering
+        body = json.dumps({"observation": ID}).encode()
+        req = urllib.request.Request(base + "/v1/act", data=body)
+        with urllib.request.urlopen(req, timeout=5) as r:
+            assert r.status == 200 and r.headers["connection"] == "close"
         # uvicorn re-raises the captured SIGTERM once it has shut down cleanly
-        assert proc.wait(timeout=20) in (0, -signal.SIGTERM)
+        assert proc.wait(timeout=30) in (0, -signal.SIGTERM)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -173,6 +173,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     app.body_timeout = settings.body_timeout_seconds
     app.api_key = api_key
     app.open_paths = frozenset(settings.open_paths)
+    app.draining = lambda: state.draining
     app.on_shed = lambda path: state.metrics.shed(path)
     app.on_request = lambda path, status, seconds: state.metrics.request(path, status, seconds)
     app.state.uaq = state

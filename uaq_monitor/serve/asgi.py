@@ -171,9 +171,15 @@ class ServiceApp(FastAPI):
                 return bearer_ok(value.decode("latin-1"), self.api_key)
         return False
 
+    #: True while the server drains before stopping (serve/run.py): every answer then
+    #: closes its connection, so that clients leave before the server closes them
+    draining: Callable[[], bool] = staticmethod(lambda: False)
+
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
             return await super().__call__(scope, receive, send)
+        if self.draining():
+            send = _closing(send)
         if scope["method"] != "POST":
             if not self.authorized(scope):
                 return await send_unauthorized(send, route_path(scope))
@@ -243,6 +249,19 @@ class ServiceApp(FastAPI):
             status, detail, headers = problem_of(exc)
             out = json.dumps({"detail": detail}).encode()
         await send_json(send, status, out, headers)
+
+
+def _closing(send):
+    """``send`` with ``Connection: close`` on the response (uvicorn then closes the
+    connection once the response is out)."""
+
+    async def closing(message) -> None:
+        if message["type"] == "http.response.start":
+            headers = [*message.get("headers", ()), (b"connection", b"close")]
+            message = {**message, "headers": headers}
+        await send(message)
+
+    return closing
 
 
 def _replay(body: bytes, receive):

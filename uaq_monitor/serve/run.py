@@ -1,9 +1,11 @@
 """Running the app under uvicorn, with a drain on SIGTERM.
 
-On SIGTERM a single-process server first reports not-ready (/readyz 503) for
-``drain_seconds`` while it keeps serving, so load balancers stop sending traffic, then lets
-uvicorn stop accepting and finish the in-flight requests. With several workers uvicorn's
-supervisor handles the signals (and the metrics use prometheus-client's multiprocess mode).
+On SIGTERM every worker first reports not-ready (/readyz 503) for ``drain_seconds`` while
+it keeps serving, with ``Connection: close`` on each answer so that clients leave their
+keep-alive connections before the server closes them, so load balancers stop sending
+traffic; then uvicorn stops accepting and finishes the in-flight requests. With several
+workers uvicorn's supervisor passes SIGTERM on to each worker, which drains the same way
+(``_DrainingProcess``); the metrics use prometheus-client's multiprocess mode.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import threading
 
 import uvicorn
 import uvicorn.config
+from uvicorn.supervisors.multiprocess import Multiprocess, Process
 
 from uaq_monitor.serve.protocol import protocol_for
 from uaq_monitor.serve.settings import Settings
@@ -24,27 +27,62 @@ from uaq_monitor.serve.settings import Settings
 APP_FACTORY = "uaq_monitor.serve.run:app_from_env"
 
 
+#: the app this process serves (a worker's, built by its factory), for the drain
+_APP = None
+
+
 def app_from_env():
     """Factory for uvicorn workers: settings from the environment ``run_server`` set."""
+    global _APP
     from uaq_monitor.serve.app import create_app
 
-    return create_app(Settings(**json.loads(os.environ["UAQ_SETTINGS_JSON"])))
+    _APP = create_app(Settings(**json.loads(os.environ["UAQ_SETTINGS_JSON"])))
+    return _APP
 
 
 class _DrainingServer(uvicorn.Server):
-    def __init__(self, config: uvicorn.Config, app, drain_seconds: float) -> None:
+    """uvicorn's server whose first SIGTERM starts the drain: the app reports not-ready and
+    closes connections after each answer for ``drain_seconds``, then uvicorn shuts down."""
+
+    def __init__(self, config: uvicorn.Config, drain_seconds: float) -> None:
         super().__init__(config)
-        self._app = app
         self._drain = drain_seconds
         self._draining = False
 
     def handle_exit(self, sig, frame) -> None:
-        if sig == signal.SIGTERM and not self._draining and self._drain > 0:
+        if sig == signal.SIGTERM and not self._draining and self._drain > 0 and _APP:
             self._draining = True
-            self._app.state.uaq.draining = True
+            _APP.state.uaq.draining = True
             threading.Timer(self._drain, super().handle_exit, (sig, frame)).start()
             return
         super().handle_exit(sig, frame)
+
+
+class _DrainingProcess(Process):
+    """A uvicorn worker process that serves with :class:`_DrainingServer`."""
+
+    drain_seconds = 0.0
+
+    @property
+    def server(self) -> uvicorn.Server:
+        if self._server is None:
+            self._server = _DrainingServer(self.config, self.drain_seconds)
+        return self._server
+
+
+class _DrainingWorkers(Multiprocess):
+    """uvicorn's supervisor with draining workers (it sends each one SIGTERM on its own)."""
+
+    def __init__(self, config: uvicorn.Config, sockets, drain_seconds: float) -> None:
+        super().__init__(config, sockets)
+        self.drain_seconds = drain_seconds
+
+    def init_processes(self) -> None:
+        for _ in range(self.processes_num):
+            process = _DrainingProcess(self.config, self.sockets)
+            process.drain_seconds = self.drain_seconds
+            process.start()
+            self.processes.append(process)
 
 
 def graceful_timeout(settings: Settings) -> int:
@@ -106,11 +144,12 @@ def run_server(settings: Settings, announce=None) -> None:
         os.environ["UAQ_SETTINGS_JSON"] = settings.model_dump_json()
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="uaq-prom-")
-        uvicorn.run(APP_FACTORY, factory=True, workers=settings.workers, **common)
+        config = uvicorn.Config(APP_FACTORY, factory=True, workers=settings.workers, **common)
+        _DrainingWorkers(config, [config.bind_socket()], settings.drain_seconds).run()
         return
+    global _APP
     from uaq_monitor.serve.app import create_app
 
-    app = create_app(settings)
-    say(startup_line(app.state.uaq.guard, settings))
-    server = _DrainingServer(uvicorn.Config(app, **common), app, settings.drain_seconds)
-    server.run()
+    _APP = create_app(settings)
+    say(startup_line(_APP.state.uaq.guard, settings))
+    _DrainingServer(uvicorn.Config(_APP, **common), settings.drain_seconds).run()
