@@ -233,9 +233,9 @@ def import_sb3(
     ] = None,
     seed: Annotated[int, typer.Option(help="first seed of the parity episodes")] = 0,
 ) -> None:
-    """Import a Stable-Baselines3 DQN, QR-DQN, A2C or PPO zip (MlpPolicy) without unpickling
-    it, check parity with SB3's own policy, and write an ONNX model that `uaq calibrate` and
-    `Guard.load` take.
+    """Import a Stable-Baselines3 DQN, QR-DQN, A2C or PPO zip (MlpPolicy or CnnPolicy) without
+    unpickling it, check parity with SB3's own policy, and write an ONNX model that
+    `uaq calibrate` and `Guard.load` take.
 
     Example: `uaq import sb3 dqn-cartpole.zip -o model.onnx --env CartPole-v1`
     """

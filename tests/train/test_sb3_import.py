@@ -212,7 +212,7 @@ DICT_SPACE = "<class 'gymnasium.spaces.dict.Dict'>"
     [
         (lambda d: d["observation_space"].update({":type:": DICT_SPACE}), "dict observations"),
         (lambda d: d["policy_class"].update({"__init__": "<function CnnPolicy.__init__ at 0x0>"}),
-         "Atari pipeline"),
+         "NatureCNN takes channel-first uint8 frames"),
         (lambda d: d.update(policy_kwargs={
             "features_extractor_class": "<class 'my_project.Extractor'>"}),
          "features extractor"),

@@ -16,13 +16,17 @@ written by ``torch.save``). This module reads
 and never unpickles anything else: a zip whose policy is a custom class is refused by name.
 The layer sizes come from the weights themselves, so ``net_arch`` is a cross-check.
 
-Supported: ``DQN`` and sb3-contrib ``QRDQN`` with ``MlpPolicy`` (exported like ``uaq export``:
-``q_values``, ``energy``, ``action``), and ``A2C`` / ``PPO`` with ``MlpPolicy`` and a discrete
-action space (exported with ``logits``, ``action``, ``value`` = V(s) and ``neg_entropy`` =
--H(pi(.|s)), the paper's baselines; ``value`` is the default score). Not supported: image
-policies (``CnnPolicy``: the import of SB3's CNN is not written yet), dict observations
-(``MultiInputPolicy``), custom feature extractors, recurrent policies, continuous actions, and
-``VecNormalize`` statistics (they live outside the zip; the graph takes raw observations).
+Supported: ``DQN`` and sb3-contrib ``QRDQN`` with ``MlpPolicy`` or ``CnnPolicy`` (exported
+like ``uaq export``: ``q_values``, ``energy``, ``action``), and ``A2C`` / ``PPO`` with
+``MlpPolicy`` or ``CnnPolicy`` and a discrete action space (exported with ``logits``,
+``action``, ``value`` = V(s) and ``neg_entropy`` = -H(pi(.|s)), the paper's baselines;
+``value`` is the default score). ``CnnPolicy`` is SB3's NatureCNN on channel-first uint8 frame
+stacks (what SB3's ``VecTransposeImage`` feeds it, and what our Atari pipeline makes: ``[4,
+84, 84]``); the graph takes the frames as numbers 0..255 and divides by 255 inside, as SB3's
+``normalize_images`` does. Not supported: dict observations (``MultiInputPolicy``), custom
+feature extractors, actor-critic CNNs without a shared extractor, recurrent policies,
+continuous actions, and ``VecNormalize`` statistics (they live outside the zip; the graph takes
+raw observations).
 """
 
 from __future__ import annotations
@@ -57,7 +61,15 @@ POLICIES: dict[tuple[str, str], str] = {
     ("stable_baselines3.dqn.policies", "DQNPolicy"): "dqn",
     ("sb3_contrib.qrdqn.policies", "QRDQNPolicy"): "qrdqn",
     ("stable_baselines3.common.policies", "ActorCriticPolicy"): ACTOR_CRITIC,
+    ("stable_baselines3.dqn.policies", "CnnPolicy"): "dqn",
+    ("sb3_contrib.qrdqn.policies", "CnnPolicy"): "qrdqn",
+    ("stable_baselines3.common.policies", "ActorCriticCnnPolicy"): ACTOR_CRITIC,
 }
+#: The policies above that see images through SB3's NatureCNN.
+CNN_POLICIES = {"CnnPolicy", "ActorCriticCnnPolicy"}
+#: NatureCNN's convolutions (kernel, stride), fixed in SB3; the kernels are checked against
+#: the weights, the strides are not stored.
+NATURE_CNN = ((8, 4), (4, 2), (3, 1))
 #: Activation classes SB3 records as ``<class 'torch.nn.modules.activation.NAME'>``.
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     name: getattr(nn, name)
@@ -71,6 +83,7 @@ HARMLESS_KWARGS = {
     "ortho_init", "share_features_extractor", "n_quantiles",
 }  # fmt: skip
 FLATTEN_EXTRACTOR = "<class 'stable_baselines3.common.torch_layers.FlattenExtractor'>"
+NATURE_EXTRACTOR = "<class 'stable_baselines3.common.torch_layers.NatureCNN'>"
 #: Where each kind keeps its online network in the state dict.
 PREFIX = {"dqn": "q_net.q_net.", "qrdqn": "quantile_net.quantile_net."}
 #: The zip's hyperparameters a finetune run takes over (SB3 name -> TrainConfig field).
@@ -103,6 +116,8 @@ class Sb3Agent:
     data: dict[str, Any] = field(repr=False)
     n_quantiles: int = 1
     sb3_version: str = ""
+    image: bool = False  #: a CnnPolicy: NatureCNN on uint8 frames
+    normalize_images: bool = True  #: SB3 divides the frames by 255 before the CNN
 
     @property
     def n_actions(self) -> int:
@@ -146,7 +161,7 @@ def _floats(text: Any, shape: tuple[int, ...]) -> np.ndarray | None:
     return flat.reshape(shape) if flat.size == int(np.prod(shape)) else None
 
 
-def _spaces(data: dict, path: Path, env_id: str | None):
+def _spaces(data: dict, path: Path, env_id: str | None, image: bool = False):
     gym = require("gymnasium", "train")
     obs, act = data.get("observation_space"), data.get("action_space")
     obs_type, act_type = str(_readable(obs, ":type:")), str(_readable(act, ":type:"))
@@ -157,11 +172,15 @@ def _spaces(data: dict, path: Path, env_id: str | None):
         raise ArtifactError(f"{path}: action space {act_type} is not supported; need Discrete")
     shape = tuple(int(d) for d in obs.get("_shape") or ())
     dtype = np.dtype(str(obs.get("dtype", "float32")))
-    if dtype == np.uint8 or len(shape) == 3:
+    if image and (dtype != np.uint8 or len(shape) != 3):
         raise ArtifactError(
-            f"{path}: image observations {list(shape)} {dtype} are not supported yet "
-            "(importing SB3's CnnPolicy is not written yet; train with `uaq train` on the "
-            "Atari pipeline instead)"
+            f"{path}: a CnnPolicy on {list(shape)} {dtype} observations; NatureCNN takes "
+            "channel-first uint8 frames [C, H, W]"
+        )
+    if not image and (dtype == np.uint8 or len(shape) == 3):
+        raise ArtifactError(
+            f"{path}: image observations {list(shape)} {dtype} with an MLP policy are not "
+            "supported (a CnnPolicy is)"
         )
     n, start = int(str(act.get("n"))), int(str(act.get("start", "0")))
     if start != 0:
@@ -175,10 +194,16 @@ def _spaces(data: dict, path: Path, env_id: str | None):
         finally:
             env.close()
         if not isinstance(o_space, gym.spaces.Box) or tuple(o_space.shape) != shape:
-            raise ArtifactError(f"{env_id} observes {o_space}; the agent was trained on {shape}")
+            hint = (" (SB3 feeds its CNN channel-first frames: VecFrameStack(n_stack=4) of "
+                    "AtariWrapper gives [4, 84, 84])" if image else "")  # fmt: skip
+            raise ArtifactError(
+                f"{env_id} observes {o_space}; the agent was trained on {shape}{hint}"
+            )
         if not isinstance(a_space, gym.spaces.Discrete) or int(a_space.n) != n:
             raise ArtifactError(f"{env_id} acts in {a_space}; the agent has {n} actions")
         return o_space, gym.spaces.Discrete(n)
+    if image:  # uint8 frames: the bounds are the dtype's
+        return gym.spaces.Box(0, 255, shape, np.uint8), gym.spaces.Discrete(n)
     low, high = _floats(obs.get("low"), shape), _floats(obs.get("high"), shape)
     if low is None or high is None:
         raise ArtifactError(
@@ -216,10 +241,7 @@ def read_sb3_zip(path: str | Path, env_id: str | None = None) -> Sb3Agent:
     kind = POLICIES.get((module, cls))
     if kind is None:
         hint = (
-            "importing image policies (CnnPolicy) is not written yet; train with `uaq train` "
-            "on the Atari pipeline instead"
-            if "Cnn" in cls
-            else "dict observations are not supported"
+            "dict observations are not supported"
             if "MultiInput" in cls
             else "custom policy classes are not unpickled"
         )
@@ -228,11 +250,22 @@ def read_sb3_zip(path: str | Path, env_id: str | None = None) -> Sb3Agent:
 
     kwargs = data.get("policy_kwargs") or {}
     kwargs = {k: v for k, v in kwargs.items() if k not in (":type:", ":serialized:")}
-    extractor = kwargs.pop("features_extractor_class", FLATTEN_EXTRACTOR)
-    if extractor != FLATTEN_EXTRACTOR:
+    image = cls in CNN_POLICIES
+    expected = NATURE_EXTRACTOR if image else FLATTEN_EXTRACTOR
+    extractor = kwargs.pop("features_extractor_class", expected)
+    if extractor != expected:
         raise ArtifactError(f"{p}: features extractor {extractor} cannot be rebuilt")
-    if kwargs.pop("features_extractor_kwargs", None):
-        raise ArtifactError(f"{p}: features_extractor_kwargs cannot be rebuilt")
+    extractor_kwargs = kwargs.pop("features_extractor_kwargs", None) or {}
+    if isinstance(extractor_kwargs, dict):
+        extractor_kwargs = {k: v for k, v in extractor_kwargs.items() if k != ":type:"}
+    # NatureCNN's features_dim is read off the weights; nothing else can be rebuilt
+    if not isinstance(extractor_kwargs, dict) or set(extractor_kwargs) - (
+        {"features_dim"} if image else set()
+    ):
+        raise ArtifactError(f"{p}: features_extractor_kwargs {extractor_kwargs} cannot be rebuilt")
+    normalize_images = kwargs.get("normalize_images", True)
+    if not isinstance(normalize_images, bool):
+        raise ArtifactError(f"{p}: normalize_images {normalize_images!r} is not readable")
     unknown = sorted(set(kwargs) - HARMLESS_KWARGS)
     if unknown:
         raise ArtifactError(f"{p}: policy_kwargs {unknown} are not supported")
@@ -248,7 +281,7 @@ def read_sb3_zip(path: str | Path, env_id: str | None = None) -> Sb3Agent:
             )
         activation = m.group(1)
 
-    obs_space, act_space = _spaces(data, p, env_id)
+    obs_space, act_space = _spaces(data, p, env_id, image=image)
     try:
         state = torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True)
     except Exception as exc:  # the safe unpickler raises UnpicklingError or RuntimeError
@@ -271,6 +304,8 @@ def read_sb3_zip(path: str | Path, env_id: str | None = None) -> Sb3Agent:
         data=data,
         n_quantiles=n_q,
         sb3_version=version,
+        image=image,
+        normalize_images=normalize_images,
     )
 
 
@@ -311,20 +346,51 @@ def _load(module: nn.Module, state: dict[str, torch.Tensor], prefix: str, path: 
         raise ArtifactError(f"{path}: weights under {prefix!r} do not fit: {exc}") from exc
 
 
+class Sb3NatureCNN(nn.Module):
+    """SB3's ``NatureCNN`` (``cnn``: three convolutions with ReLU, flattened; ``linear``: one
+    Linear and ReLU), sized from the weights, with SB3's image scaling in front: uint8 frames
+    as numbers 0..255 -> / 255 (``normalize_images``)."""
+
+    def __init__(self, state: dict[str, torch.Tensor], prefix: str, normalize: bool,
+                 path: Path) -> None:  # fmt: skip
+        super().__init__()
+        layers: list[nn.Module] = []
+        for i, (kernel, stride) in zip((0, 2, 4), NATURE_CNN, strict=True):
+            w = state.get(f"{prefix}cnn.{i}.weight")
+            if w is None or w.dim() != 4 or tuple(w.shape[2:]) != (kernel, kernel):
+                got = None if w is None else tuple(w.shape)
+                raise ArtifactError(f"{path}: {prefix}cnn.{i} is not NatureCNN's {kernel}x"
+                                    f"{kernel} convolution (weights {got})")  # fmt: skip
+            layers += [nn.Conv2d(w.shape[1], w.shape[0], kernel, stride), nn.ReLU()]
+        self.cnn = nn.Sequential(*layers, nn.Flatten())
+        w = state.get(f"{prefix}linear.0.weight")
+        if w is None or w.dim() != 2:
+            raise ArtifactError(f"{path}: {prefix}linear.0 is not NatureCNN's Linear layer")
+        self.linear = nn.Sequential(nn.Linear(w.shape[1], w.shape[0]), nn.ReLU())
+        self.scale = 1.0 / 255.0 if normalize else 1.0
+        _load(self, state, prefix, path)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.linear(self.cnn(obs.float() * self.scale))
+
+
 class Sb3QNetwork(nn.Module):
-    """SB3's ``QNetwork`` / sb3-contrib's ``QuantileNetwork`` on vector observations.
+    """SB3's ``QNetwork`` / sb3-contrib's ``QuantileNetwork``: the features extractor
+    (flatten, or :class:`Sb3NatureCNN`), then the MLP head.
 
     obs [B, *shape] -> Q-values [B, A], or quantiles [B, N, A] for QR-DQN (the layout of
     sb3-contrib's ``view(-1, n_quantiles, n_actions)``).
     """
 
-    def __init__(self, net: nn.Sequential, n_actions: int, n_quantiles: int = 1) -> None:
+    def __init__(self, net: nn.Sequential, n_actions: int, n_quantiles: int = 1,
+                 features: nn.Module | None = None) -> None:  # fmt: skip
         super().__init__()
+        self.features = features if features is not None else nn.Flatten()
         self.net = net
         self.n_actions, self.n_quantiles = int(n_actions), int(n_quantiles)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        out = self.net(obs.float().flatten(1))
+        out = self.net(self.features(obs.float()))
         return out if self.n_quantiles == 1 else out.view(-1, self.n_quantiles, self.n_actions)
 
 
@@ -338,8 +404,10 @@ class Sb3ActorCriticGraph(nn.Module):
 
     names = ["logits", "action", "value", "neg_entropy"]
 
-    def __init__(self, pi: nn.Sequential, vf: nn.Sequential, action_net, value_net, act: str):
+    def __init__(self, pi: nn.Sequential, vf: nn.Sequential, action_net, value_net, act: str,
+                 features: nn.Module | None = None):  # fmt: skip
         super().__init__()
+        self.features = features if features is not None else nn.Flatten()
         self.pi, self.vf = pi, vf
         self.action_net, self.value_net = action_net, value_net
         self.act = ACTIVATIONS[act]()
@@ -350,7 +418,7 @@ class Sb3ActorCriticGraph(nn.Module):
         return x
 
     def forward(self, obs: torch.Tensor):
-        x = obs.float().flatten(1)
+        x = self.features(obs.float())
         logits = self.action_net(self._latent(self.pi, x))
         value = self.value_net(self._latent(self.vf, x)).squeeze(-1)
         logp = torch.log_softmax(logits, dim=1)
@@ -375,13 +443,17 @@ def build_network(agent: Sb3Agent) -> nn.Module:
         pi = _linears(s, "mlp_extractor.policy_net.", p)
         vf = _linears(s, "mlp_extractor.value_net.", p)
         a_w, v_w = s["action_net.weight"], s["value_net.weight"]
+        features = _shared_cnn(agent) if agent.image else None
         graph = Sb3ActorCriticGraph(
             pi, vf, nn.Linear(a_w.shape[1], a_w.shape[0]), nn.Linear(v_w.shape[1], 1),
-            agent.activation,
+            agent.activation, features,
         )  # fmt: skip
+        extractors = ("features_extractor.", "pi_features_extractor.", "vf_features_extractor.")
         used = ("mlp_extractor.", "action_net.", "value_net.")
-        _check_used(s, used, p)
+        _check_used(s, used + (extractors if agent.image else ()), p)
         sub = {_ac_key(k): v for k, v in s.items() if k.startswith(used)}
+        if features is not None:
+            sub |= {f"features.{k}": v for k, v in features.state_dict().items()}
         try:
             graph.load_state_dict(sub, strict=True)
         except RuntimeError as exc:
@@ -390,7 +462,15 @@ def build_network(agent: Sb3Agent) -> nn.Module:
             raise ArtifactError(f"{p}: action_net has {graph.action_net.out_features} outputs")
         return graph.eval()
     prefix = PREFIX[agent.kind]
-    _check_used(s, (prefix, prefix.replace("net.", "net_target.", 1)), p)
+    online = prefix.rsplit(".", 2)[0] + "."  # q_net. / quantile_net.
+    target = online.replace("net.", "net_target.", 1)
+    if agent.image:
+        _check_used(s, (prefix, online + "features_extractor.", target), p)
+        features = Sb3NatureCNN(s, online + "features_extractor.", agent.normalize_images, p)
+        n_in = features.linear[0].out_features
+    else:
+        _check_used(s, (prefix, target), p)
+        features, n_in = None, int(np.prod(agent.observation_space.shape))
     net = _mlp(s, prefix, agent.activation, p)
     _load(net, s, prefix, p)
     want = agent.n_actions * agent.n_quantiles
@@ -399,9 +479,25 @@ def build_network(agent: Sb3Agent) -> nn.Module:
             f"{p}: the last layer has {net[-1].out_features} outputs, expected {want} "
             f"({agent.n_actions} actions x {agent.n_quantiles} quantiles)"
         )
-    if net[0].in_features != int(np.prod(agent.observation_space.shape)):
-        raise ArtifactError(f"{p}: the first layer takes {net[0].in_features} inputs")
-    return Sb3QNetwork(net, agent.n_actions, agent.n_quantiles).eval()
+    if net[0].in_features != n_in:
+        raise ArtifactError(f"{p}: the first layer takes {net[0].in_features} inputs, not {n_in}")
+    return Sb3QNetwork(net, agent.n_actions, agent.n_quantiles, features).eval()
+
+
+def _shared_cnn(agent: Sb3Agent) -> Sb3NatureCNN:
+    """An actor-critic CnnPolicy's one NatureCNN (``share_features_extractor``, SB3's
+    default, which also saves it as ``pi_`` / ``vf_features_extractor``: checked equal)."""
+    s, p = agent.state_dict, agent.path
+    if "features_extractor.cnn.0.weight" not in s:
+        raise ArtifactError(f"{p}: an actor-critic CNN without a shared features extractor "
+                            "(share_features_extractor=False) is not supported")  # fmt: skip
+    for copy in ("pi_features_extractor.", "vf_features_extractor."):
+        for k, v in s.items():
+            if k.startswith(copy) and not torch.equal(v, s["features_extractor." + k[len(copy) :]]):
+                raise ArtifactError(f"{p}: {copy[:-1]} differs from features_extractor: "
+                                    "separate extractors (share_features_extractor=False) are not "
+                                    "supported")  # fmt: skip
+    return Sb3NatureCNN(s, "features_extractor.", agent.normalize_images, p)
 
 
 def _ac_key(k: str) -> str:
@@ -423,10 +519,17 @@ def _check_used(state: dict, prefixes: tuple[str, ...], path: Path) -> None:
 
 
 def _sample_space(space, n: int, seed: int) -> np.ndarray:
-    """States for the parity check when no env is named: N(0, 1) clipped to the bounds."""
+    """States for the parity check when no env is named: N(0, 1) clipped to the bounds
+    (uint8 frames: uniform 0..255)."""
     rng = np.random.default_rng(seed)
+    if space.dtype == np.uint8:
+        return rng.integers(0, 256, (n, *space.shape)).astype(np.float32)
     x = rng.normal(0.0, 1.0, (n, *space.shape))
     return np.clip(x, space.low, space.high).astype(np.float32)
+
+
+#: Parity states of an image agent (frame stacks are large: 500 of Atari's are 56 MB)
+IMAGE_PARITY_STATES = 500
 
 
 def _graph_and_names(agent: Sb3Agent, net: nn.Module) -> tuple[nn.Module, list[str]]:
@@ -463,9 +566,13 @@ def import_sb3(
             with torch.no_grad():
                 return graph(torch.as_tensor(obs, dtype=torch.float32))[names.index("action")]
 
-        states = rollout(lambda o: act(o).numpy(), env_id, episodes, seed).states
+        n_ep = 1 if agent.image else episodes
+        states = rollout(lambda o: act(o).numpy(), env_id, n_ep, seed).states
+        if agent.image:
+            states = states[:IMAGE_PARITY_STATES]
     else:
-        states = _sample_space(agent.observation_space, 1000, seed)
+        n = IMAGE_PARITY_STATES if agent.image else 1000
+        states = _sample_space(agent.observation_space, n, seed)
     parity = sb3_parity(agent, graph, states) if check_sb3 else None
     actor_critic = agent.kind == ACTOR_CRITIC
     metadata = {
@@ -491,6 +598,7 @@ def import_sb3(
             "sha256": agent.sha256,
             "sb3_version": agent.sb3_version,
             "activation": agent.activation,
+            "features_extractor": "NatureCNN" if agent.image else "Flatten",
             "sb3_parity": parity,
         },
     }
@@ -499,7 +607,8 @@ def import_sb3(
             "baseline scores of the paper (Table 1: V(s); Appendix G: policy entropy), not "
             "energy-regularised; higher = in-distribution for both"
         )
-    write_onnx(graph, names, metadata, out, id_states=states, tolerance=tolerance, seed=seed)
+    write_onnx(graph, names, metadata, out, id_states=states, tolerance=tolerance, seed=seed,
+               image=agent.image)  # fmt: skip
     return metadata
 
 
@@ -514,8 +623,8 @@ def sb3_parity(agent: Sb3Agent, graph: nn.Module, states: np.ndarray) -> dict[st
     (relative to max(1, |value|)). None where stable-baselines3 is not installed.
     """
     try:
-        from stable_baselines3.common.policies import ActorCriticPolicy
-        from stable_baselines3.dqn.policies import DQNPolicy
+        from stable_baselines3.common.policies import ActorCriticCnnPolicy, ActorCriticPolicy
+        from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy
     except ImportError:
         return None
     act_cls = ACTIVATIONS[agent.activation]
@@ -525,13 +634,19 @@ def sb3_parity(agent: Sb3Agent, graph: nn.Module, states: np.ndarray) -> dict[st
         lr_schedule=lambda _: 0.0,
         activation_fn=act_cls,
     )
+    if agent.image:  # NatureCNN of the weights' width, the zip's image scaling
+        dim = graph.features.linear[0].out_features if agent.kind == ACTOR_CRITIC else (
+            graph.q_net.features.linear[0].out_features)  # fmt: skip
+        common |= dict(features_extractor_kwargs={"features_dim": dim},
+                       normalize_images=agent.normalize_images)  # fmt: skip
     x = torch.as_tensor(np.asarray(states, dtype=np.float32))
     with torch.no_grad():
         ours = graph(x)
     if agent.kind == ACTOR_CRITIC:
         pi = [m.out_features for m in graph.pi]
         vf = [m.out_features for m in graph.vf]
-        policy = ActorCriticPolicy(net_arch={"pi": pi, "vf": vf}, **common)
+        policy_cls = ActorCriticCnnPolicy if agent.image else ActorCriticPolicy
+        policy = policy_cls(net_arch={"pi": pi, "vf": vf}, **common)
         policy.load_state_dict(agent.state_dict, strict=True)
         policy.set_training_mode(False)
         with torch.no_grad():
@@ -550,12 +665,14 @@ def sb3_parity(agent: Sb3Agent, graph: nn.Module, states: np.ndarray) -> dict[st
     else:
         hidden = [m.out_features for m in graph.q_net.net if isinstance(m, nn.Linear)][:-1]
         if agent.kind == "qrdqn":
+            from sb3_contrib.qrdqn.policies import CnnPolicy as QRCnnPolicy
             from sb3_contrib.qrdqn.policies import QRDQNPolicy
 
-            policy = QRDQNPolicy(net_arch=hidden, n_quantiles=agent.n_quantiles, **common)
+            policy_cls = QRCnnPolicy if agent.image else QRDQNPolicy
+            policy = policy_cls(net_arch=hidden, n_quantiles=agent.n_quantiles, **common)
             net_q = lambda t: policy.quantile_net(t).mean(dim=1)  # noqa: E731
         else:
-            policy = DQNPolicy(net_arch=hidden, **common)
+            policy = (CnnPolicy if agent.image else DQNPolicy)(net_arch=hidden, **common)
             net_q = policy.q_net
         policy.load_state_dict(agent.state_dict, strict=True)
         policy.set_training_mode(False)
@@ -593,6 +710,11 @@ def to_q_network_state(agent: Sb3Agent) -> tuple[dict[str, torch.Tensor], tuple[
         raise ArtifactError(
             f"{agent.path}: only DQN / QR-DQN agents can be finetuned with eq. 7, "
             f"not {agent.algorithm}"
+        )
+    if agent.image:
+        raise ArtifactError(
+            f"{agent.path}: finetuning a CnnPolicy agent with eq. 7 is not written yet; "
+            "`uaq import sb3` guards it as it is, or train with `uaq train` on the Atari pipeline"
         )
     if agent.activation != "ReLU":
         raise ArtifactError(
