@@ -1,0 +1,163 @@
+"""In-game shifts of an Atari agent's own game: per-state energy and the energy CUSUM alarm.
+
+    python benchmarks/atari_shifts.py --agent pong-energy-dqn --game PongNoFrameskip-v4
+    python benchmarks/atari_shifts.py --agent runs/pong/model.onnx --episodes 20
+
+The agent (an ONNX artifact or a bundled name) plays --game greedily. It is calibrated as
+`uaq calibrate --env` does, on nominal games with seeds from 0: the threshold on --cal-games
+games, the energy CUSUM alarm (on frames the alarm watches the energy alone: the dynamics
+model is for vector observations) on --alarm-games games for --rate false alarms per 1,000
+steps. Then, on seeds the calibration never saw: --nominal nominal games (false alarms per
+1,000 steps, the return), and --episodes games of each shift of
+`uaq_monitor.envs.atari_shifts` (every other ALE mode and difficulty of the game and sticky
+actions 0.25 for the whole game; the frame faults from a step drawn uniformly in
+[--onset, 2 --onset)): the return under the shift (and whether it is more than 10% of the
+game's score range below nominal: the shifts the target is about), the alarm's detected
+games, early alarms and median delay, and the per-step energy AUROC (the shifted steps
+against the nominal games' steps for whole-game shifts, against the same games' steps
+before the onset for frame faults). Nothing intervenes (shadow mode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from report import emit
+
+CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
+#: Each game's score range (the most a game can score minus the least) for the 10% rule.
+SCORE_RANGE = {"Pong": 42.0}
+
+
+def energies(ep) -> np.ndarray:
+    return np.array([r.energy for r in ep.records], dtype=float)
+
+
+def auroc(nominal: list[np.ndarray], shifted: list[np.ndarray]) -> float:
+    """One-sided: low energy = shifted."""
+    from sklearn.metrics import roc_auc_score
+
+    neg, pos = np.concatenate(nominal), np.concatenate(shifted)
+    neg, pos = neg[np.isfinite(neg)], pos[np.isfinite(pos)]
+    if not len(neg) or not len(pos):
+        return float("nan")
+    y = np.r_[np.zeros(len(neg)), np.ones(len(pos))]
+    return float(roc_auc_score(y, -np.r_[neg, pos]))
+
+
+def main() -> None:
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.envs import make_env
+    from uaq_monitor.envs.atari_shifts import atari_scenarios, make_atari_shifted, whole_game
+    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.evaluation import calibrate as lib
+    from uaq_monitor.evaluation.shift_eval import alarm_outcome, false_alarms_per_1000
+    from uaq_monitor.runtime.guard import Guard
+    from uaq_monitor.runtime.stream import GuardStream
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agent", default="pong-energy-dqn", help="ONNX file or bundled name")
+    ap.add_argument("--game", default="PongNoFrameskip-v4")
+    ap.add_argument("--episodes", type=int, default=10, help="games per shift")
+    ap.add_argument("--nominal", type=int, default=20)
+    ap.add_argument("--cal-games", type=int, default=10)
+    ap.add_argument("--alarm-games", type=int, default=40)
+    ap.add_argument("--onset", type=int, default=100)
+    ap.add_argument("--rate", type=float, default=0.1)
+    ap.add_argument("--only", nargs="*", default=None, help="a subset of the shifts")
+    ap.add_argument("--out", default=None, help="default docs/results/atari-shifts-<game>.md")
+    args = ap.parse_args()
+    t_start = time.perf_counter()
+    game = args.game.split("/")[-1].split("NoFrameskip")[0].split("-")[0]
+
+    art = load_artifact(args.agent)
+    states, source = lib.rollout_states(art, args.game, args.cal_games, CAL_SEED)
+    cal = lib.calibrate_model(art, states, source=source, seed=CAL_SEED)
+    cal.alarm, notes = lib.calibrate_alarm(
+        art, args.game, episodes=args.alarm_games, seed=CAL_SEED + args.cal_games,
+        rate_per_1000=args.rate, out="/tmp/uaq-atari-shifts-cal.json", calibration=cal,
+        check_episodes=0,
+    )  # fmt: skip
+    guard = Guard(art, cal.threshold, calibration=cal, on_ood="abstain")
+    stream = GuardStream(guard, on_ood="report", on_alarm="report")
+    settings = cal.alarm["settings"]
+
+    def play(env, seed):
+        ep = guarded_episode(stream, env, seed)
+        ep.observations.clear()  # frame stacks are large; the records are what is read
+        return ep
+
+    env = make_env(args.game)
+    nominal = [play(env, NOMINAL_SEED + i) for i in range(args.nominal)]
+    env.close()
+    nominal_return = float(np.mean([ep.ret for ep in nominal]))
+    nominal_e = [energies(ep) for ep in nominal]
+    fa = false_alarms_per_1000(settings, nominal)
+    span = SCORE_RANGE.get(game, max(abs(nominal_return), 1.0))
+    rng = np.random.default_rng(TEST_SEED)
+    rows = []
+    for name in args.only or atari_scenarios(args.game):
+        eps, onsets = [], []
+        for i in range(args.episodes):
+            t0 = 0 if whole_game(name) else int(rng.integers(args.onset, 2 * args.onset))
+            env = make_atari_shifted(args.game, name, t0, seed=TEST_SEED + i)
+            ep = play(env, TEST_SEED + i)
+            env.close()
+            if ep.length - t0 < 5:  # the game ended before the fault showed
+                continue
+            eps.append(ep)
+            onsets.append(t0)
+        if not eps:
+            rows.append({"scenario": name, "n": 0})
+            continue
+        ret = float(np.mean([ep.ret for ep in eps]))
+        if whole_game(name):
+            au = auroc(nominal_e, [energies(ep) for ep in eps])
+        else:
+            au = auroc([energies(ep)[:t] for ep, t in zip(eps, onsets, strict=True)],
+                       [energies(ep)[t:] for ep, t in zip(eps, onsets, strict=True)])  # fmt: skip
+        rows.append({"scenario": name, "n": len(eps), "return": ret,
+                     "drop": (nominal_return - ret) / span,
+                     "alarm": alarm_outcome(settings, eps, onsets), "auroc": au})  # fmt: skip
+    wall = time.perf_counter() - t_start
+    only = f" --only {' '.join(args.only)}" if args.only else ""
+    lines = [
+        f"# In-game shifts of {args.game}: the agent `{args.agent}`",
+        "",
+        f"Produced by `python benchmarks/atari_shifts.py --agent {args.agent} --game "
+        f"{args.game} --episodes {args.episodes} --nominal {args.nominal} --cal-games "
+        f"{args.cal_games} --alarm-games {args.alarm_games} --onset {args.onset} --rate "
+        f"{args.rate}{only}` ({wall / 60:.1f} min). Threshold {cal.threshold:.4f} on "
+        f"{args.cal_games} games (seeds {CAL_SEED}..); energy CUSUM alarm calibrated for "
+        f"{args.rate} false alarms per 1,000 steps on {cal.alarm['episodes']} nominal games "
+        f"(seeds {cal.alarm['seeds'][0]}..). Nominal: {args.nominal} fresh games (seeds "
+        f"{NOMINAL_SEED}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
+        f"steps**. Shifted: {args.episodes} games each (seeds {TEST_SEED}..); game settings "
+        f"from the reset (delay counted from step 0), frame faults from a step uniform in "
+        f"[{args.onset}, {2 * args.onset}). Harm: a return more than 10% of the game's score "
+        f"range ({span:g}) below nominal. Energy AUROC one-sided (low = shifted).",
+        "",
+        "| shift | games | return (drop) | detected | early | median delay | energy AUROC |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if not r["n"]:
+            lines.append(f"| {r['scenario']} | 0 (every game ended before the onset) | | | | | |")
+            continue
+        a = r["alarm"]
+        d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
+        harm = " **harm**" if r["drop"] > 0.10 else ""
+        lines.append(f"| {r['scenario']} | {r['n']} | {r['return']:.1f} ({r['drop']:+.0%}"
+                     f"{harm}) | {a['detected']}/{a['n']} | {a['early']} | {d} | "
+                     f"{r['auroc']:.3f} |")  # fmt: skip
+    notes = sorted({n for n in notes if n.startswith(("warning", "note"))})
+    if notes:
+        lines += ["", "Calibration notes:", "", *[f"- {n}" for n in notes]]
+    out = args.out or f"docs/results/atari-shifts-{game}.md"
+    emit("\n".join(lines) + "\n", out)
+
+
+if __name__ == "__main__":
+    main()
