@@ -475,8 +475,10 @@ def _postfix(row: dict) -> dict[str, str]:
         v = row.get(key)
         return "-" if v is None or v != v else format(v, fmt)
 
+    # the return of the exploring policy (epsilon-greedy): the greedy one is the report's
     return {
-        "ret": f("recent_return", ".1f"),
+        "train_ret": f("recent_return", ".1f"),
+        "eps": f("epsilon", ".2f"),
         "td": f("td_loss", ".3g"),
         "E_id": f("energy_id", ".2f"),
         "E_ood": f("energy_ood", ".2f"),
