@@ -122,32 +122,3 @@ def test_the_v2_error_body_when_shedding(server):
     assert shed, "nothing was shed"
     headers, raw = shed[0]
     assert headers["retry-after"] == "1" and "overloaded" in json.loads(raw)["error"]
-
-
-def test_a_request_shed_in_the_protocol_keeps_its_connection(server):
-    """Under overload the 503s are answered by the HTTP protocol before the app (no ASGI
-    work: they carry none of uvicorn's own headers); the request's body is dropped and the
-    connection goes on serving the requests sent after it."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    host, port = server.removeprefix("http://").split(":")
-    one = b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: %d\r\n\r\n%s" % (
-        len(BATCH), BATCH)  # fmt: skip
-
-    def connection(_):
-        with socket.create_connection((host, int(port)), timeout=10) as s:
-            answers = []
-            for _ in range(5):  # five requests, one after the other, on one connection
-                s.sendall(one)
-                answers.append(_response(s))
-            return answers
-
-    with ThreadPoolExecutor(16) as pool:
-        answers = [a for batch in pool.map(connection, range(32)) for a in batch]
-    assert len(answers) == 32 * 5  # every request on every connection got its answer
-    assert {status for status, _, _ in answers} <= {200, 503}
-    early = [(h, body) for status, h, body in answers if status == 503 and "server" not in h]
-    assert early, "no 503 came from the protocol"
-    headers, body = early[0]
-    assert headers["retry-after"] == "1" and "overloaded" in json.loads(body)["detail"]
-    assert any(status == 200 for status, _, _ in answers)

@@ -33,7 +33,6 @@ from uaq_monitor.serve import schemas as S
 from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp, problem_body
 from uaq_monitor.serve.metrics import Metrics, energy_buckets
 from uaq_monitor.serve.ops import router as ops_router
-from uaq_monitor.serve.protocol import EARLY_SHED
 from uaq_monitor.serve.settings import Settings
 from uaq_monitor.serve.v1 import router as v1_router
 from uaq_monitor.serve.v2 import router as v2_router
@@ -141,8 +140,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(on_sighup()))
         lag = loop.create_task(app.watch_lag())
-        # the lifespan state uvicorn hands its protocols: the 503 answered before the app
-        yield {EARLY_SHED: app.shed_early} if settings.shed_in_protocol else {}
+        yield
         lag.cancel()
 
     async def reload(new: Settings | None = None) -> dict:

@@ -203,7 +203,8 @@ class ServiceApp(FastAPI):
                 return await send_problem(sent, exc.status_code, exc.detail, path=path)
             except _Disconnected:
                 return
-            if self.saturated():
+            late = self.loop_lag > self.max_lag and self.in_flight > 0  # a queue, not one call
+            if self.in_flight >= self.max_in_flight or late:
                 return await self._shed(path, sent)
             self.in_flight += 1
             try:
@@ -232,33 +233,10 @@ class ServiceApp(FastAPI):
             await asyncio.sleep(interval)
             self.loop_lag = max(0.0, loop.time() - t - interval)
 
-    def saturated(self) -> bool:
-        """No request is taken now: ``max_in_flight`` are worked on, or the event loop runs
-        late with requests in flight (a queue, not one slow call)."""
-        late = self.loop_lag > self.max_lag and self.in_flight > 0
-        return self.in_flight >= self.max_in_flight or late
-
-    def shed_detail(self) -> str:
-        return f"overloaded: {self.max_in_flight} requests in flight; retry shortly"
-
     async def _shed(self, path: str, send) -> None:
         self.on_shed(path)
-        await send_problem(send, 503, self.shed_detail(), {"Retry-After": "1"}, path=path)
-
-    def shed_early(self, path: str) -> bytes | None:
-        """For the HTTP protocol (``serve/protocol.py``), before any ASGI work: where the app
-        is :meth:`saturated`, the whole 503 response for ``path`` (counted as shed and as a
-        503), else None. Under overload a 503 then costs a fraction of a decision, so that
-        the decisions keep the CPU."""
-        if not self.saturated():
-            return None
-        self.on_shed(path)
-        self.on_request(path, 503, 0.0)
-        body = json.dumps(problem_body(path, self.shed_detail())).encode()
-        return (
-            b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\n"
-            b"retry-after: 1\r\ncontent-length: %d\r\n\r\n%s" % (len(body), body)
-        )
+        detail = f"overloaded: {self.max_in_flight} requests in flight; retry shortly"
+        await send_problem(send, 503, detail, {"Retry-After": "1"}, path=path)
 
     async def _hot(self, handler: HotHandler, body: bytes, send) -> None:
         status, headers = 200, None

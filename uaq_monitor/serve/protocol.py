@@ -1,6 +1,5 @@
-"""uvicorn's HTTP/1.1 protocol (httptools) with what the service needs of it and uvicorn does
-not do: a deadline on the request head, problem bodies in JSON, and load shedding before the
-app.
+"""uvicorn's HTTP/1.1 protocol (httptools) with the two things the service needs of it and
+uvicorn does not do: a deadline on the request head, and problem bodies in JSON.
 
 * **A deadline on the request head.** uvicorn bounds a keep-alive connection's idle time but
   not the time a client takes to send a request's head: a client writing one byte a second
@@ -11,13 +10,6 @@ app.
 * **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
   ``text/plain`` "Invalid HTTP request received."; here the same status with the body every
   other error of the service has: ``{"detail": ...}``.
-* **Shedding before the app.** Under overload every request costs the event loop its ASGI
-  task, its scope and its sends, a 503 nearly as much as a decision. Where the app says it
-  is full (``ServiceApp.shed_early``, handed over in the lifespan state under
-  :data:`EARLY_SHED`), a POST is answered here once its head is in, its body read and
-  dropped, the connection kept: no task, no app. Only when no other request of the
-  connection is in progress (pipelining keeps its order) and none waits for
-  ``100-continue``.
 
 Without httptools (it is in the ``serve`` extra) uvicorn's default protocol runs, without
 these two; ``protocol_for`` says which.
@@ -34,8 +26,6 @@ except ImportError:  # httptools not installed: uvicorn's own choice (h11)
     HttpToolsProtocol = None  # type: ignore[assignment,misc]
 
 STATUS = {400: b"400 Bad Request", 408: b"408 Request Timeout"}
-#: The lifespan state key of the app's ``shed_early(path) -> bytes | None``.
-EARLY_SHED = "uaq.shed_early"
 
 
 def problem_response(status: int, detail: str, default_headers=()) -> bytes:
@@ -58,7 +48,6 @@ if HttpToolsProtocol is not None:
             super().__init__(*args, **kwargs)
             self.head_timeout = head_timeout
             self._head_timer = None
-            self._shed: bytes | None = None  # the 503 of the request being dropped
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
@@ -75,25 +64,7 @@ if HttpToolsProtocol is not None:
 
         def on_headers_complete(self) -> None:
             self._disarm_head_deadline()
-            shed_early = self.app_state.get(EARLY_SHED)
-            if (shed_early is not None and not self.expect_100_continue
-                    and (self.cycle is None or self.cycle.response_complete)
-                    and self.parser.get_method() == b"POST"):  # fmt: skip
-                self._shed = shed_early(self.url.split(b"?", 1)[0].decode("latin-1"))
-                if self._shed is not None:
-                    return
             super().on_headers_complete()
-
-        def on_body(self, body: bytes) -> None:
-            if self._shed is None:
-                super().on_body(body)
-
-        def on_message_complete(self) -> None:
-            if self._shed is None:
-                return super().on_message_complete()
-            response, self._shed = self._shed, None
-            self.transport.write(response)
-            self.on_response_complete()  # keep-alive timer, flow control, as after any answer
 
         def send_400_response(self, msg: str) -> None:
             self._disarm_head_deadline()

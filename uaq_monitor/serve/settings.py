@@ -69,12 +69,6 @@ class Settings(BaseSettings):
     max_queue_ms: float = Field(
         20.0, gt=0, description="shed (503) while the event loop runs this many ms late"
     )
-    shed_in_protocol: bool = Field(
-        True,
-        description="answer the 503s of a full server in the HTTP protocol, before the app "
-        "(a fraction of a decision's cost under overload; the token is not checked first); "
-        "false: in the app, after the token",
-    )
     body_timeout_seconds: float = Field(
         10.0,
         gt=0,
