@@ -143,7 +143,10 @@ class ServiceApp(FastAPI):
     max_body_bytes: int
     body_timeout: float = 10.0
     max_in_flight: int = 64
+    #: POST requests being worked on (each holds a slot of ``max_in_flight``)
     in_flight: int = 0
+    #: POST requests inside the app: reading their body, waiting, or worked on
+    active: int = 0
     #: shed while the event loop runs this late (seconds): the queue in front of the app
     max_lag: float = 0.02
     loop_lag: float = 0.0
@@ -197,23 +200,26 @@ class ServiceApp(FastAPI):
         try:
             if not self.authorized(scope):
                 return await send_unauthorized(sent, path)
-            try:  # the whole body first: a slow one waits here, holding no in-flight slot
-                body = await self._body(scope, receive)
-            except HTTPException as exc:
-                return await send_problem(sent, exc.status_code, exc.detail, path=path)
-            except _Disconnected:
-                return
-            late = self.loop_lag > self.max_lag and self.in_flight > 0  # a queue, not one call
-            if self.in_flight >= self.max_in_flight or late:
-                return await self._shed(path, sent)
-            self.in_flight += 1
+            self.active += 1
             try:
-                handler = self.hot_routes.get(path)
-                if handler is not None:
-                    return await self._hot(handler, body, sent)
-                return await super().__call__(scope, _replay(body, receive), sent)
+                try:  # the whole body first: a slow one waits here, holding no slot
+                    body = await self._body(scope, receive)
+                except HTTPException as exc:
+                    return await send_problem(sent, exc.status_code, exc.detail, path=path)
+                except _Disconnected:
+                    return
+                if self.saturated(others=self.active - 1):
+                    return await self._shed(path, sent)
+                self.in_flight += 1
+                try:
+                    handler = self.hot_routes.get(path)
+                    if handler is not None:
+                        return await self._hot(handler, body, sent)
+                    return await super().__call__(scope, _replay(body, receive), sent)
+                finally:
+                    self.in_flight -= 1
             finally:
-                self.in_flight -= 1
+                self.active -= 1
         finally:
             self.on_request(path, status, time.perf_counter() - t0)
 
@@ -232,6 +238,13 @@ class ServiceApp(FastAPI):
             t = loop.time()
             await asyncio.sleep(interval)
             self.loop_lag = max(0.0, loop.time() - t - interval)
+
+    def saturated(self, others: int) -> bool:
+        """No request is taken now: ``max_in_flight`` are worked on, or the event loop runs
+        late while ``others`` requests are inside the app, reading their bodies or worked on
+        (a queue, not one slow call)."""
+        late = self.loop_lag > self.max_lag and others > 0
+        return self.in_flight >= self.max_in_flight or late
 
     async def _shed(self, path: str, send) -> None:
         self.on_shed(path)
