@@ -73,6 +73,7 @@ nav:
           - Figure 1, the chain world: results/figure1-chain.md
           - Atari Table 1: results/atari-table1.md
           - Atari Table 2: results/atari-table2.md
+          - Atari, a run in progress: results/atari-progress-Pong-energy-dqn.md
       - Ablations:
           - CartPole-v0: results/ablations-CartPole-v0.md
           - Lambda 0.5 on fresh seeds: results/ablations-CartPole-v0-lambda-fresh.md
@@ -95,6 +96,7 @@ nav:
           - Guard latency: results/guard-latency.md
           - Service load: results/service-load.md
           - Service overload: results/service-overload.md
+          - Service goodput: results/service-goodput.md
           - Training speed, 1 thread: results/train-speed-1thread.md
           - Training speed, 2 threads: results/train-speed-2threads.md
           - Atari training speed: results/atari-speed.md
