@@ -271,8 +271,31 @@ def test_a_reload_to_another_observation_shape_is_rejected(tmp_path):
         assert r.status_code == 409 and "clients would fail" in r.json()["detail"]
         assert c.post("/v1/act", json={"observation": ID}, headers=auth).status_code == 200
         assert c.get("/readyz").status_code == 200
-    with TestClient(create_app(s.model_copy(update={"reload_new_shape": True}))) as c:
+
+
+def test_an_allowed_reload_to_another_shape_moves_the_limits_and_the_schema(tmp_path):
+    """chain-energy-dqn (observations [1]) -> cartpole-energy-dqn ([4]) with
+    reload_new_shape: the body limit, the parsers and the OpenAPI request schema are the new
+    model's (a full CartPole batch fits; the old limit was sized for the chain's)."""
+    model = tmp_path / "m.onnx"
+    model.write_bytes((bundled_dir() / "chain-energy-dqn" / "model.onnx").read_bytes())
+    s = Settings(model=str(model), threshold=0.0, api_key="k", admin_reload=True,
+                 reload_new_shape=True)  # fmt: skip
+    auth = {"Authorization": "Bearer k"}
+    row = [-1.2345678901234567e-05] * 4  # 24 characters a number
+    batch = {"observations": [row] * 1024}
+    with TestClient(create_app(s)) as c:
+        chain_limit = c.app.max_body_bytes
+        assert len(json.dumps(batch)) > chain_limit  # too big for the chain model's limit
+        model.write_bytes((bundled_dir() / "cartpole-energy-dqn" / "model.onnx").read_bytes())
         assert c.post("/admin/reload", headers=auth).status_code == 200  # asked for explicitly
+        assert c.app.max_body_bytes == s.body_limit(4) > chain_limit
+        r = c.post("/v1/act", json=batch, headers=auth)
+        assert r.status_code == 200 and len(r.json()["decisions"]) == 1024
+        assert c.post("/v1/act", json={"observation": [0.5]}, headers=auth).status_code == 422
+        doc = c.get("/openapi.json", headers=auth).json()
+        schema = json.dumps(doc["paths"]["/v1/act"]["post"]["requestBody"])
+        assert '"minItems": 4' in schema and '"minItems": 1,' not in schema
 
 
 def test_scores_are_not_counted_as_decisions(client):
@@ -281,6 +304,24 @@ def test_scores_are_not_counted_as_decisions(client):
     assert sample(client, "uaq_energy_count") == 2.0  # the energies are still observed
     client.post("/v1/act", json={"observation": ID})
     assert sample(client, "uaq_decisions_total", outcome="in_distribution") == 1.0
+
+
+def test_scoring_decides_nothing():
+    """/v1/score runs the model only: the Guard counts no decision and no fallback runs,
+    and the energies are those of the decisions."""
+    calls = []
+    with TestClient(create_app(Settings(fallback_action=0, on_ood="fallback"))) as c:
+        guard = c.app.state.uaq.guard
+        guard.fallback_policy = lambda obs: calls.append(obs) or 0
+        before = dict(guard.counts)
+        body = json.dumps({"observations": [ID, FAR, [None] * 4]})  # null: not a number
+        r = c.post("/v1/score", content=body)
+        assert r.status_code == 200
+        assert guard.counts == before and calls == []
+        energies = r.json()["energies"]
+        assert energies[2] is None  # not finite: not scored
+        decided = guard.decide_batch(np.array([ID, FAR], np.float32))
+        np.testing.assert_allclose(energies[:2], decided.energy, rtol=1e-6)
 
 
 def test_a_calibration_whose_threshold_is_not_a_number_is_a_409_on_reload(tmp_path):

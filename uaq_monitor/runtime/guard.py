@@ -337,6 +337,24 @@ class Guard:
             self._count("fallback_error")
             return self.fallback_action
 
+    def score(self, obs) -> np.ndarray:
+        """The score (energy) of each observation of a batch [B, *obs_shape], float64,
+        higher = in-distribution; NaN where the observation is not finite or the model
+        fails. Scores only: no decision is counted and no fallback runs (``/v1/score``)."""
+        x = self._check(obs, batched=True)
+        b = x.shape[0]
+        energy = np.full(b, np.nan)
+        rows = np.flatnonzero(np.isfinite(x).reshape(b, -1).all(axis=1)) if b else []
+        if len(rows):
+            try:
+                out = self._run(self._outputs, {"obs": x if len(rows) == b else x[rows]})
+            except Exception as exc:
+                if self.strict:
+                    raise UAQError(f"inference failed: {exc}") from exc
+            else:
+                energy[rows] = out[1]
+        return energy
+
     def decide_batch(self, obs, *, q_values: bool = False) -> BatchDecision:
         """Decide for a batch [B, *obs_shape] in one model call (B may be 0); with
         ``q_values=True`` the same call also returns the Q-values."""

@@ -122,9 +122,10 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
                                           n_parts=parts),
                    "/v1/score": S.ActParser(a.obs_shape, batch, None, act=False)}  # fmt: skip
         state.served = Served(guard, ref, tail.encode(), parsers)
-
-    # Load before serving: a bad model or calibration fails the start, not every request.
-    install(load_guard(settings))
+        # what follows the served model (a reload may change its shape): the body limit and
+        # the OpenAPI document's request bodies
+        app.max_body_bytes = settings.body_limit(math.prod(a.obs_shape))
+        app.openapi_schema = None
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -166,8 +167,8 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         return {"model": _model_ref(guard).model_dump(), "threshold": guard.threshold}
 
     app = ServiceApp(title="uaq-monitor", version=__version__, lifespan=lifespan)
-    body_limit = settings.body_limit(math.prod(state.guard.artifact.obs_shape))
-    app.max_body_bytes = body_limit
+    # Load before serving: a bad model or calibration fails the start, not every request.
+    install(load_guard(settings))
     app.max_in_flight = settings.max_in_flight
     app.max_lag = settings.max_queue_ms / 1000
     app.body_timeout = settings.body_timeout_seconds
@@ -202,7 +203,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
 
     # --- body limit: a pure ASGI middleware (BaseHTTPMiddleware costs a task per request) --
 
-    app.add_middleware(BodyLimit, max_bytes=body_limit,
+    app.add_middleware(BodyLimit, max_bytes=lambda: app.max_body_bytes,
                        timeout=settings.body_timeout_seconds)  # fmt: skip
 
     # --- auth: one check on every request head, ahead of everything (ServiceApp) --------
@@ -236,6 +237,17 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     app.include_router(v1)
     app.include_router(v2)
     app.include_router(ops)
+
+    def openapi() -> dict:
+        """FastAPI's document, with the hot routes' request bodies of the model served now."""
+        if app.openapi_schema is None:
+            doc = FastAPI.openapi(app)
+            for path, parser in state.served.parsers.items():
+                body = doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]
+                body["schema"] = parser.schema()
+        return app.openapi_schema
+
+    app.openapi = openapi
     app.state.reload = reload
     app.state.registry = registry
     return app

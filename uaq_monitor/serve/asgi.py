@@ -293,13 +293,18 @@ def _replay(body: bytes, receive):
 
 
 class BodyLimit:
-    """Reject bodies over ``max_bytes`` with 413, by Content-Length or while streaming (the
-    routes behind FastAPI's stack; the hot routes check their bodies themselves)."""
+    """Reject bodies over ``max_bytes()`` (the served model's limit, which a reload may
+    change) with 413, by Content-Length or while streaming: requests other than POST (whose
+    bodies ``ServiceApp`` reads itself) that carry one."""
 
-    def __init__(self, app, max_bytes: int, timeout: float = 10.0) -> None:
+    def __init__(self, app, max_bytes: Callable[[], int], timeout: float = 10.0) -> None:
         self.app = app
-        self.max_bytes = max_bytes
+        self._max_bytes = max_bytes
         self.timeout = timeout
+
+    @property
+    def max_bytes(self) -> int:
+        return self._max_bytes()
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":

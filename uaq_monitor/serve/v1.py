@@ -60,13 +60,12 @@ def router(
         return b'{"decisions": ' + orjson.dumps(decisions) + served.tail
 
     def hot_score(body: bytes) -> bytes:
-        """The energies only: no decision counted, no stream."""
+        """The energies only (``Guard.score``): no decision counted, no fallback, no stream."""
         served, x, batched, _ = _parse("/v1/score", body)
         guard, m = served.guard, state.metrics
         t1 = time.perf_counter()
-        d = guard.decide_batch(x) if batched else guard.decide(x)
+        energies = guard.score(x if batched else x[None]).tolist()
         m.inference_seconds.observe(time.perf_counter() - t1)
-        energies = d.energy.tolist() if batched else [d.energy]
         m.observe_energies(energies)
         return b'{"energies": ' + orjson.dumps([_finite(e) for e in energies]) + served.tail
 
@@ -74,10 +73,8 @@ def router(
 
     # The same handlers as FastAPI routes: what the OpenAPI schema documents. ServiceApp
     # answers these paths before its router, so requests do not reach these routes.
-    def body_doc(path: str) -> dict:
-        schema = state.served.parsers[path].schema()
-        return {"requestBody": {"required": True,
-                                "content": {"application/json": {"schema": schema}}}}  # fmt: skip
+    # the request body's schema is the served model's: the app's openapi() fills it in
+    body_doc = {"requestBody": {"required": True, "content": {"application/json": {}}}}
 
     problems = {401: {"model": S.Problem}, 413: {"model": S.Problem}, 422: {"model": S.Problem}}
     docs = {
@@ -95,7 +92,7 @@ def router(
     for path, (model, summary) in docs.items():
         v1.add_api_route(
             path, as_route(hot["/v1" + path]), methods=["POST"], response_model=model,
-            openapi_extra=body_doc("/v1" + path), responses=problems, description=summary,
+            openapi_extra=body_doc, responses=problems, description=summary,
             name=path.strip("/"),
         )  # fmt: skip
 
