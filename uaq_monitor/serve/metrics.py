@@ -254,7 +254,12 @@ def observe_many(hist: Histogram, values: np.ndarray) -> None:
     """``hist.observe(v)`` for every (finite) ``v``, in one pass: numpy counts the values per
     bucket, then each bucket is incremented once. prometheus-client stores a histogram as
     per-bucket (non-cumulative) counts and a sum; where those attributes are missing, this
-    falls back to one ``observe`` per value."""
+    falls back to one ``observe`` per value.
+
+    Why prometheus-client's internals and not its public API: it has no bulk observe, and one
+    ``observe`` per value (a lock each) costs more than the model call on a large batch.
+    ``tests/serve/test_hot_path.py`` pins the result to one ``observe`` per value, so an
+    upgrade that changes the internals fails there, not in production."""
     if not values.size:
         return
     bounds = getattr(hist, "_upper_bounds", None)
