@@ -74,6 +74,7 @@ nav:
           - Atari Table 1: results/atari-table1.md
           - Atari Table 2: results/atari-table2.md
           - Atari, a run in progress: results/atari-progress-Pong-energy-dqn.md
+          - Atari in-game shifts, Pong: results/atari-shifts-Pong.md
       - Ablations:
           - CartPole-v0: results/ablations-CartPole-v0.md
           - Lambda 0.5 on fresh seeds: results/ablations-CartPole-v0-lambda-fresh.md
