@@ -1,4 +1,4 @@
-# uaq-monitor on Kubernetes: one uvicorn worker per pod (a pod is the CPU the HPA scales),
+# uaq-monitor on Kubernetes: one uvicorn worker per pod, scaled
 # by replicas and the HorizontalPodAutoscaler. The model and calibration come from the
 # ConfigMap that `python deploy/k8s/render.py` writes; without it, drop the UAQ_MODEL and
 # UAQ_CALIBRATION variables and the `model` volume to serve the image's bundled model.
