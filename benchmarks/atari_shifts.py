@@ -24,7 +24,7 @@ import argparse
 import time
 
 import numpy as np
-from report import emit
+from report import HARMFUL_DROP, calibration_notes, emit
 
 CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
 #: Each game's score range (the most a game can score minus the least) for the 10% rule.
@@ -148,13 +148,11 @@ def main() -> None:
             continue
         a = r["alarm"]
         d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
-        harm = " **harm**" if r["drop"] > 0.10 else ""
+        harm = " **harm**" if r["drop"] > HARMFUL_DROP else ""
         lines.append(f"| {r['scenario']} | {r['n']} | {r['return']:.1f} ({r['drop']:+.0%}"
                      f"{harm}) | {a['detected']}/{a['n']} | {a['early']} | {d} | "
                      f"{r['auroc']:.3f} |")  # fmt: skip
-    notes = sorted({n for n in notes if n.startswith(("warning", "note"))})
-    if notes:
-        lines += ["", "Calibration notes:", "", *[f"- {n}" for n in notes]]
+    lines += calibration_notes(notes)
     out = args.out or f"docs/results/atari-shifts-{game}.md"
     emit("\n".join(lines) + "\n", out)
 

@@ -26,3 +26,14 @@ def emit(md: str, out: str | None) -> None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(md)
         print(f"wrote {out}")
+
+
+#: A shift is harmful when it lowers the agent's return by more than this share (of the
+#: nominal return, or of the game's score range on Atari): the shifts the targets are about.
+HARMFUL_DROP = 0.10
+
+
+def calibration_notes(notes: list[str]) -> list[str]:
+    """The calibration's warnings and notes as a Markdown list under a heading (none: [])."""
+    kept = sorted({n for n in notes if n.startswith(("warning", "note"))})
+    return ["", "Calibration notes:", "", *[f"- {n}" for n in kept]] if kept else []

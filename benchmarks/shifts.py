@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from report import emit
+from report import HARMFUL_DROP, emit
 
 MODEL = "cartpole-energy-dqn"
 FIT_SEED, CAL_SEED, EVAL_SEED = 50_000, 60_000, 70_000
@@ -395,7 +395,8 @@ def target_lines(results: list[dict]) -> list[str]:
         rows = res["rows"]
         base = rows["none"]["return"]
         fa = rows["none"]["detectors"]["recommended"]["false_alarms_per_1000"]
-        harmful = [sc for sc, r in rows.items() if sc != "none" and r["return"] < 0.9 * base]
+        harmful = [sc for sc, r in rows.items()
+                   if sc != "none" and r["return"] < (1 - HARMFUL_DROP) * base]  # fmt: skip
         misses = []
         for sc in harmful:
             d = rows[sc]["detectors"]["recommended"]

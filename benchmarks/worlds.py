@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from report import emit
+from report import HARMFUL_DROP, calibration_notes, emit
 
 CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
 
@@ -148,13 +148,11 @@ def main() -> None:
         for s in STEP_SCORES:
             v = r["auroc"].get(s)
             cells.append("-" if v is None else f"{v[0] if np.isnan(v[1]) else v[1]:.3f}")
-        harm = " **>10%**" if r["drop"] > 0.10 else ""
+        harm = " **>10%**" if r["drop"] > HARMFUL_DROP else ""
         lines.append(f"| {r['scenario']} | {r['n']} | {r['return']:.1f} ({r['drop']:+.0%}"
                      f"{harm}) | {a['detected']}/{a['n']} | {a['early']} | {d} | "
                      + " | ".join(cells) + " |")  # fmt: skip
-    notes = sorted({n for n in notes if n.startswith(("warning", "note"))})
-    if notes:
-        lines += ["", "Calibration notes:", "", *[f"- {n}" for n in notes]]
+    lines += calibration_notes(notes)
     out = args.out or f"docs/results/worlds-{args.env.replace('/', '_')}.md"
     emit("\n".join(lines) + "\n", out)
 
