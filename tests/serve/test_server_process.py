@@ -27,6 +27,7 @@ def test_uaq_serve_alone_serves_the_bundled_model(tmp_path):
     line = next(x for x in out.splitlines() if "uaq-monitor serving" in x)
     assert "/v2/models/cartpole-energy-dqn, threshold " in line and "on_ood abstain" in line
     assert "shift alarm energy + transition + observer" in line
+    assert line.endswith("HTTP httptools + uvloop")  # the serve extra's fast parts
     assert "POST /v1/act" not in out  # no access log unless asked
 
 

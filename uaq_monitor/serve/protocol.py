@@ -91,6 +91,16 @@ if HttpToolsProtocol is not None:
             self.transport.close()
 
 
+def server_parts() -> str:
+    """What serves HTTP here, as ``uaq serve`` says at start-up: the parser and the event loop
+    uvicorn runs (its fast parts where installed, else its pure-Python ones)."""
+    import importlib.util
+
+    parser = "httptools" if HttpToolsProtocol is not None else "h11 (httptools missing)"
+    loop = "uvloop" if importlib.util.find_spec("uvloop") else "asyncio (uvloop missing)"
+    return f"{parser} + {loop}"
+
+
 def protocol_for(head_timeout: float):
     """What ``uvicorn.Config(http=...)`` gets: the guarded protocol bound to its deadline
     (picklable, for uvicorn's worker processes), or ``"auto"`` without httptools."""

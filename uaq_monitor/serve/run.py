@@ -21,7 +21,7 @@ import uvicorn
 import uvicorn.config
 from uvicorn.supervisors.multiprocess import Multiprocess, Process
 
-from uaq_monitor.serve.protocol import protocol_for
+from uaq_monitor.serve.protocol import protocol_for, server_parts
 from uaq_monitor.serve.settings import Settings
 
 APP_FACTORY = "uaq_monitor.serve.run:app_from_env"
@@ -112,7 +112,8 @@ def startup_line(guard, settings: Settings) -> str:
     name = guard.artifact.name
     return (f"uaq-monitor serving {name} on http://{settings.host}:{settings.port} ({n} "
             f"worker{'s' if n > 1 else ''}): /v2/models/{name}, threshold "
-            f"{guard.threshold:.4f}, on_ood {settings.on_ood}, shift alarm {watches}"
+            f"{guard.threshold:.4f}, on_ood {settings.on_ood}, shift alarm {watches}; "
+            f"HTTP {server_parts()}"
             + (", access log on stderr" if settings.access_log else ""))  # fmt: skip
 
 
