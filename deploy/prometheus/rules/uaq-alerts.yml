@@ -65,3 +65,14 @@ groups:
         annotations:
           summary: "{{ $labels.job }}: p99 request latency {{ $value | humanizeDuration }}"
           description: The p99 of /v1 request handling is above 50 ms; scale out or check load.
+      - alert: UAQRequestErrors
+        expr: uaq:request_errors:ratio5m > 0.05
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.job }}: {{ $value | humanizePercentage }} of requests answered 5xx"
+          description: >-
+            Over 5 minutes more than 5% of POST requests got a 5xx: mostly 503s shed because the
+            worker was full (scale out; the HPA should be adding pods), else failures (see the
+            requests panel by status and the logs).

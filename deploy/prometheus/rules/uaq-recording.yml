@@ -24,3 +24,14 @@ groups:
       # Episode-level shift alarms raised (CUSUM on the energy or the transition score).
       - record: uaq:shift_alarms:increase15m
         expr: sum by (job) (increase(uaq_shift_alarms_total[15m]))
+      # Fraction of POST requests answered 5xx (shed 503s included); 0 without errors, NaN
+      # without traffic.
+      - record: uaq:request_errors:ratio5m
+        expr: |
+          (
+            sum by (job) (rate(uaq_requests_total{code=~"5.."}[5m]))
+              or
+            sum by (job) (rate(uaq_requests_total[5m])) * 0
+          )
+            /
+          sum by (job) (rate(uaq_requests_total[5m]))

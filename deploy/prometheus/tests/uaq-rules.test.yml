@@ -160,3 +160,35 @@ tests:
       - alertname: UAQShiftAlarm
         eval_time: 50m
         exp_alerts: []
+
+  # POST requests: quiet with a few 4xx, firing once more than 5% are answered 5xx.
+  - interval: 1m
+    input_series:
+      - series: 'uaq_requests_total{job="uaq-monitor", instance="a", code="200"}'
+        values: "0+100x40"
+      - series: 'uaq_requests_total{job="uaq-monitor", instance="a", code="422"}'
+        values: "0+10x40"
+      - series: 'uaq_requests_total{job="uaq-monitor", instance="a", code="503"}'
+        values: "0x20 0+30x20"
+    promql_expr_test:
+      - expr: uaq:request_errors:ratio5m
+        eval_time: 15m
+        exp_samples:
+          - labels: 'uaq:request_errors:ratio5m{job="uaq-monitor"}'
+            value: 0
+    alert_rule_test:
+      - alertname: UAQRequestErrors
+        eval_time: 15m
+        exp_alerts: []
+      - alertname: UAQRequestErrors
+        eval_time: 35m
+        exp_alerts:
+          - exp_labels:
+              job: uaq-monitor
+              severity: warning
+            exp_annotations:
+              summary: "uaq-monitor: 21.43% of requests answered 5xx"
+              description: >-
+                Over 5 minutes more than 5% of POST requests got a 5xx: mostly 503s shed
+                because the worker was full (scale out; the HPA should be adding pods), else
+                failures (see the requests panel by status and the logs).
