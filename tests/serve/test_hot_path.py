@@ -161,3 +161,37 @@ def test_a_chunked_body_over_the_limit_is_413_while_streaming():
         r = c.post("/v1/act", content=chunks(), headers={"content-type": "application/json"})
         assert r.status_code == 413 and r.json()["detail"] == "body exceeds 4096 bytes"
         assert c.post("/v1/act", json={"observation": ID}).status_code == 200
+
+
+def test_a_large_body_gets_time_in_proportion_to_its_size():
+    """The body deadline is body_timeout + declared bytes / min_body_rate: 500 bytes sent
+    100 at a time, 0.1 s apart, pass with a 0.2 s timeout at 1,000 B/s (0.7 s allowed) and
+    get 408 where the rate allows nothing extra."""
+    import asyncio
+
+    from uaq_monitor.serve.asgi import body_deadline
+
+    assert body_deadline(10.0, 16 * 2**20, 2**20) == 26.0
+    assert body_deadline(10.0, 0, 2**20) == 10.0
+    body = json.dumps({"observation": ID}).encode().ljust(500)  # JSON: trailing blanks
+
+    def status_with(min_rate: float) -> int:
+        app = create_app(Settings(body_timeout_seconds=0.2, min_body_rate=min_rate))
+        chunks = [body[i : i + 100] for i in range(0, 500, 100)]
+        sent = []
+
+        async def receive():
+            await asyncio.sleep(0.1)
+            chunk = chunks.pop(0)
+            return {"type": "http.request", "body": chunk, "more_body": bool(chunks)}
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "method": "POST", "path": "/v1/act", "root_path": "",
+                 "headers": [(b"content-length", b"500")], "query_string": b""}  # fmt: skip
+        asyncio.run(app(scope, receive, send))
+        return next(m["status"] for m in sent if m["type"] == "http.response.start")
+
+    assert status_with(1000.0) == 200
+    assert status_with(1e12) == 408

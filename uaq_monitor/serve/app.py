@@ -172,6 +172,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     app.max_in_flight = settings.max_in_flight
     app.max_lag = settings.max_queue_ms / 1000
     app.body_timeout = settings.body_timeout_seconds
+    app.min_body_rate = settings.min_body_rate
     app.api_key = api_key
     app.open_paths = frozenset(settings.open_paths)
     app.draining = lambda: state.draining

@@ -92,11 +92,19 @@ async def send_problem(send, status: int, detail: str, headers=None, path: str =
     await send_json(send, status, body, headers)
 
 
-def _declared_length(value: bytes, max_bytes: int) -> None:
+def _declared_length(value: bytes, max_bytes: int) -> int:
     if not value.isdigit():
         raise HTTPException(400, "invalid Content-Length")
     if int(value) > max_bytes:
         raise HTTPException(413, f"body of {int(value)} bytes exceeds {max_bytes}")
+    return int(value)
+
+
+def body_deadline(timeout: float, declared: int, min_rate: float) -> float:
+    """Seconds a body of ``declared`` bytes may take: ``timeout``, plus the time a client
+    sending at ``min_rate`` bytes per second needs for it (a 16 MiB frame-stack batch gets
+    16 s more at 1 MiB/s; a small body gets the timeout alone)."""
+    return timeout + declared / min_rate
 
 
 class _Disconnected(Exception):
@@ -142,6 +150,8 @@ class ServiceApp(FastAPI):
     hot_routes: dict[str, HotHandler]
     max_body_bytes: int
     body_timeout: float = 10.0
+    #: bytes per second a client must sustain beyond ``body_timeout`` (see body_deadline)
+    min_body_rate: float = 1_048_576.0
     max_in_flight: int = 64
     #: POST requests being worked on (each holds a slot of ``max_in_flight``)
     in_flight: int = 0
@@ -224,10 +234,12 @@ class ServiceApp(FastAPI):
             self.on_request(path, status, time.perf_counter() - t0)
 
     async def _body(self, scope, receive) -> bytes:
+        declared = 0
         for name, value in scope["headers"]:
             if name == b"content-length":
-                _declared_length(value, self.max_body_bytes)
-        return await _read_body(receive, self.max_body_bytes, self.body_timeout)
+                declared = _declared_length(value, self.max_body_bytes)
+        timeout = body_deadline(self.body_timeout, declared, self.min_body_rate)
+        return await _read_body(receive, self.max_body_bytes, timeout)
 
     async def watch_lag(self, interval: float = 0.005) -> None:
         """Measure how late the event loop wakes a sleeper (``loop_lag``): under overload the

@@ -74,6 +74,12 @@ class Settings(BaseSettings):
         gt=0,
         description="a request head, then its body, must each arrive within this; else 408",
     )
+    min_body_rate: float = Field(
+        1_048_576.0,
+        gt=0,
+        description="bytes per second a client must sustain: a body of N declared bytes "
+        "may take body_timeout_seconds + N / min_body_rate",
+    )
     keep_alive_seconds: float = Field(5.0, gt=0, description="idle keep-alive connections close")
     intra_op_threads: int = Field(1, ge=1, description="onnxruntime threads per model call")
     host: str = Field("127.0.0.1", description="address to bind (0.0.0.0 in the image)")
