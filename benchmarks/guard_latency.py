@@ -88,8 +88,10 @@ def main() -> None:
     def stream_first(x):  # /v1/act without 'previous': a stream that starts here
         return GuardStream(guard, on_alarm="report").step(x)
 
+    n_parts = len(guard.new_alarm().part_names)
+
     def stream_next(x):  # /v1/act with 'previous': transition, observer and alarm
-        state = StreamState(prev, 0, None, np.zeros(3))
+        state = StreamState(prev, 0, None, np.zeros(n_parts))
         return GuardStream(guard, on_alarm="report", state=state).step(x)
 
     def streams_batch(x):  # a vector env's step: B streams at once

@@ -151,6 +151,7 @@ class Guard:
         self._obs_shape = artifact.obs_shape
         self._outputs = ["action", artifact.score_output]
         self._run = artifact.session.run
+        self._one = threading.local()  # per thread: the single observation's IOBinding
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
         self._low, self._high = _bounds(calibration, self._obs_shape)
@@ -247,13 +248,28 @@ class Guard:
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        del state["_lock"], state["_run"]
+        del state["_lock"], state["_run"], state["_one"]
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._lock = threading.Lock()
         self._run = self.artifact.session.run
+        self._one = threading.local()
+
+    def _run_one(self, x: np.ndarray) -> tuple[int, float]:
+        """The model on one observation: (action, score), through this thread's
+        :class:`OneBinding` (no output allocated per call), or ``session.run`` where the
+        outputs cannot be bound."""
+        one = getattr(self._one, "binding", None)
+        if one is None:
+            one = self._one.binding = OneBinding.for_session(
+                self.artifact.session, self._outputs, self._obs_shape
+            )
+        if one is False:
+            action, score = self._run(self._outputs, {"obs": x[None]})
+            return action.item(0), score.item(0)
+        return one.run(x)
 
     # --- observations -------------------------------------------------------------------
 
@@ -285,12 +301,11 @@ class Guard:
         if not _all_finite(x):
             return self._ood(x, None, float("nan"), self._non_finite_reason(obs))
         try:
-            action, score = self._run(self._outputs, {"obs": x[None]})
+            a, e = self._run_one(x)
         except Exception as exc:
             if self.strict:
                 raise UAQError(f"inference failed: {exc}") from exc
             return self._ood(x, None, float("nan"), "inference_error")
-        a, e = action.item(0), score.item(0)
         if not math.isfinite(e):
             if self.strict:
                 raise UAQError(f"model returned a non-finite score {e!r}")
@@ -502,3 +517,47 @@ def _load_transition(path: Path, sha256: str) -> TransitionMonitor:
             f"{monitor.sha256[:12]}..., expected {sha256[:12]}...); recalibrate"
         )
     return monitor
+
+
+class OneBinding:
+    """One observation through an onnxruntime IOBinding: the input and the two outputs live
+    in arrays allocated once, so a call copies the observation in and runs, with no output
+    allocated or converted. One per thread (a binding is not shared)."""
+
+    def __init__(self, session, outputs: list[str], obs_shape: tuple[int, ...]) -> None:
+        self.session = session
+        self.x = np.zeros((1, *obs_shape), np.float32)
+        self.outs = [np.zeros(1, _NP_TYPES[t]) for t in _output_types(session, outputs)]
+        self.binding = session.io_binding()
+        self.binding.bind_cpu_input("obs", self.x)
+        for name, arr in zip(outputs, self.outs, strict=True):
+            self.binding.bind_output(name, "cpu", 0, arr.dtype, [1], arr.ctypes.data)
+
+    @classmethod
+    def for_session(cls, session, outputs, obs_shape) -> OneBinding | bool:
+        """A binding, or False where the outputs are not one number each of a bindable type."""
+        try:
+            return cls(session, outputs, obs_shape)
+        except (KeyError, ValueError, RuntimeError, AttributeError):
+            return False
+
+    def run(self, x: np.ndarray) -> tuple[int, float]:
+        self.x[0] = x
+        self.session.run_with_iobinding(self.binding)
+        return self.outs[0].item(0), self.outs[1].item(0)
+
+
+#: onnxruntime's output element types -> numpy dtypes (what the Guard's outputs use).
+_NP_TYPES = {"tensor(int64)": np.int64, "tensor(float)": np.float32,
+             "tensor(double)": np.float64}  # fmt: skip
+
+
+def _output_types(session, outputs: list[str]) -> list[str]:
+    meta = {o.name: o for o in session.get_outputs()}
+    types = []
+    for name in outputs:
+        o = meta[name]
+        if len(o.shape) != 1 or o.type not in _NP_TYPES:  # one number per observation
+            raise ValueError(f"{name}: {o.type} {o.shape}")
+        types.append(o.type)
+    return types
