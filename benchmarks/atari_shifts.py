@@ -35,25 +35,17 @@ def energies(ep) -> np.ndarray:
     return np.array([r.energy for r in ep.records], dtype=float)
 
 
-def auroc(nominal: list[np.ndarray], shifted: list[np.ndarray]) -> float:
-    """One-sided: low energy = shifted."""
-    from sklearn.metrics import roc_auc_score
-
-    neg, pos = np.concatenate(nominal), np.concatenate(shifted)
-    neg, pos = neg[np.isfinite(neg)], pos[np.isfinite(pos)]
-    if not len(neg) or not len(pos):
-        return float("nan")
-    y = np.r_[np.zeros(len(neg)), np.ones(len(pos))]
-    return float(roc_auc_score(y, -np.r_[neg, pos]))
-
-
 def main() -> None:
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs import make_env
     from uaq_monitor.envs.atari_shifts import atari_scenarios, make_atari_shifted, whole_game
     from uaq_monitor.envs.rollouts import guarded_episode
     from uaq_monitor.evaluation import calibrate as lib
-    from uaq_monitor.evaluation.shift_eval import alarm_outcome, false_alarms_per_1000
+    from uaq_monitor.evaluation.shift_eval import (
+        alarm_outcome,
+        columns_auroc,
+        false_alarms_per_1000,
+    )
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
 
@@ -113,11 +105,15 @@ def main() -> None:
             rows.append({"scenario": name, "n": 0})
             continue
         ret = float(np.mean([ep.ret for ep in eps]))
+        # the shifted steps against the nominal games' (whole-game shifts: onset 0, the
+        # nominal games wholly negative) or the same games' steps before the fault
+        cols = [energies(ep) for ep in eps]
         if whole_game(name):
-            au = auroc(nominal_e, [energies(ep) for ep in eps])
+            cols, ons = nominal_e + cols, [len(c) for c in nominal_e] + onsets
         else:
-            au = auroc([energies(ep)[:t] for ep, t in zip(eps, onsets, strict=True)],
-                       [energies(ep)[t:] for ep, t in zip(eps, onsets, strict=True)])  # fmt: skip
+            ons = onsets
+        pooled = columns_auroc(cols, ons)
+        au = float("nan") if pooled is None else pooled[1]
         rows.append({"scenario": name, "n": len(eps), "return": ret,
                      "drop": (nominal_return - ret) / span,
                      "alarm": alarm_outcome(settings, eps, onsets), "auroc": au})  # fmt: skip
