@@ -195,3 +195,47 @@ def test_a_large_body_gets_time_in_proportion_to_its_size():
 
     assert status_with(1000.0) == 200
     assert status_with(1e12) == 408
+
+
+def test_a_late_loop_sheds_a_queue_but_not_because_of_a_slow_client():
+    """The lag rule (loop late, others inside the app) counts requests that hold their body:
+    a client still sending its body is no load, so with the loop late a fast request next to
+    it is served; next to a request being parsed in a worker thread it is shed (503)."""
+    import asyncio
+
+    from uaq_monitor.serve.asgi import THREAD_BYTES
+
+    app = create_app(Settings())
+    app.loop_lag = 1.0  # far above max_lag: what watch_lag records when the loop runs late
+    small = json.dumps({"observation": ID}).encode()
+    large = json.dumps({"observations": [ID] * (THREAD_BYTES // 10)}).encode()
+
+    async def call(body: bytes | None) -> int:
+        sent = []
+
+        async def receive():
+            if body is None:  # the slow client: its body never comes
+                await asyncio.Event().wait()
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        async def send(message):
+            sent.append(message)
+
+        length = str(100 if body is None else len(body)).encode()
+        scope = {"type": "http", "method": "POST", "path": "/v1/act", "root_path": "",
+                 "headers": [(b"content-length", length)], "query_string": b""}  # fmt: skip
+        await app(scope, receive, send)
+        return next(m["status"] for m in sent if m["type"] == "http.response.start")
+
+    async def beside(first: bytes | None) -> int:
+        held = asyncio.create_task(call(first))
+        await asyncio.sleep(0)  # the first request is inside the app, awaiting
+        status = await call(small)
+        if first is None:
+            held.cancel()
+        else:
+            await held
+        return status
+
+    assert asyncio.run(beside(None)) == 200
+    assert asyncio.run(beside(large)) == 503

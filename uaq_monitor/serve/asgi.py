@@ -157,6 +157,8 @@ class ServiceApp(FastAPI):
     in_flight: int = 0
     #: POST requests inside the app: reading their body, waiting, or worked on
     active: int = 0
+    #: of those, the ones still waiting for their client's body (they cost the loop nothing)
+    reading: int = 0
     #: shed while the event loop runs this late (seconds): the queue in front of the app
     max_lag: float = 0.02
     loop_lag: float = 0.0
@@ -212,13 +214,16 @@ class ServiceApp(FastAPI):
                 return await send_unauthorized(sent, path)
             self.active += 1
             try:
+                self.reading += 1
                 try:  # the whole body first: a slow one waits here, holding no slot
                     body = await self._body(scope, receive)
                 except HTTPException as exc:
                     return await send_problem(sent, exc.status_code, exc.detail, path=path)
                 except _Disconnected:
                     return
-                if self.saturated(others=self.active - 1):
+                finally:
+                    self.reading -= 1
+                if self.saturated(others=self.active - self.reading - 1):
                     return await self._shed(path, sent)
                 self.in_flight += 1
                 try:
@@ -253,8 +258,9 @@ class ServiceApp(FastAPI):
 
     def saturated(self, others: int) -> bool:
         """No request is taken now: ``max_in_flight`` are worked on, or the event loop runs
-        late while ``others`` requests are inside the app, reading their bodies or worked on
-        (a queue, not one slow call)."""
+        late while ``others`` requests that hold their whole body are inside the app, waiting
+        or worked on (a queue, not one slow call; a client still sending its body is no load
+        on the loop, so slow clients never make the others shed)."""
         late = self.loop_lag > self.max_lag and others > 0
         return self.in_flight >= self.max_in_flight or late
 
