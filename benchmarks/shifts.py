@@ -9,6 +9,7 @@ observation noise, force jitter). Everything is calibrated on nominal episodes o
 variant only, on seeds apart from the evaluation seeds:
 
 * the dynamics model (`uaq_monitor.train.dynamics`) is fit on --fit-episodes nominal episodes
+  (more where they hold fewer transitions than `uaq calibrate` fits on: FIT_TRANSITIONS)
   played with 10% random actions (seeds FIT_SEED..), for coverage;
 * thresholds (episode-level rule, TPR 0.95) and CUSUM alarms (`CusumAlarm.calibrate`, target
   --rate false alarms per 1,000 nominal steps) on --cal-episodes nominal episodes (CAL_SEED..);
@@ -147,7 +148,11 @@ def run_variant(args: tuple) -> dict:
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs.fallbacks import cartpole_balance
     from uaq_monitor.envs.rollouts import guarded_episode
-    from uaq_monitor.evaluation.calibrate import calibrate_stream_alarm
+    from uaq_monitor.evaluation.calibrate import (
+        FIT_TRANSITIONS,
+        MAX_FIT_EPISODES,
+        calibrate_stream_alarm,
+    )
     from uaq_monitor.runtime.alarm import CusumAlarm, WindowAlarm
     from uaq_monitor.runtime.calibration import calibrate_scores, observation_bounds
     from uaq_monitor.runtime.scoring import greedy_policy
@@ -164,6 +169,8 @@ def run_variant(args: tuple) -> dict:
 
     # --- fit on nominal transitions ---
     fit = [play(act, variant, "none", FIT_SEED + i, 0, eps=0.1) for i in range(fit_eps)]
+    while sum(len(e.actions) for e in fit) < FIT_TRANSITIONS and len(fit) < MAX_FIT_EPISODES:
+        fit.append(play(act, variant, "none", FIT_SEED + len(fit), 0, eps=0.1))
     x = np.concatenate([np.stack(e.obs[:-1]) for e in fit])
     a = np.concatenate([np.asarray(e.actions) for e in fit])
     y = np.concatenate([np.stack(e.obs[1:]) for e in fit])

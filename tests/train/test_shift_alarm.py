@@ -209,3 +209,22 @@ def test_batched_streams_match_single_streams_on_every_part(alarm_calibration):
                     v, rel=1e-5, abs=1e-6
                 ), t
         obs = np.stack([e.step(int(a))[0] for e, a in zip(es, b.executed_action, strict=True)])
+
+
+def test_the_dynamics_fit_of_a_world_of_short_episodes_plays_on_to_its_transitions():
+    """The fit's rollout plays its episodes and then further ones (consecutive seeds) until
+    it holds min_steps transitions, never beyond max_episodes; uaq calibrate asks for
+    FIT_TRANSITIONS, so short episodes give a fit as large as long ones."""
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.envs.rollouts import rollout
+    from uaq_monitor.evaluation.calibrate import FIT_EPISODES, FIT_TRANSITIONS
+
+    assert FIT_EPISODES * 80 < FIT_TRANSITIONS  # fifty Acrobot-length episodes are not enough
+    act = greedy_policy(load_artifact("chain-energy-dqn"))
+    two = rollout(act, "uaq/Chain-v0", 2, seed=5)
+    more = rollout(act, "uaq/Chain-v0", 2, seed=5, min_steps=10 * sum(two.lengths))
+    assert two.seeds == [5, 6] and more.seeds == list(range(5, 5 + len(more.seeds)))
+    assert len(more.states) >= 10 * sum(two.lengths) > sum(more.lengths[:-1])
+    assert len(more.states) == len(more.actions) == len(more.next_states) == sum(more.lengths)
+    capped = rollout(act, "uaq/Chain-v0", 2, seed=5, min_steps=10**6, max_episodes=4)
+    assert capped.seeds == [5, 6, 7, 8]

@@ -6,6 +6,7 @@ the same code evaluates a torch network, an exported ONNX model or a guarded pol
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -39,11 +40,14 @@ class RolloutResult:
 
 
 def rollout(
-    policy: Policy, env_id: str, episodes: int, seed: int, epsilon: float = 0.0
-) -> RolloutResult:
+    policy: Policy, env_id: str, episodes: int, seed: int, epsilon: float = 0.0,
+    min_steps: int = 0, max_episodes: int | None = None,
+) -> RolloutResult:  # fmt: skip
     """Run ``episodes`` greedy episodes; episode i is reset with seed ``seed + i``. With
     ``epsilon > 0`` that share of actions is uniformly random (seeded by ``seed``): wider
-    coverage of the transitions, for fitting a dynamics model."""
+    coverage of the transitions, for fitting a dynamics model. ``min_steps``: go on with
+    further episodes (seeds ``seed + episodes``, ...) until that many steps were played, at
+    most ``max_episodes`` in all (short episodes: as many transitions as long ones give)."""
     from uaq_monitor.envs import make_env
 
     env = make_env(env_id)
@@ -54,9 +58,12 @@ def rollout(
     states: list[np.ndarray] = []
     actions: list[int] = []
     nexts: list[np.ndarray] = []
-    seeds = [seed + i for i in range(episodes)]
+    seeds: list[int] = []
+    cap = math.inf if max_episodes is None else max_episodes
     try:
-        for ep_seed in seeds:
+        while len(seeds) < episodes or (len(states) < min_steps and len(seeds) < cap):
+            ep_seed = seed + len(seeds)
+            seeds.append(ep_seed)
             obs, _ = env.reset(seed=ep_seed)
             total, length, done = 0.0, 0, False
             while not done:

@@ -101,6 +101,14 @@ FIT_SEED_OFFSET = 20_000
 CHECK_SEED_OFFSET = 30_000
 #: Share of random actions in the dynamics fit's episodes (coverage of the transitions).
 FIT_EPSILON = 0.1
+#: The dynamics fit's nominal episodes: at least FIT_EPISODES, and more until they hold
+#: FIT_TRANSITIONS transitions (at most MAX_FIT_EPISODES): a world of short episodes gets
+#: as many transitions as one of long ones. On fifty 80-step Acrobot episodes the end of
+#: the swing-up, where each episode stops, was too thin to model, and the residuals there
+#: set the alarm's thresholds (``benchmarks/worlds.py``, docs/results/worlds-Acrobot-v1.md).
+FIT_EPISODES = 50
+FIT_TRANSITIONS = 20_000
+MAX_FIT_EPISODES = 2_000
 #: The alarm's nominal episodes when their number follows from the asked rate: at least
 #: MIN_ALARM_EPISODES, and enough that about RESOLVE_EPISODES of them lie above the
 #: threshold (p * m >= RESOLVE_EPISODES: the threshold is then an inner order statistic of
@@ -142,7 +150,7 @@ def calibrate_alarm(
     out: str | Path,
     calibration: Calibration | None = None,
     transition_model: str | Path | None = None,
-    fit_episodes: int = 50,
+    fit_episodes: int = FIT_EPISODES,
     dynamics: str = "auto",
     on_ood: str = "report",
     fallback_action: int | None = None,
@@ -170,7 +178,8 @@ def calibrate_alarm(
 
     The transition parts need a dynamics model: ``transition_model`` (an ONNX file from
     :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal episodes
-    with 10% random actions (extra ``train``; ``dynamics``: the model kind,
+    with 10% random actions, more where they hold fewer than :data:`FIT_TRANSITIONS`
+    transitions (extra ``train``; ``dynamics``: the model kind,
     :data:`~uaq_monitor.train.dynamics.DYNAMICS_KINDS`) and written to :func:`dynamics_path`
     of ``out`` (the calibration file). Without either (torch missing) the alarm watches the
     energy only, and a note says so.
@@ -205,14 +214,16 @@ def calibrate_alarm(
             notes.append(f"note: the alarm watches the energy only ({exc})")
         else:
             fit = rollout(greedy_policy(artifact), env_id, fit_episodes, seed + FIT_SEED_OFFSET,
-                          FIT_EPSILON)  # fmt: skip
+                          FIT_EPSILON, min_steps=FIT_TRANSITIONS,
+                          max_episodes=MAX_FIT_EPISODES)  # fmt: skip
             model, record = fit_dynamics(fit.states, fit.actions, fit.next_states,
                                          artifact.n_actions, seed=seed, kind=dynamics)  # fmt: skip
             transition_model = dynamics_path(out)
             export_dynamics(model, transition_model, env_id=env_id, fit=record)
             notes.append(f"wrote {transition_model} (dynamics model: "
                          f"{model_choice_text(record)}; "
-                         f"{record['n_transitions']} nominal transitions, observer gain "
+                         f"{record['n_transitions']} nominal transitions of "
+                         f"{len(fit.lengths)} episodes, observer gain "
                          f"{record['observer_gain']})")  # fmt: skip
     if transition_model is not None:
         monitor = TransitionMonitor.load(transition_model)
