@@ -127,7 +127,7 @@ def part_statistic(values: np.ndarray, c, first_missing: bool) -> np.ndarray:
     v = np.asarray(values, float)
     out = np.zeros(len(v))
     start = 1 if first_missing else 0
-    out[start:] = c.statistic(v[start:], c.mu, c.sigma, c.k, c.max_z)
+    out[start:] = c.statistic(v[start:], c.mu, c.sigma, c.k, c.max_z, c.leak)
     return out
 
 

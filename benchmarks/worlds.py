@@ -15,6 +15,8 @@ ends within 5 steps of it is redrawn): the return under the shift (and whether i
 than 10% below nominal: the shifts the target is about), the alarm's detected episodes,
 early alarms and median delay, and the per-step AUROC of each score (one-sided in the
 score's own direction; the whiteness two-sided). Nothing intervenes (shadow mode).
+--test-seed: the shifted episodes' first seed (90,000; the fresh nominal ones' 5,000 above):
+another one gives episodes no setting of the alarm was chosen on.
 """
 
 from __future__ import annotations
@@ -70,6 +72,12 @@ def main() -> None:
     ap.add_argument("--onset", type=int, default=30)
     ap.add_argument("--rate", type=float, default=0.1)
     ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble")
+    ap.add_argument(
+        "--test-seed",
+        type=int,
+        default=TEST_SEED,
+        help="first shifted episode's seed (the nominal ones' is 5,000 above)",
+    )
     ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/worlds"))
     ap.add_argument("--out", default=None, help="default docs/results/worlds-<env>.md")
     args = ap.parse_args()
@@ -94,14 +102,15 @@ def main() -> None:
     stream = GuardStream(guard, on_ood="report", on_alarm="report")
     settings = cal.alarm["settings"]
     env = make_env(args.env)
-    nominal = [guarded_episode(stream, env, NOMINAL_SEED + i) for i in range(args.nominal)]
+    test_seed, nominal_seed = args.test_seed, args.test_seed + NOMINAL_SEED - TEST_SEED
+    nominal = [guarded_episode(stream, env, nominal_seed + i) for i in range(args.nominal)]
     nominal_return = float(np.mean([ep.ret for ep in nominal]))
     fa = false_alarms_per_1000(settings, nominal)
-    rng = np.random.default_rng(TEST_SEED)
+    rng = np.random.default_rng(test_seed)
     rows = []
     for name in scenario_names(args.env)[1:]:
-        eps, onsets, seed = [], [], TEST_SEED
-        while len(eps) < args.episodes and seed < TEST_SEED + 20 * args.episodes:
+        eps, onsets, seed = [], [], test_seed
+        while len(eps) < args.episodes and seed < test_seed + 20 * args.episodes:
             t0 = int(rng.integers(args.onset, 2 * args.onset))
             ep = guarded_episode(stream, make_shifted(args.env, name, t0, seed=seed), seed)
             seed += 1
@@ -123,14 +132,15 @@ def main() -> None:
         "",
         f"Produced by `python benchmarks/worlds.py --env {args.env} {cmd} "
         f"--episodes {args.episodes} --nominal {args.nominal} --onset {args.onset} "
-        f"--dynamics {args.dynamics}` ({wall / 60:.1f} min). Dynamics model: "
+        f"--dynamics {args.dynamics} --test-seed {test_seed}` ({wall / 60:.1f} min). "
+        "Dynamics model: "
         f"{model_choice_text(guard.transition.metadata['fit'])}. Alarm "
         f"({parts}) calibrated for {args.rate} false alarms per "
         f"1,000 steps on {cal.alarm['episodes']} nominal episodes (seeds "
         f"{cal.alarm['seeds'][0]}..); nominal: {args.nominal} fresh episodes (seeds "
-        f"{NOMINAL_SEED}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
+        f"{nominal_seed}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
         f"steps**; shifted: onset uniform in [{args.onset}, {2 * args.onset}), seeds "
-        f"{TEST_SEED}... Per-step AUROC one-sided (higher score = nominal), the whiteness "
+        f"{test_seed}... Per-step AUROC one-sided (higher score = nominal), the whiteness "
         "max(A, 1 - A).",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "

@@ -35,7 +35,7 @@ MODELS = {
                              price_episodes=100, fallback=None),
     # The run of benchmarks/atari.py (its checkpoint in the cache is reused when it is there).
     "pong-energy-dqn": dict(algo="energy-dqn", env="PongNoFrameskip-v4", seed=0,
-                            steps=200_000, learning_starts=20_000, episodes=10, atari=True,
+                            steps=1_000_000, learning_starts=20_000, episodes=10, atari=True,
                             alarm_episodes=10, price_episodes=10, fallback=None,
                             weights="float16"),
 }  # fmt: skip
@@ -220,10 +220,9 @@ ATARI_CARD = """# {name}
 
 Energy-regularised DQN (ours) on `{env}`, trained by uaq-monitor {version} at a reduced
 budget: {steps:,} env steps ({frac:.0%} of the paper's 10M), learning_starts {ls:,}
-(paper: 100,000), seed {seed}; otherwise the paper's Table 3 Atari settings. At this budget
-it has barely started to learn the game (see the return; the paper's agents score about 20):
-it is here to serve frame stacks through every path, and its detection numbers describe a
-2%-budget agent.
+(paper: 100,000), seed {seed}; otherwise the paper's Table 3 Atari settings. Its numbers
+below describe an agent at {frac:.0%} of the paper's budget (the paper's agents, at 10M
+steps, score about 20).
 
 | | |
 |---|---|

@@ -78,7 +78,7 @@ def _fires(alarm, episodes) -> int:
 def test_shift_alarm_spends_the_budget_on_the_union_of_its_parts_and_reads_older_records():
     import numpy as np
 
-    from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm
+    from uaq_monitor.runtime.alarm import LEAKS, CusumAlarm, ShiftAlarm
 
     rng = np.random.default_rng(0)
 
@@ -98,7 +98,9 @@ def test_shift_alarm_spends_the_budget_on_the_union_of_its_parts_and_reads_older
     assert 0.04 <= _fires(three, fresh) / 200 <= 0.15
     # every part the scores support: the transition score's upper side too, same budget
     four = ShiftAlarm.calibrate(scores(cal), 0.3)
-    assert four.part_names == (*lower, "transition_upper")
+    assert four.part_names == (*lower, "transition_upper", "energy_fast", "transition_fast",
+                               "observer_fast")  # fmt: skip
+    assert four.energy.leak == 0.0 and four.energy_fast.leak == LEAKS["energy_fast"] > 0
     assert four.transition_upper.side == "upper"
     # one score watched three times: the union is one part, and gets the whole budget
     same = ShiftAlarm.calibrate(scores([cal[0]] * 3), 0.3, parts=lower)
@@ -116,9 +118,10 @@ def test_shift_alarm_spends_the_budget_on_the_union_of_its_parts_and_reads_older
     old = {k: three.energy.to_dict() if k == "energy" else three.transition.to_dict()
            for k in ("energy", "transition")}  # fmt: skip
     for v in old.values():
-        v.pop("side")
+        v.pop("side"), v.pop("leak")
     assert ShiftAlarm.from_dict(old).observer is None
     assert ShiftAlarm.from_dict(old).transition.side == "lower"
+    assert ShiftAlarm.from_dict(old).transition.leak == 0.0
     with pytest.raises(ValueError, match="malformed alarm settings"):
         ShiftAlarm.from_dict({"transition": None})
 
@@ -245,5 +248,59 @@ def test_short_episodes_without_a_part_score_keep_the_other_parts_calibrated():
     assert alarm.energy.mu == alone.energy.mu and alarm.energy.sigma == alone.energy.sigma
     never = [np.array([])] * len(energy)
     alarm = ShiftAlarm.calibrate({"energy": energy, "whiteness2": never}, 5.0, notes=notes)
-    assert alarm.part_names == ("energy",)
+    assert alarm.part_names == ("energy", "energy_fast")
     assert any("whiteness2_lower" in n and "at least 2" in n for n in notes)
+
+
+def test_fast_parts_forget_a_long_nominal_stretch_and_catch_a_short_shift():
+    """Nominal episodes of which one in ten holds a 400-step stretch that runs 1 sigma low
+    (a regime the dynamics model fits less well: LunarLander's leg contacts): Page's sum
+    builds up over it and its threshold passes a 3-sigma shift of 25 steps in most short
+    episodes; the fast parts (a leaking sum, memory of about 5 steps) catch it in every one,
+    and the alarm with them stays within its budget on fresh nominal episodes."""
+    import numpy as np
+
+    from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm, cusum_step
+
+    # the leaking sum is bounded: a constant step z - k settles at (z - k) / leak
+    s = 0.0
+    for _ in range(200):
+        s = cusum_step(s, -1.0, 0.0, 1.0, 0.5, 50.0, 0.2)
+    assert s == pytest.approx(0.5 / 0.2)
+    with pytest.raises(ValueError, match="leak"):
+        CusumAlarm(mu=0.0, sigma=1.0, h=1.0, leak=1.0)
+
+    rng = np.random.default_rng(1)
+
+    def episode(long: bool) -> np.ndarray:
+        x = rng.normal(0, 1, 600 if long else 100)
+        if long:
+            x[100:500] -= 1.0
+        return x
+
+    def nominal(n):
+        eps = [episode(i % 10 == 0) for i in range(n)]
+        return {"energy": eps, "transition": [e + rng.normal(0, 0.1, len(e)) for e in eps]}
+
+    cal, fresh = nominal(1000), nominal(1000)
+    parts = ("energy", "transition")
+    slow = ShiftAlarm.calibrate(cal, 0.2, parts=parts)
+    both = ShiftAlarm.calibrate(cal, 0.2, parts=(*parts, "energy_fast", "transition_fast"))
+
+    def shifted():
+        x = rng.normal(0, 1, 100)
+        x[50:75] -= 3.0
+        return x[:75], x[:75] + rng.normal(0, 0.1, 75)
+
+    def caught(alarm, eps) -> int:
+        n = 0
+        for e, t in eps:
+            alarm.reset()
+            n += any(alarm.update(a, b) for a, b in zip(e, t, strict=True))
+        return n
+
+    shifts = [shifted() for _ in range(50)]
+    assert caught(slow, shifts) <= 25 and caught(both, shifts) == 50
+    steps = sum(len(e) for e in fresh["energy"])
+    fresh_pairs = list(zip(fresh["energy"], fresh["transition"], strict=True))
+    assert 1000 * caught(both, fresh_pairs) / steps <= 0.2 * 1.5

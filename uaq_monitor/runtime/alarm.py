@@ -18,11 +18,16 @@ import numpy as np
 from uaq_monitor.runtime.transition import WHITENESS_LAGS
 
 
-def cusum_step(s, score, mu, sigma, k, max_z):
+def cusum_step(s, score, mu, sigma, k, max_z, leak=0.0):
     """One step of Page's one-sided CUSUM on a score that is higher for in-distribution, the
     one place the recursion is written (floats, or arrays that broadcast: parts, streams)::
 
-        z = min((mu - score) / sigma, max_z),   S' = max(0, S + z - k)
+        z = min((mu - score) / sigma, max_z),   S' = max(0, (1 - leak) S + z - k)
+
+    ``leak`` 0 is Page's CUSUM, whose sum keeps all the evidence since it last stood at 0; a
+    leak in (0, 1) forgets it at that rate per step (a memory of about 1 / leak steps), so a
+    long nominal stretch that runs a little low cannot build a sum that only the largest
+    shifts exceed (:data:`LEAKS`).
 
     A non-finite score (NaN: the model could not score the state) counts as ``z = max_z``,
     the largest step, so that it can neither hide a shift nor reset the sum. A score that is
@@ -31,11 +36,11 @@ def cusum_step(s, score, mu, sigma, k, max_z):
     """
     if type(score) is float and type(s) is float:  # one stream's part: no numpy overhead
         z = (mu - score) / sigma if math.isfinite(score) else max_z
-        return max(0.0, s + min(z, max_z) - k)
+        return max(0.0, (1.0 - leak) * s + min(z, max_z) - k)
     score = np.asarray(score, float)
     with np.errstate(invalid="ignore", over="ignore"):
         z = np.where(np.isfinite(score), (mu - score) / sigma, max_z)
-    return np.maximum(0.0, s + np.minimum(z, max_z) - k)
+    return np.maximum(0.0, (1.0 - leak) * s + np.minimum(z, max_z) - k)
 
 
 def upper_rank(values: np.ndarray, p: float) -> float:
@@ -87,20 +92,24 @@ class CusumAlarm:
     ``sigma`` standardise the nominal score (its median and a robust scale); ``k`` is the
     drift allowed per step, in nominal scales; ``h`` is calibrated by :meth:`calibrate` for
     a false-alarm rate on nominal episodes. A non-finite score counts as ``z = max_z`` (the
-    largest step, so a NaN cannot hide a shift or reset the sum).
+    largest step, so a NaN cannot hide a shift or reset the sum). ``leak``: the share of the
+    sum forgotten per step (0: Page's CUSUM; see :func:`cusum_step`).
     """
 
     def __init__(self, mu: float, sigma: float, h: float, k: float = 0.5, max_z: float = 50.0,
-                 side: str = "lower"):  # fmt: skip
+                 side: str = "lower", leak: float = 0.0):  # fmt: skip
         if not (np.isfinite(mu) and np.isfinite(sigma) and sigma > 0):
             raise ValueError(f"need a finite mu and sigma > 0, got mu={mu}, sigma={sigma}")
         if not (np.isfinite(h) and h > 0 and k >= 0 and max_z > 0):
             raise ValueError(f"need h > 0, k >= 0, max_z > 0; got h={h}, k={k}, max_z={max_z}")
         if side not in SIDES:
             raise ValueError(f"side must be one of {SIDES}, got {side!r}")
+        if not 0.0 <= leak < 1.0:
+            raise ValueError(f"need 0 <= leak < 1, got leak={leak}")
         self.mu, self.sigma, self.h, self.k, self.max_z = (
             float(mu), float(sigma), float(h), float(k), float(max_z))  # fmt: skip
         self.side = side
+        self.leak = float(leak)
         self.s = 0.0
         self.fired = False
 
@@ -114,29 +123,32 @@ class CusumAlarm:
         self.s, self.fired = 0.0, False
 
     def update(self, score: float) -> bool:
-        self.s = float(cusum_step(self.s, score, self.mu, self.signed_sigma, self.k, self.max_z))
+        self.s = float(cusum_step(self.s, score, self.mu, self.signed_sigma, self.k, self.max_z,
+                                  self.leak))  # fmt: skip
         self.fired = self.fired or self.s > self.h
         return self.fired
 
     def to_dict(self) -> dict[str, float | str]:
         return {"mu": self.mu, "sigma": self.sigma, "h": self.h, "k": self.k,
-                "max_z": self.max_z, "side": self.side}  # fmt: skip
+                "max_z": self.max_z, "side": self.side, "leak": self.leak}  # fmt: skip
 
     @staticmethod
-    def statistic(scores: np.ndarray, mu: float, sigma: float, k: float, max_z: float = 50.0):
+    def statistic(scores: np.ndarray, mu: float, sigma: float, k: float, max_z: float = 50.0,
+                  leak: float = 0.0):  # fmt: skip
         """The CUSUM path S_t of one episode's scores [T] (float64 [T]); ``sigma`` signed as
         :attr:`signed_sigma`."""
         values = np.asarray(scores, float).tolist()  # Python floats: cusum_step's scalar path
         out = np.empty(len(values))
         s = 0.0
+        mu, sigma, k, max_z, leak = float(mu), float(sigma), float(k), float(max_z), float(leak)
         for t, v in enumerate(values):
-            s = out[t] = cusum_step(s, v, float(mu), float(sigma), float(k), float(max_z))
+            s = out[t] = cusum_step(s, v, mu, sigma, k, max_z, leak)
         return out
 
     @classmethod
     def calibrate(
         cls, episodes: list[np.ndarray], rate_per_1000: float, k: float = 0.5,
-        side: str = "lower",
+        side: str = "lower", leak: float = 0.0,
     ) -> CusumAlarm:  # fmt: skip
         """Fit ``mu``, ``sigma`` and ``h`` on nominal episodes (each an array of scores).
 
@@ -146,13 +158,14 @@ class CusumAlarm:
         episodes allowed to alarm, by :func:`upper_rank` (a fresh episode exceeds ``h`` with
         probability at most p). Ask for p >= 1 / (len(episodes) + 1).
         """
-        mu, sigma, maxima = cls.nominal_maxima(episodes, k, side)
+        mu, sigma, maxima = cls.nominal_maxima(episodes, k, side, leak)
         lengths = [len(e) for e in episodes if len(e)]
         p = float(np.clip(rate_per_1000 * np.mean(lengths) / 1000.0, 0.0, 1.0))
-        return cls(mu, sigma, max(upper_rank(maxima, p), 1e-9), k, side=side)
+        return cls(mu, sigma, max(upper_rank(maxima, p), 1e-9), k, side=side, leak=leak)
 
     @classmethod
-    def nominal_maxima(cls, episodes: list[np.ndarray], k: float = 0.5, side: str = "lower"):
+    def nominal_maxima(cls, episodes: list[np.ndarray], k: float = 0.5, side: str = "lower",
+                       leak: float = 0.0):  # fmt: skip
         """``(mu, sigma, maxima [m])``: the nominal score's median and robust scale, and the
         maximum of S over each of the m episodes (0 for an episode without a score: the sum
         never moves there; a short episode has no whiteness). Raises ValueError where fewer
@@ -170,7 +183,8 @@ class CusumAlarm:
         if not (np.isfinite(sigma) and sigma > 0):
             raise ValueError("the nominal score does not vary: there is no scale to watch it on")
         signed = sigma if side == "lower" else -sigma
-        maxima = [cls.statistic(e, mu, signed, k).max() if len(e) else 0.0 for e in eps]
+        maxima = [cls.statistic(e, mu, signed, k, leak=leak).max() if len(e) else 0.0
+                  for e in eps]  # fmt: skip
         return mu, sigma, np.array(maxima)
 
 
@@ -185,14 +199,24 @@ WHITENESS_SCORES = tuple(f"whiteness{lag}" for lag in WHITENESS_LAGS)
 #: alarm low (a state or a transition unlike nominal); the one-step score also alarms high
 #: (residuals persistently *smaller* than nominal: autocorrelated observation noise, a
 #: frozen sensor), and each whiteness on both sides (the innovations' correlation changed:
-#: DEXTER's anomalies keep the variance and change the correlation).
+#: DEXTER's anomalies keep the variance and change the correlation). The ``*_fast`` parts
+#: watch the energy and the residual scores again with a short memory (:data:`LEAKS`).
 PARTS: dict[str, tuple[str, str]] = {
     "energy": ("energy", "lower"),
     "transition": ("transition", "lower"),
     "observer": ("observer", "lower"),
     "transition_upper": ("transition", "upper"),
     **{f"{w}_{side}": (w, side) for w in WHITENESS_SCORES for side in SIDES},
+    **{f"{s}_fast": (s, "lower") for s in ("energy", "transition", "observer")},
 }
+#: The parts whose sums forget (:func:`cusum_step`'s ``leak``; the others keep everything).
+#: Where a world has nominal stretches the dynamics model fits less well (LunarLander's leg
+#: contacts, the end of Acrobot's swing-up), Page's sum builds up over them, and the
+#: threshold set on those episodes' maxima lets only the largest shifts through; a memory of
+#: about five steps bounds what a stretch adds, and a shift whose scores run low for a few
+#: steps still crosses (``benchmarks/worlds.py``). The full-memory parts stay for the slow
+#: drifts that only a long sum shows.
+LEAKS: dict[str, float] = {f"{s}_fast": 0.2 for s in ("energy", "transition", "observer")}
 #: The scores the parts watch, in the order of :data:`PARTS`' first use.
 SCORES = tuple(dict.fromkeys(score for score, _ in PARTS.values()))
 #: The parts that watch the noise's structure (a residual too small, a correlation that
@@ -305,9 +329,9 @@ class ShiftAlarm:
         return tuple(PARTS[n][0] for n in self.parts)
 
     def params(self) -> np.ndarray:
-        """The parts' ``(mu, signed sigma, h, k, max_z)`` as float64 [5, P] (P parts, in
+        """The parts' ``(mu, signed sigma, h, k, max_z, leak)`` as float64 [6, P] (P parts, in
         :attr:`part_names` order): what a stream of :func:`cusum_step` calls needs."""
-        return np.array([[c.mu, c.signed_sigma, c.h, c.k, c.max_z]
+        return np.array([[c.mu, c.signed_sigma, c.h, c.k, c.max_z, c.leak]
                          for c in self.parts.values()], float).T  # fmt: skip
 
     def to_dict(self) -> dict:
@@ -372,7 +396,8 @@ class ShiftAlarm:
             if score not in given or (parts is not None and name not in parts):
                 continue
             try:
-                fits[name] = CusumAlarm.nominal_maxima([given[score][i] for i in keep], k, side)
+                fits[name] = CusumAlarm.nominal_maxima([given[score][i] for i in keep], k, side,
+                                                       LEAKS.get(name, 0.0))  # fmt: skip
             except ValueError as exc:
                 if name == "energy":
                     raise
@@ -389,5 +414,6 @@ class ShiftAlarm:
             hs = _joint_thresholds(np.array([fits[n][2] for n in group]), share * p)
             for name, h in zip(group, hs, strict=True):
                 mu, sigma, _ = fits[name]
-                parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k, side=PARTS[name][1])
+                parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k, side=PARTS[name][1],
+                                         leak=LEAKS.get(name, 0.0))  # fmt: skip
         return cls(**parts)

@@ -203,15 +203,16 @@ def deployment_mismatch(guard: Guard, on_ood: str) -> str | None:
 
 
 class _Alarm:
-    """The calibration's alarm as arrays: its parts' names and ``(mu, sigma, h, k, max_z)``."""
+    """The calibration's alarm as arrays: its parts' names and ``(mu, sigma, h, k, max_z,
+    leak)``."""
 
     def __init__(self, alarm: ShiftAlarm) -> None:
         self.parts = alarm.part_names
         #: the score each part watches
         self.scores = alarm.part_scores
         params = alarm.params()
-        self.mu, self.sigma, self.h, self.k, self.max_z = params
-        #: per part, (score, mu, signed sigma, h, k, max_z) as Python floats: one stream's
+        self.mu, self.sigma, self.h, self.k, self.max_z, self.leak = params
+        #: per part, (score, mu, signed sigma, h, k, max_z, leak) as Python floats: one stream's
         #: update
         self.rows = [(p, *col) for p, col in zip(self.scores, params.T.tolist(), strict=True)]
 
@@ -325,10 +326,10 @@ class GuardStream:
         if a is None:
             return None, False
         sums, fired = list(st.cusum), st.fired
-        for i, (part, mu, sigma, h, k, max_z) in enumerate(a.rows):
+        for i, (part, mu, sigma, h, k, max_z, leak) in enumerate(a.rows):
             score = given[part]
             if score is not None:  # a missing score leaves the part's sum alone
-                sums[i] = cusum_step(float(sums[i]), float(score), mu, sigma, k, max_z)
+                sums[i] = cusum_step(float(sums[i]), float(score), mu, sigma, k, max_z, leak)
                 fired = fired or sums[i] > h
         was, st.cusum, st.fired = st.fired, sums, fired
         return fired, fired and not was
@@ -539,7 +540,7 @@ class GuardStreams:
                        for i, n in enumerate(WHITENESS_SCORES)}}  # fmt: skip
             scores = np.stack([cols[p][0] for p in a.scores], axis=1)
             present = np.stack([cols[p][1] for p in a.scores], axis=1)
-            new = cusum_step(self._cusum, scores, a.mu, a.sigma, a.k, a.max_z)
+            new = cusum_step(self._cusum, scores, a.mu, a.sigma, a.k, a.max_z, a.leak)
             self._cusum = np.where(present, new, self._cusum)
             was = self._fired
             self._fired = was | (self._cusum > a.h).any(axis=1)
