@@ -135,6 +135,18 @@ async def _read_body(receive, max_bytes: int, timeout: float) -> bytes:
     return b"".join(chunks)
 
 
+def _head(scope) -> tuple[bytes | None, bytes | None]:
+    """The request head's first ``Authorization`` and last ``Content-Length`` values (None:
+    absent), in the one pass over its headers that a request costs."""
+    authorization = length = None
+    for name, value in scope["headers"]:
+        if name == b"authorization" and authorization is None:
+            authorization = value
+        elif name == b"content-length":
+            length = value
+    return authorization, length
+
+
 def route_path(scope) -> str:
     path, root = scope["path"], scope.get("root_path", "")
     return path[len(root) :] if root and path.startswith(root) else path
@@ -172,19 +184,18 @@ class ServiceApp(FastAPI):
     #: the paths that answer without the token (the probes, by default: settings.open_paths)
     open_paths: frozenset[str] = frozenset()
 
-    def authorized(self, scope) -> bool:
+    def authorized(self, scope, authorization: bytes | None) -> bool:
         """The one bearer-token check, on the request head before anything else (a wrong
         token is answered at once, not after a slow or never-ending body, and costs no
-        in-flight slot). /metrics has its own key (``metrics_api_key``, checked there)."""
+        in-flight slot), with the head's ``authorization`` value (:func:`_head`). /metrics
+        has its own key (``metrics_api_key``, checked there)."""
         if self.api_key is None:
             return True
         path = route_path(scope)
         if path in self.open_paths or path == "/metrics":
             return True
-        for name, value in scope["headers"]:
-            if name == b"authorization":
-                return bearer_ok(value.decode("latin-1"), self.api_key)
-        return False
+        return authorization is not None and bearer_ok(authorization.decode("latin-1"),
+                                                       self.api_key)  # fmt: skip
 
     #: True while the server drains before stopping (serve/run.py): every answer then
     #: closes its connection, so that clients leave before the server closes them
@@ -195,8 +206,9 @@ class ServiceApp(FastAPI):
             return await super().__call__(scope, receive, send)
         if self.draining():
             send = _closing(send)
+        authorization, length = _head(scope)
         if scope["method"] != "POST":
-            if not self.authorized(scope):
+            if not self.authorized(scope, authorization):
                 return await send_unauthorized(send, route_path(scope))
             return await super().__call__(scope, receive, send)
         path = route_path(scope)
@@ -210,13 +222,13 @@ class ServiceApp(FastAPI):
             await send(message)
 
         try:
-            if not self.authorized(scope):
+            if not self.authorized(scope, authorization):
                 return await send_unauthorized(sent, path)
             self.active += 1
             try:
                 self.reading += 1
                 try:  # the whole body first: a slow one waits here, holding no slot
-                    body = await self._body(scope, receive)
+                    body = await self._body(length, receive)
                 except HTTPException as exc:
                     return await send_problem(sent, exc.status_code, exc.detail, path=path)
                 except _Disconnected:
@@ -238,11 +250,8 @@ class ServiceApp(FastAPI):
         finally:
             self.on_request(path, status, time.perf_counter() - t0)
 
-    async def _body(self, scope, receive) -> bytes:
-        declared = 0
-        for name, value in scope["headers"]:
-            if name == b"content-length":
-                declared = _declared_length(value, self.max_body_bytes)
+    async def _body(self, length: bytes | None, receive) -> bytes:
+        declared = 0 if length is None else _declared_length(length, self.max_body_bytes)
         timeout = body_deadline(self.body_timeout, declared, self.min_body_rate)
         return await _read_body(receive, self.max_body_bytes, timeout)
 
