@@ -88,3 +88,20 @@ def test_float16_weights_halve_the_file_and_stay_within_their_tolerance(tmp_path
     assert (tmp_path / "half.onnx").read_bytes() == before
     with pytest.raises(ConfigError, match="weights must be one of float32, float16"):
         export_onnx(tmp_path / "ck", tmp_path / "x.onnx", weights="int8")
+
+
+def test_float16_parity_scales_with_the_output_where_it_is_large():
+    """Rounding weights to float16 moves an output in proportion to its size: a difference of
+    0.05 on Q-values near 120 (a trained Pong network on random frames) is within
+    HALF_RELATIVE of them; the same on values near 2 is not, and the float32 export's own
+    parity stays absolute."""
+    from uaq_monitor.errors import ArtifactError
+    from uaq_monitor.train.export import HALF_RELATIVE, HALF_TOLERANCE, check_parity
+
+    big, small = np.full((3, 6), 120.0, np.float32), np.full((3, 6), 2.0, np.float32)
+    assert check_parity(["q_values"], [big + 0.05], [big], HALF_TOLERANCE, "x",
+                        HALF_RELATIVE) == {"q_values": pytest.approx(0.05, abs=1e-5)}  # fmt: skip
+    with pytest.raises(ArtifactError, match=r"q_values differs by 0\.05 > 0\.02 on x input"):
+        check_parity(["q_values"], [small + 0.05], [small], HALF_TOLERANCE, "x", HALF_RELATIVE)
+    with pytest.raises(ArtifactError, match="differs by"):
+        check_parity(["q_values"], [big + 0.05], [big], HALF_TOLERANCE, "x")

@@ -39,9 +39,12 @@ from uaq_monitor.train.networks import (
 
 PARITY_TOLERANCE = 1e-4
 #: ``weights="float16"``: the largest difference allowed between the float16-weight graph and
-#: its float32 twin on any output (the action: outside ties within it). Weights are rounded
-#: to float16 (a relative error of 2^-11 each); the arithmetic stays float32.
+#: its float32 twin on any output (the action: outside ties within it): HALF_TOLERANCE, or
+#: HALF_RELATIVE of the output's largest magnitude where that is more (random frames drive
+#: a trained Pong network's Q-values past 100, where rounding each weight to float16, a
+#: relative error of 2^-11, moves them by a few hundredths). The arithmetic stays float32.
 HALF_TOLERANCE = 0.02
+HALF_RELATIVE = 1e-3
 #: The weights an exported graph can store.
 WEIGHT_DTYPES = ("float32", "float16")
 #: Initializers with fewer elements than this stay float32 (biases, constants: no size to win).
@@ -210,10 +213,12 @@ def parity_inputs(id_states, shape, image: bool, seed: int) -> dict[str, np.ndar
             "random": np.asarray(random, np.float32)}  # fmt: skip
 
 
-def check_parity(names, got, want, tolerance: float, label: str) -> dict[str, float]:
+def check_parity(names, got, want, tolerance: float, label: str,
+                 relative: float = 0.0) -> dict[str, float]:  # fmt: skip
     """Raise :class:`ArtifactError` where an output of ``got`` is off ``want`` by more than
-    ``tolerance`` (the action: an argmax not explained by a tie within it); returns the
-    largest difference per output."""
+    ``tolerance``, or ``relative`` times the output's largest magnitude where that is more
+    (the action: an argmax not explained by a tie within ``tolerance``); returns the largest
+    difference per output."""
     errors = {}
     for name, g, w in zip(names, got, want, strict=True):
         if name == "action":
@@ -224,9 +229,11 @@ def check_parity(names, got, want, tolerance: float, label: str) -> dict[str, fl
                 raise ArtifactError(f"export parity failed: action differs on {label} input")
             continue
         err = float(np.max(np.abs(g.astype(np.float64) - w.astype(np.float64))))
-        if not err <= tolerance:
+        allowed = max(tolerance, relative * float(np.max(np.abs(w))))
+        if not err <= allowed:
             raise ArtifactError(
-                f"export parity failed: {name} differs by {err:.3g} > {tolerance} on {label} input"
+                f"export parity failed: {name} differs by {err:.3g} > {allowed:.3g} on {label} "
+                "input"
             )
         errors[name] = err
     return errors
@@ -237,9 +244,9 @@ def halve_weights(path: str | Path, inputs: dict[str, np.ndarray],
     """Store the large float32 weights of the ONNX file ``path`` as float16, each read back
     through a ``Cast`` to float32 (the arithmetic stays float32; about half the file), after
     checking it against the float32 graph on ``inputs`` (label -> obs batch) within
-    ``tolerance``. Rewrites ``path`` in place, its metadata with a ``weights`` record (the
-    dtype and the largest difference per output); returns that record. A file already
-    halved is left as it is."""
+    ``tolerance`` (or :data:`HALF_RELATIVE` of each output's magnitude). Rewrites ``path``
+    in place, its metadata with a ``weights`` record (the dtype and the largest difference
+    per output); returns that record. A file already halved is left as it is."""
     onnx = require("onnx", "train")
     ort = require("onnxruntime", "train")
     from onnx import TensorProto, helper, numpy_helper
@@ -268,7 +275,9 @@ def halve_weights(path: str | Path, inputs: dict[str, np.ndarray],
     for label, x in inputs.items():
         got = small.run(names, {"obs": x})
         want = full.run(names, {"obs": x})
-        for k, v in check_parity(names, got, want, tolerance, f"{label} (float16 weights)").items():
+        checked = check_parity(names, got, want, tolerance, f"{label} (float16 weights)",
+                               HALF_RELATIVE)  # fmt: skip
+        for k, v in checked.items():
             errors[k] = max(errors.get(k, 0.0), v)
         if "action" in names:
             i = names.index("action")
