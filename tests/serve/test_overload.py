@@ -122,3 +122,28 @@ def test_the_v2_error_body_when_shedding(server):
     assert shed, "nothing was shed"
     headers, raw = shed[0]
     assert headers["retry-after"] == "1" and "overloaded" in json.loads(raw)["error"]
+
+
+def test_five_hundred_slow_bodies_leave_a_light_client_served(tmp_path):
+    """500 connections each declaring 1,000 body bytes and sending 9 (what shut everyone out
+    when a request took its slot before its body): with 4 slots, a light client's 200
+    requests beside them are all answered 200, none shed."""
+    proc, base = start(tmp_path, env={"UAQ_MAX_IN_FLIGHT": "4", "UAQ_BODY_TIMEOUT_SECONDS": "30"})
+    host, port = base.removeprefix("http://").split(":")
+    slow = []
+    try:
+        for _ in range(500):
+            s = socket.create_connection((host, int(port)), timeout=10)
+            s.sendall(b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                      b"Content-Length: 1000\r\n\r\n{\"observ")  # fmt: skip
+            slow.append(s)
+        statuses = [request(base + "/v1/act", json.loads(OBS))[0] for _ in range(200)]
+        assert statuses.count(503) == 0 and statuses == [200] * 200
+        text = request(base + "/metrics")[1]
+        shed = [line for line in text.splitlines()
+                if line.startswith('uaq_requests_shed_total{endpoint="/v1/act"}')]  # fmt: skip
+        assert not shed or float(shed[0].split()[-1]) == 0
+    finally:
+        for s in slow:
+            s.close()
+        stop(proc)
