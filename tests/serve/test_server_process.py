@@ -82,6 +82,90 @@ def test_sigterm_drains_before_stopping(tmp_path, workers):
             proc.kill()
 
 
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_sigterm_under_load_loses_no_request(tmp_path, workers):
+    """Four keep-alive clients send /v1/act in a loop while the server gets SIGTERM, and
+    open no new connection once /readyz says 503 (what a load balancer or Kubernetes does
+    with the readiness probe): every request that went out is answered, through the drain
+    and the stop. (Clients that keep opening connections to the port itself can still meet
+    its close: one in the listen queue at that moment is reset.)"""
+    import http.client
+    import threading
+    from urllib.parse import urlparse
+
+    proc, base = start(tmp_path, "--workers", str(workers), env={"UAQ_DRAIN_SECONDS": "2"})
+    url = urlparse(base)
+    body = json.dumps({"observation": ID})
+    counts = {"ok": 0, "lost": 0, "after_sigterm": 0}
+    errors: list[str] = []
+    stopping, done, unready = threading.Event(), threading.Event(), threading.Event()
+    lock = threading.Lock()
+
+    def probe():  # the load balancer's readiness check
+        while not done.is_set() and not unready.is_set():
+            try:
+                if request(base + "/readyz", timeout=1)[0] == 503:
+                    unready.set()
+            except OSError:
+                pass
+            time.sleep(0.05)
+
+    def client():
+        conn = None
+        while not done.is_set():
+            if conn is None:
+                if unready.is_set():  # taken out of rotation: no new connections
+                    time.sleep(0.01)
+                    continue
+                conn = http.client.HTTPConnection(url.hostname, url.port, timeout=10)
+                try:
+                    conn.connect()
+                except OSError:  # not listening any more: nothing was sent
+                    conn = None
+                    time.sleep(0.01)
+                    continue
+            try:
+                conn.request("POST", "/v1/act", body, {"Content-Type": "application/json"})
+            except OSError:  # the server closed this connection before the request left
+                conn.close()
+                conn = None
+                continue
+            try:
+                r = conn.getresponse()
+                r.read()
+                ok = r.status == 200
+            except (OSError, http.client.HTTPException) as exc:
+                ok = False
+                with lock:
+                    errors.append(repr(exc))
+            with lock:
+                counts["ok" if ok else "lost"] += 1
+                counts["after_sigterm"] += ok and stopping.is_set()
+            if not ok or r.will_close:
+                conn.close()
+                conn = None
+        if conn is not None:
+            conn.close()
+
+    threads = [threading.Thread(target=client) for _ in range(4)]
+    threads.append(threading.Thread(target=probe))
+    try:
+        for t in threads:
+            t.start()
+        time.sleep(1.0)
+        stopping.set()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) in (0, -signal.SIGTERM)
+    finally:
+        done.set()
+        for t in threads:
+            t.join(timeout=15)
+        if proc.poll() is None:
+            proc.kill()
+    assert counts["lost"] == 0, (counts, errors[:3])
+    assert counts["after_sigterm"] > 0 and counts["ok"] > 100, counts
+
+
 @pytest.mark.slow
 def test_two_workers_merge_their_metrics(tmp_path):
     prom = tmp_path / "prom"

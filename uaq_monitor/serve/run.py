@@ -10,6 +10,7 @@ workers uvicorn's supervisor passes SIGTERM on to each worker, which drains the 
 
 from __future__ import annotations
 
+import asyncio
 import copy
 import json
 import os
@@ -29,6 +30,9 @@ APP_FACTORY = "uaq_monitor.serve.run:app_from_env"
 
 #: the app this process serves (a worker's, built by its factory), for the drain
 _APP = None
+#: After a drain, how long connections accepted before the listener closed may take to
+#: deliver their request (:meth:`_DrainingServer.shutdown`).
+LINGER_SECONDS = 1.0
 
 
 def app_from_env():
@@ -57,6 +61,22 @@ class _DrainingServer(uvicorn.Server):
             return
         super().handle_exit(sig, frame)
 
+    async def shutdown(self, sockets=None) -> None:
+        """After a drain: stop accepting, then give the connections already accepted up to
+        :data:`LINGER_SECONDS` to send their request and get it answered (each answer closes
+        its connection while draining) before uvicorn's own shutdown, which closes every idle
+        connection at once, one accepted a moment before with its request on the way too."""
+        if self._draining:
+            for server in self.servers:
+                server.close()
+            for sock in sockets or []:
+                sock.close()
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + LINGER_SECONDS
+            while self.server_state.connections and loop.time() < deadline:
+                await asyncio.sleep(0.01)
+        await super().shutdown(sockets)
+
 
 class _DrainingProcess(Process):
     """A uvicorn worker process that serves with :class:`_DrainingServer`."""
@@ -76,6 +96,14 @@ class _DrainingWorkers(Multiprocess):
     def __init__(self, config: uvicorn.Config, sockets, drain_seconds: float) -> None:
         super().__init__(config, sockets)
         self.drain_seconds = drain_seconds
+
+    def terminate_all(self) -> None:
+        """SIGTERM to every worker, then close the supervisor's own copy of the listening
+        socket: once the workers close theirs after the drain the port refuses connections
+        instead of queueing them where no one accepts them (reset at exit: requests lost)."""
+        super().terminate_all()
+        for sock in self.sockets:
+            sock.close()
 
     def init_processes(self) -> None:
         for _ in range(self.processes_num):
