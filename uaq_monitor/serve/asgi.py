@@ -167,10 +167,9 @@ class ServiceApp(FastAPI):
     max_in_flight: int = 64
     #: POST requests being worked on (each holds a slot of ``max_in_flight``)
     in_flight: int = 0
-    #: POST requests inside the app: reading their body, waiting, or worked on
-    active: int = 0
-    #: of those, the ones still waiting for their client's body (they cost the loop nothing)
-    reading: int = 0
+    #: POST requests inside the app that hold their whole body: shed or worked on (one still
+    #: waiting for its client's body costs the loop nothing and is not counted)
+    holding: int = 0
     #: shed while the event loop runs this late (seconds): the queue in front of the app
     max_lag: float = 0.02
     loop_lag: float = 0.0
@@ -224,18 +223,16 @@ class ServiceApp(FastAPI):
         try:
             if not self.authorized(scope, authorization):
                 return await send_unauthorized(sent, path)
-            self.active += 1
+            try:  # the whole body first: a slow one waits here, holding no slot
+                body = await self._body(length, receive)
+            except HTTPException as exc:
+                return await send_problem(sent, exc.status_code, exc.detail, path=path)
+            except _Disconnected:
+                return
+            shed = self.saturated(others=self.holding)
+            self.holding += 1
             try:
-                self.reading += 1
-                try:  # the whole body first: a slow one waits here, holding no slot
-                    body = await self._body(length, receive)
-                except HTTPException as exc:
-                    return await send_problem(sent, exc.status_code, exc.detail, path=path)
-                except _Disconnected:
-                    return
-                finally:
-                    self.reading -= 1
-                if self.saturated(others=self.active - self.reading - 1):
+                if shed:
                     return await self._shed(path, sent)
                 self.in_flight += 1
                 try:
@@ -246,7 +243,7 @@ class ServiceApp(FastAPI):
                 finally:
                     self.in_flight -= 1
             finally:
-                self.active -= 1
+                self.holding -= 1
         finally:
             self.on_request(path, status, time.perf_counter() - t0)
 
