@@ -147,7 +147,7 @@ def run_variant(args: tuple) -> dict:
     from uaq_monitor import Guard
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs.fallbacks import cartpole_balance
-    from uaq_monitor.envs.rollouts import guarded_episode
+    from uaq_monitor.envs.rollouts import guarded_episode, plays_on
     from uaq_monitor.evaluation.calibrate import (
         FIT_TRANSITIONS,
         MAX_FIT_EPISODES,
@@ -168,9 +168,10 @@ def run_variant(args: tuple) -> dict:
         return int(policy(np.asarray(obs, np.float32)[None])[0])
 
     # --- fit on nominal transitions ---
-    fit = [play(act, variant, "none", FIT_SEED + i, 0, eps=0.1) for i in range(fit_eps)]
-    while sum(len(e.actions) for e in fit) < FIT_TRANSITIONS and len(fit) < MAX_FIT_EPISODES:
+    fit, steps = [], 0
+    while plays_on(len(fit), steps, fit_eps, FIT_TRANSITIONS, MAX_FIT_EPISODES):
         fit.append(play(act, variant, "none", FIT_SEED + len(fit), 0, eps=0.1))
+        steps += len(fit[-1].actions)
     x = np.concatenate([np.stack(e.obs[:-1]) for e in fit])
     a = np.concatenate([np.asarray(e.actions) for e in fit])
     y = np.concatenate([np.stack(e.obs[1:]) for e in fit])

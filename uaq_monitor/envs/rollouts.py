@@ -39,6 +39,15 @@ class RolloutResult:
         return float(np.std(self.returns))
 
 
+def plays_on(played: int, steps: int, episodes: int, min_steps: int = 0,
+             max_episodes: int | None = None) -> bool:  # fmt: skip
+    """Whether a rollout that has ``played`` episodes of ``steps`` steps in all plays another:
+    until ``episodes``, then while fewer than ``min_steps`` steps, at most ``max_episodes``
+    (:func:`rollout`; the dynamics fit's rule, ``benchmarks/shifts.py`` too)."""
+    cap = math.inf if max_episodes is None else max_episodes
+    return played < episodes or (steps < min_steps and played < cap)
+
+
 def rollout(
     policy: Policy, env_id: str, episodes: int, seed: int, epsilon: float = 0.0,
     min_steps: int = 0, max_episodes: int | None = None,
@@ -59,9 +68,8 @@ def rollout(
     actions: list[int] = []
     nexts: list[np.ndarray] = []
     seeds: list[int] = []
-    cap = math.inf if max_episodes is None else max_episodes
     try:
-        while len(seeds) < episodes or (len(states) < min_steps and len(seeds) < cap):
+        while plays_on(len(seeds), len(states), episodes, min_steps, max_episodes):
             ep_seed = seed + len(seeds)
             seeds.append(ep_seed)
             obs, _ = env.reset(seed=ep_seed)
