@@ -209,6 +209,8 @@ PARTS: dict[str, tuple[str, str]] = {
     **{f"{w}_{side}": (w, side) for w in WHITENESS_SCORES for side in SIDES},
     **{f"{s}_fast": (s, "lower") for s in ("energy", "transition", "observer")},
 }
+#: The fast parts (the energy and the residual scores watched with a short memory).
+FAST = tuple(n for n in PARTS if n.endswith("_fast"))
 #: The parts whose sums forget (:func:`cusum_step`'s ``leak``; the others keep everything).
 #: Where a world has nominal stretches the dynamics model fits less well (LunarLander's leg
 #: contacts, the end of Acrobot's swing-up), Page's sum builds up over them, and the
@@ -216,7 +218,7 @@ PARTS: dict[str, tuple[str, str]] = {
 #: about five steps bounds what a stretch adds, and a shift whose scores run low for a few
 #: steps still crosses (``benchmarks/worlds.py``). The full-memory parts stay for the slow
 #: drifts that only a long sum shows.
-LEAKS: dict[str, float] = {f"{s}_fast": 0.2 for s in ("energy", "transition", "observer")}
+LEAKS: dict[str, float] = dict.fromkeys(FAST, 0.2)
 #: The scores the parts watch, in the order of :data:`PARTS`' first use.
 SCORES = tuple(dict.fromkeys(score for score, _ in PARTS.values()))
 #: The parts that watch the noise's structure (a residual too small, a correlation that
