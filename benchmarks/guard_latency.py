@@ -4,16 +4,18 @@
 
 One process, one thread, the bundled cartpole-energy-dqn model. Single observation: p50 / p99
 latency of ``InferenceSession.run(["action", "energy"])`` on a session with the Guard's
-options, against ``guard.decide``. Batches of 4096: observations/s of the raw run against
-``guard.decide_batch``. The ensemble: a 10-member Bootstrapped DQN with the same 256x256
-members, trained briefly (its weights do not change its cost) and exported, under the same
-Guard. The guarded step: ``GuardStream.step`` built per call (as ``/v1/act`` builds one per
-request), first of a stream and with a previous observation (the transition, the observer
-and the alarm), and ``GuardStreams`` over a batch. Prints medians over repeats and the
-ratios:
+options, against ``guard.decide``, on a state the agent visits. Batches of 4096:
+observations/s of the raw run against ``guard.decide_batch``, on the states the bundled
+agent visits in CartPole-v1 (a vector env's batch: about 95% in distribution) and on a wide
+batch (Gaussian, sd 0.5: most rows outside the calibration's bounds, the fallback taken).
+The ensemble: a 10-member Bootstrapped DQN with the same 256x256 members, trained briefly
+(its weights do not change its cost) and exported, under the same Guard. The guarded step:
+``GuardStream.step`` built per call (as ``/v1/act`` builds one per request), first of a
+stream and with a previous observation (the transition, the observer and the alarm), and
+``GuardStreams`` over a batch. Prints medians over repeats and the ratios:
 
-* guard p50 / raw p50 (target <= 1.3x);
-* guard batch throughput / raw (target >= 0.9x);
+* guard p50 / raw p50 (target <= 1.0x);
+* guard batch throughput / raw on the visited states (target >= 0.95x), and on the wide batch;
 * ensemble / ours per decision (target >= 5x).
 """
 
@@ -50,6 +52,21 @@ def throughput(fn, x, seconds: float = 1.0) -> float:
     return n * len(x) / dt
 
 
+def visited_states(guard, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` states the bundled agent visits in CartPole-v1 (greedy, episodes from ``seed``)."""
+    import gymnasium as gym
+
+    env = gym.make("CartPole-v1")
+    obs, _ = env.reset(seed=seed)
+    states = []
+    while len(states) < n:
+        states.append(obs)
+        obs, _, terminated, truncated, _ = env.step(guard.decide(obs).requested_action)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return np.asarray(states, np.float32)
+
+
 def ensemble_model(tmp: Path) -> Path:
     from uaq_monitor.train import train
     from uaq_monitor.train.config import preset
@@ -74,8 +91,9 @@ def main() -> None:
     guard = Guard.load("cartpole-energy-dqn", fallback_action=0)
     sess = guard.artifact.session
     rng = np.random.default_rng(0)
-    one = rng.normal(0, 0.05, 4).astype(np.float32)
-    batch = rng.normal(0, 0.5, (4096, 4)).astype(np.float32)
+    batch = visited_states(guard, 4096)
+    wide = rng.normal(0, 0.5, (4096, 4)).astype(np.float32)
+    one = batch[100]
     one_b = one[None]
 
     def raw(x):
@@ -111,6 +129,7 @@ def main() -> None:
     p50 = {k: [] for k in runs}
     p99 = {k: [] for k in runs}
     tput = {k: [] for k in batch_fns}
+    tput_wide = {k: [] for k in ("raw run", "guard")}
     for _ in range(a.repeats):
         for k, (fn, x, _) in runs.items():
             lat = latencies(fn, x, a.n)
@@ -118,24 +137,29 @@ def main() -> None:
             p99[k].append(float(np.percentile(lat, 99)))
         for k, fn in batch_fns.items():
             tput[k].append(throughput(fn, batch))
+        for k in tput_wide:
+            tput_wide[k].append(throughput(batch_fns[k], wide))
     med = statistics.median
     lines = [
         f"Bundled cartpole-energy-dqn, 1 intra-op thread, {a.n} calls x {a.repeats} repeats, "
         f"medians over repeats. Produced by `python benchmarks/guard_latency.py --n {a.n} "
         f"--repeats {a.repeats}`.",
         "",
-        "| path | p50 (us) | p99 (us) | batch 4096 (obs/s) |",
-        "|---|---|---|---|",
+        "| path | p50 (us) | p99 (us) | batch 4096, visited (obs/s) | batch 4096, wide (obs/s) |",
+        "|---|---|---|---|---|",
     ]
     for k in runs:
         tp = f"{med(tput[k]):,.0f}" if k in tput else "-"
-        lines.append(f"| {k} | {med(p50[k]):.1f} | {med(p99[k]):.1f} | {tp} |")
+        tw = f"{med(tput_wide[k]):,.0f}" if k in tput_wide else "-"
+        lines.append(f"| {k} | {med(p50[k]):.1f} | {med(p99[k]):.1f} | {tp} | {tw} |")
+    wide_ratio = med(tput_wide["guard"]) / med(tput_wide["raw run"])
     lines += [
         "",
         f"- guard p50 / raw run p50: {med(p50['guard']) / med(p50['raw run']):.2f}x "
-        "(target <= 1.3x)",
-        f"- guard batch throughput / raw: {med(tput['guard']) / med(tput['raw run']):.2f}x "
-        "(target >= 0.9x)",
+        "(target <= 1.0x)",
+        f"- guard batch throughput / raw, visited states: "
+        f"{med(tput['guard']) / med(tput['raw run']):.2f}x (target >= 0.95x); wide batch "
+        f"(most rows out of bounds, the fallback taken): {wide_ratio:.2f}x",
         f"- the guarded step (`GuardStream`, what `/v1/act` runs) / guard p50: first of a "
         f"stream {med(p50['stream step, first']) / med(p50['guard']):.2f}x, with a previous "
         f"observation (dynamics model, observer, alarm) "

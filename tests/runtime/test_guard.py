@@ -187,3 +187,33 @@ def test_single_and_batch_decisions_agree_on_a_threshold_float32_cannot_hold(mod
     batch = g.decide_batch(np.stack([ID, ID]))
     assert not single.in_distribution and single.reason == "below_threshold"
     assert not batch.in_distribution.any() and list(batch.reason) == ["below_threshold"] * 2
+
+
+@pytest.mark.parametrize("kind", ["inside", "mixed", "all_nan", "faults"])
+def test_with_bounds_batch_and_single_decisions_agree_row_for_row(kind):
+    """The bundled model has calibration bounds: the batch's whole-array shortcut and the
+    single decision's one-pass bounds check must decide as the exact checks do."""
+    g = Guard.load("cartpole-energy-dqn", fallback_action=0)
+    rng = np.random.default_rng(3)
+    mid, half = (g._low + g._high) / 2, (g._high - g._low) / 2
+    x = {
+        "inside": mid + half * rng.uniform(-0.2, 0.2, (50, 4)),
+        "mixed": rng.normal(0, 0.5, (50, 4)),
+        "all_nan": np.full((50, 4), np.nan),
+        "faults": rng.normal(0, 0.05, (50, 4)),
+    }[kind]
+    if kind == "faults":
+        x[3, 0], x[7, 2], x[9, 1], x[11, 3] = np.nan, np.inf, -1e39, 1e30
+    before = g.counts
+    b = g.decide_batch(x)
+    counted = {r: n - before[r] for r, n in g.counts.items()}
+    singles = [g.decide(row) for row in x]
+    assert [s.reason for s in singles] == b.reason.tolist()
+    assert [s.action for s in singles] == [b[i].action for i in range(50)]
+    assert [s.requested_action for s in singles] == [b[i].requested_action for i in range(50)]
+    np.testing.assert_array_equal([s.energy for s in singles], b.energy)
+    assert counted == {r: b.reason.tolist().count(r) for r in counted}
+    if kind == "faults":
+        assert b.reason[[3, 7, 9, 11]].tolist() == [
+            "non_finite_observation", "non_finite_observation", "float32_overflow",
+            "out_of_bounds"]  # fmt: skip

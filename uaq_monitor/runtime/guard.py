@@ -24,9 +24,9 @@ caller, not a state of the world.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import threading
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +53,22 @@ REASONS = (
 ON_OOD = ("fallback", "abstain")
 _CODE = {r: i for i, r in enumerate(REASONS)}
 _REASON_ARRAY = np.array(REASONS)
+_BELOW = np.int8(_CODE["below_threshold"])
+#: what ``Guard.counts`` reports: the decisions by reason, and fallback-policy failures
+COUNTED = (*REASONS, "fallback_error")
+
+
+class _Lane:
+    """What one thread keeps of a Guard: its single-observation binding and its counts.
+    Only that thread writes them, so a decision is counted without a lock (the keys are
+    fixed: a reader summing the lanes never sees a dict change size)."""
+
+    __slots__ = ("binding", "counts")
+
+    def __init__(self, counts: dict[str, int] | None = None) -> None:
+        self.binding: OneBinding | bool | None = None  # None: not made yet; False: unbindable
+        self.counts = dict.fromkeys(COUNTED, 0)
+        self.counts.update(counts or {})
 
 
 class Decision(NamedTuple):
@@ -84,13 +100,20 @@ class BatchDecision:
     threshold: float
     in_distribution: np.ndarray  #: bool [B]
     fallback_used: np.ndarray  #: bool [B]
-    reason: np.ndarray  #: str [B]
+    #: int8 [B]: each row's reason as its index in ``REASONS`` (``reason`` spells it)
+    code: np.ndarray
     #: float32 [B, A] with ``q_values=True`` (an actor-critic model's logits), NaN rows where
     #: the model was not run; else None
     q_values: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.action)
+
+    @functools.cached_property
+    def reason(self) -> np.ndarray:
+        """str [B]: each row's reason (spelled on first use: on a large batch the strings
+        cost more than the decisions' arithmetic)."""
+        return _REASON_ARRAY[self.code]
 
     def __getitem__(self, i: int) -> Decision:
         a, r = int(self.action[i]), int(self.requested_action[i])
@@ -103,6 +126,16 @@ class BatchDecision:
             fallback_used=bool(self.fallback_used[i]),
             reason=str(self.reason[i]),
         )
+
+
+def _rows_any(mask: np.ndarray) -> np.ndarray:
+    """``mask.reshape(B, -1).any(axis=1)``; for short rows as a matrix-vector product, which
+    costs a fifth of numpy's row-wise reduction on [4096, 4] (counts stay exact in float32
+    far beyond 64 per row)."""
+    rows = mask.reshape(len(mask), math.prod(mask.shape[1:]))  # -1 fails on zero rows
+    if rows.shape[1] > 64:
+        return rows.any(axis=1)
+    return (rows.astype(np.float32) @ np.ones(rows.shape[1], np.float32)) > 0
 
 
 def _all_finite(x: np.ndarray) -> bool:
@@ -151,15 +184,20 @@ class Guard:
         self._obs_shape = artifact.obs_shape
         self._outputs = ["action", artifact.score_output]
         self._run = artifact.session.run
-        self._one = threading.local()  # per thread: the single observation's IOBinding
-        self._lock = threading.Lock()
-        self._counts: Counter[str] = Counter()
+        self._local = threading.local()  # per thread: its _Lane
+        self._lock = threading.Lock()  # guards the list of lanes, not the counting
+        self._lanes: list[_Lane] = []
         self._low, self._high = _bounds(calibration, self._obs_shape)
+        #: finite bounds: "inside the bounds" also means "finite" (NaN compares False), so
+        #: one check does both on the common path
+        self._finite_bounds = self._low is not None and bool(
+            np.isfinite(self._low).all() and np.isfinite(self._high).all()
+        )
         # small observations: the bounds as Python floats (a loop beats three numpy calls)
-        small = self._low is not None and len(self._obs_shape) == 1 and self._obs_shape[0] <= 16
-        self._bounds_py = (list(zip(np.broadcast_to(self._low, self._obs_shape).tolist(),
-                                    np.broadcast_to(self._high, self._obs_shape).tolist(),
-                                    strict=True)) if small else None)  # fmt: skip
+        small = self._finite_bounds and len(self._obs_shape) == 1 and self._obs_shape[0] <= 16
+        self._bounds_py = ((tuple(np.broadcast_to(self._low, self._obs_shape).tolist()),
+                            tuple(np.broadcast_to(self._high, self._obs_shape).tolist()))
+                           if small else None)  # fmt: skip
         #: the dynamics model of the calibration's shift alarm (None: energy only, or none)
         self.transition: TransitionMonitor | None = None
 
@@ -248,22 +286,35 @@ class Guard:
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        del state["_lock"], state["_run"], state["_one"]
+        del state["_lock"], state["_run"], state["_local"], state["_lanes"]
+        state["_counted"] = self.counts
         return state
 
     def __setstate__(self, state: dict) -> None:
+        counted = state.pop("_counted")
         self.__dict__.update(state)
         self._lock = threading.Lock()
         self._run = self.artifact.session.run
-        self._one = threading.local()
+        self._local = threading.local()
+        self._lanes = [_Lane(counted)]  # what was counted before, in no thread's lane
 
-    def _run_one(self, x: np.ndarray) -> tuple[int, float]:
-        """The model on one observation: (action, score), through this thread's
+    def _lane(self) -> _Lane:
+        """This thread's lane, made on its first decision."""
+        try:
+            return self._local.lane
+        except AttributeError:
+            lane = self._local.lane = _Lane()
+            with self._lock:
+                self._lanes.append(lane)
+            return lane
+
+    def _run_one(self, x: np.ndarray, lane: _Lane) -> tuple[int, float]:
+        """The model on one observation: (action, score), through the lane's
         :class:`OneBinding` (no output allocated per call), or ``session.run`` where the
         outputs cannot be bound."""
-        one = getattr(self._one, "binding", None)
+        one = lane.binding
         if one is None:
-            one = self._one.binding = OneBinding.for_session(
+            one = lane.binding = OneBinding.for_session(
                 self.artifact.session, self._outputs, self._obs_shape
             )
         if one is False:
@@ -293,36 +344,48 @@ class Guard:
         out = (x < self._low) | (x > self._high)
         if x.ndim == len(self._obs_shape):
             return bool(out.any())
-        return out.reshape(len(x), -1).any(axis=1)
+        return _rows_any(out)
+
+    def _inside(self, x: np.ndarray) -> bool | None:
+        """For one small observation with finite bounds: whether every component lies within
+        them (so it is also finite); None where that check does not apply (decide then checks
+        finiteness and bounds in two steps)."""
+        if self._bounds_py is None:
+            return None
+        # a loop, not all(generator): this runs on every decision and the generator costs
+        for v, lo, hi in zip(x.tolist(), *self._bounds_py):  # noqa: B905, SIM110
+            if not lo <= v <= hi:  # False for NaN
+                return False
+        return True
 
     def decide(self, obs) -> Decision:
         """Decide for one observation of shape ``obs_shape``."""
         x = self._check(obs, batched=False)
-        if not _all_finite(x):
-            return self._ood(x, None, float("nan"), self._non_finite_reason(obs))
+        lane = self._lane()
+        inside = self._inside(x)
+        finite = inside or (_all_finite(x) if inside is None else bool(np.isfinite(x).all()))
+        if not finite:
+            return self._ood(x, None, float("nan"), self._non_finite_reason(obs), lane)
         try:
-            a, e = self._run_one(x)
+            a, e = self._run_one(x, lane)
         except Exception as exc:
             if self.strict:
                 raise UAQError(f"inference failed: {exc}") from exc
-            return self._ood(x, None, float("nan"), "inference_error")
+            return self._ood(x, None, float("nan"), "inference_error", lane)
         if not math.isfinite(e):
             if self.strict:
                 raise UAQError(f"model returned a non-finite score {e!r}")
-            return self._ood(x, a, e, "non_finite_output")
-        if self._low is not None and (
-            any(not lo <= v <= hi for v, (lo, hi) in zip(x.tolist(), self._bounds_py, strict=True))
-            if self._bounds_py is not None
-            else self.out_of_bounds(x)
-        ):
-            return self._ood(x, a, e, "out_of_bounds")
+            return self._ood(x, a, e, "non_finite_output", lane)
+        if inside is False or (inside is None and self._low is not None and self.out_of_bounds(x)):
+            return self._ood(x, a, e, "out_of_bounds", lane)
         if accepts(e, self.threshold):
-            self._count("in_distribution")
+            lane.counts["in_distribution"] += 1
             return Decision(a, a, e, self.threshold, True, False, "in_distribution")
-        return self._ood(x, a, e, "below_threshold")
+        return self._ood(x, a, e, "below_threshold", lane)
 
-    def _ood(self, x: np.ndarray, requested: int | None, e: float, reason: str) -> Decision:
-        self._count(reason)
+    def _ood(self, x: np.ndarray, requested: int | None, e: float, reason: str,
+             lane: _Lane) -> Decision:  # fmt: skip
+        lane.counts[reason] += 1
         action = self._fallback(x) if self.on_ood == "fallback" else None
         return Decision(action, requested, e, self.threshold, False, action is not None, reason)
 
@@ -349,7 +412,7 @@ class Guard:
         except Exception as exc:
             if self.strict:
                 raise UAQError(f"fallback policy failed: {exc}") from exc
-            self._count("fallback_error")
+            self._lane().counts["fallback_error"] += 1
             return self.fallback_action
 
     def score(self, obs) -> np.ndarray:
@@ -359,7 +422,10 @@ class Guard:
         x = self._check(obs, batched=True)
         b = x.shape[0]
         energy = np.full(b, np.nan)
-        rows = np.flatnonzero(np.isfinite(x).reshape(b, -1).all(axis=1)) if b else []
+        if b and np.isfinite(x).all():  # whole-array check first: row-wise costs more
+            rows = np.arange(b)
+        else:
+            rows = np.flatnonzero(np.isfinite(x).reshape(b, -1).all(axis=1)) if b else []
         if len(rows):
             try:
                 out = self._run(self._outputs, {"obs": x if len(rows) == b else x[rows]})
@@ -370,55 +436,70 @@ class Guard:
                 energy[rows] = out[1]
         return energy
 
+    def _all_ok(self, x: np.ndarray) -> bool:
+        """Whether every row of a batch is finite and within the bounds, in whole-array
+        reductions (row-wise ones cost more than the model call on small observations);
+        False sends the batch through the exact row-by-row checks."""
+        if self._low is None:
+            return bool(np.isfinite(x).all())
+        if not self._finite_bounds:
+            return False
+        # NaN fails both comparisons
+        return bool((x >= self._low).all() and (x <= self._high).all())
+
     def decide_batch(self, obs, *, q_values: bool = False) -> BatchDecision:
         """Decide for a batch [B, *obs_shape] in one model call (B may be 0); with
         ``q_values=True`` the same call also returns the Q-values."""
         x = self._check(obs, batched=True)
         b = x.shape[0]
-        action = np.full(b, -1, np.int64)
-        requested = np.full(b, -1, np.int64)
-        energy = np.full(b, np.nan)
         # Reasons as small integer codes (indices into REASONS) until the end: comparing and
         # counting strings costs more than the model call on large batches.
         code = np.zeros(b, np.int8)
-        finite_obs = np.isfinite(x).reshape(b, -1).all(axis=1) if b else np.zeros(0, bool)
-        if not finite_obs.all():
-            with np.errstate(over="ignore", invalid="ignore"):
-                finite64 = np.isfinite(np.asarray(obs, np.float64).reshape(b, -1)).all(axis=1)
-            code[~finite_obs] = _CODE["non_finite_observation"]
-            code[~finite_obs & finite64] = _CODE["float32_overflow"]
-        rows = np.flatnonzero(finite_obs)
+        if b == 0 or self._all_ok(x):
+            rows, oob = None, None  # every row is run and none is out of bounds
+        else:
+            finite = np.isfinite(x)
+            finite_obs = np.ones(b, bool) if finite.all() else ~_rows_any(~finite)
+            if not finite_obs.all():
+                with np.errstate(over="ignore", invalid="ignore"):
+                    finite64 = np.isfinite(np.asarray(obs, np.float64).reshape(b, -1)).all(1)
+                code[~finite_obs] = _CODE["non_finite_observation"]
+                code[~finite_obs & finite64] = _CODE["float32_overflow"]
+            rows = None if finite_obs.all() else np.flatnonzero(finite_obs)
+            oob = None if self._low is None else self.out_of_bounds(x if rows is None else x[rows])
+        requested = np.full(b, -1, np.int64)
+        energy = np.full(b, np.nan)
         q = np.full((b, self.artifact.n_actions), np.nan, np.float32) if q_values else None
-        if rows.size:
+        at = slice(None) if rows is None else rows  # the rows run through the model
+        if b and (rows is None or rows.size):
+            outputs = [*self._outputs, self.artifact.action_values_output] if q_values else None
             try:
-                out = self._run(
-                    [*self._outputs, self.artifact.action_values_output]
-                    if q_values
-                    else self._outputs,
-                    {"obs": x if rows.size == b else x[rows]},
-                )
-                a, e = out[0], out[1]
+                out = self._run(outputs or self._outputs, {"obs": x if rows is None else x[rows]})
             except Exception as exc:
                 if self.strict:
                     raise UAQError(f"inference failed: {exc}") from exc
-                code[rows] = _CODE["inference_error"]
+                code[at] = _CODE["inference_error"]
             else:
-                requested[rows] = a
-                energy[rows] = e
+                requested[at] = out[0]
+                energy[at] = out[1]
                 if q is not None:
-                    q[rows] = out[2]
+                    q[at] = out[2]
+                e = energy[at]  # float64: what accepts() compares
+                run_code = np.where(accepts(e, self.threshold), np.int8(0), _BELOW)
                 bad = ~np.isfinite(e)
-                if bad.any() and self.strict:
-                    raise UAQError("model returned non-finite scores")
-                code[rows[bad]] = _CODE["non_finite_output"]
-                code[rows[~bad & ~accepts(e, self.threshold)]] = _CODE["below_threshold"]
-                if self._low is not None:
-                    oob = self.out_of_bounds(x[rows])
-                    code[rows[~bad & oob]] = _CODE["out_of_bounds"]
+                if bad.any():
+                    if self.strict:
+                        raise UAQError("model returned non-finite scores")
+                    run_code[bad] = _CODE["non_finite_output"]
+                if oob is not None:
+                    run_code[~bad & oob] = _CODE["out_of_bounds"]
+                code[at] = run_code
+        n_ood = np.count_nonzero(code)
         in_dist = code == 0
-        action[in_dist] = requested[in_dist]
         fallback_used = np.zeros(b, bool)
-        if self.on_ood == "fallback":
+        # the common batch has every row in distribution: a copy, not a select
+        action = requested.copy() if n_ood == 0 else np.where(in_dist, requested, -1)
+        if self.on_ood == "fallback" and n_ood:
             ood_rows = np.flatnonzero(~in_dist)
             if self.fallback_policy is None:  # one assignment for the whole batch
                 if self.fallback_action is not None:
@@ -429,12 +510,15 @@ class Guard:
                     fb = self._fallback(x[i])
                     if fb is not None:
                         action[i], fallback_used[i] = fb, True
-        counts = np.bincount(code, minlength=len(REASONS)).tolist()
-        with self._lock:
-            self._counts.update({r: n for r, n in zip(REASONS, counts, strict=True) if n})
-        reason = _REASON_ARRAY[code]
+        counts = self._lane().counts
+        if n_ood == 0:
+            counts["in_distribution"] += b
+        else:
+            per = np.bincount(code, minlength=len(REASONS)).tolist()
+            for r, n in zip(REASONS, per, strict=True):
+                counts[r] += n
         return BatchDecision(
-            action, requested, energy, self.threshold, in_dist, fallback_used, reason, q
+            action, requested, energy, self.threshold, in_dist, fallback_used, code, q
         )
 
     # --- the episode-level shift alarm -------------------------------------------------
@@ -473,15 +557,13 @@ class Guard:
 
     # --- counters -----------------------------------------------------------------------
 
-    def _count(self, reason: str) -> None:
-        with self._lock:
-            self._counts[reason] += 1
-
     @property
     def counts(self) -> dict[str, int]:
-        """Decisions so far by reason, and ``fallback_error``: fallback-policy failures."""
+        """Decisions so far by reason, and ``fallback_error``: fallback-policy failures (the
+        sum over the threads' lanes)."""
         with self._lock:
-            return {r: self._counts.get(r, 0) for r in (*REASONS, "fallback_error")}
+            lanes = list(self._lanes)
+        return {r: sum(lane.counts[r] for lane in lanes) for r in COUNTED}
 
 
 def _bounds(cal: Calibration | None, shape: tuple[int, ...]):
@@ -532,6 +614,9 @@ class OneBinding:
         self.binding.bind_cpu_input("obs", self.x)
         for name, arr in zip(outputs, self.outs, strict=True):
             self.binding.bind_output(name, "cpu", 0, arr.dtype, [1], arr.ctypes.data)
+        self._row = self.x[0]
+        self._action, self._score = self.outs
+        self._go = _binding_runner(session, self.binding)
 
     @classmethod
     def for_session(cls, session, outputs, obs_shape) -> OneBinding | bool:
@@ -542,9 +627,27 @@ class OneBinding:
             return False
 
     def run(self, x: np.ndarray) -> tuple[int, float]:
-        self.x[0] = x
-        self.session.run_with_iobinding(self.binding)
-        return self.outs[0].item(0), self.outs[1].item(0)
+        self._row[...] = x
+        self._go()
+        return self._action.item(0), self._score.item(0)
+
+
+def _binding_runner(session, binding) -> Callable[[], None]:
+    """A call that runs ``binding`` on ``session``.
+
+    onnxruntime's ``InferenceSession.run_with_iobinding`` checks, on every call, that the
+    binding is the session's and whether WebGPU graph capture is on: about 0.5 us of an 8 us
+    run of CartPole's model, which is what separates the guarded decision from a plain
+    ``session.run`` (benchmarks/guard_latency.py). A binding made here, on a CPU session,
+    passes both by construction, so where the wrapper's own objects exist (``_sess``,
+    ``_iobinding``: onnxruntime's since 1.x, not its public API) they are called directly;
+    elsewhere the public method. tests/runtime/test_guard_binding.py checks that both give
+    the same outputs."""
+    inner_session = getattr(session, "_sess", None)
+    inner_binding = getattr(binding, "_iobinding", None)
+    if inner_binding is None or not hasattr(inner_session, "run_with_iobinding"):
+        return functools.partial(session.run_with_iobinding, binding)
+    return functools.partial(inner_session.run_with_iobinding, inner_binding, None)
 
 
 #: onnxruntime's output element types -> numpy dtypes (what the Guard's outputs use).
