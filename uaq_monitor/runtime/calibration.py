@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from statistics import NormalDist
 from typing import Any
@@ -344,7 +344,7 @@ def calibrate_scores(
         model_name=model_name,
         source=dict(source or {}),
         heldout=heldout,
-        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
         package_version=package_version,
         method="state" if ep is None else "episode",
         n_episodes=None if ep is None else int(np.unique(ep).size),

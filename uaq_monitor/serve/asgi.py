@@ -111,27 +111,25 @@ class _Disconnected(Exception):
     pass
 
 
-async def _receive_by(receive, deadline: float):
-    """``receive()``, or 408 once ``deadline`` (a ``time.monotonic()`` value) has passed."""
+async def _read_body(receive, max_bytes: int, timeout: float) -> bytes:
+    """The whole body, under one deadline for all of it (``asyncio.timeout``: no task per
+    message, as ``asyncio.wait_for`` would make); 408 once it has passed, 413 past
+    ``max_bytes``."""
+    chunks, seen, more = [], 0, True
     try:
-        return await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+        async with asyncio.timeout(timeout):
+            while more:
+                msg = await receive()
+                if msg["type"] == "http.disconnect":
+                    raise _Disconnected
+                chunk = msg.get("body", b"")
+                seen += len(chunk)
+                if seen > max_bytes:
+                    raise HTTPException(413, f"body exceeds {max_bytes} bytes")
+                chunks.append(chunk)
+                more = msg.get("more_body", False)
     except TimeoutError as exc:
         raise HTTPException(408, "the request body did not arrive in time") from exc
-
-
-async def _read_body(receive, max_bytes: int, timeout: float) -> bytes:
-    chunks, seen, more = [], 0, True
-    deadline = time.monotonic() + timeout
-    while more:
-        msg = await _receive_by(receive, deadline)
-        if msg["type"] == "http.disconnect":
-            raise _Disconnected
-        chunk = msg.get("body", b"")
-        seen += len(chunk)
-        if seen > max_bytes:
-            raise HTTPException(413, f"body exceeds {max_bytes} bytes")
-        chunks.append(chunk)
-        more = msg.get("more_body", False)
     return b"".join(chunks)
 
 
