@@ -1,13 +1,19 @@
-"""Service throughput: `/v1/act` against a bare FastAPI endpoint, same uvicorn, same run.
+"""Service throughput: `/v1/act` on the shipped server stack against the pure-Python one
+and against a bare FastAPI endpoint, in one run.
 
     python benchmarks/service_load.py --seconds 10 --connections 16 --repeats 3
 
-Needs Debian's ``wrk``. Starts, on free loopback ports and one worker each: (a) a bare async
-FastAPI app whose POST endpoint returns a constant, (b) ``uaq serve`` with the bundled model.
-Each is loaded by wrk (2 threads, bounded duration) with single-observation requests, then
-(b) also with 256 observations per request; and (c) a framework-free ASGI app returning the
-same constant, the floor under both. Prints requests/s and p50 / p99 latency (medians over
-repeats) and the ratio act / bare FastAPI (target >= 0.8x).
+Needs Debian's ``wrk``. Two server stacks: the shipped one (uvicorn with httptools and
+uvloop, what ``uaq serve`` runs where their wheels install) and the pure-Python fallback
+(uvicorn's h11 parser and asyncio's loop: a platform without those wheels, simulated by
+hiding the two modules from the server process). Starts, on free loopback ports and one
+worker each: ``uaq serve`` with the bundled model and a bare async FastAPI app whose POST
+endpoint returns a constant, under each stack, and a framework-free ASGI app returning the
+same constant on the shipped stack (the floor). wrk (2 threads, bounded duration) sends
+single-observation requests to each, and 256 observations per request to ``uaq serve``;
+the runs alternate, repeats give medians. Prints requests/s and p50 / p99 latency and the
+ratios: shipped / pure-Python stack for ``/v1/act`` (target >= 1.8x) and ``/v1/act`` / bare
+FastAPI on the shipped stack (target >= 1.2x).
 """
 
 from __future__ import annotations
@@ -58,6 +64,25 @@ RAW = textwrap.dedent(
         await send({"type": "http.response.body", "body": BODY})
     """
 )
+
+# A server process on the pure-Python stack: httptools and uvloop hidden (as on a platform
+# without their wheels), then the module named first run as ``python -m`` would.
+PURE = textwrap.dedent(
+    """
+    import runpy, sys
+    sys.modules["httptools"] = None
+    sys.modules["uvloop"] = None
+    module = sys.argv[1]
+    sys.argv = [module, *sys.argv[2:]]
+    runpy.run_module(module, run_name="__main__", alter_sys=True)
+    """
+)
+ACT = "uaq /v1/act, 1 obs, shipped stack"
+ACT_PURE = "uaq /v1/act, 1 obs, pure-Python stack"
+ACT_256 = "uaq /v1/act, 256 obs, shipped stack"
+BARE_FAST = "bare FastAPI (constant), shipped stack"
+BARE_PURE = "bare FastAPI (constant), pure-Python stack"
+RAW_FAST = "bare ASGI, no framework (constant), shipped stack"
 
 
 def free_port() -> int:
@@ -125,53 +150,63 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     (tmp / "bare_app.py").write_text(BARE)
     (tmp / "raw_app.py").write_text(RAW)
-    p_bare, p_raw, p_act = free_port(), free_port(), free_port()
+    (tmp / "pure.py").write_text(PURE)
+    ports = {k: free_port() for k in ("bare", "bare_pure", "raw", "act", "act_pure")}
     uv = ["--host", "127.0.0.1", "--log-level", "warning", "--workers", "1"]
-    bare = subprocess.Popen([sys.executable, "-m", "uvicorn", "bare_app:app", "--port",
-                             str(p_bare), *uv], cwd=tmp)  # fmt: skip
-    raw = subprocess.Popen([sys.executable, "-m", "uvicorn", "raw_app:app", "--port",
-                            str(p_raw), *uv], cwd=tmp)  # fmt: skip
-    act = subprocess.Popen([sys.executable, "-m", "uaq_monitor.cli", "serve", "--port",
-                            str(p_act)])  # fmt: skip
+    pure = [sys.executable, str(tmp / "pure.py")]
+    procs = {
+        "bare": [sys.executable, "-m", "uvicorn", "bare_app:app", "--port", str(ports["bare"]),
+                 *uv],
+        "bare_pure": [*pure, "uvicorn", "bare_app:app", "--port", str(ports["bare_pure"]), *uv],
+        "raw": [sys.executable, "-m", "uvicorn", "raw_app:app", "--port", str(ports["raw"]), *uv],
+        "act": [sys.executable, "-m", "uaq_monitor.cli", "serve", "--port", str(ports["act"])],
+        "act_pure": [*pure, "uaq_monitor.cli", "serve", "--port", str(ports["act_pure"])],
+    }  # fmt: skip
+    running = {k: subprocess.Popen(cmd, cwd=tmp) for k, cmd in procs.items()}
+    url = {k: f"http://127.0.0.1:{p}" for k, p in ports.items()}
     try:
-        wait_ready(f"http://127.0.0.1:{p_bare}/readyz", bare)
-        wait_ready(f"http://127.0.0.1:{p_act}/readyz", act)
-        wait_ready(f"http://127.0.0.1:{p_raw}/", raw)
+        for k, proc in running.items():
+            wait_ready(url[k] + ("/" if k == "raw" else "/readyz"), proc)
         one = lua({"observation": [0.0, 0.1, 0.0, 0.0]}, tmp, "one")
         many = lua({"observations": [[0.0, 0.1, 0.0, 0.0]] * 256}, tmp, "many")
         runs = {
-            "bare FastAPI (constant)": (f"http://127.0.0.1:{p_bare}/v1/act", one),
-            "bare ASGI, no framework (constant)": (f"http://127.0.0.1:{p_raw}/v1/act", one),
-            "uaq /v1/act, 1 obs": (f"http://127.0.0.1:{p_act}/v1/act", one),
-            "uaq /v1/act, 256 obs": (f"http://127.0.0.1:{p_act}/v1/act", many),
+            ACT: (url["act"] + "/v1/act", one),
+            ACT_PURE: (url["act_pure"] + "/v1/act", one),
+            BARE_FAST: (url["bare"] + "/v1/act", one),
+            BARE_PURE: (url["bare_pure"] + "/v1/act", one),
+            RAW_FAST: (url["raw"] + "/v1/act", one),
+            ACT_256: (url["act"] + "/v1/act", many),
         }
         res: dict[str, list[dict]] = {k: [] for k in runs}
         for _ in range(a.repeats):
-            for k, (url, script) in runs.items():
-                res[k].append(run_wrk(url, script, a.seconds, a.connections))
+            for k, (target, script) in runs.items():
+                res[k].append(run_wrk(target, script, a.seconds, a.connections))
     finally:
-        for p in (bare, raw, act):
+        for p in running.values():
             p.terminate()
             p.wait(timeout=20)
     med = {k: {m: statistics.median(r[m] for r in v) for m in v[0]} for k, v in res.items()}
     lines = [
         f"wrk -t2 -c{a.connections} -d{a.seconds}s, one uvicorn worker each, loopback, "
-        f"{a.repeats} repeats, medians. Produced by `python benchmarks/service_load.py "
+        f"{a.repeats} repeats (the runs alternate), medians; shipped stack = httptools + "
+        "uvloop, pure-Python = h11 + asyncio. Produced by `python benchmarks/service_load.py "
         f"--seconds {a.seconds} --connections {a.connections} --repeats {a.repeats}`.",
         "",
         "| endpoint | requests/s | observations/s | p50 (ms) | p99 (ms) | non-2xx |",
         "|---|---|---|---|---|---|",
     ]
     for k, m in med.items():
-        n_obs = 256 if "256" in k else 1
+        n_obs = 256 if k == ACT_256 else 1
         lines.append(f"| {k} | {m['rps']:,.0f} | {m['rps'] * n_obs:,.0f} | {m['p50_ms']:.2f} | "
                      f"{m['p99_ms']:.2f} | {m['non2xx']:.0f} |")  # fmt: skip
-    ratio = med["uaq /v1/act, 1 obs"]["rps"] / med["bare FastAPI (constant)"]["rps"]
-    floor = med["uaq /v1/act, 1 obs"]["rps"] / med["bare ASGI, no framework (constant)"]["rps"]
+    rps = {k: m["rps"] for k, m in med.items()}
     lines += [
         "",
-        f"- /v1/act / bare FastAPI endpoint: {ratio:.2f}x requests/s (target >= 0.8x)",
-        f"- /v1/act / bare ASGI app: {floor:.2f}x requests/s",
+        f"- /v1/act, shipped / pure-Python stack: {rps[ACT] / rps[ACT_PURE]:.2f}x requests/s "
+        "(target >= 1.8x)",
+        f"- /v1/act / bare FastAPI endpoint, shipped stack: {rps[ACT] / rps[BARE_FAST]:.2f}x "
+        f"(target >= 1.2x); pure-Python stack: {rps[ACT_PURE] / rps[BARE_PURE]:.2f}x",
+        f"- /v1/act / framework-free ASGI app (the floor): {rps[ACT] / rps[RAW_FAST]:.2f}x",
     ]
     md = "\n".join(lines) + "\n"
     emit(md, a.out)
