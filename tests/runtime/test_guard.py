@@ -1,6 +1,5 @@
 import subprocess
 import sys
-import threading
 
 import numpy as np
 import pytest
@@ -146,22 +145,6 @@ def test_calibration_is_paired_with_its_model(tmp_path, model_path):
     other = linear_model(tmp_path / "other.onnx", reshape_to=[-1, 4])  # different bytes
     with pytest.raises(CalibrationError, match="recalibrate"):
         Guard.load(other, tmp_path / "c.json", fallback_action=0)
-
-
-def test_thread_safe_counts(model_path):
-    g = Guard.load(model_path, threshold=1.0, fallback_action=0)
-
-    def work():
-        for _ in range(200):
-            g.decide(ID)
-            g.decide(LOW)
-
-    threads = [threading.Thread(target=work) for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert g.counts["in_distribution"] == 800 and g.counts["below_threshold"] == 800
 
 
 def test_guard_imports_neither_torch_nor_gymnasium(model_path):

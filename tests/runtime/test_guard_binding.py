@@ -11,6 +11,15 @@ from uaq_monitor import Guard
 from uaq_monitor.runtime.guard import OneBinding
 
 
+def in_threads(fn, n: int) -> None:
+    """``fn(worker)`` for workers 0..n-1, each in its own thread, all at once."""
+    threads = [threading.Thread(target=fn, args=(w,)) for w in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
 def test_one_binding_matches_the_session_and_keeps_threads_apart():
     guard = Guard.load("cartpole-energy-dqn", fallback_action=0)
     rng = np.random.default_rng(0)
@@ -21,11 +30,7 @@ def test_one_binding_matches_the_session_and_keeps_threads_apart():
     def decide(worker: int) -> None:
         got[worker] = [guard.decide(x) for x in obs]
 
-    threads = [threading.Thread(target=decide, args=(w,)) for w in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    in_threads(decide, 4)
     for decisions in got.values():
         assert [d.requested_action for d in decisions] == action.tolist()
         np.testing.assert_array_equal([d.energy for d in decisions], energy)
@@ -80,16 +85,12 @@ def test_counts_from_many_threads_add_up_exactly_and_survive_a_pickle():
     for r in batch.reason.tolist():
         expected[r] += 1
 
-    def decide() -> None:
+    def decide(worker: int) -> None:
         for x in obs:
             guard.decide(x)
         guard.decide_batch(obs)
 
-    threads = [threading.Thread(target=decide) for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    in_threads(decide, 4)
     assert guard.counts == {r: 5 * n for r, n in expected.items()}
     again = pickle.loads(pickle.dumps(guard))
     assert again.counts == guard.counts
