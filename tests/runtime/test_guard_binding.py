@@ -96,3 +96,12 @@ def test_counts_from_many_threads_add_up_exactly_and_survive_a_pickle():
     assert again.counts == guard.counts
     again.decide(obs[0])
     assert sum(again.counts.values()) == sum(guard.counts.values()) + 1
+
+
+def test_the_lanes_of_ended_threads_are_folded_and_their_counts_kept():
+    guard = Guard.load("cartpole-energy-dqn", fallback_action=0)
+    x = np.array([0.01, 0.02, -0.01, 0.0], np.float32)
+    for _ in range(20):  # a thread per task, as some programs do
+        in_threads(lambda w: guard.decide(x), 1)
+    assert sum(guard.counts.values()) == 20
+    assert len(guard._lanes) <= 3  # folded: not one lane per thread that ever ran

@@ -27,6 +27,7 @@ import dataclasses
 import functools
 import math
 import threading
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,14 +62,24 @@ COUNTED = (*REASONS, "fallback_error")
 class _Lane:
     """What one thread keeps of a Guard: its single-observation binding and its counts.
     Only that thread writes them, so a decision is counted without a lock (the keys are
-    fixed: a reader summing the lanes never sees a dict change size)."""
+    fixed: a reader summing the lanes never sees a dict change size). ``thread``: a weak
+    reference to its thread (None: the lane of counts from before, which no thread owns)."""
 
-    __slots__ = ("binding", "counts")
+    __slots__ = ("binding", "counts", "thread")
 
-    def __init__(self, counts: dict[str, int] | None = None) -> None:
+    def __init__(self, counts: dict[str, int] | None = None, thread=None) -> None:
         self.binding: OneBinding | bool | None = None  # None: not made yet; False: unbindable
         self.counts = dict.fromkeys(COUNTED, 0)
         self.counts.update(counts or {})
+        self.thread = None if thread is None else weakref.ref(thread)
+
+    @property
+    def ended(self) -> bool:
+        """Nothing writes the lane any more: its thread ended, or it has none."""
+        if self.thread is None:
+            return True
+        t = self.thread()
+        return t is None or not t.is_alive()
 
 
 class Decision(NamedTuple):
@@ -299,12 +310,20 @@ class Guard:
         self._lanes = [_Lane(counted)]  # what was counted before, in no thread's lane
 
     def _lane(self) -> _Lane:
-        """This thread's lane, made on its first decision."""
+        """This thread's lane, made on its first decision; the lanes of threads that ended
+        are folded into one then (their counts kept, their bindings let go), so that a
+        program starting a thread per task does not grow the list."""
         try:
             return self._local.lane
         except AttributeError:
-            lane = self._local.lane = _Lane()
+            lane = self._local.lane = _Lane(thread=threading.current_thread())
             with self._lock:
+                ended = [ln.ended for ln in self._lanes]  # once: a thread may end meanwhile
+                if sum(ended) > 1:
+                    gone = [ln for ln, e in zip(self._lanes, ended, strict=True) if e]
+                    kept = _Lane({r: sum(ln.counts[r] for ln in gone) for r in COUNTED})
+                    self._lanes = [kept, *(ln for ln, e in zip(self._lanes, ended,
+                                                               strict=True) if not e)]  # fmt: skip
                 self._lanes.append(lane)
             return lane
 
