@@ -73,9 +73,7 @@ nav:
           - Figure 1, the chain world: results/figure1-chain.md
           - Atari Table 1: results/atari-table1.md
           - Atari Table 2: results/atari-table2.md
-          - Atari at 1M steps, Pong: results/atari-Pong-1M.md
           - Atari on SB3's frames, Pong: results/atari-evaluator-Pong.md
-          - Atari, a run in progress: results/atari-progress-Pong-dqn.md
           - Atari in-game shifts, Pong: results/atari-shifts-Pong.md
       - Ablations:
           - CartPole-v0: results/ablations-CartPole-v0.md
