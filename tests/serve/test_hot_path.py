@@ -239,3 +239,44 @@ def test_a_late_loop_sheds_a_queue_but_not_because_of_a_slow_client():
 
     assert asyncio.run(beside(None)) == 200
     assert asyncio.run(beside(large)) == 503
+
+
+def test_one_write_sends_a_response_s_pieces_together_and_flushes_before_a_close():
+    import asyncio
+
+    from uaq_monitor.serve.protocol import OneWrite
+
+    class Recorder:  # the transport's side: what reached the socket, and when it closed
+        def __init__(self):
+            self.writes, self.closed = [], False
+
+        def write(self, data):
+            assert not self.closed, "a write after close"
+            self.writes.append(data)
+
+        def close(self):
+            self.closed = True
+
+        def is_closing(self):
+            return self.closed
+
+        def get_extra_info(self, name):
+            return ("127.0.0.1", 1234) if name == "peername" else None
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        raw = Recorder()
+        t = OneWrite(raw, loop)
+        t.write(b"HTTP/1.1 200 OK\r\n\r\n")
+        t.write(b'{"a": 1}')
+        assert raw.writes == []  # not yet: the turn has not ended
+        await asyncio.sleep(0)
+        assert raw.writes == [b'HTTP/1.1 200 OK\r\n\r\n{"a": 1}']  # one system call
+        t.write(b"HTTP/1.1 400 Bad Request\r\n\r\n")
+        t.close()  # the pending piece goes out first
+        assert raw.writes[-1] == b"HTTP/1.1 400 Bad Request\r\n\r\n" and raw.closed
+        await asyncio.sleep(0)  # the scheduled flush finds nothing left to write
+        assert len(raw.writes) == 2
+        assert t.get_extra_info("peername") == ("127.0.0.1", 1234)  # the rest: the transport's
+
+    asyncio.run(main())

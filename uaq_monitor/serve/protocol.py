@@ -1,5 +1,6 @@
-"""uvicorn's HTTP/1.1 protocol (httptools) with the two things the service needs of it and
-uvicorn does not do: a deadline on the request head, and problem bodies in JSON.
+"""uvicorn's HTTP/1.1 protocol (httptools) with what the service needs of it and uvicorn
+does not do: a deadline on the request head, problem bodies in JSON, and one write per
+response (:class:`OneWrite`).
 
 * **A deadline on the request head.** uvicorn bounds a keep-alive connection's idle time but
   not the time a client takes to send a request's head: a client writing one byte a second
@@ -12,7 +13,7 @@ uvicorn does not do: a deadline on the request head, and problem bodies in JSON.
   other error of the service has: ``{"detail": ...}``.
 
 Without httptools (it is in the ``serve`` extra) uvicorn's default protocol runs, without
-these two; ``protocol_for`` says which.
+these; ``protocol_for`` says which.
 """
 
 from __future__ import annotations
@@ -39,10 +40,46 @@ def problem_response(status: int, detail: str, default_headers=()) -> bytes:
     return b"".join(head) + body
 
 
+class OneWrite:
+    """A connection's transport whose writes within one turn of the event loop leave as one.
+
+    uvicorn writes a response's head and its body with two calls, which on a small JSON
+    answer are two system calls (py-spy on ``uaq serve`` under wrk: the head's write alone
+    took 12% of the worker). Here the pieces are joined and written once at the end of the
+    turn, or at once before a close. Everything else is the transport's own."""
+
+    __slots__ = ("_transport", "_loop", "_pending")
+
+    def __init__(self, transport, loop) -> None:
+        self._transport = transport
+        self._loop = loop
+        self._pending: list[bytes] | None = None
+
+    def write(self, data: bytes) -> None:
+        if self._pending is None:
+            self._pending = [data]
+            self._loop.call_soon(self._flush)
+        else:
+            self._pending.append(data)
+
+    def _flush(self) -> None:
+        pending, self._pending = self._pending, None
+        if pending and not self._transport.is_closing():
+            self._transport.write(b"".join(pending))
+
+    def close(self) -> None:
+        self._flush()
+        self._transport.close()
+
+    def __getattr__(self, name: str):
+        return getattr(self._transport, name)
+
+
 if HttpToolsProtocol is not None:
 
     class GuardedHttpProtocol(HttpToolsProtocol):
-        """uvicorn's httptools protocol with a request-head deadline and JSON 400s."""
+        """uvicorn's httptools protocol with a request-head deadline, JSON 400s and a
+        response's writes sent as one (:class:`OneWrite`)."""
 
         def __init__(self, *args, head_timeout: float = 10.0, **kwargs) -> None:
             super().__init__(*args, **kwargs)
@@ -51,6 +88,7 @@ if HttpToolsProtocol is not None:
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
+            self.transport = OneWrite(transport, self.loop)
             self._arm_head_deadline()
 
         def connection_lost(self, exc) -> None:
