@@ -149,6 +149,13 @@ def _rows_any(mask: np.ndarray) -> np.ndarray:
     return (rows.astype(np.float32) @ np.ones(rows.shape[1], np.float32)) > 0
 
 
+def _finite_rows(x: np.ndarray) -> np.ndarray:
+    """bool [B]: which rows of a batch are finite; the whole-array check first, the row-wise
+    one (which costs more) only when something is not."""
+    finite = np.isfinite(x)
+    return np.ones(len(x), bool) if finite.all() else ~_rows_any(~finite)
+
+
 def _all_finite(x: np.ndarray) -> bool:
     """True iff every element is finite. A dot product is NaN or inf whenever an element is,
     and costs a fraction of ``np.isfinite(x).all()`` on small arrays; only when it overflows
@@ -441,10 +448,7 @@ class Guard:
         x = self._check(obs, batched=True)
         b = x.shape[0]
         energy = np.full(b, np.nan)
-        if b and np.isfinite(x).all():  # whole-array check first: row-wise costs more
-            rows = np.arange(b)
-        else:
-            rows = np.flatnonzero(np.isfinite(x).reshape(b, -1).all(axis=1)) if b else []
+        rows = np.flatnonzero(_finite_rows(x))
         if len(rows):
             try:
                 out = self._run(self._outputs, {"obs": x if len(rows) == b else x[rows]})
@@ -477,8 +481,7 @@ class Guard:
         if b == 0 or self._all_ok(x):
             rows, oob = None, None  # every row is run and none is out of bounds
         else:
-            finite = np.isfinite(x)
-            finite_obs = np.ones(b, bool) if finite.all() else ~_rows_any(~finite)
+            finite_obs = _finite_rows(x)
             if not finite_obs.all():
                 with np.errstate(over="ignore", invalid="ignore"):
                     finite64 = np.isfinite(np.asarray(obs, np.float64).reshape(b, -1)).all(1)
@@ -626,15 +629,15 @@ class OneBinding:
     allocated or converted. One per thread (a binding is not shared)."""
 
     def __init__(self, session, outputs: list[str], obs_shape: tuple[int, ...]) -> None:
-        self.session = session
-        self.x = np.zeros((1, *obs_shape), np.float32)
-        self.outs = [np.zeros(1, _NP_TYPES[t]) for t in _output_types(session, outputs)]
+        x = np.zeros((1, *obs_shape), np.float32)
+        outs = [np.zeros(1, _NP_TYPES[t]) for t in _output_types(session, outputs)]
         self.binding = session.io_binding()
-        self.binding.bind_cpu_input("obs", self.x)
-        for name, arr in zip(outputs, self.outs, strict=True):
+        self.binding.bind_cpu_input("obs", x)
+        for name, arr in zip(outputs, outs, strict=True):
             self.binding.bind_output(name, "cpu", 0, arr.dtype, [1], arr.ctypes.data)
-        self._row = self.x[0]
-        self._action, self._score = self.outs
+        # the bound memory, kept alive here: the input's one row, the two outputs
+        self._row = x[0]
+        self._action, self._score = outs
         self._go = _binding_runner(session, self.binding)
 
     @classmethod
