@@ -147,3 +147,42 @@ def test_five_hundred_slow_bodies_leave_a_light_client_served(tmp_path):
         for s in slow:
             s.close()
         stop(proc)
+
+
+def _responses(f, n: int) -> list[tuple[int, dict[str, str], bytes]]:
+    """``n`` responses read in order from a connection's file ``f`` (pipelined answers)."""
+    out = []
+    for _ in range(n):
+        status = int(f.readline().split()[1])
+        headers = {}
+        while (line := f.readline()) not in (b"\r\n", b""):
+            k, v = line.decode().rstrip("\r\n").split(": ", 1)
+            headers[k.lower()] = v
+        out.append((status, headers, f.read(int(headers["content-length"]))))
+    return out
+
+
+def test_a_queue_of_small_requests_is_shed_by_its_wait(tmp_path):
+    """600 single-observation requests pipelined on one connection queue inside the server
+    (parsed together, each run after the one before it; together far more than the default
+    max_queue_ms of work): the first is served, those that waited longer than 20 ms are
+    answered 503 with Retry-After and the reason, in order, none lost. (Before the wait was
+    measured, the only queue signal was the loop's lag beside another request inside the
+    app, which a queue of requests decided without yielding never shows: all were served,
+    the last after the whole queue.)"""
+    proc, base = start(tmp_path)
+    try:
+        host, port = base.removeprefix("http://").split(":")
+        one = (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+               b"Content-Length: %d\r\n\r\n%s" % (len(OBS), OBS))  # fmt: skip
+        with socket.create_connection((host, int(port)), timeout=10) as s:
+            s.sendall(one * 600)
+            answers = _responses(s.makefile("rb"), 600)
+        statuses = [status for status, _, _ in answers]
+        assert set(statuses) <= {200, 503} and statuses[0] == 200
+        shed = [(h, body) for status, h, body in answers if status == 503]
+        assert len(shed) >= 50, statuses
+        assert all(h["retry-after"] == "1" for h, _ in shed)
+        assert "queued" in json.loads(shed[0][1])["detail"]
+    finally:
+        stop(proc)

@@ -14,9 +14,12 @@ response through the same table as the rest of the app. The other POST routes ge
 already read (``_replay``).
 
 Load shedding: at most ``max_in_flight`` POST requests are worked on at once, and none is
-taken while the event loop runs more than ``max_lag`` seconds late with requests in flight
-(requests queue in the loop before the app sees them; one slow call alone is not a queue);
-others are answered at once with 503 and ``Retry-After: 1``. uvicorn's own
+taken that waited inside the server more than ``max_lag`` seconds after its last byte came
+(its sojourn: the server's protocol stamps it, ``protocol.RECEIVED``; under overload small
+requests queue there, parsed and not yet run, where ``in_flight`` never sees them). Without
+that stamp (uvicorn's pure-Python protocol) the stand-in is the event loop's lag while other
+requests are inside the app (one slow call alone is not a queue). Others are answered at
+once with 503 and ``Retry-After: 1``. uvicorn's own
 ``limit_concurrency`` counts open connections, idle keep-alive ones included, and answers
 without Retry-After, so it is not used.
 """
@@ -34,6 +37,7 @@ from fastapi import FastAPI
 from starlette.exceptions import HTTPException
 
 from uaq_monitor.errors import ArtifactError, CalibrationError, ConfigError, ObservationError
+from uaq_monitor.serve.protocol import RECEIVED
 
 log = logging.getLogger("uaq_monitor.serve")
 
@@ -227,11 +231,11 @@ class ServiceApp(FastAPI):
                 return await send_problem(sent, exc.status_code, exc.detail, path=path)
             except _Disconnected:
                 return
-            shed = self.saturated(others=self.holding)
+            shed = self.saturated(others=self.holding, received=scope.get(RECEIVED))
             self.holding += 1
             try:
                 if shed:
-                    return await self._shed(path, sent)
+                    return await self._shed(path, sent, shed)
                 self.in_flight += 1
                 try:
                     handler = self.hot_routes.get(path)
@@ -260,17 +264,26 @@ class ServiceApp(FastAPI):
             await asyncio.sleep(interval)
             self.loop_lag = max(0.0, loop.time() - t - interval)
 
-    def saturated(self, others: int) -> bool:
-        """No request is taken now: ``max_in_flight`` are worked on, or the event loop runs
-        late while ``others`` requests that hold their whole body are inside the app, waiting
-        or worked on (a queue, not one slow call; a client still sending its body is no load
-        on the loop, so slow clients never make the others shed)."""
-        late = self.loop_lag > self.max_lag and others > 0
-        return self.in_flight >= self.max_in_flight or late
+    def saturated(self, others: int, received: float | None = None) -> str | None:
+        """Why no request is taken now (None: one is): ``max_in_flight`` are worked on, or
+        this one waited more than ``max_lag`` since its last byte came (``received``,
+        monotonic; a client still sending its body is no load on the server, so slow clients
+        never make the others shed), or, where the server gives no ``received``, the event
+        loop runs late while ``others`` requests that hold their whole body are inside the
+        app (a queue, not one slow call)."""
+        if self.in_flight >= self.max_in_flight:
+            return f"{self.max_in_flight} requests in flight"
+        if received is not None:
+            waited = time.monotonic() - received
+            late = waited > self.max_lag
+        else:
+            waited = self.loop_lag
+            late = waited > self.max_lag and others > 0
+        return f"queued {waited * 1000:.0f} ms" if late else None
 
-    async def _shed(self, path: str, send) -> None:
+    async def _shed(self, path: str, send, why: str) -> None:
         self.on_shed(path)
-        detail = f"overloaded: {self.max_in_flight} requests in flight; retry shortly"
+        detail = f"overloaded: {why}; retry shortly"
         await send_problem(send, 503, detail, {"Retry-After": "1"}, path=path)
 
     async def _hot(self, handler: HotHandler, body: bytes, send) -> None:

@@ -114,7 +114,8 @@ class Metrics:
             registry=registry,
         )  # fmt: skip
         self.shed_requests = Counter(
-            "uaq_requests_shed_total", "Requests answered 503 because max_in_flight were busy.",
+            "uaq_requests_shed_total",
+            "Requests answered 503: max_in_flight busy, or queued longer than max_queue_ms.",
             ["endpoint"], registry=registry,
         )  # fmt: skip
         self.requests = Counter(

@@ -8,6 +8,10 @@ response (:class:`OneWrite`).
   ``head_timeout`` seconds of the connection's start or of a request's first byte; else the
   server answers 408 and closes the connection. The body has its own deadline in the app
   (``body_timeout_seconds``).
+* **When a request was whole.** Each request's scope gets ``RECEIVED``, the monotonic time
+  its last byte was parsed. Under overload requests wait inside the server (parsed, their
+  task not yet run; pipelined behind another) where the app cannot count them; the app sheds
+  one that waited longer than ``max_queue_ms`` (``ServiceApp.saturated``).
 * **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
   ``text/plain`` "Invalid HTTP request received."; here the same status with the body every
   other error of the service has: ``{"detail": ...}``.
@@ -20,11 +24,15 @@ from __future__ import annotations
 
 import functools
 import json
+import time
 
 try:
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 except ImportError:  # httptools not installed: uvicorn's own choice (h11)
     HttpToolsProtocol = None  # type: ignore[assignment,misc]
+
+#: The scope key of the monotonic time a request's last byte was parsed (see the module).
+RECEIVED = "uaq.received"
 
 STATUS = {400: b"400 Bad Request", 408: b"408 Request Timeout"}
 
@@ -103,6 +111,10 @@ if HttpToolsProtocol is not None:
         def on_headers_complete(self) -> None:
             self._disarm_head_deadline()
             super().on_headers_complete()
+
+        def on_message_complete(self) -> None:
+            self.scope[RECEIVED] = time.monotonic()  # this request's scope until the next
+            super().on_message_complete()
 
         def send_400_response(self, msg: str) -> None:
             self._disarm_head_deadline()

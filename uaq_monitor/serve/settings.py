@@ -67,7 +67,10 @@ class Settings(BaseSettings):
         64, ge=1, description="POST requests inside the app at once; more get 503 + Retry-After"
     )
     max_queue_ms: float = Field(
-        20.0, gt=0, description="shed (503) while the event loop runs this many ms late"
+        20.0,
+        gt=0,
+        description="shed (503) a request that waited this many ms inside the server after "
+        "its last byte came (pure-Python server: while the event loop runs this late)",
     )
     body_timeout_seconds: float = Field(
         10.0,
