@@ -5,9 +5,13 @@
 For each noise kind (ARNO: white noise on the observation; ARNS: on the state) and strength
 (`uaq_monitor.envs.peers`, re-implemented from DEXTER's `src/envs_discrete/cartpole.py`):
 
-* the agent: --agent, by default the bundled `cartpole-energy-dqn` (trained on noise-free
-  CartPole-v1; DEXTER trains PPO agents on the noisy envs: an energy-DQN trained by
-  `uaq train` on ARNO Light returned 40.6 at 100k steps, the bundled agent 142 there);
+* the agent: --agent, an ONNX file or bundled name (the bundled `cartpole-energy-dqn` was
+  trained on noise-free CartPole-v1 and fails early at Medium strength: episodes of about 20
+  steps, which leave an alarm no time), or `ppo`: as DEXTER does, one agent per noisy world,
+  trained on its nominal env (Stable-Baselines3 PPO with the RL Zoo's CartPole settings,
+  `sb3_zoo.py`, seed 0, cached) and brought in with `uaq import sb3` (its score is V(s), the
+  paper's baseline; an energy-DQN trained by `uaq train` on ARNO Light returned 40.6 at 100k
+  steps);
 * calibrated as `uaq calibrate --env` does (threshold on 20 nominal episodes; the dynamics
   model and the shift alarm on nominal episodes, as many as 0.1 false alarms per 1,000 steps
   needs), twice on the same nominal seeds: **before**, the alarm's parts of the previous
@@ -84,7 +88,7 @@ def study(kind: str, level: str, args) -> dict:
     from uaq_monitor.runtime.transition import TransitionMonitor
 
     name = env_id(kind, level)
-    art = load_artifact(args.agent)
+    art = load_artifact(agent_for(kind, level, args))
     cache = Path(args.cache) / f"{kind}-{level}"
     cache.mkdir(parents=True, exist_ok=True)
     states, source = lib.rollout_states(art, name, 20, CAL_SEED)
@@ -150,6 +154,25 @@ def study(kind: str, level: str, args) -> dict:
     return row
 
 
+def agent_for(kind: str, level: str, args) -> str:
+    """--agent, or with ``ppo`` the path of the PPO agent of that world (trained and imported
+    into --cache once; reused when there)."""
+    if args.agent != "ppo":
+        return args.agent
+    from sb3_zoo import train_sb3
+
+    from uaq_monitor.envs.peers import env_id, register
+    from uaq_monitor.train.sb3 import import_sb3
+
+    register()  # SB3's make_vec_env makes the world by its id
+    zoo = Path(args.cache) / "agents" / f"ppo-{kind}-{level}-s0.zip"
+    onnx = zoo.with_suffix(".onnx")
+    train_sb3("ppo", env_id(kind, level), 0, zoo)
+    if not onnx.is_file():
+        import_sb3(zoo, onnx, env_id=env_id(kind, level))
+    return str(onnx)
+
+
 def fit_peers(stream, name: str, n_actions: int, args) -> dict:
     """The peers' detectors of ``--peers``, fit on --train nominal episodes of env ``name``
     played by ``stream`` (seeds PEER_SEED..)."""
@@ -206,7 +229,13 @@ def table(rows: list[dict], args, wall: float) -> str:
         f"{' '.join(args.kinds)} --levels {' '.join(args.levels)} --episodes {args.episodes} "
         f"--nominal {args.nominal} --peers {' '.join(args.peers)} --dexter-features "
         f"{args.dexter_features} --train {args.train}` ({wall / 60:.1f} min). Agent: "
-        f"`{args.agent}` (greedy). "
+        + (
+            "a PPO agent per world, trained on its nominal env (SB3, the RL Zoo's CartPole "
+            "settings, seed 0) and imported with `uaq import sb3` (score: V(s))"
+            if args.agent == "ppo"
+            else f"`{args.agent}`"
+        )
+        + " (greedy). "
         "Test: DEXTER's protocol (see the script's docstring), "
         f"{args.episodes} anomalous episodes per row, seeds {TEST_SEED}.., nothing "
         f"intervening. Alarm: {args.rate} false alarms per 1,000 steps asked, calibrated on "
@@ -215,11 +244,11 @@ def table(rows: list[dict], args, wall: float) -> str:
         "*after*: every part.",
         "",
         "Per-step AUROC, DEXTER's way max(A, 1 - A) (one-sided in our score's direction in "
-        "brackets; the whiteness is two-sided only):",
+        "brackets; the whiteness and the change scores two-sided only):",
         "",
-        "| env | anomaly | energy | transition | observer | whiteness lag 1 | lag 2 | best | "
-        "DEXTER |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| env | anomaly | energy | transition | observer | whiteness lag 1 | lag 2 | "
+        "change lag 1 | lag 2 | best | DEXTER |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         for i, (an, o) in enumerate(r["anomalies"].items()):
@@ -305,7 +334,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--nominal", type=int, default=100)
     ap.add_argument("--rate", type=float, default=0.1)
-    ap.add_argument("--agent", default="cartpole-energy-dqn", help="ONNX file or bundled name")
+    ap.add_argument("--agent", default="cartpole-energy-dqn",
+                    help="ONNX file or bundled name, or 'ppo': a PPO agent per world")  # fmt: skip
     ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/peers"))
     ap.add_argument("--out", default="docs/results/peers.md")
     ap.add_argument("--json", default=None, help="also write the rows as JSON")

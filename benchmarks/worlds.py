@@ -141,16 +141,16 @@ def main() -> None:
         f"{nominal_seed}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
         f"steps**; shifted: onset uniform in [{args.onset}, {2 * args.onset}), seeds "
         f"{test_seed}... Per-step AUROC one-sided (higher score = nominal), the whiteness "
-        "max(A, 1 - A).",
+        "and the change scores max(A, 1 - A).",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
-        "transition | observer | whiteness lag 1 | lag 2 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "transition | observer | whiteness lag 1 | lag 2 | change lag 1 | lag 2 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if not r["n"]:
             lines.append(f"| {r['scenario']} | 0 (every episode ended within 5 steps of the "
-                         "onset) | | | | | | | | |")  # fmt: skip
+                         "onset) | | | | | | | | | | |")  # fmt: skip
             continue
         a = r["alarm"]
         d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"

@@ -141,7 +141,8 @@ def test_batch_decisions_match_single_ones():
         for d, s in zip(batch, singles, strict=True):
             # a single observation is a stream: its fields come on top of the decision's
             assert set(s) - set(d) <= {"transition_score", "observer_score", "whiteness",
-                                       "estimate", "innovations", "alarm", "cusum"}  # fmt: skip
+                                       "change", "estimate", "innovations", "difference",
+                                       "alarm", "cusum"}  # fmt: skip
             assert d.keys() <= s.keys() and d["reason"] == s["reason"]
             assert d["action"] == s["action"] and d["energy"] == pytest.approx(s["energy"], 1e-5)
         scores = c.post("/v1/score", json={"observations": obs.tolist()}).json()["energies"]

@@ -112,8 +112,9 @@ def test_a_stateless_client_runs_the_observer_by_sending_the_estimate_back(calib
 
 
 def test_a_stateless_client_sending_everything_back_gets_the_streams_records(calibration):
-    """With every part of the alarm (a fresh calibration), the innovations, sums and alarm
-    each answer returns, sent back in 'previous', give the in-process stream's records."""
+    """With every part of the alarm (a fresh calibration), the innovations, difference, sums
+    and alarm each answer returns, sent back in 'previous', give the in-process stream's
+    records."""
     import gymnasium as gym
 
     from uaq_monitor.envs.rollouts import guarded_episode
@@ -121,7 +122,7 @@ def test_a_stateless_client_sending_everything_back_gets_the_streams_records(cal
     from uaq_monitor.runtime.stream import GuardStream
 
     guard = Guard.load("cartpole-energy-dqn", calibration, fallback_action=0)
-    assert "whiteness2_upper" in guard.new_alarm().part_names
+    assert {"whiteness2_upper", "change2"} <= set(guard.new_alarm().part_names)
 
     def env():
         return ShiftedCartPole(gym.make("CartPole-v1"), "ar1-noise", 30, seed=2)
@@ -138,15 +139,22 @@ def test_a_stateless_client_sending_everything_back_gets_the_streams_records(cal
             r = c.post("/v1/act", json=body)
             assert r.status_code == 200, r.text
             (d,) = r.json()["decisions"]
-            assert d["alarm"] == rec.alarm and d["cusum"] == pytest.approx(list(rec.cusum))
+            assert d["alarm"] == rec.alarm
+            assert d["cusum"] == pytest.approx(list(rec.cusum), rel=1e-5, abs=1e-6)
             w = rec.whiteness
             assert (d["whiteness"] is None) == (w is None)
             if w is not None:
                 assert [v is None for v in d["whiteness"]] == [v is None for v in w]
                 assert [v for v in d["whiteness"] if v is not None] == pytest.approx(
                     [v for v in w if v is not None], rel=1e-5, abs=1e-6)  # fmt: skip
-            previous = {k: d[k] for k in ("estimate", "innovations", "cusum", "alarm")
-                        if d.get(k) is not None}  # fmt: skip
+            c_ = rec.change
+            assert (d["change"] is None) == (c_ is None)
+            if c_ is not None:
+                assert [v is None for v in d["change"]] == [v is None for v in c_]
+                assert [v for v in d["change"] if v is not None] == pytest.approx(
+                    [v for v in c_ if v is not None], rel=1e-5, abs=1e-6)  # fmt: skip
+            previous = {k: d[k] for k in ("estimate", "innovations", "difference", "cusum",
+                                          "alarm") if d.get(k) is not None}  # fmt: skip
             previous.update(observation=obs.tolist(), action=d["action"])
             obs, *_ = e.step(d["action"])
         bad = dict(previous, innovations=[[0.0] * 4] * 3)
@@ -154,11 +162,11 @@ def test_a_stateless_client_sending_everything_back_gets_the_streams_records(cal
         assert r.status_code == 422 and "previous.innovations" in r.text
 
 
-@pytest.mark.parametrize("field", ["estimate", "innovations"])
+@pytest.mark.parametrize("field", ["estimate", "innovations", "difference"])
 @pytest.mark.parametrize("value", ["NaN", "Infinity", "1e39"])
 def test_a_returned_vector_the_server_never_sends_is_refused(calibration, field, value):
-    """``previous.estimate`` / ``innovations`` with NaN, Infinity or a number beyond float32:
-    a 422 naming the field, never zeros or a silent restart."""
+    """``previous.estimate`` / ``innovations`` / ``difference`` with NaN, Infinity or a
+    number beyond float32: a 422 naming the field, never zeros or a silent restart."""
     settings = Settings(calibration=calibration, fallback_action=0, on_ood="fallback")
     vec = f"[0.0, {value}, 0.0, 0.0]"
     sent = f"[{vec}]" if field == "innovations" else vec

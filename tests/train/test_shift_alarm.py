@@ -172,7 +172,8 @@ def test_the_observer_part_runs_in_every_wrapper_alike(calibrated):
 
 def test_batched_streams_match_single_streams_on_every_part(alarm_calibration):
     """A fresh calibration has the innovations and every part of the alarm: the vector
-    path's whiteness, sums and alarms are the single streams' ones, row by row."""
+    path's whiteness, change scores, sums and alarms are the single streams' ones, row by
+    row."""
     import gymnasium as gym
     import numpy as np
 
@@ -191,6 +192,7 @@ def test_batched_streams_match_single_streams_on_every_part(alarm_calibration):
     singles = [guarded_episode(GuardStream(guard, on_alarm="report"), e, s).records
                for e, s in zip(envs(), (1, 2), strict=True)]  # fmt: skip
     assert any(r.whiteness is not None and None not in r.whiteness for r in singles[0])
+    assert any(r.change is not None and None not in r.change for r in singles[0])
     streams = GuardStreams(guard, 2, on_alarm="report")
     es = envs()
     obs = np.stack([e.reset(seed=s)[0] for e, s in zip(es, (1, 2), strict=True)])
@@ -203,6 +205,7 @@ def test_batched_streams_match_single_streams_on_every_part(alarm_calibration):
                 (b.transition_score[i], want.transition_score),
                 (b.observer_score[i], want.observer_score),
                 *zip(b.whiteness[i], want.whiteness or (None, None), strict=True),
+                *zip(b.change[i], want.change or (None, None), strict=True),
             ]
             for got, v in pairs:
                 assert (v is None and np.isnan(got)) or got == pytest.approx(

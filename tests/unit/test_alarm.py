@@ -181,6 +181,45 @@ def test_whiteness_is_about_zero_for_white_innovations_and_follows_their_correla
     assert np.isfinite(w[0]) and np.isnan(w[1])
 
 
+def test_the_change_scores_shrink_when_white_observation_noise_becomes_correlated():
+    """Strong white noise on a still state: the one- and two-step differences have twice the
+    noise's variance; AR(1) noise (0.95) shrinks the one-step change, AR(2) noise with only a
+    lag-2 coefficient the two-step one and not the one-step one, a frozen sensor both; the
+    first step of a stream has no lag-2 score."""
+    import numpy as np
+
+    from uaq_monitor.runtime.transition import change_scores, difference_scale
+
+    rng = np.random.default_rng(0)
+    n, d = 4000, 3
+
+    def ar(coeffs):
+        x, e = np.zeros((n, d)), rng.normal(size=(n, d))
+        for t in range(2, n):
+            x[t] = sum(c * x[t - 1 - i] for i, c in enumerate(coeffs)) + e[t]
+        return x / x.std(axis=0)
+
+    nominal = rng.normal(size=(n, d))
+    scale = difference_scale(nominal[:-1], nominal[1:])
+    np.testing.assert_allclose(scale, np.sqrt(2), rtol=0.1)
+
+    def mean_scores(obs):
+        diff = np.diff(obs, axis=0)
+        return change_scores(diff[1:], diff[:-1], scale).mean(axis=0)
+
+    base1, base2 = mean_scores(nominal)
+    lag1, lag2 = mean_scores(ar([0.95]))
+    assert lag1 < 0.3 * base1 and lag2 < 0.5 * base2
+    lag1, lag2 = mean_scores(ar([0.0, 0.95]))
+    assert lag1 == pytest.approx(base1, rel=0.2) and lag2 < 0.3 * base2
+    assert np.allclose(mean_scores(np.ones((n, d))), 0.0)
+    first = change_scores(nominal[1:2] - nominal[:1], np.full((1, d), np.nan), scale)[0]
+    assert np.isfinite(first[0]) and np.isnan(first[1])
+    # a dimension that never moves (a contact flag): its std, else 1, never a 0 scale
+    still = np.c_[nominal, np.zeros(n), np.r_[np.zeros(n - 1), 1.0]]
+    assert (difference_scale(still[:-1], still[1:]) > 0).all()
+
+
 def test_a_diverged_estimate_restarts():
     import numpy as np
 

@@ -10,7 +10,7 @@ from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm
 
 def record(energy, transition=None):
     return SimpleNamespace(energy=energy, transition_score=transition, observer_score=None,
-                           whiteness=None)  # fmt: skip
+                           whiteness=None, change=None)  # fmt: skip
 
 
 def test_the_replay_fires_where_the_statistic_crosses_one_and_keeps_missing_scores_out():

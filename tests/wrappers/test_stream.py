@@ -76,7 +76,7 @@ def test_every_path_gives_the_same_records_along_one_episode(guard):
     for t, w in enumerate(want):
         obs, _, term, trunc, info = venv.step(info_actions := np.array([w["requested_action"]]))
         got = {k: (v[0].item() if hasattr(v[0], "item") else v[0]) for k, v in info["uaq"].items()
-               if k not in ("threshold", "whiteness")}  # fmt: skip
+               if k not in ("threshold", "whiteness", "change")}  # fmt: skip
         got = {k: None if isinstance(v, float) and np.isnan(v) else v for k, v in got.items()}
         assert info_actions[0] == w["requested_action"]
         assert same(got, w), (t, got, w)

@@ -8,22 +8,26 @@ import numpy as np
 
 #: The per-step scores of a record (``StepRecord``) the shift alarm watches, in the order
 #: :meth:`~uaq_monitor.runtime.alarm.ShiftAlarm.update` takes them.
-ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness")
+ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness", "change")
 #: The per-step scores the benchmarks report, each a :func:`score_column`.
-STEP_SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2")
-#: The scores with one direction (higher = nominal); the whiteness has none.
+STEP_SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2",
+               "change1", "change2")  # fmt: skip
+#: The scores with one direction (higher = nominal); the whiteness has none, and a change
+#: score alarms low (correlated noise) where a shift can also move it high (more noise).
 ORIENTED = ("energy", "transition_score", "observer_score")
 
 
 def score_column(episode, score: str) -> np.ndarray:
     """One per-step score of a ``GuardedEpisode`` as float64 [T] (NaN: missing): a record
-    field, or ``whiteness1`` / ``whiteness2`` (a lag of its ``whiteness``)."""
-    if score.startswith("whiteness"):
-        from uaq_monitor.runtime.alarm import WHITENESS_SCORES
+    field, or ``whiteness1`` / ``whiteness2`` / ``change1`` / ``change2`` (a lag of its
+    ``whiteness`` / ``change``)."""
+    from uaq_monitor.runtime.alarm import CHANGE_SCORES, WHITENESS_SCORES
 
-        i = WHITENESS_SCORES.index(score)
-        return np.array([np.nan if r.whiteness is None or r.whiteness[i] is None
-                         else r.whiteness[i] for r in episode.records], float)  # fmt: skip
+    for field, names in (("whiteness", WHITENESS_SCORES), ("change", CHANGE_SCORES)):
+        if score in names:
+            i = names.index(score)
+            return np.array([np.nan if (v := getattr(r, field)) is None or v[i] is None
+                             else v[i] for r in episode.records], float)  # fmt: skip
     return episode.column(score)
 
 

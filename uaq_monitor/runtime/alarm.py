@@ -15,7 +15,7 @@ from collections import deque
 
 import numpy as np
 
-from uaq_monitor.runtime.transition import WHITENESS_LAGS
+from uaq_monitor.runtime.transition import CHANGE_LAGS, WHITENESS_LAGS
 
 
 def cusum_step(s, score, mu, sigma, k, max_z, leak=0.0):
@@ -191,6 +191,9 @@ class CusumAlarm:
 #: The whiteness scores, one per lag of
 #: :data:`~uaq_monitor.runtime.transition.WHITENESS_LAGS` (``whiteness1``, ``whiteness2``).
 WHITENESS_SCORES = tuple(f"whiteness{lag}" for lag in WHITENESS_LAGS)
+#: The change scores, one per lag of :data:`~uaq_monitor.runtime.transition.CHANGE_LAGS`
+#: (``change1`` / ``change2``).
+CHANGE_SCORES = tuple(f"change{lag}" for lag in CHANGE_LAGS)
 #: The parts a shift alarm can have, in this order: name -> (the score it watches, the side
 #: that alarms). Scores: ``energy`` (every step), ``transition`` and ``observer`` (the
 #: dynamics model's one-step and observer scores), ``whiteness1`` / ``whiteness2`` (the
@@ -199,14 +202,19 @@ WHITENESS_SCORES = tuple(f"whiteness{lag}" for lag in WHITENESS_LAGS)
 #: alarm low (a state or a transition unlike nominal); the one-step score also alarms high
 #: (residuals persistently *smaller* than nominal: autocorrelated observation noise, a
 #: frozen sensor), and each whiteness on both sides (the innovations' correlation changed:
-#: DEXTER's anomalies keep the variance and change the correlation). The ``*_fast`` parts
-#: watch the energy and the residual scores again with a short memory (:data:`LEAKS`).
+#: DEXTER's anomalies keep the variance and change the correlation), and each change score
+#: (``change1`` / ``change2``, how far the observation moved in 1 / 2 steps,
+#: :func:`~uaq_monitor.runtime.transition.change_scores`) on its low side (the observation
+#: moves less than nominal: observation noise that became correlated, a frozen sensor;
+#: ``benchmarks/peers.py``). The ``*_fast`` parts watch the energy and the residual scores
+#: again with a short memory (:data:`LEAKS`).
 PARTS: dict[str, tuple[str, str]] = {
     "energy": ("energy", "lower"),
     "transition": ("transition", "lower"),
     "observer": ("observer", "lower"),
     "transition_upper": ("transition", "upper"),
     **{f"{w}_{side}": (w, side) for w in WHITENESS_SCORES for side in SIDES},
+    **{c: (c, "lower") for c in CHANGE_SCORES},
     **{f"{s}_fast": (s, "lower") for s in ("energy", "transition", "observer")},
 }
 #: The fast parts (the energy and the residual scores watched with a short memory).
@@ -223,7 +231,8 @@ LEAKS: dict[str, float] = dict.fromkeys(FAST, 0.2)
 SCORES = tuple(dict.fromkeys(score for score, _ in PARTS.values()))
 #: The parts that watch the noise's structure (a residual too small, a correlation that
 #: changed) rather than a state or a transition unlike nominal.
-TEMPORAL = ("transition_upper", *[n for n in PARTS if n.startswith("whiteness")])
+TEMPORAL = ("transition_upper", *[n for n in PARTS if n.startswith("whiteness")],
+            *CHANGE_SCORES)  # fmt: skip
 #: Their share of the false-alarm budget. All parts at one common quantile level raise
 #: every threshold towards the sample maximum of the nominal maxima (on deterministic
 #: CartPole: the paper's OOD states caught in 55% of episodes instead of 100%,
@@ -254,13 +263,17 @@ def _joint_thresholds(maxima: np.ndarray, p: float) -> list[float]:
     return out
 
 
-def whiteness_scores(whiteness) -> dict[str, float | None]:
-    """A record's ``whiteness`` (one value per lag, None / NaN where missing; or None) as the
-    named scores of :data:`WHITENESS_SCORES`."""
-    if whiteness is None:
-        return dict.fromkeys(WHITENESS_SCORES)
-    return {n: None if v is None or v != v else float(v)
-            for n, v in zip(WHITENESS_SCORES, whiteness, strict=True)}  # fmt: skip
+def lag_scores(whiteness, change=None) -> dict[str, float | None]:
+    """A record's ``whiteness`` and ``change`` (one value per lag, None / NaN where missing;
+    or None) as the named scores of :data:`WHITENESS_SCORES` and :data:`CHANGE_SCORES`."""
+    out = {}
+    for names, values in ((WHITENESS_SCORES, whiteness), (CHANGE_SCORES, change)):
+        if values is None:
+            out.update(dict.fromkeys(names))
+        else:
+            out.update({n: None if v is None or v != v else float(v)
+                        for n, v in zip(names, values, strict=True)})  # fmt: skip
+    return out
 
 
 class ShiftAlarm:
@@ -269,9 +282,10 @@ class ShiftAlarm:
     whiteness parts with a dynamics model), any part firing fires the alarm; calibrated
     jointly for the false-alarm budget of the whole (:meth:`calibrate`).
 
-    ``update(energy, transition_score=None, observer_score=None, whiteness=None) -> alarm``
-    (``whiteness``: one score per lag, or None); a score is None where it is missing (a
-    stream's first steps, no dynamics model): the parts that watch it keep their sums.
+    ``update(energy, transition_score=None, observer_score=None, whiteness=None,
+    change=None) -> alarm`` (``whiteness``, ``change``: one score per lag, or None); a score
+    is None where it is missing (a stream's first steps, no dynamics model): the parts that
+    watch it keep their sums.
     Latched until :meth:`reset`. One instance per stream (episode, robot, client): it holds
     that stream's sums. A part is also an
     attribute (``alarm.observer``: its :class:`CusumAlarm`, or None).
@@ -307,9 +321,10 @@ class ShiftAlarm:
         transition_score: float | None = None,
         observer_score: float | None = None,
         whiteness=None,
+        change=None,
     ) -> bool:
         given = {"energy": energy, "transition": transition_score, "observer": observer_score,
-                 **whiteness_scores(whiteness)}  # fmt: skip
+                 **lag_scores(whiteness, change)}  # fmt: skip
         for name, c in self.parts.items():
             v = given[PARTS[name][0]]
             if v is not None:

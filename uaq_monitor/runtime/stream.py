@@ -42,9 +42,21 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from uaq_monitor.errors import ConfigError
-from uaq_monitor.runtime.alarm import WHITENESS_SCORES, ShiftAlarm, cusum_step, whiteness_scores
+from uaq_monitor.runtime.alarm import (
+    CHANGE_SCORES,
+    WHITENESS_SCORES,
+    ShiftAlarm,
+    cusum_step,
+    lag_scores,
+)
 from uaq_monitor.runtime.guard import Guard
-from uaq_monitor.runtime.transition import WHITENESS_LAGS, push_innovation, whiteness
+from uaq_monitor.runtime.transition import (
+    CHANGE_LAGS,
+    WHITENESS_LAGS,
+    change_scores,
+    push_innovation,
+    whiteness,
+)
 
 if TYPE_CHECKING:  # the serve extra; the stream only calls its methods
     from uaq_monitor.serve.metrics import Metrics
@@ -79,6 +91,7 @@ INFO_FIELDS = (
     "transition_score",
     "observer_score",
     "whiteness",
+    "change",
     "alarm",
 )
 
@@ -94,11 +107,15 @@ class StepRecord(NamedTuple):
     on a stream's first step or without a dynamics model); ``whiteness``: the correlation of
     its innovation with those of the previous transitions, one per lag
     (:func:`~uaq_monitor.runtime.transition.whiteness`; a lag's None until the stream has
-    had that many transitions; None with a dynamics model without innovations).
+    had that many transitions; None with a dynamics model without innovations); ``change``:
+    how far the observation moved in 1 and in 2 steps
+    (:func:`~uaq_monitor.runtime.transition.change_scores`; None on the first step or with a
+    dynamics file without ``change_scale``, the lag-2 one None until the third).
     ``alarm``: the shift alarm, latched (None without one); ``alarm_new``: it fired at this
-    step. ``estimate``, ``innovations`` and ``cusum``: the stream's state after the step
-    (the observer's estimate of this observation, the innovations of the latest transitions,
-    the latest first, the alarm's sums in
+    step. ``estimate``, ``innovations``, ``difference`` and ``cusum``: the stream's state
+    after the step (the observer's estimate of this observation, the innovations of the
+    latest transitions, the latest first, the observation's latest one-step difference, the
+    alarm's sums in
     ``ShiftAlarm.part_names`` order), what a stateless client sends back with its next
     observation. ``observer_restarted``: the observer's estimate diverged at this step and
     restarts from the next observation.
@@ -120,6 +137,8 @@ class StepRecord(NamedTuple):
     whiteness: tuple[float | None, ...] | None = None
     innovations: np.ndarray | None = None
     observer_restarted: bool = False
+    change: tuple[float | None, ...] | None = None
+    difference: np.ndarray | None = None
 
     def to_info(self) -> dict[str, Any]:
         """``info["uaq"]`` of the wrappers: the :data:`INFO_FIELDS`."""
@@ -143,7 +162,9 @@ class StepRecord(NamedTuple):
             out["observer_score"] = _finite_or_none(self.observer_score)
             w = self.whiteness
             out["whiteness"] = None if w is None else [_finite_or_none(v) for v in w]
-            for name in ("estimate", "innovations"):
+            c = self.change
+            out["change"] = None if c is None else [_finite_or_none(v) for v in c]
+            for name in ("estimate", "innovations", "difference"):
                 e = getattr(self, name)
                 out[name] = e.tolist() if e is not None and np.isfinite(e).all() else None
             if self.observer_restarted:
@@ -158,8 +179,9 @@ class StepRecord(NamedTuple):
 class StreamState:
     """A stream's state between steps: the previous observation and the action executed on
     it (None: the stream starts), the observer's estimate of that observation, the
-    innovations of the latest transitions ([k, d], the latest first), the alarm's sums and
-    whether it fired."""
+    innovations of the latest transitions ([k, d], the latest first), the observation's
+    latest one-step difference ([d]: the change scores' lag 2), the alarm's sums and whether
+    it fired."""
 
     observation: np.ndarray | None = None
     action: int | None = None
@@ -168,6 +190,7 @@ class StreamState:
     cusum: Any = None
     fired: bool = False
     innovations: np.ndarray | None = None
+    difference: np.ndarray | None = None
 
 
 def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | None) -> None:
@@ -242,6 +265,7 @@ class Observed(NamedTuple):
     alarm_new: bool
     whiteness: tuple[float | None, ...] | None = None
     restarted: bool = False
+    change: tuple[float | None, ...] | None = None
 
     def to_info(self) -> dict[str, Any]:
         """The record's fields before an action is chosen: the model's own action as the
@@ -250,7 +274,7 @@ class Observed(NamedTuple):
         return StepRecord(
             d.energy, d.threshold, d.in_distribution, d.reason, d.requested_action, None,
             False, self.transition_score, self.observer_score, self.alarm, self.alarm_new,
-            None, None, self.whiteness,
+            None, None, self.whiteness, change=self.change,
         ).to_info()  # fmt: skip
 
 
@@ -302,11 +326,21 @@ class GuardStream:
         )
 
     def _transition(self, obs):
-        """The transition into ``obs``: ``(transition, observer, whiteness, restarted)``
-        scores (None where missing); updates the observer's estimate and the innovations."""
+        """The transition into ``obs``: ``(transition, observer, whiteness, change,
+        restarted)`` scores (None where missing); updates the observer's estimate, the
+        innovations and the difference."""
         st, monitor = self.state, self.guard.transition
         if monitor is None or st.observation is None:
-            return None, None, None, False
+            return None, None, None, None, False
+        change = None
+        if monitor.change_scale is not None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                diff = np.asarray(obs, np.float32).reshape(-1) - st.observation.reshape(-1)
+            if np.isfinite(diff).all():
+                earlier = st.difference if st.difference is not None else np.full_like(diff, np.nan)
+                c = change_scores(diff[None], earlier[None], monitor.change_scale)[0].tolist()
+                change = tuple(None if v != v else v for v in c)
+            st.difference = diff if np.isfinite(diff).all() else None
         r = monitor.step_one(st.estimate, st.observation, st.action, obs)
         w = None
         hist = st.innovations
@@ -319,7 +353,7 @@ class GuardStream:
                           whiteness(r.innovation[None], padded)[0].tolist())  # fmt: skip
         st.estimate = r.estimate
         st.innovations = None if r.innovation is None else push_innovation(hist, r.innovation)
-        return r.transition_score, r.observer_score, w, bool(r.restarted)
+        return r.transition_score, r.observer_score, w, change, bool(r.restarted)
 
     def _update_alarm(self, given: dict[str, float | None]) -> tuple[bool | None, bool]:
         a, st = self._alarm, self.state
@@ -342,17 +376,17 @@ class GuardStream:
         """The part of the step that does not depend on the action: the decision, the
         transition into ``obs`` and the alarm. Follow each call with one :meth:`act`."""
         d = self.guard.decide(obs)
-        transition, observer, white, restarted = self._transition(obs)
+        transition, observer, white, change, restarted = self._transition(obs)
         scores = {"energy": d.energy, "transition": transition, "observer": observer,
-                  **whiteness_scores(white)}  # fmt: skip
+                  **lag_scores(white, change)}  # fmt: skip
         alarm, alarm_new = self._update_alarm(scores)
-        return Observed(obs, d, transition, observer, alarm, alarm_new, white, restarted)
+        return Observed(obs, d, transition, observer, alarm, alarm_new, white, restarted, change)
 
     def act(self, seen: Observed, requested: int | None = None) -> StepRecord:
         """The action to execute on :meth:`observe`'s observation, given the caller's own
         ``requested`` action (None: the model's); the stream takes it as executed."""
         guard, st = self.guard, self.state
-        obs, d, transition, observer, alarm, alarm_new, white, restarted = seen
+        obs, d, transition, observer, alarm, alarm_new, white, restarted, change = seen
         want = d.requested_action if requested is None else int(requested)
         fallback_used = False
         if alarm and self.on_alarm != "report":
@@ -376,14 +410,14 @@ class GuardStream:
         if executed is not None and d.reason not in _UNREADABLE:
             st.observation, st.action = np.asarray(obs, np.float32), int(executed)
         else:
-            st.observation = st.action = st.estimate = st.innovations = None
+            st.observation = st.action = st.estimate = st.innovations = st.difference = None
         monitor = guard.transition
         return StepRecord(
             d.energy, d.threshold, d.in_distribution, d.reason, want, executed, fallback_used,
             transition, observer, alarm, alarm_new,
             None if monitor is None or monitor.observer_gain is None else st.estimate,
             None if st.cusum is None else tuple(map(float, st.cusum)), white,
-            st.innovations, restarted,
+            st.innovations, restarted, change, st.difference,
         )  # fmt: skip
 
 
@@ -404,6 +438,8 @@ class BatchStepRecord(NamedTuple):
     alarm_new: np.ndarray | None
     #: [B, lags]
     whiteness: np.ndarray | None = None
+    #: [B, lags]
+    change: np.ndarray | None = None
 
     def to_info(self) -> dict[str, Any]:
         """``infos["uaq"]`` of the vector wrapper: the fields of :meth:`StepRecord.to_info`,
@@ -437,6 +473,7 @@ class BatchStepRecord(NamedTuple):
             opt(self.observer_score[i]), None if self.alarm is None else bool(self.alarm[i]),
             False if self.alarm_new is None else bool(self.alarm_new[i]), None, None,
             None if self.whiteness is None else tuple(opt(v) for v in self.whiteness[i]),
+            change=None if self.change is None else tuple(opt(v) for v in self.change[i]),
         )  # fmt: skip
 
 
@@ -477,6 +514,7 @@ class GuardStreams:
             self._prev_action = np.full(self.n, -1, np.int64)
             self._estimate = np.full((self.n, d), np.nan, np.float32)
             self._innov = np.full((self.n, max(WHITENESS_LAGS), d), np.nan, np.float32)
+            self._diff = np.full((self.n, d), np.nan, np.float32)
             p = 0 if self._alarm is None else len(self._alarm.parts)
             self._cusum = np.zeros((self.n, p))
             self._fired = np.zeros(self.n, bool)
@@ -486,6 +524,7 @@ class GuardStreams:
         self._prev_action[rows] = -1
         self._estimate[rows] = np.nan
         self._innov[rows] = np.nan
+        self._diff[rows] = np.nan
         self._cusum[rows] = 0.0
         self._fired[rows] = False
 
@@ -506,10 +545,17 @@ class GuardStreams:
         trans = np.full(self.n, np.nan)
         observer = np.full(self.n, np.nan)
         white = np.full((self.n, len(WHITENESS_LAGS)), np.nan)
+        change = np.full((self.n, len(CHANGE_LAGS)), np.nan)
         has_prev = self._prev_action >= 0
         monitor = g.transition
         if monitor is not None and has_prev.any():
             ok = has_prev & np.isfinite(x).all(axis=1)
+            if monitor.change_scale is not None:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    diff = np.where(ok[:, None], x - self._prev, np.nan)
+                ok_d = np.isfinite(diff).all(axis=1)
+                change[ok_d] = change_scores(diff[ok_d], self._diff[ok_d], monitor.change_scale)
+                self._diff = np.where(ok_d[:, None], diff, np.nan).astype(np.float32)
             new_est = np.full_like(self._estimate, np.nan)
             new_innov = np.full_like(self._innov, np.nan)
             if ok.any():
@@ -531,13 +577,15 @@ class GuardStreams:
         scored_t = has_prev & (monitor is not None)
         scored_o = scored_t & (monitor is not None and monitor.observer_gain is not None)
         scored_w = scored_t[:, None] & np.isfinite(white)  # a lag without one is missing
+        scored_c = scored_t[:, None] & np.isfinite(change)
         alarm = alarm_new = None
         if self._alarm is not None:
             a = self._alarm
             cols = {"energy": (b.energy, np.ones(self.n, bool)),
                     "transition": (trans, scored_t), "observer": (observer, scored_o),
-                    **{n: (white[:, i], scored_w[:, i])
-                       for i, n in enumerate(WHITENESS_SCORES)}}  # fmt: skip
+                    **{n: (white[:, i], scored_w[:, i]) for i, n in enumerate(WHITENESS_SCORES)},
+                    **{n: (change[:, i], scored_c[:, i])
+                       for i, n in enumerate(CHANGE_SCORES)}}  # fmt: skip
             scores = np.stack([cols[p][0] for p in a.scores], axis=1)
             present = np.stack([cols[p][1] for p in a.scores], axis=1)
             new = cusum_step(self._cusum, scores, a.mu, a.sigma, a.k, a.max_z, a.leak)
@@ -581,8 +629,9 @@ class GuardStreams:
         if monitor is not None:
             self._estimate[~keep] = np.nan
             self._innov[~keep] = np.nan
+            self._diff[~keep] = np.nan
         return BatchStepRecord(
             b.energy, b.threshold, b.in_distribution, b.reason, want, executed, fallback_used,
             np.where(scored_t, trans, np.nan), np.where(scored_o, observer, np.nan), alarm,
-            alarm_new, np.where(scored_w, white, np.nan),
+            alarm_new, np.where(scored_w, white, np.nan), np.where(scored_c, change, np.nan),
         )  # fmt: skip

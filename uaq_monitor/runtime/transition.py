@@ -31,6 +31,9 @@ INNOVATION_OUTPUT = "innovation"
 #: The lags of the whiteness score: the correlation of a stream's innovations with those
 #: 1 and 2 steps before (AR(2) observation noise moves lag 2 only, ``benchmarks/peers.py``).
 WHITENESS_LAGS = (1, 2)
+#: The lags of the change scores: how far the observation moved in 1 and in 2 steps
+#: (:func:`change_scores`).
+CHANGE_LAGS = (1, 2)
 #: Innovations are clipped to +-this before the whiteness products, so that one heavy-tailed
 #: residual (a contact, a wall) does not dominate the correlation.
 INNOVATION_CLIP = 4.0
@@ -89,6 +92,35 @@ def whiteness(innovation: np.ndarray, history: np.ndarray) -> np.ndarray:
     h = np.clip(np.asarray(history, np.float64), -c, c)
     lags = np.asarray(WHITENESS_LAGS) - 1
     return (z[:, None, :] * h[:, lags]).mean(axis=2)
+
+
+def change_scores(difference: np.ndarray, earlier: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The change scores of B streams, one per lag L of :data:`CHANGE_LAGS`: ``log(1 +
+    mean over dimensions of (D_L / scale)^2)``, ``D_1`` the observation's one-step difference
+    ``difference`` (``obs_t - obs_{t-1}``) and ``D_2 = difference + earlier`` (``obs_t -
+    obs_{t-2}``; ``earlier`` the stream's previous difference, NaN: none yet); ``scale`` [d]
+    the nominal one-step differences' scale (the dynamics file's ``change_scale``). Model-free:
+    a fitted model that observes its world through strong white noise predicts little of the
+    next observation, so its residual hardly changes when the noise becomes correlated, while
+    the observation's own steps shrink (AR(1) noise moves lag 1, AR(2) noise with a lag-2
+    coefficient lag 2; a frozen sensor both). float64 [B, len(CHANGE_LAGS)], NaN where a lag
+    has no difference yet; higher = more change; the alarm watches the low side."""
+    d1 = np.asarray(difference, np.float64) / scale
+    d2 = d1 + np.asarray(earlier, np.float64) / scale
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.log1p(np.stack([(d1 * d1).mean(axis=1), (d2 * d2).mean(axis=1)], axis=1))
+
+
+def difference_scale(obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """The per-dimension scale of nominal one-step observation differences ``next_obs -
+    obs`` ([n, d] each): their robust scale (1.4826 MAD), their std where that is 0 (a
+    dimension that mostly stands still: a contact flag), 1 where that is 0 too. float64
+    [d], what :func:`change_scores` divides by (the dynamics file's ``change_scale``)."""
+    d = np.asarray(next_obs, np.float64) - np.asarray(obs, np.float64)
+    d = d[np.isfinite(d).all(axis=1)]
+    mad = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0)
+    sd = d.std(axis=0)
+    return np.where(mad > 0, mad, np.where(sd > 0, sd, 1.0))
 
 
 def push_innovation(history: np.ndarray | None, innovation: np.ndarray) -> np.ndarray:
@@ -156,6 +188,13 @@ class TransitionMonitor:
     def has_innovation(self) -> bool:
         """The graph gives the innovations (schema 3): the whiteness scores can be had."""
         return INNOVATION_OUTPUT in {o.name for o in self.session.get_outputs()}
+
+    @cached_property
+    def change_scale(self) -> np.ndarray | None:
+        """The nominal one-step observation differences' scale, float64 [d]
+        (:func:`difference_scale`); None in a file written before it (no change scores)."""
+        c = self.metadata.get("change_scale")
+        return None if c is None else np.asarray(c, np.float64)
 
     @property
     def estimate_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:

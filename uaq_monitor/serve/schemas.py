@@ -73,14 +73,17 @@ def to_array(value: Any, shape: tuple[int, ...], batched: bool) -> np.ndarray:
 ACT_FIELDS = frozenset({"observation", "observations"})
 #: /v1/act only: the transition into the observation, for the transition score.
 PREVIOUS = "previous"
-PREVIOUS_KEYS = frozenset({"observation", "action", "estimate", "cusum", "alarm", "innovations"})
+PREVIOUS_KEYS = frozenset(
+    {"observation", "action", "estimate", "cusum", "alarm", "innovations", "difference"}
+)
 
 
 class Previous(NamedTuple):
     """The stream's state (``"previous"`` in /v1/act): the previous observation and the action
     executed on it, and what the previous answer returned: the observer's ``estimate`` (None:
     the stream starts), the alarm's ``cusum`` sums (None: at 0), ``alarm`` (latched) and the
-    ``innovations`` of the latest transitions (None: none yet)."""
+    ``innovations`` of the latest transitions and the observation's latest one-step
+    ``difference`` (None: none yet)."""
 
     observation: Any
     action: int
@@ -88,6 +91,7 @@ class Previous(NamedTuple):
     cusum: Any = None
     alarm: bool = False
     innovations: Any = None
+    difference: Any = None
 
 
 def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Previous | None]:
@@ -128,7 +132,8 @@ def parse_act(raw: bytes, allow_previous: bool = False) -> tuple[Any, bool, Prev
     if not isinstance(alarm, bool):
         raise ObservationError(f"'previous.alarm' must be true or false, got {alarm!r:.40}")
     return one, False, Previous(prev["observation"], action, prev.get("estimate"),
-                                prev.get("cusum"), alarm, prev.get("innovations"))  # fmt: skip
+                                prev.get("cusum"), alarm, prev.get("innovations"),
+                                prev.get("difference"))  # fmt: skip
 
 
 def _integral(v: Any) -> Any:
@@ -142,8 +147,9 @@ _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 def _returned(value: Any, name: str) -> np.ndarray:
     """A vector of ``previous`` that the server itself returned (``estimate``,
-    ``innovations``): finite float32 numbers, or an :class:`ObservationError` (the server
-    never sends NaN, Infinity or a number beyond float32, so such a value is not its own)."""
+    ``innovations``, ``difference``): finite float32 numbers, or an :class:`ObservationError`
+    (the server never sends NaN, Infinity or a number beyond float32, so such a value is not
+    its own)."""
     arr = _floats(value)
     if not (np.isfinite(arr).all() and (np.abs(arr) <= _FLOAT32_MAX).all()):
         raise ObservationError(f"'previous.{name}' must be the finite numbers the previous "
@@ -199,6 +205,8 @@ def _request_adapter(
                                    Field(min_length=1, max_length=max(WHITENESS_LAGS),
                                          description="the 'innovations' of the previous "
                                          "answer (absent: none yet)")] | None, None),
+            difference=(_observation_type(obs_shape, "the 'difference' of the previous answer "
+                        "(absent: none yet)", returned=True) | None, None),
         )  # fmt: skip
         one[PREVIOUS] = (
             prev | None,
@@ -268,8 +276,9 @@ class ActParser:
             est = None if prev.estimate is None else _floats(prev.estimate)
             cusum = None if prev.cusum is None else np.asarray(prev.cusum, np.float64)
             innov = None if prev.innovations is None else _floats(prev.innovations)
+            diff = None if prev.difference is None else _floats(prev.difference)
             prev = Previous(_floats(prev.observation), prev.action, est, cusum, prev.alarm,
-                            innov)  # fmt: skip
+                            innov, diff)  # fmt: skip
         return _floats(req.observation), False, prev
 
     def _explain(self, raw: bytes, exc: ValidationError) -> Exception:
@@ -288,8 +297,9 @@ class ActParser:
                         "(uaq calibrate --env ... makes both); this model's calibration has none"
                     )
                 vectors = [("observation", previous.observation)]
-                if previous.estimate is not None:  # optional
-                    vectors.append(("estimate", previous.estimate))
+                for name in ("estimate", "difference"):  # optional
+                    if (v := getattr(previous, name)) is not None:
+                        vectors.append((name, v))
                 innov = previous.innovations
                 if innov is not None:
                     if not isinstance(innov, list) or not 1 <= len(innov) <= max(WHITENESS_LAGS):
@@ -347,6 +357,10 @@ class DecisionOut(BaseModel):
         None, description="with 'previous': the correlation of this transition's innovation "
         "with those 1 and 2 transitions before (the alarm watches both sides of each)",
     )  # fmt: skip
+    change: list[float | None] | None = Field(
+        None, description="with 'previous': how far the observation moved in 1 and in 2 steps "
+        "(the alarm watches the low side: correlated noise, a frozen sensor)",
+    )  # fmt: skip
     estimate: list[float] | None = Field(
         None, description="the observer's estimate of this observation (with a dynamics model); "
         "send it back as 'previous.estimate' with the next one",
@@ -354,6 +368,10 @@ class DecisionOut(BaseModel):
     innovations: list[list[float]] | None = Field(
         None, description="the whitened residuals of the latest transitions, the latest first; "
         "send them back as 'previous.innovations' with the next observation",
+    )  # fmt: skip
+    difference: list[float] | None = Field(
+        None, description="the observation's latest one-step difference; send it back as "
+        "'previous.difference' with the next observation",
     )  # fmt: skip
     observer_restarted: bool | None = Field(
         None, description="true where the observer's estimate diverged and restarts"

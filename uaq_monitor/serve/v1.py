@@ -52,7 +52,7 @@ def router(
         else:
             st = StreamState() if previous is None else StreamState(
                 previous.observation, previous.action, previous.estimate, previous.cusum,
-                previous.alarm, previous.innovations)  # fmt: skip
+                previous.alarm, previous.innovations, previous.difference)  # fmt: skip
             stream = GuardStream(guard, on_ood=s.on_ood, on_alarm=s.on_alarm, metrics=m,
                                  state=st)  # fmt: skip
             decisions = [stream.step(x).to_json(transitions=guard.transition is not None)]

@@ -69,6 +69,7 @@ from uaq_monitor.runtime.transition import (
     SCHEMA_VERSION,
     SCORE_OUTPUT,
     bound_estimate,
+    difference_scale,
 )
 
 #: Ridge penalty on the (standardised) features.
@@ -476,7 +477,8 @@ def fit_dynamics(
               "n_runs": len(segments), "residual_std": resid.std(axis=0).tolist(),
               "residual_corr": np.round(corr, 4).tolist(), "observer_gain": gain,
               "observer_gain_choice": trial, "observer_residual_std": obs_sd.tolist(),
-              "estimate_bounds": [bounds[0].tolist(), bounds[1].tolist()], "ridge": RIDGE,
+              "estimate_bounds": [bounds[0].tolist(), bounds[1].tolist()],
+              "change_scale": difference_scale(x, y).tolist(), "ridge": RIDGE,
               "cov_ridge": COV_RIDGE, "seed": seed}  # fmt: skip
     return model.eval(), record
 
@@ -508,6 +510,7 @@ def export_dynamics(
         "observer_output": OBSERVER_OUTPUT,
         "observer_gain": fit["observer_gain"],
         "estimate_bounds": fit["estimate_bounds"],
+        "change_scale": fit.get("change_scale"),
         "innovation_output": INNOVATION_OUTPUT,
         "score_direction": "higher_is_in_distribution",
         "fit": fit,
