@@ -56,6 +56,15 @@ CAL_SEED, TEST_SEED, NOMINAL_SEED, PEER_SEED = 0, 90_000, 95_000, 80_000
 PEERS = {"dexter": "DEXTER", "deedee": "DEEDEE", "pedm": "PEDM"}
 #: The previous release's parts (the "before" alarm).
 BEFORE = ("energy", "transition", "observer")
+
+
+def without_change() -> tuple[str, ...]:
+    """Every part but the change scores (the "no change" alarm: what they add)."""
+    from uaq_monitor.runtime.alarm import CHANGE_SCORES, PARTS
+
+    return tuple(n for n in PARTS if n not in CHANGE_SCORES)
+
+
 #: DEXTER's best per-step AUROC (max(AUROC, 1 - AUROC)) as quoted in issue 24, where given:
 #: (kind, level) -> (AR(1), AR(2)).
 DEXTER = {("ARNO", "Light"): (0.84, 0.88), ("ARNS", "Light"): (0.78, 0.75)}
@@ -96,9 +105,10 @@ def study(kind: str, level: str, args) -> dict:
     notes: list[str] = []
     alarms = {}
     dyn = None
-    for label, parts in (("after", None), ("before", BEFORE)):
+    for label, parts in (("after", None), ("before", BEFORE), ("no change", without_change())):
+        out = cache / f"cal-{label.replace(' ', '-')}.json"
         rec, n = lib.calibrate_alarm(art, name, episodes=None, seed=CAL_SEED,
-                                     rate_per_1000=args.rate, out=cache / f"cal-{label}.json",
+                                     rate_per_1000=args.rate, out=out,
                                      calibration=cal, transition_model=dyn, check_episodes=0,
                                      parts=parts)  # fmt: skip
         notes += n
@@ -241,7 +251,8 @@ def table(rows: list[dict], args, wall: float) -> str:
         f"intervening. Alarm: {args.rate} false alarms per 1,000 steps asked, calibrated on "
         f"nominal seeds {CAL_SEED + 10_000}..; false alarms on {args.nominal} fresh nominal "
         f"episodes (seeds {NOMINAL_SEED}..). *before*: the parts {', '.join(BEFORE)}; "
-        "*after*: every part.",
+        "*no change*: every part but the change scores (`change1`, `change2`); *after*: every "
+        "part.",
         "",
         "Per-step AUROC, DEXTER's way max(A, 1 - A) (one-sided in our score's direction in "
         "brackets; the whiteness and the change scores two-sided only):",
@@ -300,9 +311,9 @@ def table(rows: list[dict], args, wall: float) -> str:
         "The shift alarm (detected of the anomalous episodes; early: alarms before the "
         "injection; delay: median steps from the injection):",
         "",
-        "| env | anomaly | return | before: detected | early | delay | after: detected | "
-        "early | delay |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| env | anomaly | return | before: detected | early | delay | no change: detected | "
+        "early | delay | after: detected | early | delay |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(a):
@@ -312,14 +323,16 @@ def table(rows: list[dict], args, wall: float) -> str:
     for r in rows:
         for an, o in r["anomalies"].items():
             lines.append(f"| {r['kind']} {r['level']} | {an} | {o['return']:.1f} | "
-                         f"{cell(o['before'])} | {cell(o['after'])} |")  # fmt: skip
+                         f"{cell(o['before'])} | {cell(o['no change'])} | "
+                         f"{cell(o['after'])} |")  # fmt: skip
     lines += ["", "| env | nominal return | alarm episodes | false alarms / 1,000 steps: "
-              "before | after | parts after |", "|---|---|---|---|---|---|"]  # fmt: skip
+              "before | no change | after | parts after |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         fa = r["false_alarms_per_1000"]
         lines.append(f"| {r['kind']} {r['level']} | {r['nominal_return']:.1f} | "
-                     f"{r['alarm_episodes']} | {fa['before']:.3f} | {fa['after']:.3f} | "
-                     f"{', '.join(r['parts']['after'])} |")  # fmt: skip
+                     f"{r['alarm_episodes']} | {fa['before']:.3f} | {fa['no change']:.3f} | "
+                     f"{fa['after']:.3f} | {', '.join(r['parts']['after'])} |")  # fmt: skip
     notes = sorted({n for r in rows for n in r["notes"] if n.startswith(("warning", "note"))})
     if notes:
         lines += ["", "Calibration notes:", "", *[f"- {n}" for n in notes]]

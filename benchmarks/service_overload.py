@@ -1,19 +1,26 @@
 """Overload: `uaq serve` at twice its capacity, with and without load shedding (max_in_flight).
 
     python benchmarks/service_overload.py --seconds 60 --batch 64 --settings off 64:20 16:10
+    python benchmarks/service_overload.py --seconds 30 --batch 1 --client c --settings off 64:20
 
 One worker on a free loopback port per setting. First the capacity: closed-loop requests of
 ``--batch`` observations on 16 keep-alive connections for 10 s (requests/s). Then an open-loop
 load at ``--factor`` x that rate for ``--seconds``: requests are *scheduled* at a fixed rate
 and sent on a pool of up to 256 keep-alive connections (a new one opens when all are busy), and
 each latency is measured from the scheduled send time, so a server that falls behind cannot
-hide it (coordinated omission). The client is asyncio on raw sockets, in this process; with
-batches of 64 observations per request the server, not the client, is the bottleneck on this
-machine. Reports, per setting ``max_in_flight:max_queue_ms`` (``off`` = no shedding, the old
+hide it (coordinated omission). ``--client asyncio``: asyncio on raw sockets, in this
+process; with batches of 64 observations per request the server, not the client, is the
+bottleneck on this machine. ``--client c``: the same open loop in C (``openload.c``,
+compiled here with ``cc``; up to 1,024 connections, a request unanswered 1 s after its
+scheduled time given up and counted as timed out), which can offer twice the capacity of
+single-observation requests (``--batch 1``) from the same 2-core machine; the capacity is
+then measured with h2load (16 connections, closed loop), which the asyncio client cannot
+saturate either. Reports, per setting ``max_in_flight:max_queue_ms`` (``off`` = no shedding, the old
 behaviour): accepted requests/s, their p50 / p99 latency, the 503s and their p99 latency,
 and socket errors. The client shares the 2-core machine with the server: its own delays are
 in the latencies too.
-Targets at 2x: accepted p99 <= 50 ms, the rest 503 quickly, 0 socket errors.
+Targets at 2x: accepted p99 <= 50 ms, the rest 503 quickly, 0 socket errors; with the C
+client, <= 1% of requests timed out or failed on the socket.
 """
 
 from __future__ import annotations
@@ -22,11 +29,14 @@ import argparse
 import asyncio
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 from report import emit
@@ -89,7 +99,9 @@ class Conn:
 
 
 def request_bytes(batch: int) -> bytes:
-    body = json.dumps({"observations": [ID] * batch}).encode()
+    """A /v1/act request: ``batch`` observations, or one (``"observation"``) for 1."""
+    obj = {"observation": ID} if batch == 1 else {"observations": [ID] * batch}
+    body = json.dumps(obj).encode()
     return (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
             b"Content-Length: %d\r\n\r\n%s" % (len(body), body))  # fmt: skip
 
@@ -178,6 +190,63 @@ async def paced(port: int, raw: bytes, rate: float, seconds: float) -> dict:
     }
 
 
+#: The C client's pool and deadline (openload.c).
+C_CONNECTIONS, C_TIMEOUT_MS = 1024, 1000
+
+
+def c_capacity(port: int, raw: bytes, seconds: int = 10) -> float:
+    """Closed-loop capacity on 16 connections, measured with h2load."""
+    from service_goodput import h2load
+
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        f.write(raw.partition(b"\r\n\r\n")[2])
+        f.flush()
+        return h2load(f"http://127.0.0.1:{port}/v1/act", Path(f.name), 16, seconds)["ok_per_s"]
+
+
+def c_paced(binary: Path, port: int, raw: bytes, rate: float, seconds: float) -> dict:
+    """The open loop of ``openload.c`` at ``rate`` for ``seconds``, in :func:`paced`'s fields."""
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        f.write(raw.partition(b"\r\n\r\n")[2])
+        f.flush()
+        out = subprocess.run([str(binary), "127.0.0.1", str(port), "/v1/act", f.name,
+                              f"{rate:.1f}", f"{seconds:g}", str(C_CONNECTIONS),
+                              str(C_TIMEOUT_MS)], capture_output=True, text=True,
+                             timeout=seconds + 60, check=True).stdout  # fmt: skip
+    r = json.loads(out)
+    st = r["status"]
+
+    def get(code: str, key: str):
+        return st.get(code, {}).get(key)
+
+    ok, shed = get("200", "n") or 0, get("503", "n") or 0
+    return {
+        "offered_rps": rate,
+        "sent": r["scheduled"],
+        "ok_rps": ok / seconds,
+        "ok": ok,
+        "p50_ms": get("200", "p50_ms"),
+        "p99_ms": get("200", "p99_ms"),
+        "shed": shed,
+        "shed_p99_ms": get("503", "p99_ms"),
+        "shed_with_retry_after": r["retry_after_503"],
+        "other": sum(v["n"] for k, v in st.items() if k not in ("200", "503")),
+        "timed_out": r["timed_out"],
+        "errors": r["socket_errors"],
+        "error_kinds": {},
+        "connections": r["connections"],
+    }
+
+
+def build_client(folder: Path) -> Path:
+    if shutil.which("cc") is None or shutil.which("h2load") is None:
+        sys.exit("--client c needs a C compiler (cc) and h2load (apt-get install nghttp2-client)")
+    binary = folder / "openload"
+    subprocess.run(["cc", "-O2", "-o", str(binary), str(Path(__file__).with_name("openload.c"))],
+                   check=True)  # fmt: skip
+    return binary
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60)
@@ -189,15 +258,22 @@ def main() -> None:
         default=["off", "64:20", "16:10"],
         help="max_in_flight:max_queue_ms, or off",
     )
+    ap.add_argument("--client", default="asyncio", choices=["asyncio", "c"])
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     raw = request_bytes(args.batch)
     rows = []
+    tmp = Path(tempfile.mkdtemp(prefix="uaq-openload-"))
+    binary = build_client(tmp) if args.client == "c" else None
     for cap in args.settings:
         proc, port = start(cap)
         try:
-            cap_rps = asyncio.run(capacity(port, raw, 10))
-            r = asyncio.run(paced(port, raw, args.factor * cap_rps, args.seconds))
+            if binary is None:
+                cap_rps = asyncio.run(capacity(port, raw, 10))
+                r = asyncio.run(paced(port, raw, args.factor * cap_rps, args.seconds))
+            else:
+                cap_rps = c_capacity(port, raw)
+                r = c_paced(binary, port, raw, args.factor * cap_rps, args.seconds)
         finally:
             proc.terminate()
             proc.wait(timeout=30)
@@ -211,24 +287,40 @@ def main() -> None:
     def f(v, fmt=".1f"):
         return "-" if v is None else format(v, fmt)
 
+    c = args.client == "c"
     lines = [
         f"# Overload: `uaq serve` (one worker) at {args.factor:g}x capacity for "
-        f"{args.seconds:g} s, {args.batch} observations per request",
+        f"{args.seconds:g} s, {args.batch} observation{'s' if args.batch > 1 else ''} per "
+        "request",
         "",
         f"Produced by `python benchmarks/service_overload.py --seconds {args.seconds:g} "
-        f"--batch {args.batch} --settings {' '.join(args.settings)}`. Latency from the "
-        "scheduled send time (open loop); setting = max_in_flight:max_queue_ms, off = no "
-        "shedding. The client runs on the same 2-core machine as the server.",
+        f"--batch {args.batch} --client {args.client} --settings {' '.join(args.settings)}`. "
+        "Latency from the scheduled send time (open loop); setting = "
+        "max_in_flight:max_queue_ms, off = no shedding. The client runs on the same 2-core "
+        "machine as the server"
+        + (
+            f"; the C client (`openload.c`, up to {C_CONNECTIONS} connections) gives a request "
+            f"up {C_TIMEOUT_MS} ms after its scheduled time (timed out); capacity by h2load, 16 "
+            "connections."
+            if c
+            else "."
+        ),
         "",
         "| setting | capacity req/s | offered req/s | accepted req/s | accepted p50 / p99 "
-        "ms | 503s | 503 p99 ms | socket errors | connections |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "ms | 503s | 503 p99 ms |"
+        + (" timed out |" if c else "")
+        + " socket errors | connections |",
+        "|---|---|---|---|---|---|---|" + ("---|" if c else "") + "---|---|",
     ]
     for r in rows:
+        lost = ""
+        if c:
+            share = (r["timed_out"] + r["errors"]) / max(r["sent"], 1)
+            lost = f" {r['timed_out']} ({share:.1%} with the socket errors) |"
         lines.append(
             f"| {r['setting']} | {r['capacity_rps']:.0f} | {r['offered_rps']:.0f} | "
             f"{r['ok_rps']:.0f} | {f(r['p50_ms'])} / {f(r['p99_ms'])} | {r['shed']} | "
-            f"{f(r['shed_p99_ms'])} | {r['errors']} {kinds(r)} | {r['connections']} |"
+            f"{f(r['shed_p99_ms'])} |{lost} {r['errors']} {kinds(r)} | {r['connections']} |"
         )
     emit("\n".join(lines) + "\n", args.out)
 

@@ -163,10 +163,11 @@ def _responses(f, n: int) -> list[tuple[int, dict[str, str], bytes]]:
 
 
 def test_a_queue_of_small_requests_is_shed_by_its_wait(tmp_path):
-    """600 single-observation requests pipelined on one connection queue inside the server
+    """3,000 single-observation requests pipelined on one connection queue inside the server
     (parsed together, each run after the one before it; together far more than the default
-    max_queue_ms of work): the first is served, those that waited longer than 20 ms are
-    answered 503 with Retry-After and the reason, in order, none lost. (Before the wait was
+    max_queue_ms of work): the first is served, and once the requests taken have waited
+    longer than 20 ms for 100 ms (a queue that persists), the others that waited that long
+    are answered 503 with Retry-After and the reason, in order, none lost. (Before the wait was
     measured, the only queue signal was the loop's lag beside another request inside the
     app, which a queue of requests decided without yielding never shows: all were served,
     the last after the whole queue.)"""
@@ -176,12 +177,12 @@ def test_a_queue_of_small_requests_is_shed_by_its_wait(tmp_path):
         one = (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
                b"Content-Length: %d\r\n\r\n%s" % (len(OBS), OBS))  # fmt: skip
         with socket.create_connection((host, int(port)), timeout=10) as s:
-            s.sendall(one * 600)
-            answers = _responses(s.makefile("rb"), 600)
+            s.sendall(one * 3000)
+            answers = _responses(s.makefile("rb"), 3000)
         statuses = [status for status, _, _ in answers]
         assert set(statuses) <= {200, 503} and statuses[0] == 200
         shed = [(h, body) for status, h, body in answers if status == 503]
-        assert len(shed) >= 50, statuses
+        assert len(shed) >= 100, statuses
         assert all(h["retry-after"] == "1" for h, _ in shed)
         assert "queued" in json.loads(shed[0][1])["detail"]
     finally:

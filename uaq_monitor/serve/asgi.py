@@ -172,9 +172,17 @@ class ServiceApp(FastAPI):
     #: POST requests inside the app that hold their whole body: shed or worked on (one still
     #: waiting for its client's body costs the loop nothing and is not counted)
     holding: int = 0
-    #: shed while the event loop runs this late (seconds): the queue in front of the app
+    #: shed what waits longer than this (seconds) inside the server: the queue in front of
+    #: the app
     max_lag: float = 0.02
+    #: ... once the wait has stayed over ``max_lag`` this long (seconds; CoDel's interval,
+    #: Nichols & Jacobson 2012): a queue that persists, not one stall of the machine
+    shed_after: float = 0.1
     loop_lag: float = 0.0
+    #: since when (monotonic) the event loop runs more than ``max_lag`` late (None: on time)
+    lag_since: float | None = None
+    #: since when the requests taken waited more than ``max_lag`` (None: the last one did not)
+    _late_since: float | None = None
     #: called with the path of each shed request (the metrics count them)
     on_shed: Callable[[str], None] = staticmethod(lambda path: None)
     #: called once per POST request with its path, its status (0: the client went away
@@ -263,23 +271,59 @@ class ServiceApp(FastAPI):
             t = loop.time()
             await asyncio.sleep(interval)
             self.loop_lag = max(0.0, loop.time() - t - interval)
+            if self.loop_lag <= self.max_lag:
+                self.lag_since = None
+            elif self.lag_since is None:
+                self.lag_since = time.monotonic()
 
     def saturated(self, others: int, received: float | None = None) -> str | None:
         """Why no request is taken now (None: one is): ``max_in_flight`` are worked on, or
         this one waited more than ``max_lag`` since its last byte came (``received``,
         monotonic; a client still sending its body is no load on the server, so slow clients
-        never make the others shed), or, where the server gives no ``received``, the event
-        loop runs late while ``others`` requests that hold their whole body are inside the
-        app (a queue, not one slow call)."""
+        never make the others shed) and the requests taken have waited that long for
+        ``shed_after`` seconds, or, where the server gives no ``received``, the event loop
+        runs late while ``others`` requests that hold their whole body are inside the app (a
+        queue, not one slow call). Nothing is shed for its wait while the server drains (its
+        clients are leaving; every request that came is answered)."""
         if self.in_flight >= self.max_in_flight:
             return f"{self.max_in_flight} requests in flight"
         if received is not None:
-            waited = time.monotonic() - received
-            late = waited > self.max_lag
+            now = time.monotonic()
+            waited = now - received
+            if waited <= self.max_lag or self.draining():
+                self._late_since = None
+                return None
+            if self._late_since is None:
+                self._late_since = now
+            late = now - self._late_since >= self.shed_after
         else:
             waited = self.loop_lag
             late = waited > self.max_lag and others > 0
         return f"queued {waited * 1000:.0f} ms" if late else None
+
+    def shed_now(self, path: str, busy: int) -> bytes | None:
+        """The whole 503 response (HTTP/1.1 bytes, keep-alive) for a POST to ``path`` whose
+        head the server just parsed, or None to take it: shed while the event loop has run
+        more than ``max_lag`` late for ``shed_after`` seconds with ``busy`` >= 2 requests in
+        progress (a queue, not one stall), never while draining. Called by the server's protocol
+        (:mod:`uaq_monitor.serve.protocol`) before it makes a task: a request shed here costs
+        its parse and one write. Counted like every shed request."""
+        since = self.lag_since
+        if busy < 2 or since is None or time.monotonic() - since < self.shed_after:
+            return None
+        if self.draining():
+            return None
+        self.on_shed(path)
+        self.on_request(path, 503, 0.0)
+        v2 = path == "/v2" or path.startswith("/v2/")
+        cached = self.__dict__.setdefault("_shed_bytes", {})
+        if v2 not in cached:
+            detail = f"overloaded: the server runs more than {self.max_lag * 1000:g} ms late"
+            body = json.dumps(problem_body(path, detail + "; retry shortly")).encode()
+            cached[v2] = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json"
+                          b"\r\ncontent-length: %d\r\nretry-after: 1\r\n\r\n%s"
+                          % (len(body), body))  # fmt: skip
+        return cached[v2]
 
     async def _shed(self, path: str, send, why: str) -> None:
         self.on_shed(path)

@@ -12,6 +12,13 @@ response (:class:`OneWrite`).
   its last byte was parsed. Under overload requests wait inside the server (parsed, their
   task not yet run; pipelined behind another) where the app cannot count them; the app sheds
   one that waited longer than ``max_queue_ms`` (``ServiceApp.saturated``).
+* **Shedding at the parse.** While the event loop runs late (overload), a POST is answered
+  503 by the protocol as soon as its head is parsed, with the bytes the app gives
+  (``ServiceApp.shed_now``: the app owns the rule, the body and the counts), before any task
+  or scope is made and without reading its body into the app: a shed request costs its
+  parse and one write, far less than a decision, so shedding holds up at twice the
+  capacity. Only where no response is in progress on the connection (a pipelined request
+  waits its turn and is judged by the app).
 * **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
   ``text/plain`` "Invalid HTTP request received."; here the same status with the body every
   other error of the service has: ``{"detail": ...}``.
@@ -93,6 +100,8 @@ if HttpToolsProtocol is not None:
             super().__init__(*args, **kwargs)
             self.head_timeout = head_timeout
             self._head_timer = None
+            self._shed: bytes | None = None  # the 503 of the request being shed
+            self._gate = _gate_of(self.app)
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
@@ -110,9 +119,30 @@ if HttpToolsProtocol is not None:
 
         def on_headers_complete(self) -> None:
             self._disarm_head_deadline()
+            gate = self._gate
+            if (gate is not None and self.parser.get_method() == b"POST"
+                    and (self.cycle is None or self.cycle.response_complete)):  # fmt: skip
+                path = self.url.partition(b"?")[0].decode("latin-1")
+                if self.root_path and path.startswith(self.root_path):
+                    path = path[len(self.root_path) :]
+                self._shed = gate(path, len(self.server_state.tasks))
+                if self._shed is not None:
+                    return  # no cycle: the body is parsed and dropped, the 503 goes at its end
             super().on_headers_complete()
 
+        def on_body(self, body: bytes) -> None:
+            if self._shed is None:
+                super().on_body(body)
+
         def on_message_complete(self) -> None:
+            if self._shed is not None:
+                response, self._shed = self._shed, None
+                self.transport.write(response)
+                if self.parser.should_keep_alive():
+                    self.on_response_complete()  # keep-alive timer, reading resumed
+                else:
+                    self.transport.close()
+                return
             self.scope[RECEIVED] = time.monotonic()  # this request's scope until the next
             super().on_message_complete()
 
@@ -139,6 +169,17 @@ if HttpToolsProtocol is not None:
             detail = f"the request head did not arrive within {self.head_timeout:g} s"
             self.transport.write(problem_response(408, detail, self.server_state.default_headers))
             self.transport.close()
+
+
+def _gate_of(app):
+    """The served app's ``shed_now`` (through the ASGI middleware uvicorn wraps around it,
+    each holding the next as ``.app``), or None (another app: nothing is shed here)."""
+    for _ in range(8):
+        gate = getattr(app, "shed_now", None)
+        if gate is not None:
+            return gate
+        app = getattr(app, "app", None)
+    return None
 
 
 def server_parts() -> str:

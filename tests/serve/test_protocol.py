@@ -1,0 +1,135 @@
+"""The server's protocol answers a shed request itself, before the app: a real uvicorn server
+on a loopback port with the guarded protocol and a small app that says when to shed."""
+
+import json
+import socket
+import threading
+import time
+
+import pytest
+
+pytest.importorskip("httptools")
+
+
+class App:
+    """An ASGI app with the protocol's hook: ``shedding`` says whether to shed."""
+
+    def __init__(self) -> None:
+        self.shedding = False
+        self.called = []
+
+    def shed_now(self, path: str, busy: int):
+        if not self.shedding:
+            return None
+        body = json.dumps({"detail": f"shed {path}"}).encode()
+        return (b"HTTP/1.1 503 Service Unavailable\r\ncontent-length: %d\r\nretry-after: 1"
+                b"\r\n\r\n%s" % (len(body), body))  # fmt: skip
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return
+        body = b""
+        while True:
+            m = await receive()
+            body += m.get("body", b"")
+            if not m.get("more_body"):
+                break
+        self.called.append((scope["path"], body))
+        await send({"type": "http.response.start", "status": 200,
+                    "headers": [(b"content-length", b"2")]})  # fmt: skip
+        await send({"type": "http.response.body", "body": b"ok"})
+
+
+@pytest.fixture
+def served():
+    import uvicorn
+
+    from uaq_monitor.serve.protocol import protocol_for
+
+    app = App()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, http=protocol_for(10.0),
+                            lifespan="off", log_level="warning")  # fmt: skip
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while not server.started and time.monotonic() < deadline:
+        time.sleep(0.05)
+    yield app, port
+    server.should_exit = True
+    thread.join(timeout=10)
+
+
+def _post(path: str, body: bytes, close: bool = False) -> bytes:
+    extra = b"Connection: close\r\n" if close else b""
+    return (b"POST %s HTTP/1.1\r\nHost: x\r\n%sContent-Length: %d\r\n\r\n%s"
+            % (path.encode(), extra, len(body), body))  # fmt: skip
+
+
+def _read(f) -> tuple[int, dict[str, str], bytes]:
+    status = int(f.readline().split()[1])
+    headers = {}
+    while (line := f.readline()) not in (b"\r\n", b""):
+        k, v = line.decode().rstrip("\r\n").split(": ", 1)
+        headers[k.lower()] = v
+    return status, headers, f.read(int(headers["content-length"]))
+
+
+def test_a_shed_request_is_answered_by_the_protocol_and_the_connection_goes_on(served):
+    """With the app shedding, a POST gets the app's 503 bytes without reaching the app, its
+    body dropped; on the same keep-alive connection the next request (shedding off) and a GET
+    during shedding reach the app with their own bodies."""
+    app, port = served
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        f = s.makefile("rb")
+        app.shedding = True
+        s.sendall(_post("/v1/act", b'{"observation": [1, 2]}'))
+        status, headers, body = _read(f)
+        assert status == 503 and headers["retry-after"] == "1"
+        assert json.loads(body) == {"detail": "shed /v1/act"}
+        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")  # not a POST: never shed here
+        assert _read(f)[0] == 200
+        app.shedding = False
+        s.sendall(_post("/v1/act", b"next"))
+        assert _read(f)[:1] == (200,)
+    assert app.called == [("/healthz", b""), ("/v1/act", b"next")]
+
+
+def test_a_shed_request_that_asked_to_close_gets_its_503_then_the_close(served):
+    app, port = served
+    app.shedding = True
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(_post("/v1/act", b"{}", close=True))
+        f = s.makefile("rb")
+        assert _read(f)[0] == 503
+        assert f.read() == b""  # closed by the server
+    assert app.called == []
+
+
+def test_the_service_sheds_at_the_parse_only_with_a_late_loop_and_a_queue():
+    """ServiceApp.shed_now: None while the loop is on time, late for less than shed_after (a
+    stall), or late with one request in progress (one slow call is no queue); else the whole
+    503 with Retry-After, the V2 body on /v2, each counted as shed."""
+    from prometheus_client import generate_latest
+
+    from uaq_monitor.serve import Settings, create_app
+
+    app = create_app(Settings())  # no lifespan: nothing measures the loop but this test
+    assert app.shed_now("/v1/act", 10) is None  # on time
+    app.lag_since = time.monotonic()  # late since now: not yet for shed_after
+    assert app.shed_now("/v1/act", 10) is None
+    app.lag_since = time.monotonic() - 1.0
+    assert app.shed_now("/v1/act", 1) is None
+    raw = app.shed_now("/v1/act", 10)
+    head, _, body = raw.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 503") and b"retry-after: 1" in head
+    assert b"content-length: %d" % len(body) in head
+    assert "overloaded" in json.loads(body)["detail"]
+    v2 = app.shed_now("/v2/models/cartpole-energy-dqn/infer", 10).partition(b"\r\n\r\n")[2]
+    assert "overloaded" in json.loads(v2)["error"]
+    text = generate_latest(app.state.uaq.metrics.registry).decode()
+    shed = [line for line in text.splitlines() if line.startswith("uaq_requests_shed_total{")]
+    assert any('endpoint="/v1/act"' in line and line.endswith(" 1.0") for line in shed), shed
