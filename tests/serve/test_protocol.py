@@ -109,27 +109,32 @@ def test_a_shed_request_that_asked_to_close_gets_its_503_then_the_close(served):
     assert app.called == []
 
 
-def test_the_service_sheds_at_the_parse_only_with_a_late_loop_and_a_queue():
-    """ServiceApp.shed_now: None while the loop is on time, late for less than shed_after (a
-    stall), or late with one request in progress (one slow call is no queue); else the whole
-    503 with Retry-After, the V2 body on /v2, each counted as shed."""
+def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop():
+    """ServiceApp.shed_now, from the worker's whole requests not yet answered: None below
+    max_in_flight while the loop is on time, late for less than shed_after (a stall), or
+    late with one request waiting (one slow call is no queue), and while draining; else
+    the whole 503 with Retry-After and the reason, the V2 body on /v2, each counted."""
     from prometheus_client import generate_latest
 
     from uaq_monitor.serve import Settings, create_app
 
     app = create_app(Settings())  # no lifespan: nothing measures the loop but this test
-    assert app.shed_now("/v1/act", 10) is None  # on time
+    full = app.max_in_flight
+    assert app.shed_now("/v1/act", full - 1) is None  # on time, room left
+    head, _, body = app.shed_now("/v1/act", full).partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 503") and b"retry-after: 1" in head
+    assert b"content-length: %d" % len(body) in head
+    assert json.loads(body)["detail"] == f"overloaded: {full} requests queued; retry shortly"
     app.lag_since = time.monotonic()  # late since now: not yet for shed_after
     assert app.shed_now("/v1/act", 10) is None
     app.lag_since = time.monotonic() - 1.0
     assert app.shed_now("/v1/act", 1) is None
     raw = app.shed_now("/v1/act", 10)
-    head, _, body = raw.partition(b"\r\n\r\n")
-    assert head.startswith(b"HTTP/1.1 503") and b"retry-after: 1" in head
-    assert b"content-length: %d" % len(body) in head
-    assert "overloaded" in json.loads(body)["detail"]
+    assert "runs more than 20 ms late" in json.loads(raw.partition(b"\r\n\r\n")[2])["detail"]
     v2 = app.shed_now("/v2/models/cartpole-energy-dqn/infer", 10).partition(b"\r\n\r\n")[2]
     assert "overloaded" in json.loads(v2)["error"]
+    app.state.uaq.draining = True
+    assert app.shed_now("/v1/act", full) is None
     text = generate_latest(app.state.uaq.metrics.registry).decode()
     shed = [line for line in text.splitlines() if line.startswith("uaq_requests_shed_total{")]
-    assert any('endpoint="/v1/act"' in line and line.endswith(" 1.0") for line in shed), shed
+    assert any('endpoint="/v1/act"' in line and line.endswith(" 2.0") for line in shed), shed

@@ -301,29 +301,34 @@ class ServiceApp(FastAPI):
             late = waited > self.max_lag and others > 0
         return f"queued {waited * 1000:.0f} ms" if late else None
 
-    def shed_now(self, path: str, busy: int) -> bytes | None:
+    def shed_now(self, path: str, whole: int) -> bytes | None:
         """The whole 503 response (HTTP/1.1 bytes, keep-alive) for a POST to ``path`` whose
-        head the server just parsed, or None to take it: shed while the event loop has run
-        more than ``max_lag`` late for ``shed_after`` seconds with ``busy`` >= 2 requests in
-        progress (a queue, not one stall), never while draining. Called by the server's protocol
-        (:mod:`uaq_monitor.serve.protocol`) before it makes a task: a request shed here costs
+        head the server just parsed, or None to take it. ``whole``: the worker's requests
+        read to their last byte and not yet answered (queued in the server or in the app;
+        :mod:`uaq_monitor.serve.protocol` counts them). Shed when ``max_in_flight`` of them
+        wait already (the queue a worker may hold: about ``max_in_flight`` decisions of
+        latency), or while the event loop has run more than ``max_lag`` late for
+        ``shed_after`` seconds with others waiting (a queue, not one stall); never while
+        draining. Called by the protocol before it makes a task: a request shed here costs
         its parse and one write. Counted like every shed request."""
-        since = self.lag_since
-        if busy < 2 or since is None or time.monotonic() - since < self.shed_after:
-            return None
         if self.draining():
             return None
+        if whole >= self.max_in_flight:
+            why = f"{whole} requests queued"
+        else:
+            since = self.lag_since
+            if whole < 2 or since is None or time.monotonic() - since < self.shed_after:
+                return None
+            why = f"the server runs more than {self.max_lag * 1000:g} ms late"
+        return self._shed_response(path, why)
+
+    def _shed_response(self, path: str, why: str) -> bytes:
         self.on_shed(path)
         self.on_request(path, 503, 0.0)
-        v2 = path == "/v2" or path.startswith("/v2/")
-        cached = self.__dict__.setdefault("_shed_bytes", {})
-        if v2 not in cached:
-            detail = f"overloaded: the server runs more than {self.max_lag * 1000:g} ms late"
-            body = json.dumps(problem_body(path, detail + "; retry shortly")).encode()
-            cached[v2] = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json"
-                          b"\r\ncontent-length: %d\r\nretry-after: 1\r\n\r\n%s"
-                          % (len(body), body))  # fmt: skip
-        return cached[v2]
+        body = json.dumps(problem_body(path, f"overloaded: {why}; retry shortly")).encode()
+        return (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json"
+                b"\r\ncontent-length: %d\r\nretry-after: 1\r\n\r\n%s"
+                % (len(body), body))  # fmt: skip
 
     async def _shed(self, path: str, send, why: str) -> None:
         self.on_shed(path)

@@ -12,13 +12,14 @@ response (:class:`OneWrite`).
   its last byte was parsed. Under overload requests wait inside the server (parsed, their
   task not yet run; pipelined behind another) where the app cannot count them; the app sheds
   one that waited longer than ``max_queue_ms`` (``ServiceApp.saturated``).
-* **Shedding at the parse.** While the event loop runs late (overload), a POST is answered
-  503 by the protocol as soon as its head is parsed, with the bytes the app gives
-  (``ServiceApp.shed_now``: the app owns the rule, the body and the counts), before any task
-  or scope is made and without reading its body into the app: a shed request costs its
-  parse and one write, far less than a decision, so shedding holds up at twice the
-  capacity. Only where no response is in progress on the connection (a pipelined request
-  waits its turn and is judged by the app).
+* **Shedding at the parse.** The worker counts its *whole* requests: read to their last
+  byte and not yet answered (the queue in front of the app and the requests in it; a client
+  still sending its body is not in it). When a POST's head is parsed, the app says from
+  that count (``ServiceApp.shed_now``: the app owns the rule, the body and the counts)
+  whether to answer it 503 at once, before any task or scope is made, its body dropped: a
+  shed request costs its parse and one write, far less than a decision, so shedding holds
+  up at twice the capacity. Only where no response is in progress on the connection (a
+  pipelined request waits its turn and is judged by the app).
 * **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
   ``text/plain`` "Invalid HTTP request received."; here the same status with the body every
   other error of the service has: ``{"detail": ...}``.
@@ -102,6 +103,9 @@ if HttpToolsProtocol is not None:
             self._head_timer = None
             self._shed: bytes | None = None  # the 503 of the request being shed
             self._gate = _gate_of(self.app)
+            self._whole = 0  # this connection's whole requests not yet answered
+            if not hasattr(self.server_state, "uaq_whole"):
+                self.server_state.uaq_whole = 0  # the worker's (shared by its connections)
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
@@ -110,6 +114,8 @@ if HttpToolsProtocol is not None:
 
         def connection_lost(self, exc) -> None:
             self._disarm_head_deadline()
+            self.server_state.uaq_whole -= self._whole
+            self._whole = 0
             super().connection_lost(exc)
 
         def on_message_begin(self) -> None:
@@ -125,7 +131,7 @@ if HttpToolsProtocol is not None:
                 path = self.url.partition(b"?")[0].decode("latin-1")
                 if self.root_path and path.startswith(self.root_path):
                     path = path[len(self.root_path) :]
-                self._shed = gate(path, len(self.server_state.tasks))
+                self._shed = gate(path, self.server_state.uaq_whole)
                 if self._shed is not None:
                     return  # no cycle: the body is parsed and dropped, the 503 goes at its end
             super().on_headers_complete()
@@ -144,7 +150,15 @@ if HttpToolsProtocol is not None:
                     self.transport.close()
                 return
             self.scope[RECEIVED] = time.monotonic()  # this request's scope until the next
+            self._whole += 1
+            self.server_state.uaq_whole += 1
             super().on_message_complete()
+
+        def on_response_complete(self) -> None:
+            if self._whole:
+                self._whole -= 1
+                self.server_state.uaq_whole -= 1
+            super().on_response_complete()
 
         def send_400_response(self, msg: str) -> None:
             self._disarm_head_deadline()
