@@ -97,6 +97,7 @@ nav:
           - Guard latency: results/guard-latency.md
           - Service load: results/service-load.md
           - Service overload: results/service-overload.md
+          - Service overload, single observations: results/service-overload-single.md
           - Service goodput: results/service-goodput.md
           - Training speed, 1 thread: results/train-speed-1thread.md
           - Training speed, 2 threads: results/train-speed-2threads.md
