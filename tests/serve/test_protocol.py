@@ -28,6 +28,11 @@ class App:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return
+        if scope["path"] == "/early":  # answered before its body is read (a 401, a 413)
+            await send({"type": "http.response.start", "status": 401,
+                        "headers": [(b"content-length", b"0")]})  # fmt: skip
+            await send({"type": "http.response.body", "body": b""})
+            return
         body = b""
         while True:
             m = await receive()
@@ -58,6 +63,7 @@ def served():
     deadline = time.monotonic() + 10
     while not server.started and time.monotonic() < deadline:
         time.sleep(0.05)
+    app.server = server
     yield app, port
     server.should_exit = True
     thread.join(timeout=10)
@@ -96,6 +102,33 @@ def test_a_shed_request_is_answered_by_the_protocol_and_the_connection_goes_on(s
         s.sendall(_post("/v1/act", b"next"))
         assert _read(f)[:1] == (200,)
     assert app.called == [("/healthz", b""), ("/v1/act", b"next")]
+    assert app.server.server_state.uaq_whole == 0  # every whole request was answered
+
+
+def test_the_worker_s_count_of_waiting_requests_comes_back_to_zero(served):
+    """A request answered before its body ended (its body then arrives), pipelined requests
+    and a connection closed with a request unanswered: the count of whole requests not yet
+    answered, which the shedding reads, ends at 0 (a request counted and never counted off
+    would make the worker shed for ever)."""
+    app, port = served
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        f = s.makefile("rb")
+        s.sendall(b"POST /early HTTP/1.1\r\nHost: x\r\nContent-Length: 10\r\n\r\n12345")
+        assert _read(f)[0] == 401
+        time.sleep(0.05)
+        try:
+            s.sendall(b"67890")  # the rest of the body, after its answer
+            s.sendall(_post("/v1/act", b"a") + _post("/v1/act", b"b"))  # pipelined
+            got = [_read(f)[0] for _ in range(2)]
+        except (OSError, ValueError, IndexError):
+            got = None  # the server closed the connection after the early answer: fine too
+        assert got in (None, [200, 200])
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 5\r\n\r\n12")
+    deadline = time.monotonic() + 1  # well inside the 5 s keep-alive: no idle close helps
+    while app.server.server_state.uaq_whole != 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert app.server.server_state.uaq_whole == 0
 
 
 def test_a_shed_request_that_asked_to_close_gets_its_503_then_the_close(served):

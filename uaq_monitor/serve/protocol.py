@@ -150,8 +150,11 @@ if HttpToolsProtocol is not None:
                     self.transport.close()
                 return
             self.scope[RECEIVED] = time.monotonic()  # this request's scope until the next
-            self._whole += 1
-            self.server_state.uaq_whole += 1
+            if self.cycle is not None and not self.cycle.response_complete:
+                # whole and waiting for its answer (one answered before its body ended, a 401
+                # or a 413, is not: its response will not come again to count it off)
+                self._whole += 1
+                self.server_state.uaq_whole += 1
             super().on_message_complete()
 
         def on_response_complete(self) -> None:
