@@ -143,8 +143,9 @@ def test_a_shed_request_that_asked_to_close_gets_its_503_then_the_close(served):
 
 
 def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop():
-    """ServiceApp.shed_now, from the worker's whole requests not yet answered: None below
-    max_in_flight while the loop is on time, late for less than shed_after (a stall), or
+    """ServiceApp.shed_now, from the worker's whole requests not yet answered: None while
+    they are at most max_queue_ms of work (their count times the mean service time) and the
+    loop is on time, late for less than shed_after (a stall), or
     late with one request waiting (one slow call is no queue), and while draining; else
     the whole 503 with Retry-After and the reason, the V2 body on /v2, each counted."""
     from prometheus_client import generate_latest
@@ -152,12 +153,15 @@ def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop()
     from uaq_monitor.serve import Settings, create_app
 
     app = create_app(Settings())  # no lifespan: nothing measures the loop but this test
-    full = app.max_in_flight
-    assert app.shed_now("/v1/act", full - 1) is None  # on time, room left
+    app.service_time = 0.001  # 1 ms a request: 20 of them are the 20 ms of max_queue_ms
+    full = 21
+    assert app.shed_now("/v1/act", 20) is None  # on time, not more than 20 ms of work
     head, _, body = app.shed_now("/v1/act", full).partition(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 503") and b"retry-after: 1" in head
     assert b"content-length: %d" % len(body) in head
-    assert json.loads(body)["detail"] == f"overloaded: {full} requests queued; retry shortly"
+    assert json.loads(body)["detail"] == (
+        "overloaded: 21 requests queued, about 21 ms; retry shortly"
+    )
     app.lag_since = time.monotonic()  # late since now: not yet for shed_after
     assert app.shed_now("/v1/act", 10) is None
     app.lag_since = time.monotonic() - 1.0
@@ -171,3 +175,35 @@ def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop()
     text = generate_latest(app.state.uaq.metrics.registry).decode()
     shed = [line for line in text.splitlines() if line.startswith("uaq_requests_shed_total{")]
     assert any('endpoint="/v1/act"' in line and line.endswith(" 2.0") for line in shed), shed
+
+
+def test_the_service_time_is_the_work_not_the_body_s_arrival():
+    """The moving average that prices the queue grows with the requests worked on, and a
+    body that took 0.3 s to arrive does not count its wait."""
+    import asyncio
+
+    from uaq_monitor.serve import Settings, create_app
+
+    app = create_app(Settings())
+    body = json.dumps({"observation": [0.0, 0.1, 0.0, 0.0]}).encode()
+
+    async def post(slow: bool) -> int:
+        sent = []
+
+        async def receive():
+            if slow:
+                await asyncio.sleep(0.3)
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "method": "POST", "path": "/v1/act", "root_path": "",
+                 "headers": [(b"content-length", str(len(body)).encode())],
+                 "query_string": b""}  # fmt: skip
+        await app(scope, receive, send)
+        return sent[0]["status"]
+
+    assert app.service_time == 0.0
+    assert asyncio.run(post(slow=True)) == 200
+    assert 0.0 < app.service_time < 0.01  # 5% of the first request's work, not of 0.3 s
