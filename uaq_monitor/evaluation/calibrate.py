@@ -12,7 +12,7 @@ import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
 from uaq_monitor.errors import CalibrationError, ConfigError, require
-from uaq_monitor.runtime.alarm import CHANGE_SCORES, WHITENESS_SCORES, smallest_share
+from uaq_monitor.runtime.alarm import LAGGED, smallest_share
 from uaq_monitor.runtime.calibration import (
     Calibration,
     accepts,
@@ -404,10 +404,10 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
         episodes["transition"] = present("transition_score")
         if monitor.observer_gain is not None:
             episodes["observer"] = present("observer_score")
-        lagged = [("whiteness", WHITENESS_SCORES)] if monitor.has_innovation else []
-        if monitor.change_scale is not None:
-            lagged.append(("change", CHANGE_SCORES))
-        for field, names in lagged:
+        has = {"whiteness": monitor.has_innovation, "change": monitor.change_scale is not None}
+        for field, names in LAGGED.items():
+            if not has[field]:
+                continue
             for i, name in enumerate(names):
                 episodes[name] = [np.array([w[i] for r in ep.records
                                             if (w := getattr(r, field)) is not None

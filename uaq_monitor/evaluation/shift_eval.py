@@ -21,9 +21,9 @@ def score_column(episode, score: str) -> np.ndarray:
     """One per-step score of a ``GuardedEpisode`` as float64 [T] (NaN: missing): a record
     field, or ``whiteness1`` / ``whiteness2`` / ``change1`` / ``change2`` (a lag of its
     ``whiteness`` / ``change``)."""
-    from uaq_monitor.runtime.alarm import CHANGE_SCORES, WHITENESS_SCORES
+    from uaq_monitor.runtime.alarm import LAGGED
 
-    for field, names in (("whiteness", WHITENESS_SCORES), ("change", CHANGE_SCORES)):
+    for field, names in LAGGED.items():
         if score in names:
             i = names.index(score)
             return np.array([np.nan if (v := getattr(r, field)) is None or v[i] is None

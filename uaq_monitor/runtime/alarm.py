@@ -194,6 +194,9 @@ WHITENESS_SCORES = tuple(f"whiteness{lag}" for lag in WHITENESS_LAGS)
 #: The change scores, one per lag of :data:`~uaq_monitor.runtime.transition.CHANGE_LAGS`
 #: (``change1`` / ``change2``).
 CHANGE_SCORES = tuple(f"change{lag}" for lag in CHANGE_LAGS)
+#: A record's per-lag fields and the named scores they hold (``StepRecord.whiteness`` ->
+#: ``whiteness1``, ``whiteness2``; ``StepRecord.change`` -> ``change1``, ``change2``).
+LAGGED: dict[str, tuple[str, ...]] = {"whiteness": WHITENESS_SCORES, "change": CHANGE_SCORES}
 #: The parts a shift alarm can have, in this order: name -> (the score it watches, the side
 #: that alarms). Scores: ``energy`` (every step), ``transition`` and ``observer`` (the
 #: dynamics model's one-step and observer scores), ``whiteness1`` / ``whiteness2`` (the
@@ -267,7 +270,7 @@ def lag_scores(whiteness, change=None) -> dict[str, float | None]:
     """A record's ``whiteness`` and ``change`` (one value per lag, None / NaN where missing;
     or None) as the named scores of :data:`WHITENESS_SCORES` and :data:`CHANGE_SCORES`."""
     out = {}
-    for names, values in ((WHITENESS_SCORES, whiteness), (CHANGE_SCORES, change)):
+    for names, values in zip(LAGGED.values(), (whiteness, change), strict=True):
         if values is None:
             out.update(dict.fromkeys(names))
         else:

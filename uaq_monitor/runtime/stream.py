@@ -340,7 +340,9 @@ class GuardStream:
                 earlier = st.difference if st.difference is not None else np.full_like(diff, np.nan)
                 c = change_scores(diff[None], earlier[None], monitor.change_scale)[0].tolist()
                 change = tuple(None if v != v else v for v in c)
-            st.difference = diff if np.isfinite(diff).all() else None
+                st.difference = diff
+            else:
+                st.difference = None
         r = monitor.step_one(st.estimate, st.observation, st.action, obs)
         w = None
         hist = st.innovations

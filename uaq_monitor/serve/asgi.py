@@ -37,7 +37,7 @@ from fastapi import FastAPI
 from starlette.exceptions import HTTPException
 
 from uaq_monitor.errors import ArtifactError, CalibrationError, ConfigError, ObservationError
-from uaq_monitor.serve.protocol import RECEIVED
+from uaq_monitor.serve.protocol import RECEIVED, json_response
 
 log = logging.getLogger("uaq_monitor.serve")
 
@@ -57,6 +57,11 @@ THREAD_BYTES = 64 * 1024
 
 #: (raw body, Authorization header or None) -> JSON response body; raises on a problem.
 HotHandler = Callable[[bytes], bytes]
+
+
+def overloaded(why: str) -> str:
+    """The detail of a shed request's 503."""
+    return f"overloaded: {why}; retry shortly"
 
 
 def problem_of(exc: Exception) -> tuple[int, str, dict[str, str]]:
@@ -304,7 +309,7 @@ class ServiceApp(FastAPI):
                 return None
             if self._late_since is None:
                 self._late_since = now
-            late = now - self._late_since >= self.shed_after
+            late = self._persists(self._late_since, now)
         else:
             waited = self.loop_lag
             late = waited > self.max_lag and others > 0
@@ -320,28 +325,27 @@ class ServiceApp(FastAPI):
         ``shed_after`` seconds with others waiting (a queue, not one stall); never while
         draining. Called by the protocol before it makes a task: a request shed here costs
         its parse and one write. Counted like every shed request."""
-        if self.draining():
-            return None
         if whole * self.service_time > self.max_lag:
             why = f"{whole} requests queued, about {whole * self.service_time * 1000:.0f} ms"
-        else:
-            since = self.lag_since
-            if whole < 2 or since is None or time.monotonic() - since < self.shed_after:
-                return None
+        elif whole >= 2 and self._persists(self.lag_since, time.monotonic()):
             why = f"the server runs more than {self.max_lag * 1000:g} ms late"
-        return self._shed_response(path, why)
-
-    def _shed_response(self, path: str, why: str) -> bytes:
+        else:
+            return None
+        if self.draining():
+            return None
         self.on_shed(path)
         self.on_request(path, 503, 0.0)
-        body = json.dumps(problem_body(path, f"overloaded: {why}; retry shortly")).encode()
-        return (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json"
-                b"\r\ncontent-length: %d\r\nretry-after: 1\r\n\r\n%s"
-                % (len(body), body))  # fmt: skip
+        body = json.dumps(problem_body(path, overloaded(why))).encode()
+        return json_response(503, body, [(b"retry-after", b"1")], close=False)
+
+    def _persists(self, since: float | None, now: float) -> bool:
+        """A wait over ``max_lag`` since ``since`` (None: not over it) has lasted
+        ``shed_after``: the queue persists (both wait rules)."""
+        return since is not None and now - since >= self.shed_after
 
     async def _shed(self, path: str, send, why: str) -> None:
         self.on_shed(path)
-        detail = f"overloaded: {why}; retry shortly"
+        detail = overloaded(why)
         await send_problem(send, 503, detail, {"Retry-After": "1"}, path=path)
 
     async def _hot(self, handler: HotHandler, body: bytes, send) -> None:

@@ -42,18 +42,24 @@ except ImportError:  # httptools not installed: uvicorn's own choice (h11)
 #: The scope key of the monotonic time a request's last byte was parsed (see the module).
 RECEIVED = "uaq.received"
 
-STATUS = {400: b"400 Bad Request", 408: b"408 Request Timeout"}
+STATUS = {400: b"400 Bad Request", 408: b"408 Request Timeout", 503: b"503 Service Unavailable"}
+
+
+def json_response(status: int, body: bytes, headers=(), close: bool = True) -> bytes:
+    """A whole HTTP/1.1 response with a JSON ``body`` (``headers``: (name, value) bytes
+    pairs), closing the connection unless ``close`` is False: what the protocol writes
+    itself, before or without the app."""
+    head = [b"HTTP/1.1 " + STATUS[status] + b"\r\n"]
+    head += [name + b": " + value + b"\r\n" for name, value in headers]
+    head += [b"content-type: application/json\r\n", b"content-length: %d\r\n" % len(body)]
+    if close:
+        head.append(b"connection: close\r\n")
+    return b"".join(head) + b"\r\n" + body
 
 
 def problem_response(status: int, detail: str, default_headers=()) -> bytes:
     """A whole HTTP/1.1 response with a JSON problem body that closes the connection."""
-    body = json.dumps({"detail": detail}).encode()
-    head = [b"HTTP/1.1 " + STATUS[status] + b"\r\n"]
-    head += [name + b": " + value + b"\r\n" for name, value in default_headers]
-    head += [b"content-type: application/json\r\n",
-             b"content-length: " + str(len(body)).encode() + b"\r\n",
-             b"connection: close\r\n\r\n"]  # fmt: skip
-    return b"".join(head) + body
+    return json_response(status, json.dumps({"detail": detail}).encode(), default_headers)
 
 
 class OneWrite:
