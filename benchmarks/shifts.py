@@ -132,11 +132,23 @@ def part_statistic(values: np.ndarray, c, first_missing: bool) -> np.ndarray:
 
 
 def run_variant(args: tuple) -> dict:
-    variant, scenarios, episodes, fit_eps, cal_eps, rate, eval_seed, cache, parts, dyn = args
+    (
+        variant,
+        scenarios,
+        episodes,
+        fit_eps,
+        cal_eps,
+        alarm_eps,
+        rate,
+        eval_seed,
+        cache,
+        parts,
+        dyn,
+    ) = args
     tag = "" if parts is None else "-" + "+".join(parts)
     path = Path(cache) / (
-        f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{rate}-{eval_seed}{tag}"
-        f"-{'_'.join(scenarios)}-{dyn}-v5.json"
+        f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{alarm_eps}-{rate}-{eval_seed}{tag}"
+        f"-{'_'.join(scenarios)}-{dyn}-v6.json"
     )
     if path.is_file():
         return json.loads(path.read_text())
@@ -151,7 +163,7 @@ def run_variant(args: tuple) -> dict:
     from uaq_monitor.evaluation.calibrate import (
         FIT_TRANSITIONS,
         MAX_FIT_EPISODES,
-        calibrate_stream_alarm,
+        nominal_stream_alarm,
     )
     from uaq_monitor.runtime.alarm import CusumAlarm, WindowAlarm
     from uaq_monitor.runtime.calibration import calibrate_scores, observation_bounds
@@ -198,10 +210,15 @@ def run_variant(args: tuple) -> dict:
     guard = Guard(art, energy_cal.threshold, calibration=energy_cal,
                   fallback_policy=cartpole_balance)  # fmt: skip
     guard.transition = monitor
-    recommended, _ = calibrate_stream_alarm(guard, nominal_env, cal_seeds, rate, parts=parts)
+    # the recommended alarm on as many nominal episodes as the rate needs (--alarm-episodes)
+    notes: list[str] = []
+    recommended, rec_played = nominal_stream_alarm(guard, nominal_env, CAL_SEED, rate,
+                                                   episodes=alarm_eps, parts=parts,
+                                                   notes=notes)  # fmt: skip
     # the alarm for a deployment that falls back on every per-state OOD decision
-    as_deployed, _ = calibrate_stream_alarm(guard, nominal_env, cal_seeds, rate, parts=parts,
-                                            on_ood="fallback")  # fmt: skip
+    as_deployed, dep_played = nominal_stream_alarm(guard, nominal_env, CAL_SEED, rate,
+                                                   episodes=alarm_eps, parts=parts,
+                                                   on_ood="fallback", notes=notes)  # fmt: skip
 
     def with_alarm(alarm) -> Guard:
         g = Guard(art, energy_cal.threshold, fallback_policy=cartpole_balance,
@@ -313,6 +330,7 @@ def run_variant(args: tuple) -> dict:
     result = {"variant": variant, "rows": rows, "thresholds": thr,
               "cusum": {k: c.to_dict() for k, c in cusum.items()},
               "recommended": recommended.to_dict(), "as_deployed": as_deployed.to_dict(),
+              "alarm_episodes": [len(rec_played), len(dep_played)], "notes": notes,
               "fit": record, "seconds": time.perf_counter() - t0}  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=1))
@@ -331,10 +349,14 @@ def tables(results: list[dict], a) -> str:
         "",
         f"Produced by `python benchmarks/shifts.py --episodes {a.episodes} --variants "
         f"{' '.join(a.variants)} --rate {a.rate} --eval-seed {a.eval_seed} --dynamics "
-        f"{a.dynamics}`. Onset uniform in "
+        f"{a.dynamics}"
+        + (f" --alarm-episodes {a.alarm_episodes}" if a.alarm_episodes else "")
+        + "`. Onset uniform in "
         f"[{ONSET[0]}, {ONSET[1]}] per episode; evaluation seeds {a.eval_seed}.., calibration "
         f"seeds {CAL_SEED}.. "
-        f"({a.cal_episodes} nominal episodes), dynamics fit seeds {FIT_SEED}.. "
+        f"({a.cal_episodes} nominal episodes; the recommended alarm's: "
+        + ", ".join(f"{r['variant']} {r['alarm_episodes'][0]}" for r in results)
+        + f"), dynamics fit seeds {FIT_SEED}.. "
         f"({a.fit_episodes} nominal episodes, 10% random actions). CUSUM alarms calibrated for "
         f"{a.rate} false alarms per 1,000 nominal steps (the recommended alarm: the product's "
         "`ShiftAlarm`, its parts calibrated jointly on episodes played by the guarded step, "
@@ -440,7 +462,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--fit-episodes", type=int, default=50)
-    ap.add_argument("--cal-episodes", type=int, default=200)
+    ap.add_argument(
+        "--cal-episodes",
+        type=int,
+        default=200,
+        help="nominal episodes of the thresholds and the single-score CUSUMs",
+    )
+    ap.add_argument("--alarm-episodes", type=int, default=None,
+                    help="nominal episodes of the recommended alarm (default: as many as the "
+                    "rate needs, as `uaq calibrate`)")  # fmt: skip
     ap.add_argument("--rate", type=float, default=0.1, help="CUSUM false alarms per 1,000 steps")
     ap.add_argument("--variants", nargs="+", default=list(NominalVariant.VARIANTS))
     ap.add_argument("--scenarios", nargs="+", default=["none", *SCENARIOS, *MORE_SCENARIOS])
@@ -453,7 +483,8 @@ def main() -> None:
                     "energy transition observer)")  # fmt: skip
     ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble")
     a = ap.parse_args()
-    jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.rate, a.eval_seed,
+    jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.alarm_episodes,
+             a.rate, a.eval_seed,
              a.runs_dir, a.parts and tuple(a.parts), a.dynamics) for v in a.variants]  # fmt: skip
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(run_variant, jobs))

@@ -23,12 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
+#: alarm_episodes None: as many nominal episodes as the alarm's rate needs (as `uaq calibrate`).
 MODELS = {
     "cartpole-energy-dqn": dict(algo="energy-dqn", env="CartPole-v1", seed=0, steps=100_000,
-                                episodes=20, ood="cartpole-diagonal", alarm_episodes=300,
+                                episodes=20, ood="cartpole-diagonal", alarm_episodes=None,
                                 price_episodes=300, fallback="cartpole_balance"),
     "cartpole-dqn": dict(algo="dqn", env="CartPole-v1", seed=0, steps=100_000,
-                         episodes=20, ood="cartpole-diagonal", alarm_episodes=300,
+                         episodes=20, ood="cartpole-diagonal", alarm_episodes=None,
                          price_episodes=300, fallback="cartpole_balance"),
     "chain-energy-dqn": dict(algo="energy-dqn", env="uaq/Chain-v0", seed=0, steps=10_000,
                              episodes=100, ood="chain-outside", alarm_episodes=100,

@@ -18,7 +18,7 @@ def test_train_export_calibrate_evaluate(tmp_path):
     r = run(app, ["export", str(ck), "-o", str(model)])
     assert r.exit_code == 0 and "score energy" in r.output, r.output
 
-    r = run(app, ["calibrate", "--check-episodes", "2",
+    r = run(app, ["calibrate", "--check-episodes", "2", "--alarm-episodes", "20",
                   str(model), "--env", "CartPole-v1", "--episodes", "8",
                   "--ood-scenario", "cartpole-diagonal", "-o", str(cal)])  # fmt: skip
     assert r.exit_code == 0, r.output

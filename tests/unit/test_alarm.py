@@ -1,6 +1,7 @@
+import numpy as np
 import pytest
 
-from uaq_monitor.runtime.alarm import WindowAlarm
+from uaq_monitor.runtime.alarm import WindowAlarm, upper_rank
 
 
 def test_window_alarm_needs_min_ood_of_last_window():
@@ -235,14 +236,16 @@ def test_the_noise_structure_parts_get_their_share_and_the_episode_count_resolve
     import numpy as np
 
     from uaq_monitor.evaluation.calibrate import alarm_episodes_needed
-    from uaq_monitor.runtime.alarm import TEMPORAL_SHARE, ShiftAlarm, smallest_share
+    from uaq_monitor.runtime.alarm import TEMPORAL, TEMPORAL_SHARE, ShiftAlarm, budget_groups
 
     rng = np.random.default_rng(1)
     m = 1500  # 0.1 per 1,000 on 200-step episodes: 2% may alarm; the temporal parts 0.4%
     eps = {k: [rng.normal(0, 1, 200) for _ in range(m)]
            for k in ("energy", "transition", "whiteness1")}  # fmt: skip
-    a = ShiftAlarm.calibrate(eps, 0.1)
-    assert smallest_share(a.part_names) == TEMPORAL_SHARE
+    notes: list[str] = []
+    a = ShiftAlarm.calibrate(eps, 0.1, notes=notes)
+    assert [share for _, share in budget_groups(a.part_names)] == [0.8, TEMPORAL_SHARE]
+    assert not notes  # 1,500 episodes resolve both groups
     fresh = {k: [rng.normal(0, 1, 200) for _ in range(m)] for k in eps}
 
     def fires(names):
@@ -260,11 +263,63 @@ def test_the_noise_structure_parts_get_their_share_and_the_episode_count_resolve
     temporal = [p for p in a.part_names if p not in ("energy", "transition")]
     assert fires(temporal) <= 0.02 * TEMPORAL_SHARE * 2.5  # about 0.4%, not 2%
     assert 0.01 <= fires(list(a.part_names)) <= 0.03
-    # episodes enough that ~3 lie above the smaller share's threshold; a plain alarm needs
-    # fewer
-    assert alarm_episodes_needed(0.1, 200.0, TEMPORAL_SHARE) == 750
-    assert alarm_episodes_needed(0.1, 200.0) == 150
+    # the three temporal parts share 0.4% of the episodes: 3 + 2 episodes of it need 1,250;
+    # the four others, 1.6%, need 375
+    assert sum(p in TEMPORAL for p in a.part_names) == 3
+    assert alarm_episodes_needed(0.1, 200.0, a.part_names) == 1250
+    assert alarm_episodes_needed(0.1, 200.0, a.part_names[:1]) == 150
     assert alarm_episodes_needed(0.1, 5000.0) == 100  # at least MIN_ALARM_EPISODES
+
+
+def _correlated_maxima(rng, parts: int, m: int, rho: float = 0.3):
+    common = rng.standard_normal((1, m))
+    return np.exp(np.sqrt(rho) * common + np.sqrt(1 - rho) * rng.standard_normal((parts, m)))
+
+
+def test_joint_thresholds_hold_the_rate_on_fresh_episodes_and_say_when_they_cannot():
+    """Eight parts with correlated episode maxima, 200 calibration episodes, 4% allowed: a
+    fresh episode fires some part on at most 4% on average over 200 calibrations. Taking the
+    episodes *above* the common rank (a union of per-part quantiles, the rule before)
+    gave 5.6% here: the episodes at the rank, up to one per part, were not counted. At 1%
+    the 200 episodes cannot resolve eight parts (each part's largest maximum may be in an
+    episode of its own): thresholds at the largest maxima, flagged unresolved, and
+    :func:`resolving_episodes` episodes resolve it."""
+    from uaq_monitor.runtime.alarm import _joint_thresholds, resolving_episodes
+
+    rng = np.random.default_rng(0)
+    rates = []
+    for _ in range(200):
+        hs, resolved = _joint_thresholds(_correlated_maxima(rng, 8, 200), 0.04)
+        assert resolved
+        fresh = _correlated_maxima(rng, 8, 2000)
+        rates.append(np.mean((fresh > np.array(hs)[:, None]).any(axis=0)))
+    assert np.mean(rates) <= 0.04
+    # one part: the exchangeable order statistic of upper_rank
+    one = _correlated_maxima(rng, 1, 99)
+    assert _joint_thresholds(one, 0.05)[0] == [upper_rank(one[0], 0.05)]
+    cal = _correlated_maxima(rng, 8, 200)
+    hs, resolved = _joint_thresholds(cal, 0.01)
+    assert not resolved and hs == cal.max(axis=1).tolist()
+    m = resolving_episodes(0.01, 8)
+    assert m == 1000 and _joint_thresholds(_correlated_maxima(rng, 8, m), 0.01)[1]
+
+
+def test_an_unresolved_budget_is_a_warning_that_names_the_episodes_needed():
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+
+    rng = np.random.default_rng(2)
+    eps = {k: [rng.normal(0, 1, 100) for _ in range(120)]
+           for k in ("energy", "transition", "whiteness1")}  # fmt: skip
+    notes: list[str] = []
+    # 1% of 100-step episodes: the four main parts get 0.8% (750 episodes resolve it), the
+    # three temporal ones 0.2% (2,500)
+    ShiftAlarm.calibrate(eps, 0.1, notes=notes)
+    main, temporal = notes
+    assert main.startswith("warning: 120 nominal episodes do not resolve 0.80%")
+    assert "(energy, transition, energy_fast, transition_fast)" in main
+    assert "calibrate on 750 or more" in main
+    assert "0.20%" in temporal and "transition_upper" in temporal
+    assert "calibrate on 2500 or more" in temporal
 
 
 def test_short_episodes_without_a_part_score_keep_the_other_parts_calibrated():

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +11,7 @@ import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
 from uaq_monitor.errors import CalibrationError, ConfigError, require
-from uaq_monitor.runtime.alarm import LAGGED, smallest_share
+from uaq_monitor.runtime.alarm import LAGGED, budget_groups, resolving_episodes
 from uaq_monitor.runtime.calibration import (
     Calibration,
     accepts,
@@ -110,22 +109,21 @@ FIT_EPISODES = 50
 FIT_TRANSITIONS = 20_000
 MAX_FIT_EPISODES = 2_000
 #: The alarm's nominal episodes when their number follows from the asked rate: at least
-#: MIN_ALARM_EPISODES, and enough that about RESOLVE_EPISODES of them lie above the
-#: threshold (p * m >= RESOLVE_EPISODES: the threshold is then an inner order statistic of
-#: the maxima, not their largest), at most MAX_ALARM_EPISODES (a warning says when that
-#: binds).
+#: MIN_ALARM_EPISODES, and enough that each group of its parts can set its thresholds below
+#: its largest nominal sums (:func:`~uaq_monitor.runtime.alarm.resolving_episodes`), at
+#: most MAX_ALARM_EPISODES (a warning says when that binds).
 MIN_ALARM_EPISODES = 100
-RESOLVE_EPISODES = 3
 MAX_ALARM_EPISODES = 3000
 
 
-def alarm_episodes_needed(rate_per_1000: float, mean_length: float, share: float = 1.0) -> int:
+def alarm_episodes_needed(rate_per_1000: float, mean_length: float,
+                          part_names=("energy",)) -> int:  # fmt: skip
     """Nominal episodes that resolve ``rate_per_1000`` false alarms per 1,000 steps on
-    episodes of ``mean_length`` steps (see :data:`RESOLVE_EPISODES`), uncapped, where the
-    smallest group of the alarm's parts gets ``share`` of that budget
-    (:func:`~uaq_monitor.runtime.alarm.smallest_share`)."""
-    p = rate_per_1000 * mean_length / 1000.0 * share
-    return max(MIN_ALARM_EPISODES, math.ceil(RESOLVE_EPISODES / max(p, 1e-12)))
+    episodes of ``mean_length`` steps for an alarm of these parts, uncapped: the most that
+    any of its budget groups (:func:`~uaq_monitor.runtime.alarm.budget_groups`) needs."""
+    p = rate_per_1000 * mean_length / 1000.0
+    return max(MIN_ALARM_EPISODES, *(resolving_episodes(p * share, len(group))
+                                     for group, share in budget_groups(part_names)))  # fmt: skip
 
 
 def dynamics_path(calibration_path: str | Path) -> Path:
@@ -169,8 +167,7 @@ def calibrate_alarm(
     the rate holds for the deployment that uses this ``on_ood``.
 
     ``episodes``: how many nominal episodes; None: as many as the rate needs
-    (:func:`alarm_episodes_needed` on the mean length of the first
-    :data:`MIN_ALARM_EPISODES`, at most :data:`MAX_ALARM_EPISODES`). Then
+    (:func:`nominal_stream_alarm`). Then
     ``check_episodes`` fresh nominal episodes (other seeds) are played with the calibrated
     alarm: the realised false alarms per 1,000 steps, with a 95% interval, go into the
     record's ``check`` (0: no check). ``parts``: only these of the alarm's parts
@@ -234,42 +231,11 @@ def calibrate_alarm(
                   fallback_action=fallback_action, fallback_policy=fallback_policy)  # fmt: skip
     guard.transition = monitor
     first = seed + ALARM_SEED_OFFSET
-    pilot = list(range(first, first + (episodes or MIN_ALARM_EPISODES)))
-    alarm, played = calibrate_stream_alarm(guard, lambda: make_env(env_id), pilot,
-                                           rate_per_1000, on_ood=on_ood,
-                                           noop_action=noop_action, notes=notes,
-                                           parts=parts)  # fmt: skip
-    share = smallest_share(alarm.part_names)
-    if episodes is None:
-        mean_len = float(np.mean([ep.length for ep in played]))
-        needed = alarm_episodes_needed(rate_per_1000, mean_len, share)
-        want = min(needed, MAX_ALARM_EPISODES)
-        if want > len(played):
-            more = list(range(first + len(played), first + want))
-            played += play_nominal(guard, lambda: make_env(env_id), more, on_ood=on_ood,
-                                   noop_action=noop_action)  # fmt: skip
-            alarm = alarm_from_episodes(played, monitor, rate_per_1000, notes=notes,
-                                        parts=parts)  # fmt: skip
-        if needed > MAX_ALARM_EPISODES:
-            notes.append(
-                f"warning: {rate_per_1000} false alarms per 1,000 steps on {mean_len:.0f}-step "
-                f"episodes needs {needed} nominal episodes to resolve; calibrated on "
-                f"{MAX_ALARM_EPISODES}, so the realised rate may be up to about 1 in "
-                f"{MAX_ALARM_EPISODES + 1} episodes; ask for a larger --alarm-rate or give "
-                f"--alarm-episodes {needed}"
-            )
+    alarm, played = nominal_stream_alarm(guard, lambda: make_env(env_id), first, rate_per_1000,
+                                         episodes=episodes, on_ood=on_ood,
+                                         noop_action=noop_action, notes=notes,
+                                         parts=parts)  # fmt: skip
     n_played = len(played)
-    mean_len = float(np.mean([ep.length for ep in played]))
-    p = rate_per_1000 * mean_len / 1000.0 * share
-    if episodes is not None and p * (n_played + 1) < 1.0:
-        needed = alarm_episodes_needed(rate_per_1000, mean_len, share)
-        notes.append(
-            f"warning: {rate_per_1000} false alarms per 1,000 steps gives the alarm's parts "
-            f"{p:.2%} of these episodes, finer than {n_played} episodes resolve: thresholds "
-            f"at their largest sums, and it may alarm on about 1 in {n_played + 1} nominal "
-            f"episodes; calibrate on --alarm-episodes {needed} or more (or leave it out: as "
-            "many as the rate needs)"
-        )
     tm = None
     if monitor is not None:
         path = Path(transition_model).resolve()
@@ -384,6 +350,44 @@ def calibrate_stream_alarm(
     played = play_nominal(bare, make_env, seeds, on_ood=on_ood, noop_action=noop_action)
     return alarm_from_episodes(played, guard.transition, rate_per_1000, k, notes,
                                parts), played  # fmt: skip
+
+
+def nominal_stream_alarm(
+    guard, make_env, first_seed: int, rate_per_1000: float, *, episodes: int | None = None,
+    on_ood: str = "report", noop_action: int | None = None, k: float = 0.5,
+    notes: list[str] | None = None, parts: tuple[str, ...] | None = None,
+):  # fmt: skip
+    """:func:`calibrate_stream_alarm` on nominal episodes of seeds ``first_seed``, ...:
+    ``episodes`` of them, or (None) as many as the rate needs for the alarm's parts
+    (:func:`alarm_episodes_needed` on the mean length of the first
+    :data:`MIN_ALARM_EPISODES`, at most :data:`MAX_ALARM_EPISODES`, with a warning in
+    ``notes`` when that cap binds). Returns the alarm and the played episodes."""
+    notes = [] if notes is None else notes
+    pilot = list(range(first_seed, first_seed + (episodes or MIN_ALARM_EPISODES)))
+    pilot_notes: list[str] = []
+    alarm, played = calibrate_stream_alarm(guard, make_env, pilot, rate_per_1000,
+                                           on_ood=on_ood, noop_action=noop_action, k=k,
+                                           notes=pilot_notes, parts=parts)  # fmt: skip
+    if episodes is None:
+        mean_len = float(np.mean([ep.length for ep in played]))
+        needed = alarm_episodes_needed(rate_per_1000, mean_len, alarm.part_names)
+        want = min(needed, MAX_ALARM_EPISODES)
+        if want > len(played):
+            more = list(range(first_seed + len(played), first_seed + want))
+            played += play_nominal(guard, make_env, more, on_ood=on_ood,
+                                   noop_action=noop_action)  # fmt: skip
+            pilot_notes = []
+            alarm = alarm_from_episodes(played, guard.transition, rate_per_1000, k,
+                                        pilot_notes, parts)  # fmt: skip
+        if needed > MAX_ALARM_EPISODES:
+            notes.append(
+                f"warning: {rate_per_1000} false alarms per 1,000 steps on {mean_len:.0f}-step "
+                f"episodes needs {needed} nominal episodes to resolve; calibrated on "
+                f"{MAX_ALARM_EPISODES}; ask for a larger --alarm-rate or give "
+                f"--alarm-episodes {needed}"
+            )
+    notes.extend(pilot_notes)
+    return alarm, played
 
 
 def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,

@@ -244,26 +244,56 @@ TEMPORAL = ("transition_upper", *[n for n in PARTS if n.startswith("whiteness")]
 TEMPORAL_SHARE = 0.2
 
 
-def smallest_share(part_names) -> float:
-    """The smallest share of the false-alarm budget a group of these parts gets
-    (:meth:`ShiftAlarm.calibrate`): what the number of nominal episodes must resolve."""
-    temporal = [n for n in part_names if n in TEMPORAL]
-    return TEMPORAL_SHARE if temporal and len(temporal) < len(part_names) else 1.0
+#: How many nominal episodes, beyond one per part, should lie above a group's thresholds
+#: (:func:`resolving_episodes`): with fewer, the thresholds are the parts' largest nominal
+#: sums and the realised rate is above the asked one.
+RESOLVE_EPISODES = 3
 
 
-def _joint_thresholds(maxima: np.ndarray, p: float) -> list[float]:
-    """Thresholds for parts whose nominal episode maxima are ``maxima`` [parts, episodes]
-    such that any part fires on at most a share ``p`` of nominal episodes: each at one
-    common quantile level of its own maxima (see :meth:`ShiftAlarm.calibrate`)."""
-    n = maxima.shape[1]
-    # F_j(M_ij): the share of part j's maxima at or below episode i's
-    ranks = (maxima[:, :, None] >= maxima[:, None, :]).sum(axis=2) / n
-    u = upper_rank(ranks.max(axis=0), p)
-    out = []
-    for j in range(len(maxima)):
-        below = maxima[j][ranks[j] <= u]
-        out.append(float(below.max()) if below.size else float(maxima[j].min()))
-    return out
+def budget_groups(part_names) -> list[tuple[tuple[str, ...], float]]:
+    """The groups of these parts that share the false-alarm budget, each with its share
+    (:meth:`ShiftAlarm.calibrate`): the :data:`TEMPORAL` parts :data:`TEMPORAL_SHARE` of it
+    and the others the rest, where there are both; else one group with all of it."""
+    temporal = tuple(n for n in part_names if n in TEMPORAL)
+    others = tuple(n for n in part_names if n not in TEMPORAL)
+    if temporal and others:
+        return [(others, 1.0 - TEMPORAL_SHARE), (temporal, TEMPORAL_SHARE)]
+    return [(temporal or others, 1.0)]
+
+
+def resolving_episodes(p: float, parts: int) -> int:
+    """The nominal episodes m at which a group of ``parts`` parts sharing a share ``p`` of
+    them can set thresholds below its largest sums (:func:`_joint_thresholds`): each part's
+    largest sum may lie in an episode of its own, so ``p (m + 1)`` must hold ``parts`` of
+    them, and :data:`RESOLVE_EPISODES` more."""
+    return math.ceil((parts + RESOLVE_EPISODES - 1) / max(p, 1e-12))
+
+
+def _joint_thresholds(maxima: np.ndarray, p: float) -> tuple[list[float], bool]:
+    """Thresholds for parts whose nominal episode maxima are ``maxima`` [parts, m] such that
+    a fresh nominal episode fires any of them with probability at most ``p``, and whether m
+    episodes resolve ``p``.
+
+    Each part's threshold is its c-th smallest maximum, one rank c for all (the parts' own
+    scales do not matter). A fresh episode exceeds part j's c-th smallest iff its rank among
+    the m + 1 is above c there; among the m + 1 exchangeable episodes, the fresh one among
+    them, at most the calibration episodes that reach rank c in some part (their rank moves
+    up by at most one when it joins) and the fresh one do. So c is the smallest rank at
+    which at most ``p (m + 1)`` calibration episodes reach it in some part, ties counted
+    at their highest rank. For one part this is :func:`upper_rank`. Taking instead the
+    episodes *above* rank c (as a union of per-part quantiles does) misses those at it,
+    up to one per part, and a fresh episode then fires more often than p
+    (``tests/unit/test_alarm.py``). Where even c = m holds more than ``p (m + 1)`` episodes
+    the thresholds are the parts' largest maxima, and the second value is False."""
+    m = maxima.shape[1]
+    ordered = np.sort(maxima, axis=1)
+    ranks = np.stack([np.searchsorted(o, x, side="right") for o, x in zip(ordered, maxima,
+                                                                         strict=True)])  # fmt: skip
+    top = np.sort(ranks.max(axis=0))
+    reaching = m - np.searchsorted(top, np.arange(1, m + 1), side="left")  # reach rank c
+    ok = np.flatnonzero(reaching <= p * (m + 1) + 1e-9)
+    c = int(ok[0]) + 1 if ok.size else m
+    return [float(v) for v in ordered[:, c - 1]], bool(ok.size)
 
 
 def lag_scores(whiteness, change=None) -> dict[str, float | None]:
@@ -385,18 +415,19 @@ class ShiftAlarm:
         alarm as a whole (any part) fires on a share ``p = rate_per_1000 * mean episode
         length / 1000`` of nominal episodes at most.
 
-        The budget is split between two groups, the :data:`TEMPORAL` parts getting
-        :data:`TEMPORAL_SHARE` of it (where there are any) and the others the rest (a union
-        bound). Within a group each part's threshold sits at one common quantile level ``u``
-        of its own episode maxima: with ``F_j`` part j's empirical distribution of maxima,
-        episode i fires iff ``U_i = max_j F_j(M_ij) > u``, so ``u`` is the ``1 - p_group``
-        quantile of the U_i. This spends the group's budget on its union (the parts' maxima
-        are correlated, so an even split, p / parts each, is conservative). The episodes
-        must be the same ones for every score (same count; a score may be empty where an
-        episode has none). A part whose nominal scores are all missing or constant is left
-        out, with a line in ``notes`` (the energy's is an error). ``parts``: only these of
-        :data:`PARTS` (default: every part the scores support). Precision: that of a
-        quantile of len(episodes) values; ask for p >= 1 / episodes.
+        The budget is split between the groups of :func:`budget_groups`, the
+        :data:`TEMPORAL` parts getting :data:`TEMPORAL_SHARE` of it (where there are any)
+        and the others the rest (a union bound). Within a group the parts' thresholds sit at
+        one common rank of their own episode maxima, chosen so that a fresh nominal episode
+        fires the group with probability at most its share of p (:func:`_joint_thresholds`).
+        This spends the group's budget on its union (the parts' maxima are correlated, so an
+        even split, p / parts each, is conservative). The episodes must be the same ones for
+        every score (same count; a score may be empty where an episode has none). A part
+        whose nominal scores are all missing or constant is left out, with a line in
+        ``notes`` (the energy's is an error). ``parts``: only these of :data:`PARTS`
+        (default: every part the scores support). Precision: a group of P parts at a share q
+        of p needs :func:`resolving_episodes` episodes, about (P + 2) / (q p); with fewer its
+        thresholds are its largest nominal sums and ``notes`` gets a warning.
         """
         if parts is not None and (set(parts) - set(PARTS) or "energy" not in parts):
             raise ValueError(f"parts must include 'energy' and be among {list(PARTS)}, "
@@ -425,13 +456,16 @@ class ShiftAlarm:
                     notes.append(f"note: the alarm leaves out its {name} part: {exc}")
         mean_len = np.mean([len(given["energy"][i]) for i in keep])
         p = float(np.clip(rate_per_1000 * mean_len / 1000.0, 0.0, 1.0))
-        groups = [[n for n in fits if n not in TEMPORAL], [n for n in fits if n in TEMPORAL]]
-        shares = [1.0 - TEMPORAL_SHARE, TEMPORAL_SHARE] if all(groups) else [1.0, 1.0]
         parts = {}
-        for group, share in zip(groups, shares, strict=True):
-            if not group:
-                continue
-            hs = _joint_thresholds(np.array([fits[n][2] for n in group]), share * p)
+        for group, share in budget_groups(fits):
+            hs, resolved = _joint_thresholds(np.array([fits[n][2] for n in group]), share * p)
+            if not resolved and notes is not None:
+                notes.append(
+                    f"warning: {len(keep)} nominal episodes do not resolve {share * p:.2%} of "
+                    f"them for {len(group)} alarm parts ({', '.join(group)}): their "
+                    "thresholds are their largest nominal sums and a fresh nominal episode "
+                    "may alarm more often than asked; calibrate on "
+                    f"{resolving_episodes(share * p, len(group))} or more")  # fmt: skip
             for name, h in zip(group, hs, strict=True):
                 mu, sigma, _ = fits[name]
                 parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k, side=PARTS[name][1],
