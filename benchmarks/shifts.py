@@ -313,7 +313,8 @@ def run_variant(args: tuple) -> dict:
             row["false_alarms_guarded"] = {k: 1000.0 * n / t for k, (n, t) in fa.items()}
         for det, p in per.items():
             if sc_name == "none":
-                row["detectors"][det] = {"false_alarms_per_1000": 1000.0 * p["edges"] / steps}
+                row["detectors"][det] = {"false_alarms_per_1000": 1000.0 * p["edges"] / steps,
+                                         "alarmed": p["edges"]}  # fmt: skip
                 continue
             d = np.asarray(p["delay"], float)
             pos = np.concatenate(p["pos"]) if p["pos"] else np.array([])
@@ -404,8 +405,8 @@ def tables(results: list[dict], a) -> str:
                       f"alone), {none['return_guarded_state']:.1f} with the per-state fallback "
                       f"({none['return_guarded_state'] / alone:.1%}). The alarm's false alarms "
                       "per 1,000 nominal steps: "
-                      f"{none['detectors']['recommended']['false_alarms_per_1000']:.2f} with "
-                      "nothing intervening before it (shadow mode and the default), "
+                      f"{fa_text(none, a.episodes)} with nothing intervening before it "
+                      "(shadow mode and the default), "
                       f"{fa['per-state (alarm for report)']:.2f} under the per-state fallback "
                       "with that same alarm, "
                       f"{fa['per-state (alarm as deployed)']:.2f} with an alarm calibrated "
@@ -413,6 +414,18 @@ def tables(results: list[dict], a) -> str:
         lines.append(f"\nRun time {res['seconds']:.0f} s.")
     lines += ["", "## Targets", "", *target_lines(results)]
     return "\n".join(lines) + "\n"
+
+
+def fa_text(none: dict, episodes: int) -> str:
+    """The recommended alarm's false alarms on the nominal row of ``episodes`` episodes, with
+    the alarmed episodes and their 95% interval (it latches: one alarm an episode at most)."""
+    from uaq_monitor.evaluation.calibrate import rate_interval
+
+    d = none["detectors"]["recommended"]
+    alarmed = d.get("alarmed", round(d["false_alarms_per_1000"] * none["steps"] / 1000))
+    lo, hi = rate_interval(alarmed, episodes, none["steps"])
+    return (f"{d['false_alarms_per_1000']:.2f} ({alarmed} of {episodes} episodes; 95% "
+            f"interval {lo:.2f}-{hi:.2f})")  # fmt: skip
 
 
 def target_lines(results: list[dict]) -> list[str]:
