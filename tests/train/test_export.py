@@ -101,7 +101,25 @@ def test_float16_parity_scales_with_the_output_where_it_is_large():
     big, small = np.full((3, 6), 120.0, np.float32), np.full((3, 6), 2.0, np.float32)
     assert check_parity(["q_values"], [big + 0.05], [big], HALF_TOLERANCE, "x",
                         HALF_RELATIVE) == {"q_values": pytest.approx(0.05, abs=1e-5)}  # fmt: skip
-    with pytest.raises(ArtifactError, match=r"q_values differs by 0\.05 > 0\.02 on x input"):
+    with pytest.raises(ArtifactError, match=r"q_values differs by 0\.05 > 0\.022 on x input"):
         check_parity(["q_values"], [small + 0.05], [small], HALF_TOLERANCE, "x", HALF_RELATIVE)
     with pytest.raises(ArtifactError, match="differs by"):
         check_parity(["q_values"], [big + 0.05], [big], HALF_TOLERANCE, "x")
+
+
+def test_float32_parity_allows_rounding_in_proportion_to_large_outputs():
+    """Q-values of a few hundred (a LunarLander DQN on random inputs) differ between torch
+    and onnxruntime by a few 1e-4 from float32 rounding alone: within PARITY_RELATIVE of them;
+    the same difference on values near 1 is a real one, and so is 1% of a large value."""
+    from uaq_monitor.errors import ArtifactError
+    from uaq_monitor.train.export import PARITY_RELATIVE, PARITY_TOLERANCE, check_parity
+
+    big, small = np.full((2, 4), 400.0, np.float32), np.full((2, 4), 1.0, np.float32)
+    check_parity(["q_values"], [big + 4e-4], [big], PARITY_TOLERANCE, "random",
+                 PARITY_RELATIVE)  # fmt: skip
+    with pytest.raises(ArtifactError, match="differs by"):
+        check_parity(["q_values"], [small + 4e-4], [small], PARITY_TOLERANCE, "random",
+                     PARITY_RELATIVE)  # fmt: skip
+    with pytest.raises(ArtifactError, match="differs by"):
+        check_parity(["q_values"], [big * 1.01], [big], PARITY_TOLERANCE, "random",
+                     PARITY_RELATIVE)  # fmt: skip

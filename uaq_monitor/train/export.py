@@ -37,10 +37,16 @@ from uaq_monitor.train.networks import (
     q_from_output,
 )
 
+#: The float32 export's parity with torch on any output: PARITY_TOLERANCE plus
+#: PARITY_RELATIVE of the output's largest magnitude (as ``numpy.allclose``'s atol + rtol).
+#: Two float32 implementations of the same graph round differently, in proportion to the
+#: values: a LunarLander DQN's Q-values on random inputs reach a few hundred, where they
+#: differed by 4e-4 (1e-6 of them) and an absolute 1e-4 refused the export.
 PARITY_TOLERANCE = 1e-4
+PARITY_RELATIVE = 1e-5
 #: ``weights="float16"``: the largest difference allowed between the float16-weight graph and
-#: its float32 twin on any output (the action: outside ties within it): HALF_TOLERANCE, or
-#: HALF_RELATIVE of the output's largest magnitude where that is more (random frames drive
+#: its float32 twin on any output (the action: outside ties within it): HALF_TOLERANCE plus
+#: HALF_RELATIVE of the output's largest magnitude (random frames drive
 #: a trained Pong network's Q-values past 100, where rounding each weight to float16, a
 #: relative error of 2^-11, moves them by a few hundredths). The arithmetic stays float32.
 HALF_TOLERANCE = 0.02
@@ -196,7 +202,7 @@ def write_onnx(
         with torch.no_grad():
             want = [t.numpy() for t in graph(torch.from_numpy(x))]
         try:
-            check_parity(names, got, want, tolerance, label)
+            check_parity(names, got, want, tolerance, label, PARITY_RELATIVE)
         except ArtifactError:
             out.unlink(missing_ok=True)
             raise
@@ -216,20 +222,21 @@ def parity_inputs(id_states, shape, image: bool, seed: int) -> dict[str, np.ndar
 def check_parity(names, got, want, tolerance: float, label: str,
                  relative: float = 0.0) -> dict[str, float]:  # fmt: skip
     """Raise :class:`ArtifactError` where an output of ``got`` is off ``want`` by more than
-    ``tolerance``, or ``relative`` times the output's largest magnitude where that is more
-    (the action: an argmax not explained by a tie within ``tolerance``); returns the largest
-    difference per output."""
+    ``tolerance`` plus ``relative`` times the output's largest magnitude (the action: an argmax
+    not explained by a tie within that of the first output); returns the largest difference
+    per output."""
     errors = {}
     for name, g, w in zip(names, got, want, strict=True):
         if name == "action":
             # argmax may differ only where the two best per-action values tie
             top2 = np.sort(want[0], axis=1)[:, -2:]
-            close = (top2[:, 1] - top2[:, 0]) <= tolerance
+            tie = tolerance + relative * float(np.max(np.abs(want[0])))
+            close = (top2[:, 1] - top2[:, 0]) <= tie
             if ((g != w) & ~close).any():
                 raise ArtifactError(f"export parity failed: action differs on {label} input")
             continue
         err = float(np.max(np.abs(g.astype(np.float64) - w.astype(np.float64))))
-        allowed = max(tolerance, relative * float(np.max(np.abs(w))))
+        allowed = tolerance + relative * float(np.max(np.abs(w)))
         if not err <= allowed:
             raise ArtifactError(
                 f"export parity failed: {name} differs by {err:.3g} > {allowed:.3g} on {label} "
@@ -244,7 +251,7 @@ def halve_weights(path: str | Path, inputs: dict[str, np.ndarray],
     """Store the large float32 weights of the ONNX file ``path`` as float16, each read back
     through a ``Cast`` to float32 (the arithmetic stays float32; about half the file), after
     checking it against the float32 graph on ``inputs`` (label -> obs batch) within
-    ``tolerance`` (or :data:`HALF_RELATIVE` of each output's magnitude). Rewrites ``path``
+    ``tolerance`` (plus :data:`HALF_RELATIVE` of each output's magnitude). Rewrites ``path``
     in place, its metadata with a ``weights`` record (the dtype and the largest difference
     per output); returns that record. A file already halved is left as it is."""
     onnx = require("onnx", "train")
