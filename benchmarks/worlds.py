@@ -41,7 +41,8 @@ def trained(env_id: str, algo: str, steps: int, cache: Path) -> Path:
         from uaq_monitor.train.config import preset
         from uaq_monitor.train.export import export_onnx
 
-        train(preset(algo, env_id, seed=0, total_steps=steps), out, progress=True)
+        if not (out / "weights.safetensors").is_file():  # trained, not yet exported: export
+            train(preset(algo, env_id, seed=0, total_steps=steps), out, progress=True)
         export_onnx(out, model)
     return model
 

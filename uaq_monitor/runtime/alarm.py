@@ -265,7 +265,7 @@ def resolving_episodes(p: float, parts: int) -> int:
     """The nominal episodes m at which a group of ``parts`` parts sharing a share ``p`` of
     them can set thresholds below its largest sums (:func:`_joint_thresholds`): each part's
     largest sum may lie in an episode of its own, so ``p (m + 1)`` must hold ``parts`` of
-    them, and :data:`RESOLVE_EPISODES` more."""
+    them, and :data:`RESOLVE_EPISODES` - 1 more."""
     return math.ceil((parts + RESOLVE_EPISODES - 1) / max(p, 1e-12))
 
 
@@ -275,16 +275,22 @@ def _joint_thresholds(maxima: np.ndarray, p: float) -> tuple[list[float], bool]:
     episodes resolve ``p``.
 
     Each part's threshold is its c-th smallest maximum, one rank c for all (the parts' own
-    scales do not matter). A fresh episode exceeds part j's c-th smallest iff its rank among
-    the m + 1 is above c there; among the m + 1 exchangeable episodes, the fresh one among
-    them, at most the calibration episodes that reach rank c in some part (their rank moves
-    up by at most one when it joins) and the fresh one do. So c is the smallest rank at
-    which at most ``p (m + 1)`` calibration episodes reach it in some part, ties counted
-    at their highest rank. For one part this is :func:`upper_rank`. Taking instead the
-    episodes *above* rank c (as a union of per-part quantiles does) misses those at it,
-    up to one per part, and a fresh episode then fires more often than p
-    (``tests/unit/test_alarm.py``). Where even c = m holds more than ``p (m + 1)`` episodes
-    the thresholds are the parts' largest maxima, and the second value is False."""
+    scales do not matter); an episode *reaches* rank c where its maximum in some part ranks
+    c or higher (ties at their highest rank), and c is the smallest rank that at most ``p (m
+    + 1)`` calibration episodes reach. Why that holds the rate: put the fresh episode among
+    the m and rank all m + 1; it alarms iff it ranks above c in some part. Joining moves a
+    calibration episode's ranks up by at most one, so when it alarms at most ``p (m + 1) +
+    1`` of the m + 1 rank above c somewhere, and c is at least c*, the smallest rank with
+    that property among the m + 1, a symmetric function of them: the fresh episode, one of
+    m + 1 exchangeable ones, ranks above c* with probability at most ``p + 1 / (m + 1)``.
+    For one part the rank of the fresh episode's own part settles it: at most p, exactly
+    :func:`upper_rank`. Counting only the episodes *above* rank c (a union of per-part
+    quantiles, the rule before) misses those at it, up to one per part, and a fresh episode
+    fired more often than that (``tests/unit/test_alarm.py``). Where even c = m is reached
+    by more, the thresholds are the parts' largest maxima, and the second value is False.
+    A rank moves the count of episodes that reach it by up to one per part, so the rate met
+    lies up to parts / (m + 1) below the share.
+    """
     m = maxima.shape[1]
     ordered = np.sort(maxima, axis=1)
     ranks = np.stack([np.searchsorted(o, x, side="right") for o, x in zip(ordered, maxima,
