@@ -280,7 +280,7 @@ def test_joint_thresholds_hold_the_rate_on_fresh_episodes_and_say_when_they_cann
     """Eight parts with correlated episode maxima, 200 calibration episodes, 4% allowed: a
     fresh episode fires some part on at most 4% on average over 200 calibrations. Taking the
     episodes *above* the common rank (a union of per-part quantiles, the rule before)
-    gave 5.6% here: the episodes at the rank, up to one per part, were not counted. At 1%
+    gave 5.0% here: the episodes at the rank, up to one per part, were not counted. At 1%
     the 200 episodes cannot resolve eight parts (each part's largest maximum may be in an
     episode of its own): thresholds at the largest maxima, flagged unresolved, and
     :func:`resolving_episodes` episodes resolve it."""
