@@ -304,6 +304,33 @@ def test_joint_thresholds_hold_the_rate_on_fresh_episodes_and_say_when_they_cann
     assert m == 1000 and _joint_thresholds(_correlated_maxima(rng, 8, m), 0.01)[1]
 
 
+def test_a_block_of_equal_maxima_does_not_use_up_the_budget():
+    """A leaking sum stops at its ceiling, (max_z - k) / leak: in a deployment whose
+    fallback drives some nominal episodes far off (the bundled CartPole agent with the
+    fallback on every flag: about one in eight), those episodes' fast part all have the
+    same maximum. Ranked with ties at their highest rank they all reached the top rank and
+    the group was unresolved (thresholds at the largest maxima, no false alarm in 1,200
+    fresh episodes where 4% were allowed); ranked with ties broken at random they spread
+    over their ranks, the rate holds and some fresh episodes alarm (here 1.3%: conservative,
+    as the tied episodes' ranks spend budget on a part that cannot fire above its
+    ceiling)."""
+    from uaq_monitor.runtime.alarm import _joint_thresholds
+
+    rng = np.random.default_rng(3)
+
+    def draw(m):
+        off = rng.random(m) < 0.12  # episodes the fallback drove off
+        slow = np.where(off, 1e4 * (1 + rng.random(m)), rng.exponential(50, m))
+        fast = np.where(off, 247.5, rng.exponential(20, m))  # at its ceiling when off
+        return np.stack([slow, fast])
+
+    hs, resolved = _joint_thresholds(draw(900), 0.04)
+    assert resolved and hs[1] == 247.5  # the fast part's threshold is its ceiling
+    fresh = draw(20_000)
+    rate = np.mean((fresh > np.array(hs)[:, None]).any(axis=0))
+    assert 0.005 <= rate <= 0.04 + 1 / 901
+
+
 def test_an_unresolved_budget_is_a_warning_that_names_the_episodes_needed():
     from uaq_monitor.runtime.alarm import ShiftAlarm
 

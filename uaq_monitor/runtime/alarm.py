@@ -276,8 +276,9 @@ def _joint_thresholds(maxima: np.ndarray, p: float) -> tuple[list[float], bool]:
 
     Each part's threshold is its c-th smallest maximum, one rank c for all (the parts' own
     scales do not matter); an episode *reaches* rank c where its maximum in some part ranks
-    c or higher (ties at their highest rank), and c is the smallest rank that at most ``p (m
-    + 1)`` calibration episodes reach. Why that holds the rate: put the fresh episode among
+    c or higher (ties broken at random: a fresh episode exceeds a threshold only by ranking
+    above every tied value), and c is the smallest rank that at most ``p (m + 1)``
+    calibration episodes reach. Why that holds the rate: put the fresh episode among
     the m and rank all m + 1; it alarms iff it ranks above c in some part. Joining moves a
     calibration episode's ranks up by at most one, so when it alarms at most ``p (m + 1) +
     1`` of the m + 1 rank above c somewhere, and c is at least c*, the smallest rank with
@@ -293,8 +294,13 @@ def _joint_thresholds(maxima: np.ndarray, p: float) -> tuple[list[float], bool]:
     """
     m = maxima.shape[1]
     ordered = np.sort(maxima, axis=1)
-    ranks = np.stack([np.searchsorted(o, x, side="right") for o, x in zip(ordered, maxima,
-                                                                         strict=True)])  # fmt: skip
+    # ordinal ranks 1..m, ties broken at random (a fixed draw: the same maxima, the same
+    # thresholds), so that a block of equal maxima (a leaking sum at its ceiling) spreads
+    # over its ranks instead of all reaching the top one
+    order = np.random.default_rng(0).random(m)
+    ranks = np.empty(maxima.shape, np.int64)
+    for j, x in enumerate(maxima):
+        ranks[j, np.lexsort((order, x))] = np.arange(1, m + 1)
     top = np.sort(ranks.max(axis=0))
     reaching = m - np.searchsorted(top, np.arange(1, m + 1), side="left")  # reach rank c
     ok = np.flatnonzero(reaching <= p * (m + 1) + 1e-9)
