@@ -244,9 +244,9 @@ TEMPORAL = ("transition_upper", *[n for n in PARTS if n.startswith("whiteness")]
 TEMPORAL_SHARE = 0.2
 
 
-#: How many nominal episodes, beyond one per part, should lie above a group's thresholds
-#: (:func:`resolving_episodes`): with fewer, the thresholds are the parts' largest nominal
-#: sums and the realised rate is above the asked one.
+#: A group's budget must hold one episode per part (each part's largest sum may lie in an
+#: episode of its own) and RESOLVE_EPISODES - 1 more (:func:`resolving_episodes`); with
+#: fewer episodes its thresholds are the parts' largest nominal sums.
 RESOLVE_EPISODES = 3
 
 
