@@ -36,7 +36,9 @@ def test_optimal_q():
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["dqn", "energy-dqn"])
 def test_vanilla_and_ours_converge_to_q_star_on_the_chain(algo):
-    r = train(preset(algo, CHAIN_ENV_ID, seed=0, total_steps=10_000))
+    # 20,000 steps: a converged network (0.008 / 0.010 from Q* here); at 10,000 the
+    # energy-DQN was 0.030 off on one machine and under 0.02 on another
+    r = train(preset(algo, CHAIN_ENV_ID, seed=0, total_steps=20_000))
     positions = np.arange(1, 6)
     with torch.no_grad():
         q = r.q_net.q_values(torch.tensor(positions, dtype=torch.float32).view(-1, 1)).numpy()
