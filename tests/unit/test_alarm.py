@@ -310,7 +310,7 @@ def test_a_block_of_equal_maxima_does_not_use_up_the_budget():
     fallback on every flag: about one in eight), those episodes' fast part all have the
     same maximum. Ranked with ties at their highest rank they all reached the top rank and
     the group was unresolved (thresholds at the largest maxima, no false alarm in 1,200
-    fresh episodes where 4% were allowed); ranked with ties broken at random they spread
+    fresh episodes where 5% were asked); ranked with ties broken at random they spread
     over their ranks, the rate holds and some fresh episodes alarm (here 1.3%: conservative,
     as the tied episodes' ranks spend budget on a part that cannot fire above its
     ceiling)."""
