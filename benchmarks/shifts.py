@@ -313,8 +313,7 @@ def run_variant(args: tuple) -> dict:
             row["false_alarms_guarded"] = {k: 1000.0 * n / t for k, (n, t) in fa.items()}
         for det, p in per.items():
             if sc_name == "none":
-                row["detectors"][det] = {"false_alarms_per_1000": 1000.0 * p["edges"] / steps,
-                                         "alarmed": p["edges"]}  # fmt: skip
+                row["detectors"][det] = {"false_alarms_per_1000": 1000.0 * p["edges"] / steps}
                 continue
             d = np.asarray(p["delay"], float)
             pos = np.concatenate(p["pos"]) if p["pos"] else np.array([])
@@ -422,7 +421,7 @@ def fa_text(none: dict, episodes: int) -> str:
     from uaq_monitor.evaluation.calibrate import rate_interval
 
     d = none["detectors"]["recommended"]
-    alarmed = d.get("alarmed", round(d["false_alarms_per_1000"] * none["steps"] / 1000))
+    alarmed = round(d["false_alarms_per_1000"] * none["steps"] / 1000)  # its rising edges
     lo, hi = rate_interval(alarmed, episodes, none["steps"])
     return (f"{d['false_alarms_per_1000']:.2f} ({alarmed} of {episodes} episodes; 95% "
             f"interval {lo:.2f}-{hi:.2f})")  # fmt: skip

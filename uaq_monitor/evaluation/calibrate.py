@@ -254,12 +254,8 @@ def calibrate_alarm(
     if check_episodes:
         check_seeds = list(range(seed + CHECK_SEED_OFFSET, seed + CHECK_SEED_OFFSET
                                  + check_episodes))  # fmt: skip
-        checked = dataclasses.replace(calibration, alarm=record)
-        g = copy.copy(guard)
-        g.calibration = checked
-        g.__dict__.pop("_stream_alarm", None)
-        fresh = play_nominal(g, lambda: make_env(env_id), check_seeds, on_ood=on_ood,
-                             noop_action=noop_action)  # fmt: skip
+        fresh = play_nominal(_with_alarm(guard, record), lambda: make_env(env_id),
+                             check_seeds, on_ood=on_ood, noop_action=noop_action)  # fmt: skip
         record["check"] = false_alarm_check(fresh, rate_per_1000, check_seeds)
     return record, notes
 
@@ -339,6 +335,16 @@ def play_nominal(guard, make_env, seeds: list[int], *, on_ood: str = "report",
         env.close()
 
 
+def _with_alarm(guard, record: dict | None):
+    """A copy of ``guard`` whose calibration carries the alarm ``record`` (None: no alarm),
+    its stream alarm built afresh from it."""
+    g = copy.copy(guard)
+    if guard.calibration is not None:
+        g.calibration = dataclasses.replace(guard.calibration, alarm=record)
+    g.__dict__.pop("_stream_alarm", None)
+    return g
+
+
 def calibrate_stream_alarm(
     guard, make_env, seeds: list[int], rate_per_1000: float, *, on_ood: str = "report",
     noop_action: int | None = None, k: float = 0.5, notes: list[str] | None = None,
@@ -349,11 +355,8 @@ def calibrate_stream_alarm(
     (one per seed) played by the guarded step with the deployment's ``on_ood``. The scores
     are the stream's own, so the alarm watches exactly what it was calibrated on. Returns
     the :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` and the played episodes."""
-    bare = copy.copy(guard)
-    if guard.calibration is not None:
-        bare.calibration = dataclasses.replace(guard.calibration, alarm=None)
-    bare.__dict__.pop("_stream_alarm", None)
-    played = play_nominal(bare, make_env, seeds, on_ood=on_ood, noop_action=noop_action)
+    played = play_nominal(_with_alarm(guard, None), make_env, seeds, on_ood=on_ood,
+                          noop_action=noop_action)  # fmt: skip
     return alarm_from_episodes(played, guard.transition, rate_per_1000, k, notes,
                                parts), played  # fmt: skip
 
@@ -380,7 +383,7 @@ def nominal_stream_alarm(
         want = min(needed, MAX_ALARM_EPISODES)
         if want > len(played):
             more = list(range(first_seed + len(played), first_seed + want))
-            played += play_nominal(guard, make_env, more, on_ood=on_ood,
+            played += play_nominal(_with_alarm(guard, None), make_env, more, on_ood=on_ood,
                                    noop_action=noop_action)  # fmt: skip
             pilot_notes = []
             alarm = alarm_from_episodes(played, guard.transition, rate_per_1000, k,
