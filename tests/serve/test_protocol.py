@@ -18,7 +18,7 @@ class App:
         self.shedding = False
         self.called = []
 
-    def shed_now(self, path: str, busy: int):
+    def shed_now(self, path: str, busy: int, cost: float):
         if not self.shedding:
             return None
         body = json.dumps({"detail": f"shed {path}"}).encode()
@@ -40,6 +40,8 @@ class App:
             if not m.get("more_body"):
                 break
         self.called.append((scope["path"], body))
+        if scope["path"] == "/work":  # 20 ms of the worker's time, the loop held
+            time.sleep(0.02)
         await send({"type": "http.response.start", "status": 200,
                     "headers": [(b"content-length", b"2")]})  # fmt: skip
         await send({"type": "http.response.body", "body": b"ok"})
@@ -144,7 +146,7 @@ def test_a_shed_request_that_asked_to_close_gets_its_503_then_the_close(served):
 
 def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop():
     """ServiceApp.shed_now, from the worker's whole requests not yet answered: None while
-    they are at most max_queue_ms of work (their count times the mean service time) and the
+    they are at most max_queue_ms of work (their count times the cost of one) and the
     loop is on time, late for less than shed_after (a stall), or
     late with one request waiting (one slow call is no queue), and while draining; else
     the whole 503 with Retry-After and the reason, the V2 body on /v2, each counted."""
@@ -153,57 +155,70 @@ def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop()
     from uaq_monitor.serve import Settings, create_app
 
     app = create_app(Settings())  # no lifespan: nothing measures the loop but this test
-    app.service_time = 0.001  # 1 ms a request: 20 of them are the 20 ms of max_queue_ms
+    ms = 0.001  # 1 ms a request: 20 of them are the 20 ms of max_queue_ms
     full = 21
-    assert app.shed_now("/v1/act", 20) is None  # on time, not more than 20 ms of work
-    head, _, body = app.shed_now("/v1/act", full).partition(b"\r\n\r\n")
+    assert app.shed_now("/v1/act", 20, ms) is None  # on time, not more than 20 ms of work
+    head, _, body = app.shed_now("/v1/act", full, ms).partition(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 503") and b"retry-after: 1" in head
     assert b"content-length: %d" % len(body) in head
     assert json.loads(body)["detail"] == (
         "overloaded: 21 requests queued, about 21 ms; retry shortly"
     )
     app.lag_since = time.monotonic()  # late since now: not yet for shed_after
-    assert app.shed_now("/v1/act", 10) is None
+    assert app.shed_now("/v1/act", 10, ms) is None
     app.lag_since = time.monotonic() - 1.0
-    assert app.shed_now("/v1/act", 1) is None
-    raw = app.shed_now("/v1/act", 10)
+    assert app.shed_now("/v1/act", 1, ms) is None
+    raw = app.shed_now("/v1/act", 10, ms)
     assert "runs more than 20 ms late" in json.loads(raw.partition(b"\r\n\r\n")[2])["detail"]
-    v2 = app.shed_now("/v2/models/cartpole-energy-dqn/infer", 10).partition(b"\r\n\r\n")[2]
+    v2 = app.shed_now("/v2/models/cartpole-energy-dqn/infer", 10, ms).partition(b"\r\n\r\n")[2]
     assert "overloaded" in json.loads(v2)["error"]
     app.state.uaq.draining = True
-    assert app.shed_now("/v1/act", full) is None
+    assert app.shed_now("/v1/act", full, ms) is None
     text = generate_latest(app.state.uaq.metrics.registry).decode()
     shed = [line for line in text.splitlines() if line.startswith("uaq_requests_shed_total{")]
     assert any('endpoint="/v1/act"' in line and line.endswith(" 2.0") for line in shed), shed
 
 
-def test_the_service_time_is_the_work_not_the_body_s_arrival():
-    """The moving average that prices the queue grows with the requests worked on, and a
-    body that took 0.3 s to arrive does not count its wait."""
-    import asyncio
+def test_a_queued_request_is_priced_at_the_worker_s_time_between_answers():
+    """uaq_cost, the price shedding puts on each whole request: the time between two answers
+    while others were queued (the first sample sets it, then a moving average); an answer
+    that leaves none queued starts no sample, so idle time is never priced."""
+    from types import SimpleNamespace
 
-    from uaq_monitor.serve import Settings, create_app
+    from uaq_monitor.serve.protocol import GuardedHttpProtocol
 
-    app = create_app(Settings())
-    body = json.dumps({"observation": [0.0, 0.1, 0.0, 0.0]}).encode()
+    state = SimpleNamespace(uaq_whole=2, uaq_cost=0.0, uaq_busy_since=None)
+    GuardedHttpProtocol._price(state)  # one of two answered: the other waits
+    assert state.uaq_whole == 1 and state.uaq_cost == 0.0 and state.uaq_busy_since is not None
+    time.sleep(0.01)
+    GuardedHttpProtocol._price(state)  # the second, 10 ms of work later: none left
+    assert 0.009 < state.uaq_cost < 0.05 and state.uaq_busy_since is None
+    first = state.uaq_cost
+    state.uaq_whole = 1
+    time.sleep(0.05)  # idle: nothing was queued
+    GuardedHttpProtocol._price(state)
+    assert state.uaq_cost == first
 
-    async def post(slow: bool) -> int:
-        sent = []
 
-        async def receive():
-            if slow:
-                await asyncio.sleep(0.3)
-            return {"type": "http.request", "body": body, "more_body": False}
-
-        async def send(message):
-            sent.append(message)
-
-        scope = {"type": "http", "method": "POST", "path": "/v1/act", "root_path": "",
-                 "headers": [(b"content-length", str(len(body)).encode())],
-                 "query_string": b""}  # fmt: skip
-        await app(scope, receive, send)
-        return sent[0]["status"]
-
-    assert app.service_time == 0.0
-    assert asyncio.run(post(slow=True)) == 200
-    assert 0.0 < app.service_time < 0.01  # 5% of the first request's work, not of 0.3 s
+def test_requests_queued_behind_each_other_price_their_work_a_slow_body_nothing(served):
+    """On a real server: a body that takes 0.3 s to arrive, alone, prices nothing (its
+    client's slowness is no work of the worker's); four requests of 20 ms of work each sent
+    at once on four open connections price the queue at about 20 ms."""
+    app, port = served
+    state = app.server.server_state
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 4\r\n\r\nab")
+        time.sleep(0.3)
+        s.sendall(b"cd")
+        assert _read(s.makefile("rb"))[0] == 200
+    assert state.uaq_cost == 0.0
+    conns = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(4)]
+    time.sleep(0.2)  # all four accepted before any request is sent
+    try:
+        for c in conns:
+            c.sendall(_post("/work", b"x"))
+        assert [_read(c.makefile("rb"))[0] for c in conns] == [200] * 4
+    finally:
+        for c in conns:
+            c.close()
+    assert 0.015 < state.uaq_cost < 0.1, state.uaq_cost

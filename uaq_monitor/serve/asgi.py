@@ -49,9 +49,6 @@ ERROR_STATUS: dict[type[Exception], int] = {
     ConfigError: 409,
 }
 
-#: The weight of each request in the moving average of the app's service time.
-SERVICE_EWMA = 0.05
-
 #: Bodies larger than this are parsed and answered in a worker thread, off the event loop.
 THREAD_BYTES = 64 * 1024
 
@@ -191,9 +188,6 @@ class ServiceApp(FastAPI):
     lag_since: float | None = None
     #: since when the requests taken waited more than ``max_lag`` (None: the last one did not)
     _late_since: float | None = None
-    #: the seconds a POST that is worked on spends in the app, a moving average (what a
-    #: queue of whole requests costs: :meth:`shed_now`)
-    service_time: float = 0.0
     #: called with the path of each shed request (the metrics count them)
     on_shed: Callable[[str], None] = staticmethod(lambda path: None)
     #: called once per POST request with its path, its status (0: the client went away
@@ -256,7 +250,6 @@ class ServiceApp(FastAPI):
                 if shed:
                     return await self._shed(path, sent, shed)
                 self.in_flight += 1
-                t1 = time.perf_counter()  # its work, not its body's arrival
                 try:
                     handler = self.hot_routes.get(path)
                     if handler is not None:
@@ -264,8 +257,6 @@ class ServiceApp(FastAPI):
                     return await super().__call__(scope, _replay(body, receive), sent)
                 finally:
                     self.in_flight -= 1
-                    self.service_time += SERVICE_EWMA * (time.perf_counter() - t1
-                                                         - self.service_time)  # fmt: skip
             finally:
                 self.holding -= 1
         finally:
@@ -315,18 +306,19 @@ class ServiceApp(FastAPI):
             late = waited > self.max_lag and others > 0
         return f"queued {waited * 1000:.0f} ms" if late else None
 
-    def shed_now(self, path: str, whole: int) -> bytes | None:
+    def shed_now(self, path: str, whole: int, cost: float) -> bytes | None:
         """The whole 503 response (HTTP/1.1 bytes, keep-alive) for a POST to ``path`` whose
         head the server just parsed, or None to take it. ``whole``: the worker's requests
-        read to their last byte and not yet answered (queued in the server or in the app;
-        :mod:`uaq_monitor.serve.protocol` counts them). Shed when they are more work than
-        ``max_lag`` (``whole`` times the mean ``service_time``: this one would wait longer
-        than that), or while the event loop has run more than ``max_lag`` late for
-        ``shed_after`` seconds with others waiting (a queue, not one stall); never while
+        read to their last byte and not yet answered (queued in the server or in the app),
+        ``cost``: the worker's seconds per such request while they queue (both measured by
+        :mod:`uaq_monitor.serve.protocol`). Shed when they are more work than ``max_lag``
+        (``whole`` times ``cost``: this one would wait longer than that), or while the
+        event loop has run more than ``max_lag`` late for ``shed_after`` seconds with others
+        waiting (a queue, not one stall); never while
         draining. Called by the protocol before it makes a task: a request shed here costs
         its parse and one write. Counted like every shed request."""
-        if whole * self.service_time > self.max_lag:
-            why = f"{whole} requests queued, about {whole * self.service_time * 1000:.0f} ms"
+        if whole * cost > self.max_lag:
+            why = f"{whole} requests queued, about {whole * cost * 1000:.0f} ms"
         elif whole >= 2 and self._persists(self.lag_since, time.monotonic()):
             why = f"the server runs more than {self.max_lag * 1000:g} ms late"
         else:

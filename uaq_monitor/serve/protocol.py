@@ -14,11 +14,15 @@ response (:class:`OneWrite`).
   one that waited longer than ``max_queue_ms`` (``ServiceApp.saturated``).
 * **Shedding at the parse.** The worker counts its *whole* requests: read to their last
   byte and not yet answered (the queue in front of the app and the requests in it; a client
-  still sending its body is not in it). When a POST's head is parsed, the app says from
-  that count (``ServiceApp.shed_now``: the app owns the rule, the body and the counts)
-  whether to answer it 503 at once, before any task or scope is made, its body dropped: a
-  shed request costs its parse and one write, far less than a decision, so shedding holds
-  up at twice the capacity. Only where no response is in progress on the connection (a
+  still sending its body is not in it), and prices them: ``uaq_cost`` is the moving average
+  of the time between two answers while others were queued (:data:`COST_EWMA`), so it holds
+  everything a request costs the worker, its parse, task, decision and write, and the shed
+  requests' work in between, not only the handler's time (which was half of it under
+  overload). When a POST's head is parsed, the app says from the count and the price
+  (``ServiceApp.shed_now``: the app owns the rule, the body and the counts) whether to
+  answer it 503 at once, before any task or scope is made, its body dropped: a shed
+  request costs its parse and one write, far less than a decision, so shedding holds up
+  at twice the capacity. Only where no response is in progress on the connection (a
   pipelined request waits its turn and is judged by the app).
 * **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
   ``text/plain`` "Invalid HTTP request received."; here the same status with the body every
@@ -41,6 +45,9 @@ except ImportError:  # httptools not installed: uvicorn's own choice (h11)
 
 #: The scope key of the monotonic time a request's last byte was parsed (see the module).
 RECEIVED = "uaq.received"
+
+#: The weight of each interval in the moving average of a queued request's cost (``uaq_cost``).
+COST_EWMA = 0.05
 
 STATUS = {400: b"400 Bad Request", 408: b"408 Request Timeout", 503: b"503 Service Unavailable"}
 
@@ -110,8 +117,11 @@ if HttpToolsProtocol is not None:
             self._shed: bytes | None = None  # the 503 of the request being shed
             self._gate = _gate_of(self.app)
             self._whole = 0  # this connection's whole requests not yet answered
-            if not hasattr(self.server_state, "uaq_whole"):
-                self.server_state.uaq_whole = 0  # the worker's (shared by its connections)
+            state = self.server_state
+            if not hasattr(state, "uaq_whole"):  # the worker's (shared by its connections):
+                state.uaq_whole = 0  # whole requests not yet answered
+                state.uaq_cost = 0.0  # seconds of the worker's time per whole request
+                state.uaq_busy_since = None  # the last answer that left others queued
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
@@ -137,7 +147,8 @@ if HttpToolsProtocol is not None:
                 path = self.url.partition(b"?")[0].decode("latin-1")
                 if self.root_path and path.startswith(self.root_path):
                     path = path[len(self.root_path) :]
-                self._shed = gate(path, self.server_state.uaq_whole)
+                state = self.server_state
+                self._shed = gate(path, state.uaq_whole, state.uaq_cost)
                 if self._shed is not None:
                     return  # no cycle: the body is parsed and dropped, the 503 goes at its end
             super().on_headers_complete()
@@ -166,8 +177,21 @@ if HttpToolsProtocol is not None:
         def on_response_complete(self) -> None:
             if self._whole:
                 self._whole -= 1
-                self.server_state.uaq_whole -= 1
+                self._price(self.server_state)
             super().on_response_complete()
+
+        @staticmethod
+        def _price(state) -> None:
+            """One whole request answered: the time since the previous answer, if others
+            were queued then (the worker was busy all along, not waiting for requests), is
+            one sample of ``uaq_cost`` (the first sets it)."""
+            state.uaq_whole -= 1
+            now = time.perf_counter()
+            if state.uaq_busy_since is not None:
+                interval = now - state.uaq_busy_since
+                cost = state.uaq_cost
+                state.uaq_cost = interval if cost == 0.0 else cost + COST_EWMA * (interval - cost)
+            state.uaq_busy_since = now if state.uaq_whole > 0 else None
 
         def send_400_response(self, msg: str) -> None:
             self._disarm_head_deadline()

@@ -6,6 +6,13 @@ keep-alive connections before the server closes them, so load balancers stop sen
 traffic; then uvicorn stops accepting and finishes the in-flight requests. With several
 workers uvicorn's supervisor passes SIGTERM on to each worker, which drains the same way
 (``_DrainingProcess``); the metrics use prometheus-client's multiprocess mode.
+
+Each worker accepts its connections in batches (:class:`_Listener`): libuv, under uvloop,
+accepts one connection per turn of the event loop, and under overload a turn lasts tens of
+milliseconds, so a burst of new connections waited seconds in the kernel's accept queue,
+where no shedding sees them; their clients gave up, reconnected, and the worker spent its
+time on connections already abandoned (``benchmarks/service_overload.py``: 94% of the
+requests timed out at twice the capacity, 0 with batches).
 """
 
 from __future__ import annotations
@@ -13,13 +20,17 @@ from __future__ import annotations
 import asyncio
 import copy
 import json
+import logging
 import os
 import signal
+import socket
+import sys
 import tempfile
 import threading
 
 import uvicorn
 import uvicorn.config
+import uvicorn.server
 from uvicorn.supervisors.multiprocess import Multiprocess, Process
 
 from uaq_monitor.serve.protocol import protocol_for, server_parts
@@ -33,6 +44,70 @@ _APP = None
 #: After a drain, how long connections accepted before the listener closed may take to
 #: deliver their request (:meth:`_DrainingServer.shutdown`).
 LINGER_SECONDS = 1.0
+#: The most connections a worker accepts in one turn of its event loop (asyncio's own loop
+#: takes up to its backlog, 100, a turn; libuv one): with several workers on one socket each
+#: takes a batch, not all of them.
+ACCEPT_BATCH = 64
+#: After the process runs out of file descriptors, accepting pauses this long (seconds), as
+#: asyncio does (else the ready listening socket would spin the loop).
+ACCEPT_RETRY_SECONDS = 1.0
+
+log = logging.getLogger("uaq_monitor.serve")
+
+
+class _Listener:
+    """A listening TCP socket whose ready connections are accepted in batches of up to
+    :data:`ACCEPT_BATCH` a turn and handed to the event loop as accepted sockets, in the place
+    of ``loop.create_server`` (what uvicorn calls ``server``: ``close``, ``wait_closed``)."""
+
+    def __init__(self, sock: socket.socket, protocol_factory, backlog: int) -> None:
+        self.sock = sock
+        self.sockets = [sock]
+        self._factory = protocol_factory
+        self._loop = asyncio.get_running_loop()
+        self._tasks: set[asyncio.Task] = set()
+        sock.setblocking(False)
+        sock.listen(backlog)
+        self._fd = sock.fileno()
+        self._loop.add_reader(self._fd, self._accept)
+
+    def _accept(self) -> None:
+        for _ in range(ACCEPT_BATCH):
+            try:
+                conn, _ = self.sock.accept()
+            except (BlockingIOError, InterruptedError, ConnectionAbortedError):
+                return  # none left (or the client gave up before the accept)
+            except OSError as exc:  # out of file descriptors, or buffers: pause, retry
+                log.warning("accepting a connection failed (%s); retrying in %g s", exc,
+                            ACCEPT_RETRY_SECONDS)  # fmt: skip
+                self._loop.remove_reader(self._fd)
+                self._loop.call_later(ACCEPT_RETRY_SECONDS, self._resume)
+                return
+            if conn.family in (socket.AF_INET, socket.AF_INET6):
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            task = self._loop.create_task(self._loop.connect_accepted_socket(self._factory,
+                                                                            conn))  # fmt: skip
+            self._tasks.add(task)
+            task.add_done_callback(self._connected)
+
+    def _connected(self, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.warning("a connection could not be set up: %s", task.exception())
+
+    def _resume(self) -> None:
+        if self.sock.fileno() != -1:
+            self._loop.add_reader(self._fd, self._accept)
+
+    def close(self) -> None:
+        """Stop accepting and close the listening socket (connections accepted stay)."""
+        if self.sock.fileno() != -1:
+            self._loop.remove_reader(self._fd)
+            self.sock.close()
+
+    async def wait_closed(self) -> None:
+        if self._tasks:
+            await asyncio.wait(list(self._tasks))
 
 
 def app_from_env():
@@ -52,6 +127,28 @@ class _DrainingServer(uvicorn.Server):
         super().__init__(config)
         self._drain = drain_seconds
         self._draining = False
+
+    async def startup(self, sockets=None) -> None:
+        """uvicorn's start-up with :class:`_Listener` for its TCP sockets (its own, for a Unix
+        socket, a file descriptor or TLS)."""
+        config = self.config
+        if config.uds is not None or config.fd is not None or config.is_ssl:
+            return await super().startup(sockets)
+        await self.lifespan.startup()
+        if self.lifespan.should_exit:
+            sys.exit(uvicorn.server.STARTUP_FAILURE)
+
+        def create_protocol(_loop=None):
+            return config.http_protocol_class(
+                config=config,
+                server_state=self.server_state,
+                app_state=self.lifespan.state,
+                _loop=_loop,
+            )
+
+        listeners = sockets if sockets is not None else [config.bind_socket()]
+        self.servers = [_Listener(sock, create_protocol, config.backlog) for sock in listeners]
+        self.started = True
 
     def handle_exit(self, sig, frame) -> None:
         if sig == signal.SIGTERM and not self._draining and self._drain > 0 and _APP:
