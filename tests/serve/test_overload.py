@@ -166,7 +166,7 @@ def test_a_queue_of_small_requests_is_shed_by_its_wait(tmp_path):
     """3,000 single-observation requests pipelined on one connection queue inside the server
     (parsed together, each run after the one before it; together far more than the default
     max_queue_ms of work): the first is served, and once the requests taken have waited
-    longer than 20 ms for 100 ms (a queue that persists), the others that waited that long
+    longer than max_queue_ms for 100 ms (a queue that persists), the others that waited that long
     are answered 503 with Retry-After and the reason, in order, none lost. (Before the wait was
     measured, the only queue signal was the loop's lag beside another request inside the
     app, which a queue of requests decided without yielding never shows: all were served,

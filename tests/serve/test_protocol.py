@@ -154,7 +154,7 @@ def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop()
 
     from uaq_monitor.serve import Settings, create_app
 
-    app = create_app(Settings())  # no lifespan: nothing measures the loop but this test
+    app = create_app(Settings(max_queue_ms=20))  # no lifespan: nothing measures the loop
     ms = 0.001  # 1 ms a request: 20 of them are the 20 ms of max_queue_ms
     full = 21
     assert app.shed_now("/v1/act", 20, ms) is None  # on time, not more than 20 ms of work

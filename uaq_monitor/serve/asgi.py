@@ -33,11 +33,13 @@ import logging
 import time
 from collections.abc import Callable
 
+import orjson
 from fastapi import FastAPI
 from starlette.exceptions import HTTPException
 
 from uaq_monitor.errors import ArtifactError, CalibrationError, ConfigError, ObservationError
 from uaq_monitor.serve.protocol import RECEIVED, json_response
+from uaq_monitor.serve.settings import Settings
 
 log = logging.getLogger("uaq_monitor.serve")
 
@@ -48,6 +50,9 @@ ERROR_STATUS: dict[type[Exception], int] = {
     CalibrationError: 409,
     ConfigError: 409,
 }
+
+#: The header of every 503 of a shed request (the protocol's, written as bytes).
+RETRY_AFTER = ((b"retry-after", b"1"),)
 
 #: Bodies larger than this are parsed and answered in a worker thread, off the event loop.
 THREAD_BYTES = 64 * 1024
@@ -171,7 +176,7 @@ class ServiceApp(FastAPI):
     body_timeout: float = 10.0
     #: bytes per second a client must sustain beyond ``body_timeout`` (see body_deadline)
     min_body_rate: float = 1_048_576.0
-    max_in_flight: int = 64
+    max_in_flight: int = Settings.model_fields["max_in_flight"].default
     #: POST requests being worked on (each holds a slot of ``max_in_flight``)
     in_flight: int = 0
     #: POST requests inside the app that hold their whole body: shed or worked on (one still
@@ -179,7 +184,7 @@ class ServiceApp(FastAPI):
     holding: int = 0
     #: shed what waits longer than this (seconds) inside the server: the queue in front of
     #: the app
-    max_lag: float = 0.02
+    max_lag: float = Settings.model_fields["max_queue_ms"].default / 1000
     #: ... once the wait has stayed over ``max_lag`` this long (seconds; CoDel's interval,
     #: Nichols & Jacobson 2012): a queue that persists, not one stall of the machine
     shed_after: float = 0.1
@@ -327,8 +332,8 @@ class ServiceApp(FastAPI):
             return None
         self.on_shed(path)
         self.on_request(path, 503, 0.0)
-        body = json.dumps(problem_body(path, overloaded(why))).encode()
-        return json_response(503, body, [(b"retry-after", b"1")], close=False)
+        body = orjson.dumps(problem_body(path, overloaded(why)))
+        return json_response(503, body, RETRY_AFTER, close=False)
 
     def _persists(self, since: float | None, now: float) -> bool:
         """A wait over ``max_lag`` since ``since`` (None: not over it) has lasted

@@ -124,6 +124,7 @@ class Metrics:
         )  # fmt: skip
         # Children bound once: labels() takes a lock and a dict lookup on every call.
         self._decision = {o: self.decisions.labels(o) for o in OUTCOMES}
+        self._shed: dict[str, Counter] = {}  # endpoint -> its shed counter (bounded)
         # (endpoint, status) -> (latency child, count child): both bounded
         self._request: dict[tuple[str, int], tuple] = {}
 
@@ -152,7 +153,11 @@ class Metrics:
 
     def shed(self, path: str) -> None:
         """Count one shed request; the label is the route, never the raw path (unbounded)."""
-        self.shed_requests.labels(endpoint_of(path)).inc()
+        endpoint = endpoint_of(path)
+        child = self._shed.get(endpoint)
+        if child is None:
+            child = self._shed[endpoint] = self.shed_requests.labels(endpoint)
+        child.inc()
 
     def request(self, path: str, status: int, seconds: float) -> None:
         """One POST request answered (any status: a 422, a 401, a shed 503 alike; 0 where the

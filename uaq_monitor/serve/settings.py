@@ -67,10 +67,11 @@ class Settings(BaseSettings):
         64, ge=1, description="POST requests inside the app at once; more get 503 + Retry-After"
     )
     max_queue_ms: float = Field(
-        20.0,
+        5.0,
         gt=0,
-        description="shed (503) a request that waited this many ms inside the server after "
-        "its last byte came (pure-Python server: while the event loop runs this late)",
+        description="shed (503) a request that would wait this many ms inside the server "
+        "after its last byte came (pure-Python server: while the event loop runs this "
+        "late); raise it for large batches",
     )
     body_timeout_seconds: float = Field(
         10.0,
