@@ -4,7 +4,7 @@ serves, with load shedding (the default) and without.
     python benchmarks/service_goodput.py --seconds 10 --connections 256 --repeats 3
 
 Needs Debian's ``h2load`` (nghttp2-client). With the default shedding (``max_in_flight`` 64,
-``max_queue_ms`` 20) and without it (both unbounded), alternating, ``--repeats`` times:
+``max_queue_ms`` 5) and without it (both unbounded), alternating, ``--repeats`` times:
 ``uaq serve`` with the bundled model, one worker,
 on a free loopback port; h2load (HTTP/1.1, one thread) sends single-observation ``POST
 /v1/act`` requests, first on 16 connections (below ``max_in_flight`` 64: nothing is shed, the
@@ -33,6 +33,8 @@ import urllib.request
 from pathlib import Path
 
 from report import emit
+
+from uaq_monitor.serve import Settings
 
 OBS = {"observation": [0.01, 0.1, -0.02, 0.05]}
 
@@ -126,7 +128,9 @@ def main() -> None:
         "| overload: 503/s | errored requests |",
         "|---|---|---|---|---|---|",
     ]
-    for shedding, label in ((True, "on (default: 64 in flight, 20 ms lag)"), (False, "off")):
+    d = Settings()
+    on = f"on (default: {d.max_in_flight} in flight, {d.max_queue_ms:g} ms lag)"
+    for shedding, label in ((True, on), (False, "off")):
         cap, good = med(shedding, "capacity"), med(shedding, "goodput")
         errored = max(r["errored"] for r in runs[shedding])
         lines.append(f"| {label} | {cap:,.0f} | {good:,.0f} | {good / cap:.2f} | "

@@ -259,13 +259,14 @@ def main() -> None:
         help="max_in_flight:max_queue_ms, or off",
     )
     ap.add_argument("--client", default="asyncio", choices=["asyncio", "c"])
+    ap.add_argument("--repeats", type=int, default=1, help="runs per setting, alternating")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     raw = request_bytes(args.batch)
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="uaq-openload-"))
     binary = build_client(tmp) if args.client == "c" else None
-    for cap in args.settings:
+    for cap in args.settings * args.repeats:
         proc, port = start(cap)
         try:
             if binary is None:
@@ -306,11 +307,11 @@ def main() -> None:
             else "."
         ),
         "",
-        "| setting | capacity req/s | offered req/s | accepted req/s | accepted p50 / p99 "
-        "ms | 503s | 503 p99 ms |"
+        "| setting | capacity req/s | offered req/s | accepted req/s | accepted / capacity "
+        "| accepted p50 / p99 ms | 503s | 503 p99 ms |"
         + (" timed out |" if c else "")
         + " socket errors | connections |",
-        "|---|---|---|---|---|---|---|" + ("---|" if c else "") + "---|---|",
+        "|---|---|---|---|---|---|---|---|" + ("---|" if c else "") + "---|---|",
     ]
     for r in rows:
         lost = ""
@@ -318,11 +319,31 @@ def main() -> None:
             share = (r["timed_out"] + r["errors"]) / max(r["sent"], 1)
             lost = f" {r['timed_out']} ({share:.1%} with the socket errors) |"
         lines.append(
-            f"| {r['setting']} | {r['capacity_rps']:.0f} | {r['offered_rps']:.0f} | "
-            f"{r['ok_rps']:.0f} | {f(r['p50_ms'])} / {f(r['p99_ms'])} | {r['shed']} | "
+            f"| {label(r['setting'])} | {r['capacity_rps']:.0f} | {r['offered_rps']:.0f} | "
+            f"{r['ok_rps']:.0f} | {r['ok_rps'] / r['capacity_rps']:.2f} | "
+            f"{f(r['p50_ms'])} / {f(r['p99_ms'])} | {r['shed']} | "
             f"{f(r['shed_p99_ms'])} |{lost} {r['errors']} {kinds(r)} | {r['connections']} |"
         )
+    if args.repeats > 1:
+        lines += ["", "Medians per setting:", ""]
+        for setting in args.settings:
+            runs = [r for r in rows if r["setting"] == setting]
+            share = np.median([r["ok_rps"] / r["capacity_rps"] for r in runs])
+            p99 = np.median([r["p99_ms"] or np.nan for r in runs])
+            lost = np.median([(r.get("timed_out", 0) + r["errors"]) / max(r["sent"], 1)
+                              for r in runs])  # fmt: skip
+            lines.append(f"- {label(setting)}: accepted / capacity {share:.2f}, accepted p99 "
+                         f"{p99:.1f} ms, timed out or failed {lost:.1%}")  # fmt: skip
     emit("\n".join(lines) + "\n", args.out)
+
+
+def label(setting: str) -> str:
+    """The setting as the table shows it, the served defaults marked."""
+    from uaq_monitor.serve import Settings
+
+    d = Settings()
+    default = f"{d.max_in_flight}:{d.max_queue_ms:g}"
+    return f"{setting} (default)" if setting == default else setting
 
 
 if __name__ == "__main__":
