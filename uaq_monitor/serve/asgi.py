@@ -125,25 +125,31 @@ class _Disconnected(Exception):
     pass
 
 
-async def _read_body(receive, max_bytes: int, timeout: float) -> bytes:
+async def _read_body(receive, max_bytes: int, timeout: float | None) -> bytes:
     """The whole body, under one deadline for all of it (``asyncio.timeout``: no task per
-    message, as ``asyncio.wait_for`` would make); 408 once it has passed, 413 past
-    ``max_bytes``."""
-    chunks, seen, more = [], 0, True
+    message, as ``asyncio.wait_for`` would make; None: none, the server already holds the
+    whole body); 408 once it has passed, 413 past ``max_bytes``."""
     try:
+        if timeout is None:
+            return await _receive_all(receive, max_bytes)
         async with asyncio.timeout(timeout):
-            while more:
-                msg = await receive()
-                if msg["type"] == "http.disconnect":
-                    raise _Disconnected
-                chunk = msg.get("body", b"")
-                seen += len(chunk)
-                if seen > max_bytes:
-                    raise HTTPException(413, f"body exceeds {max_bytes} bytes")
-                chunks.append(chunk)
-                more = msg.get("more_body", False)
+            return await _receive_all(receive, max_bytes)
     except TimeoutError as exc:
         raise HTTPException(408, "the request body did not arrive in time") from exc
+
+
+async def _receive_all(receive, max_bytes: int) -> bytes:
+    chunks, seen, more = [], 0, True
+    while more:
+        msg = await receive()
+        if msg["type"] == "http.disconnect":
+            raise _Disconnected
+        chunk = msg.get("body", b"")
+        seen += len(chunk)
+        if seen > max_bytes:
+            raise HTTPException(413, f"body exceeds {max_bytes} bytes")
+        chunks.append(chunk)
+        more = msg.get("more_body", False)
     return b"".join(chunks)
 
 
@@ -244,7 +250,7 @@ class ServiceApp(FastAPI):
             if not self.authorized(scope, authorization):
                 return await send_unauthorized(sent, path)
             try:  # the whole body first: a slow one waits here, holding no slot
-                body = await self._body(length, receive)
+                body = await self._body(length, receive, whole=RECEIVED in scope)
             except HTTPException as exc:
                 return await send_problem(sent, exc.status_code, exc.detail, path=path)
             except _Disconnected:
@@ -267,9 +273,12 @@ class ServiceApp(FastAPI):
         finally:
             self.on_request(path, status, time.perf_counter() - t0)
 
-    async def _body(self, length: bytes | None, receive) -> bytes:
+    async def _body(self, length: bytes | None, receive, whole: bool = False) -> bytes:
+        """The body (``whole``: the server's protocol read it to its last byte before the
+        app ran, so no deadline is armed for it: its timer cost 3% of a decision)."""
         declared = 0 if length is None else _declared_length(length, self.max_body_bytes)
-        timeout = body_deadline(self.body_timeout, declared, self.min_body_rate)
+        timeout = None if whole else body_deadline(self.body_timeout, declared,
+                                                   self.min_body_rate)  # fmt: skip
         return await _read_body(receive, self.max_body_bytes, timeout)
 
     async def watch_lag(self, interval: float = 0.005) -> None:
