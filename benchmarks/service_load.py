@@ -10,7 +10,9 @@ hiding the two modules from the server process). Starts, on free loopback ports 
 worker each: ``uaq serve`` with the bundled model and a bare async FastAPI app whose POST
 endpoint returns a constant, under each stack, and a framework-free ASGI app returning the
 same constant on the shipped stack (the floor). wrk (2 threads, bounded duration) sends
-single-observation requests to each, and 256 observations per request to ``uaq serve``;
+single-observation requests to each, and 256 observations per request to a ``uaq serve``
+whose queue budget suits batches (``UAQ_MAX_QUEUE_MS`` 50: the default sheds a queue of
+more than about four such requests);
 the runs alternate, repeats give medians. Prints requests/s and p50 / p99 latency and the
 ratios: shipped / pure-Python stack for ``/v1/act`` (target >= 1.8x) and ``/v1/act`` / bare
 FastAPI on the shipped stack (target >= 1.2x).
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import socket
@@ -79,7 +82,10 @@ PURE = textwrap.dedent(
 )
 ACT = "uaq /v1/act, 1 obs, shipped stack"
 ACT_PURE = "uaq /v1/act, 1 obs, pure-Python stack"
-ACT_256 = "uaq /v1/act, 256 obs, shipped stack"
+#: The queue budget of the batch server: the default (5 ms) is for single observations, a
+#: few 256-observation requests' work; a batch deployment raises it (docs/guides/serving.md).
+BATCH_QUEUE_MS = 50
+ACT_256 = f"uaq /v1/act, 256 obs, shipped stack, UAQ_MAX_QUEUE_MS={BATCH_QUEUE_MS}"
 BARE_FAST = "bare FastAPI (constant), shipped stack"
 BARE_PURE = "bare FastAPI (constant), pure-Python stack"
 RAW_FAST = "bare ASGI, no framework (constant), shipped stack"
@@ -151,7 +157,7 @@ def main() -> None:
     (tmp / "bare_app.py").write_text(BARE)
     (tmp / "raw_app.py").write_text(RAW)
     (tmp / "pure.py").write_text(PURE)
-    ports = {k: free_port() for k in ("bare", "bare_pure", "raw", "act", "act_pure")}
+    ports = {k: free_port() for k in ("bare", "bare_pure", "raw", "act", "act_pure", "batch")}
     uv = ["--host", "127.0.0.1", "--log-level", "warning", "--workers", "1"]
     pure = [sys.executable, str(tmp / "pure.py")]
     procs = {
@@ -161,8 +167,10 @@ def main() -> None:
         "raw": [sys.executable, "-m", "uvicorn", "raw_app:app", "--port", str(ports["raw"]), *uv],
         "act": [sys.executable, "-m", "uaq_monitor.cli", "serve", "--port", str(ports["act"])],
         "act_pure": [*pure, "uaq_monitor.cli", "serve", "--port", str(ports["act_pure"])],
+        "batch": [sys.executable, "-m", "uaq_monitor.cli", "serve", "--port", str(ports["batch"])],
     }  # fmt: skip
-    running = {k: subprocess.Popen(cmd, cwd=tmp) for k, cmd in procs.items()}
+    env = {"batch": {**os.environ, "UAQ_MAX_QUEUE_MS": str(BATCH_QUEUE_MS)}}
+    running = {k: subprocess.Popen(cmd, cwd=tmp, env=env.get(k)) for k, cmd in procs.items()}
     url = {k: f"http://127.0.0.1:{p}" for k, p in ports.items()}
     try:
         for k, proc in running.items():
@@ -175,7 +183,7 @@ def main() -> None:
             BARE_FAST: (url["bare"] + "/v1/act", one),
             BARE_PURE: (url["bare_pure"] + "/v1/act", one),
             RAW_FAST: (url["raw"] + "/v1/act", one),
-            ACT_256: (url["act"] + "/v1/act", many),
+            ACT_256: (url["batch"] + "/v1/act", many),
         }
         res: dict[str, list[dict]] = {k: [] for k in runs}
         for _ in range(a.repeats):
