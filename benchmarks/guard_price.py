@@ -46,12 +46,15 @@ def main() -> None:
 
     from uaq_monitor import Guard
     from uaq_monitor.envs.fallbacks import cartpole_balance
-    from uaq_monitor.evaluation.calibrate import ALARM_SEED_OFFSET, calibrate_stream_alarm
+    from uaq_monitor.evaluation.calibrate import ALARM_SEED_OFFSET, nominal_stream_alarm
     from uaq_monitor.evaluation.guard_price import price_of_guarding
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=300)
-    ap.add_argument("--cal-episodes", type=int, default=100, help="for the as-deployed alarm")
+    ap.add_argument(
+        "--cal-episodes", type=int, default=None,
+        help="for the as-deployed alarm (default: as many as the rate needs)",
+    )  # fmt: skip
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     seeds = list(range(PRICE_SEED, PRICE_SEED + a.episodes))
@@ -62,12 +65,14 @@ def main() -> None:
     fallbacks = {"action 0": {"fallback_action": 0},
                  "cartpole_balance": {"fallback_policy": cartpole_balance}}  # fmt: skip
     rows = []
+    cal_counts: dict[str, int] = {}
     t0 = time.perf_counter()
     for fb_name, fb in fallbacks.items():
         guard = Guard.load(MODEL, **fb)
-        cal_seeds = [ALARM_SEED_OFFSET + i for i in range(a.cal_episodes)]
-        as_deployed, _ = calibrate_stream_alarm(guard, make_env, cal_seeds, RATE,
-                                                on_ood="fallback")  # fmt: skip
+        as_deployed, played = nominal_stream_alarm(guard, make_env, ALARM_SEED_OFFSET, RATE,
+                                                   episodes=a.cal_episodes,
+                                                   on_ood="fallback")  # fmt: skip
+        cal_counts[fb_name] = len(played)
         deployed = Guard.load(MODEL, **fb)
         record = {**deployed.calibration.alarm, "settings": as_deployed.to_dict()}
         deployed.calibration = dataclasses.replace(deployed.calibration, alarm=record)
@@ -90,12 +95,16 @@ def main() -> None:
     lines = [
         f"# The price of guarding: {MODEL} on CartPole-v1, {a.episodes} fresh nominal episodes",
         "",
-        f"Produced by `python benchmarks/guard_price.py --episodes {a.episodes} --cal-episodes "
-        f"{a.cal_episodes}`. Seeds {seeds[0]}..{seeds[-1]}; every episode played alone and "
+        f"Produced by `python benchmarks/guard_price.py --episodes {a.episodes}"
+        + ("" if a.cal_episodes is None else f" --cal-episodes {a.cal_episodes}")
+        + f"`. Seeds {seeds[0]}..{seeds[-1]}; every episode played alone and "
         "guarded from the same seed. The shift alarm asks for "
         f"{RATE} false alarms per 1,000 steps; 'alarm calibrated for' says which behaviour "
-        f"its nominal episodes (seeds {ALARM_SEED_OFFSET}..) were played with. False alarms: "
-        "per 1,000 nominal steps of the guarded run [95% Wilson interval over episodes].",
+        f"its nominal episodes were played with: on_ood=report is the bundled calibration's "
+        f"alarm, on_ood=fallback one calibrated here on seeds {ALARM_SEED_OFFSET}.. ("
+        + ", ".join(f"{n} episodes with {k}" for k, n in cal_counts.items())
+        + "). False alarms: per 1,000 nominal steps of the guarded run [95% Wilson interval "
+        "over episodes].",
         "",
         "| deployment | fallback | alarm calibrated for | return alone | return guarded "
         "| guarded / alone | false alarms per 1k steps |",
