@@ -11,14 +11,15 @@ Each worker accepts its connections in batches (:class:`_Listener`): libuv, unde
 accepts one connection per turn of the event loop, and under overload a turn lasts tens of
 milliseconds, so a burst of new connections waited seconds in the kernel's accept queue,
 where no shedding sees them; their clients gave up, reconnected, and the worker spent its
-time on connections already abandoned (``benchmarks/service_overload.py``: 94% of the
-requests timed out at twice the capacity, 0 with batches).
+time on connections already abandoned (``benchmarks/service_overload.py`` at twice the
+capacity, shedding on: 93.6% of the requests timed out; with batches none).
 """
 
 from __future__ import annotations
 
 import asyncio
 import copy
+import functools
 import json
 import logging
 import os
@@ -88,12 +89,13 @@ class _Listener:
             task = self._loop.create_task(self._loop.connect_accepted_socket(self._factory,
                                                                             conn))  # fmt: skip
             self._tasks.add(task)
-            task.add_done_callback(self._connected)
+            task.add_done_callback(functools.partial(self._connected, conn))
 
-    def _connected(self, task: asyncio.Task) -> None:
+    def _connected(self, conn: socket.socket, task: asyncio.Task) -> None:
         self._tasks.discard(task)
         if not task.cancelled() and task.exception() is not None:
             log.warning("a connection could not be set up: %s", task.exception())
+            conn.close()
 
     def _resume(self) -> None:
         if self.sock.fileno() != -1:
