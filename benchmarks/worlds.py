@@ -5,7 +5,8 @@
 
 The agent plays --env greedily: --agent (an ONNX artifact: `uaq export`, or `uaq import
 sb3`), or one `uaq train --env ENV --algo ALGO --steps STEPS --seed 0` trains (cached in
---cache, trained here where missing). It is
+--cache, trained here where missing; --select-every N keeps the weights of its best greedy
+evaluation, `--set select_every=N`). It is
 calibrated as `uaq calibrate --env` does (threshold on 20 nominal episodes; dynamics model and
 shift alarm on nominal episodes, as many as --rate needs; seeds from 0). Then, on seeds the
 calibration never saw: --nominal nominal episodes (false alarms per 1,000 steps, the return),
@@ -31,10 +32,11 @@ from report import HARMFUL_DROP, calibration_notes, emit
 CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
 
 
-def trained(env_id: str, algo: str, steps: int, cache: Path) -> Path:
-    """The agent of `uaq train --env ENV --algo ALGO --steps STEPS --seed 0`, exported;
-    trained here where missing."""
-    out = cache / f"{algo}-s0-{steps}"
+def trained(env_id: str, algo: str, steps: int, cache: Path, select_every: int = 0) -> Path:
+    """The agent of `uaq train --env ENV --algo ALGO --steps STEPS --seed 0` (with
+    ``--set select_every=N``: the weights of its best greedy evaluation), exported; trained
+    here where missing."""
+    out = cache / (f"{algo}-s0-{steps}" + (f"-select{select_every}" if select_every else ""))
     model = out / "model.onnx"
     if not model.is_file():
         from uaq_monitor.train import train
@@ -42,7 +44,8 @@ def trained(env_id: str, algo: str, steps: int, cache: Path) -> Path:
         from uaq_monitor.train.export import export_onnx
 
         if not (out / "weights.safetensors").is_file():  # trained, not yet exported: export
-            train(preset(algo, env_id, seed=0, total_steps=steps), out, progress=True)
+            config = preset(algo, env_id, seed=0, total_steps=steps, select_every=select_every)
+            train(config, out, progress=True)
         export_onnx(out, model)
     return model
 
@@ -68,6 +71,11 @@ def main() -> None:
     ap.add_argument("--agent", default=None, help="ONNX file or bundled name")
     ap.add_argument("--algo", default="dqn", help="without --agent: the agent to train")
     ap.add_argument("--steps", type=int, default=100_000, help="without --agent: its steps")
+    ap.add_argument(
+        "--select-every", type=int, default=0,
+        help="without --agent: keep the weights of its best greedy evaluation, one every N "
+        "steps (TrainConfig.select_every; 0: its last weights)",
+    )  # fmt: skip
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--nominal", type=int, default=50)
     ap.add_argument("--onset", type=int, default=30)
@@ -86,9 +94,13 @@ def main() -> None:
     cache = Path(args.cache) / args.env.replace("/", "_")
     cache.mkdir(parents=True, exist_ok=True)
     if args.agent is None:
-        args.agent = str(trained(args.env, args.algo, args.steps, cache))
-        label = f"`uaq train --env {args.env} --algo {args.algo} --steps {args.steps} --seed 0`"
-        cmd = f"--algo {args.algo} --steps {args.steps}"
+        args.agent = str(trained(args.env, args.algo, args.steps, cache, args.select_every))
+        select = f" --set select_every={args.select_every}" if args.select_every else ""
+        label = (f"`uaq train --env {args.env} --algo {args.algo} --steps {args.steps} --seed 0"
+                 f"{select}`")  # fmt: skip
+        cmd = f"--algo {args.algo} --steps {args.steps}" + (
+            f" --select-every {args.select_every}" if args.select_every else ""
+        )
     else:
         label = cmd = f"--agent {args.agent}"
     art = load_artifact(args.agent)

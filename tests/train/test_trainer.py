@@ -239,3 +239,39 @@ def test_train_puts_torch_process_settings_back(tmp_path):
         torch.set_num_threads(before)
     tiny = torch.tensor([1e-42])  # a float32 denormal survives with flushing off
     assert (tiny * 1.0).item() != 0.0
+
+
+def test_select_every_keeps_the_weights_of_the_best_greedy_evaluation(tmp_path):
+    """select_every: the online network is evaluated greedily every that many steps (and at
+    the end); the weights kept, saved and exported are those of the best mean return, which
+    the checkpoint records with its step: re-evaluated on the selection seeds they give that
+    return, and no evaluation in the log beats it."""
+    from uaq_monitor.envs.rollouts import SELECT_SEED_OFFSET, rollout
+    from uaq_monitor.train.networks import greedy_policy
+
+    # learns enough that the evaluations differ (here the best, 158, is at 3,000 of 4,000
+    # steps, the last 145: the kept weights are not the last)
+    cfg = preset("dqn", "CartPole-v1", **{**FAST, "total_steps": 4000, "train_freq": 50,
+                                          "gradient_steps": 50, "select_every": 500,
+                                          "select_episodes": 3})  # fmt: skip
+    r = train(cfg, tmp_path)
+    extra = r.config.extra
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    scored = {row["step"]: row["select_return"] for row in rows if "select_return" in row}
+    assert sorted(scored) == list(range(500, 4001, 500))  # after learning_starts
+    assert len(set(scored.values())) > 1
+    assert extra["selected_step"] in scored
+    assert extra["selected_return"] == max(scored.values()) == scored[extra["selected_step"]]
+    again = rollout(greedy_policy(r.q_net), "CartPole-v1", 3, seed=SELECT_SEED_OFFSET + cfg.seed)
+    assert again.mean_return == extra["selected_return"]
+    saved_config, saved_net, _ = load_checkpoint(tmp_path)
+    assert saved_config.extra["selected_step"] == extra["selected_step"]
+    for k, v in saved_net.state_dict().items():
+        assert torch.equal(v, r.q_net.state_dict()[k])
+
+
+def test_select_every_is_refused_beside_checkpoint_every():
+    from uaq_monitor.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="select_every cannot be combined"):
+        preset("dqn", "CartPole-v1", select_every=1000, checkpoint_every=1000)

@@ -15,6 +15,9 @@ import numpy as np
 Policy = Callable[[np.ndarray], np.ndarray]
 #: Evaluation episodes of run seed s start at seed EVAL_SEED_OFFSET + s, apart from training.
 EVAL_SEED_OFFSET = 1_000_000
+#: The trainer's selection episodes (``TrainConfig.select_every``) of run seed s start at
+#: SELECT_SEED_OFFSET + s: apart from training and from the evaluation that reports the pick.
+SELECT_SEED_OFFSET = 3_000_000
 
 
 @dataclass

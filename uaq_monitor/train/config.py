@@ -116,6 +116,14 @@ class TrainConfig:
     # --- evaluation and logging ---
     eval_episodes: int = 10
     """Greedy episodes for the final return and the in-distribution evaluation states."""
+    select_every: int = 0
+    """Env steps between greedy evaluations of the online network on ``select_episodes``
+    episodes (seeds from ``SELECT_SEED_OFFSET`` + seed, apart from the final evaluation's):
+    the weights with the best mean return are the ones kept and exported, as SB3's
+    EvalCallback keeps its best model (a DQN's last weights are not always its best); the
+    checkpoint's ``extra`` says which step won. 0 = the last weights."""
+    select_episodes: int = 5
+    """Greedy episodes of each ``select_every`` evaluation."""
     log_interval: int = 1000
     """Env steps between rows of the metrics log."""
     torch_threads: int = 1
@@ -158,6 +166,7 @@ class TrainConfig:
             "n_quantiles",
             "n_heads",
             "eval_episodes",
+            "select_episodes",
             "log_interval",
             "torch_threads",
         )
@@ -166,6 +175,11 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.checkpoint_every < 0:
             raise ConfigError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        if self.select_every < 0:
+            raise ConfigError(f"select_every must be >= 0, got {self.select_every}")
+        if self.select_every and self.checkpoint_every:
+            raise ConfigError("select_every cannot be combined with checkpoint_every: the "
+                              "selected weights are not part of the resume state")  # fmt: skip
         if self.device.split(":")[0] not in ("cpu", "cuda", "mps"):
             raise ConfigError(f"device must be 'cpu', 'cuda[:N]' or 'mps', got {self.device!r}")
         if self.learning_starts < 0:

@@ -21,6 +21,7 @@ with a fresh batch of OOD training states U drawn from the configured source; wi
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import time
 from collections import deque
@@ -31,7 +32,12 @@ import numpy as np
 import torch
 
 from uaq_monitor.envs import make_env
-from uaq_monitor.envs.rollouts import EVAL_SEED_OFFSET, RolloutResult, rollout
+from uaq_monitor.envs.rollouts import (
+    EVAL_SEED_OFFSET,
+    SELECT_SEED_OFFSET,
+    RolloutResult,
+    rollout,
+)
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.train.config import TrainConfig
 from uaq_monitor.train.heads import make_head
@@ -358,6 +364,7 @@ def _train(
     last_log_t, last_log_step, bar_step = time.perf_counter(), start, start
     if bar is not None:
         bar.update(start)
+    pick = _Selection(config)
     try:
         for step in range(start + 1, config.total_steps + 1):
             if step <= config.learning_starts or rng.random() < linear_epsilon(config, step - 1):
@@ -391,9 +398,11 @@ def _train(
                 n_updates += config.gradient_steps
                 dirty = True
 
+            selected = pick.maybe(step, q_net)
             if step % config.log_interval == 0 or step == config.total_steps:
                 now = time.perf_counter()
                 row = {
+                    **({} if selected is None else {"select_return": selected}),
                     "step": step,
                     "episodes": episodes,
                     "recent_return": float(np.mean(recent_returns)) if recent_returns else None,
@@ -439,6 +448,7 @@ def _train(
             log_file.close()
 
     q_net.cpu().eval()
+    config = pick.keep_best(q_net)
     evaluation = rollout(
         greedy_policy(q_net),
         config.env_id,
@@ -461,6 +471,60 @@ def _train(
         save_checkpoint(result, out_path, space=space, n_actions=n_actions)
         state.discard_state(out_path)
     return result
+
+
+class _Selection:
+    """``TrainConfig.select_every``: the online network's greedy return every that many steps
+    (after ``learning_starts``), and a copy of the best weights; :meth:`keep_best` loads them
+    at the end (the last weights are evaluated too) and returns the config with the pick in
+    its ``extra``."""
+
+    def __init__(self, config: TrainConfig) -> None:
+        self.config = config
+        self.best: float | None = None
+        self.best_step = 0
+        self.best_state: dict | None = None
+        self.last_step = 0
+
+    def score(self, q_net) -> float:
+        c = self.config
+        on_cpu = next(q_net.parameters()).device.type == "cpu"
+        net = q_net if on_cpu else copy.deepcopy(q_net).cpu()
+        was_training = net.training
+        net.eval()
+        try:
+            return rollout(greedy_policy(net), c.env_id, c.select_episodes,
+                           seed=SELECT_SEED_OFFSET + c.seed).mean_return  # fmt: skip
+        finally:
+            net.train(was_training)
+
+    def maybe(self, step: int, q_net) -> float | None:
+        c = self.config
+        if not c.select_every or step % c.select_every or step <= c.learning_starts:
+            return None
+        ret = self.score(q_net)
+        self.last_step = step
+        if self.best is None or ret > self.best:
+            self.best, self.best_step = ret, step
+            self.best_state = copy.deepcopy(q_net.state_dict())
+        return ret
+
+    def keep_best(self, q_net) -> TrainConfig:
+        c = self.config
+        if self.best_state is None:
+            return c
+        if self.last_step != c.total_steps:  # the last weights compete too
+            self.maybe_final(q_net)
+        if self.best_step != c.total_steps:
+            q_net.load_state_dict(self.best_state)
+        extra = {**c.extra, "selected_step": self.best_step,
+                 "selected_return": self.best, "select_episodes": c.select_episodes}  # fmt: skip
+        return dataclasses.replace(c, extra=extra)
+
+    def maybe_final(self, q_net) -> None:
+        ret = self.score(q_net)
+        if ret > self.best:
+            self.best, self.best_step, self.best_state = ret, self.config.total_steps, None
 
 
 def _read_log(out_dir: Path) -> list[dict]:
