@@ -17,13 +17,14 @@ response (:class:`OneWrite`).
   still sending its body is not in it), and prices them: ``uaq_cost`` is the moving average
   of the time between two answers while others were queued (:data:`COST_EWMA`), so it holds
   everything a request costs the worker, its parse, task, decision and write, and the shed
-  requests' work in between, not only the handler's time (which was half of it under
-  overload). When a POST's head is parsed, the app says from the count and the price
-  (``ServiceApp.shed_now``: the app owns the rule, the body and the counts) whether to
-  answer it 503 at once, before any task or scope is made, its body dropped: a shed
-  request costs its parse and one write, far less than a decision, so shedding holds up
-  at twice the capacity. Only where no response is in progress on the connection (a
-  pipelined request waits its turn and is judged by the app).
+  requests' work in between, not only the handler's time (120 of about 160 us a request
+  under overload, measured with a counting shim). When a POST's head is parsed, the app
+  says from the count and the price (``ServiceApp.shed_now``: the app owns the rule, the
+  body and the counts) whether to answer it 503 at once, before any task is made, its
+  body dropped: a shed request costs its read, parse and one write, less than a decision
+  but not nothing (at twice the capacity a worker still answers about half of it 200:
+  docs/results/service-overload-single.md). Only where no response is in progress on the
+  connection (a pipelined request waits its turn and is judged by the app).
 * **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
   ``text/plain`` "Invalid HTTP request received."; here the same status with the body every
   other error of the service has: ``{"detail": ...}``.
