@@ -88,12 +88,16 @@ def test_sigterm_under_load_loses_no_request(tmp_path, workers):
     open no new connection once /readyz says 503 (what a load balancer or Kubernetes does
     with the readiness probe): every request that went out is answered, through the drain
     and the stop. (Clients that keep opening connections to the port itself can still meet
-    its close: one in the listen queue at that moment is reset.)"""
+    its close: one in the listen queue at that moment is reset.) Shedding is set out of the
+    way (a 1 s queue budget): on a machine shared with other work the 5 ms default sheds
+    some of these requests before the SIGTERM (seen: 45 503s of 3,511 beside two trainings),
+    which is load shedding doing its job, not a request the drain lost."""
     import http.client
     import threading
     from urllib.parse import urlparse
 
-    proc, base = start(tmp_path, "--workers", str(workers), env={"UAQ_DRAIN_SECONDS": "2"})
+    env = {"UAQ_DRAIN_SECONDS": "2", "UAQ_MAX_QUEUE_MS": "1000"}
+    proc, base = start(tmp_path, "--workers", str(workers), env=env)
     url = urlparse(base)
     body = json.dumps({"observation": ID})
     counts = {"ok": 0, "lost": 0, "after_sigterm": 0}
