@@ -84,15 +84,21 @@ def test_running_out_of_file_descriptors_pauses_accepting_then_retries(
     sock = _listening(OutOfFiles)
     client = socket.create_connection(sock.getsockname())
 
-    async def main():
+    async def main() -> float:
+        loop = asyncio.get_running_loop()
+        start = loop.time()
         listener = run._Listener(sock, Recorded, backlog=128)
         await asyncio.sleep(0.1)
+        while OutOfFiles.calls < 2 and loop.time() - start < 2.0:  # a busy machine: later
+            await asyncio.sleep(0.01)
         listener.close()
+        return loop.time() - start
 
     try:
         with asyncio.Runner(loop_factory=loop_factory) as runner:
-            runner.run(main())
+            elapsed = runner.run(main())
     finally:
         client.close()
-    assert 2 <= OutOfFiles.calls <= 10, OutOfFiles.calls
+    # one call per pause of 0.02 s at most, plus the first: about 6 in the 0.1 s of an idle run
+    assert 2 <= OutOfFiles.calls <= elapsed / 0.02 + 2, (OutOfFiles.calls, elapsed)
     assert "accepting a connection failed" in caplog.text and "retrying in 0.02 s" in caplog.text
