@@ -285,6 +285,11 @@ def main() -> None:
         k = r.get("error_kinds") or {}
         return "(" + ", ".join(f"{n} {name}" for name, n in sorted(k.items())) + ")" if k else ""
 
+    default = default_setting()
+
+    def label(setting: str) -> str:  # the setting as the table shows it, the default marked
+        return f"{setting} (default)" if setting == default else setting
+
     def f(v, fmt=".1f"):
         return "-" if v is None else format(v, fmt)
 
@@ -337,13 +342,12 @@ def main() -> None:
     emit("\n".join(lines) + "\n", args.out)
 
 
-def label(setting: str) -> str:
-    """The setting as the table shows it, the served defaults marked."""
+def default_setting() -> str:
+    """The served defaults as a ``max_in_flight:max_queue_ms`` setting."""
     from uaq_monitor.serve import Settings
 
     d = Settings()
-    default = f"{d.max_in_flight}:{d.max_queue_ms:g}"
-    return f"{setting} (default)" if setting == default else setting
+    return f"{d.max_in_flight}:{d.max_queue_ms:g}"
 
 
 if __name__ == "__main__":

@@ -51,8 +51,10 @@ ERROR_STATUS: dict[type[Exception], int] = {
     ConfigError: 409,
 }
 
-#: The header of every 503 of a shed request (the protocol's, written as bytes).
-RETRY_AFTER = ((b"retry-after", b"1"),)
+#: Seconds a shed request's client is told to wait (``Retry-After``), and that header as
+#: the protocol writes it.
+RETRY_AFTER_SECONDS = "1"
+RETRY_AFTER = ((b"retry-after", RETRY_AFTER_SECONDS.encode()),)
 
 #: Bodies larger than this are parsed and answered in a worker thread, off the event loop.
 THREAD_BYTES = 64 * 1024
@@ -275,7 +277,8 @@ class ServiceApp(FastAPI):
 
     async def _body(self, length: bytes | None, receive, whole: bool = False) -> bytes:
         """The body (``whole``: the server's protocol read it to its last byte before the
-        app ran, so no deadline is armed for it: its timer cost 3% of a decision)."""
+        app ran, so no deadline is armed for it: its ``asyncio.timeout`` cost about 10% of a
+        single-observation ``/v1/act``)."""
         declared = 0 if length is None else _declared_length(length, self.max_body_bytes)
         timeout = None if whole else body_deadline(self.body_timeout, declared,
                                                    self.min_body_rate)  # fmt: skip
@@ -352,7 +355,7 @@ class ServiceApp(FastAPI):
     async def _shed(self, path: str, send, why: str) -> None:
         self.on_shed(path)
         detail = overloaded(why)
-        await send_problem(send, 503, detail, {"Retry-After": "1"}, path=path)
+        await send_problem(send, 503, detail, {"Retry-After": RETRY_AFTER_SECONDS}, path=path)
 
     async def _hot(self, handler: HotHandler, body: bytes, send) -> None:
         status, headers = 200, None

@@ -514,17 +514,14 @@ class _Selection:
         if self.best_state is None:
             return c
         if self.last_step != c.total_steps:  # the last weights compete too
-            self.maybe_final(q_net)
+            last = self.score(q_net)
+            if last > self.best:
+                self.best, self.best_step = last, c.total_steps
         if self.best_step != c.total_steps:
             q_net.load_state_dict(self.best_state)
         extra = {**c.extra, "selected_step": self.best_step,
                  "selected_return": self.best, "select_episodes": c.select_episodes}  # fmt: skip
         return dataclasses.replace(c, extra=extra)
-
-    def maybe_final(self, q_net) -> None:
-        ret = self.score(q_net)
-        if ret > self.best:
-            self.best, self.best_step, self.best_state = ret, self.config.total_steps, None
 
 
 def _read_log(out_dir: Path) -> list[dict]:
