@@ -146,6 +146,13 @@ def test_a_run_cut_off_resumes_from_its_last_state(tmp_path, monkeypatch):
     monkeypatch.setattr(trainer, "make_env", real)
     with pytest.raises(Exception, match="different config"):
         trainer.train(preset("dqn", PONG, seed=2, **TINY), tmp_path, resume=True)
+    # a state written before the config had the selection fields resumes (their defaults
+    # are the old behaviour)
+    meta_file = tmp_path / "resume" / "state.json"
+    meta = json.loads(meta_file.read_text())
+    for key in ("select_every", "select_episodes"):
+        del meta["config"][key]
+    meta_file.write_text(json.dumps(meta))
     result = trainer.train(config, tmp_path, resume=True)
     # the updates of steps 101..200 were restored, those of 201..400 were run again
     assert result.n_updates == (400 - 100) // 4

@@ -97,6 +97,7 @@ def load_state(
     out_dir: Path,
     *,
     config: dict[str, Any],
+    defaults: dict[str, Any],
     q_net: torch.nn.Module,
     target_net: torch.nn.Module,
     optimizer: torch.optim.Optimizer,
@@ -106,16 +107,16 @@ def load_state(
     """Restore what :func:`save_state` wrote into the given objects; return the counters.
 
     Raises :class:`ArtifactError` if the state belongs to a different config (resuming it
-    would silently mix two runs) or is unreadable.
+    would silently mix two runs) or is unreadable. A field the saved config lacks (added to
+    the config after the state was written) counts as its value in ``defaults``: a new field's
+    default keeps the old behaviour.
     """
     d = out_dir / DIR
     meta = read_versioned(d / "state.json", format=FORMAT, version=FORMAT_VERSION,
                           error=ArtifactError)  # fmt: skip
-    if meta.get("config") != config:
-        changed = sorted(
-            k for k in set(config) | set(meta.get("config", {}))
-            if config.get(k) != meta.get("config", {}).get(k)
-        )  # fmt: skip
+    saved = {**{k: v for k, v in defaults.items() if k in config}, **meta.get("config", {})}
+    if saved != config:
+        changed = sorted(k for k in set(config) | set(saved) if config.get(k) != saved.get(k))
         raise ArtifactError(
             f"{d} holds a run with a different config ({', '.join(changed)} differ); "
             "use another output folder or start without --resume"

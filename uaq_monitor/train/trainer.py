@@ -324,6 +324,7 @@ def _train(
         counters = state.load_state(
             out_path,
             config=run_config,
+            defaults=TrainConfig().to_dict(),
             q_net=q_net,
             target_net=target_net,
             optimizer=learner.optimizer,
