@@ -162,7 +162,7 @@ def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop()
     assert head.startswith(b"HTTP/1.1 503") and b"retry-after: 1" in head
     assert b"content-length: %d" % len(body) in head
     assert json.loads(body)["detail"] == (
-        "overloaded: 21 requests queued, about 21 ms; retry shortly"
+        "overloaded: more than 20 ms of requests queued; retry shortly"
     )
     app.lag_since = time.monotonic()  # late since now: not yet for shed_after
     assert app.shed_now("/v1/act", 10, ms) is None

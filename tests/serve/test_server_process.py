@@ -349,6 +349,31 @@ def test_a_request_head_that_trickles_in_is_cut_with_408(tmp_path):
         stop(proc)
 
 
+def test_an_idle_keep_alive_connection_closes_and_a_busy_one_stays(tmp_path):
+    """The keep-alive deadline (UAQ_KEEP_ALIVE_SECONDS, here 0.6 s) on the worker's sweep: a
+    connection idle past it is closed by the server; one whose requests come closer
+    together than that stays open across more than twice the deadline."""
+    import socket
+    from urllib.parse import urlparse
+
+    proc, base = start(tmp_path, env={"UAQ_KEEP_ALIVE_SECONDS": "0.6"})
+    u = urlparse(base)
+    get = b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n"
+    try:
+        with socket.create_connection((u.hostname, u.port), timeout=5) as busy, \
+                socket.create_connection((u.hostname, u.port), timeout=5) as idle:  # fmt: skip
+            idle.sendall(get)
+            assert idle.recv(4096).startswith(b"HTTP/1.1 200")
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.5:
+                busy.sendall(get)
+                assert busy.recv(4096).startswith(b"HTTP/1.1 200")  # never closed
+                time.sleep(0.2)
+            assert idle.recv(4096) == b""  # closed by the server, 0.6 to 0.85 s after
+    finally:
+        stop(proc)
+
+
 def test_malformed_framing_gets_a_json_400(tmp_path):
     proc, base = start(tmp_path)
     try:

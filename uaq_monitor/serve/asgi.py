@@ -201,6 +201,9 @@ class ServiceApp(FastAPI):
     lag_since: float | None = None
     #: since when the requests taken waited more than ``max_lag`` (None: the last one did not)
     _late_since: float | None = None
+    #: the shed 503s, by (the loop runs late, a /v2 path): made at the first of each (this
+    #: app's own dict, made at its first shed)
+    _shed_responses: dict[tuple[bool, bool], bytes] | None = None
     #: called with the path of each shed request (the metrics count them)
     on_shed: Callable[[str], None] = staticmethod(lambda path: None)
     #: called once per POST request with its path, its status (0: the client went away
@@ -335,17 +338,27 @@ class ServiceApp(FastAPI):
         draining. Called by the protocol before it makes a task: a request shed here costs
         its parse and one write. Counted like every shed request."""
         if whole * cost > self.max_lag:
-            why = f"{whole} requests queued, about {whole * cost * 1000:.0f} ms"
+            late = False
         elif whole >= 2 and self._persists(self.lag_since, time.monotonic()):
-            why = f"the server runs more than {self.max_lag * 1000:g} ms late"
+            late = True
         else:
             return None
         if self.draining():
             return None
         self.on_shed(path)
         self.on_request(path, 503, 0.0)
-        body = orjson.dumps(problem_body(path, overloaded(why)))
-        return json_response(503, body, RETRY_AFTER, close=False)
+        key = (late, path == "/v2" or path.startswith("/v2/"))
+        if self._shed_responses is None:
+            self._shed_responses = {}
+        response = self._shed_responses.get(key)
+        if response is None:  # the same bytes every time: made once (4 at most)
+            limit = f"{self.max_lag * 1000:g} ms"
+            why = f"the server runs more than {limit} late" if late else (
+                f"more than {limit} of requests queued")  # fmt: skip
+            body = orjson.dumps(problem_body(path, overloaded(why)))
+            response = self._shed_responses[key] = json_response(503, body, RETRY_AFTER,
+                                                                 close=False)  # fmt: skip
+        return response
 
     def _persists(self, since: float | None, now: float) -> bool:
         """A wait over ``max_lag`` since ``since`` (None: not over it) has lasted

@@ -8,6 +8,12 @@ response (:class:`OneWrite`).
   ``head_timeout`` seconds of the connection's start or of a request's first byte; else the
   server answers 408 and closes the connection. The body has its own deadline in the app
   (``body_timeout_seconds``).
+* **Deadlines on the worker's sweep, not a timer per request.** uvicorn arms a keep-alive
+  timer after each response and cancels it at the next request's first byte; with the head
+  deadline that was two timers made and dropped per request, 12% of a worker that sheds
+  (py-spy under twice its capacity). Here each connection keeps its deadlines as times and
+  one sweep per worker, every :data:`SWEEP_SECONDS` while it has connections, closes the
+  idle ones and answers the slow heads: a deadline acts up to that late.
 * **When a request was whole.** Each request's scope gets ``RECEIVED``, the monotonic time
   its last byte was parsed. Under overload requests wait inside the server (parsed, their
   task not yet run; pipelined behind another) where the app cannot count them; the app sheds
@@ -37,6 +43,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import time
 
 try:
@@ -46,6 +53,9 @@ except ImportError:  # httptools not installed: uvicorn's own choice (h11)
 
 #: The scope key of the monotonic time a request's last byte was parsed (see the module).
 RECEIVED = "uaq.received"
+
+#: How often a worker looks for connections past a deadline (idle keep-alive, slow head).
+SWEEP_SECONDS = 0.25
 
 #: The weight of each interval in the moving average of a queued request's cost (``uaq_cost``).
 COST_EWMA = 0.05
@@ -114,7 +124,8 @@ if HttpToolsProtocol is not None:
         def __init__(self, *args, head_timeout: float = 10.0, **kwargs) -> None:
             super().__init__(*args, **kwargs)
             self.head_timeout = head_timeout
-            self._head_timer = None
+            self._head_due = math.inf  # loop time the request head must be whole by
+            self._idle_due = math.inf  # loop time an idle keep-alive connection closes at
             self._shed: bytes | None = None  # the 503 of the request being shed
             self._gate = _gate_of(self.app)
             self._whole = 0  # this connection's whole requests not yet answered
@@ -123,25 +134,32 @@ if HttpToolsProtocol is not None:
                 state.uaq_whole = 0  # whole requests not yet answered
                 state.uaq_cost = 0.0  # seconds of the worker's time per whole request
                 state.uaq_busy_since = None  # the last answer that left others queued
+                state.uaq_sweep = None  # the next sweep (a timer), None while none is due
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
             self.transport = OneWrite(transport, self.loop)
-            self._arm_head_deadline()
+            self._head_due = self.loop.time() + self.head_timeout
+            if self.server_state.uaq_sweep is None:
+                _sweep(self.server_state, self.loop)
 
         def connection_lost(self, exc) -> None:
-            self._disarm_head_deadline()
+            self._head_due = self._idle_due = math.inf
             self.server_state.uaq_whole -= self._whole
             self._whole = 0
             super().connection_lost(exc)
 
+        def data_received(self, data: bytes) -> None:
+            self._idle_due = math.inf
+            super().data_received(data)
+
         def on_message_begin(self) -> None:
             super().on_message_begin()
-            if self._head_timer is None:  # a keep-alive connection's next request
-                self._arm_head_deadline()
+            if self._head_due == math.inf:  # a keep-alive connection's next request
+                self._head_due = self.loop.time() + self.head_timeout
 
         def on_headers_complete(self) -> None:
-            self._disarm_head_deadline()
+            self._head_due = math.inf
             gate = self._gate
             if (gate is not None and self.parser.get_method() == b"POST"
                     and (self.cycle is None or self.cycle.response_complete)):  # fmt: skip
@@ -163,7 +181,7 @@ if HttpToolsProtocol is not None:
                 response, self._shed = self._shed, None
                 self.transport.write(response)
                 if self.parser.should_keep_alive():
-                    self.on_response_complete()  # keep-alive timer, reading resumed
+                    self.on_response_complete()  # keep-alive deadline, reading resumed
                 else:
                     self.transport.close()
                 return
@@ -179,7 +197,23 @@ if HttpToolsProtocol is not None:
             if self._whole:
                 self._whole -= 1
                 self._price(self.server_state)
-            super().on_response_complete()
+            if self.pipeline or self.transport.is_closing():
+                super().on_response_complete()  # a pipelined request starts, or none will
+                return
+            # uvicorn's, with the keep-alive deadline for the sweep instead of a timer
+            self.server_state.total_requests += 1
+            self._unset_keepalive_if_required()
+            self.flow.resume_reading()
+            self._idle_due = self.loop.time() + self.timeout_keep_alive
+
+        def expire(self, now: float) -> None:
+            """The sweep's check of this connection at loop time ``now``: an idle keep-alive
+            connection past its deadline closes, a head past its deadline gets a 408."""
+            if now >= self._idle_due:
+                self._idle_due = math.inf
+                self.timeout_keep_alive_handler()
+            elif now >= self._head_due:
+                self._head_too_slow()
 
         @staticmethod
         def _price(state) -> None:
@@ -195,28 +229,33 @@ if HttpToolsProtocol is not None:
             state.uaq_busy_since = now if state.uaq_whole > 0 else None
 
         def send_400_response(self, msg: str) -> None:
-            self._disarm_head_deadline()
+            self._head_due = math.inf
             self.transport.write(problem_response(400, msg, self.server_state.default_headers))
             self.transport.close()
 
-        def _arm_head_deadline(self) -> None:
-            self._head_timer = self.loop.call_later(self.head_timeout, self._head_too_slow)
-
-        def _disarm_head_deadline(self) -> None:
-            if self._head_timer is not None:
-                self._head_timer.cancel()
-                self._head_timer = None
-
         def _head_too_slow(self) -> None:
-            self._head_timer = None
+            self._head_due = math.inf
             if self.transport.is_closing():
                 return
             if self.cycle is not None and not self.cycle.response_complete:
-                self._arm_head_deadline()  # a pipelined head behind a response in progress
+                # a pipelined head behind a response in progress: its time starts again
+                self._head_due = self.loop.time() + self.head_timeout
                 return
             detail = f"the request head did not arrive within {self.head_timeout:g} s"
             self.transport.write(problem_response(408, detail, self.server_state.default_headers))
             self.transport.close()
+
+
+def _sweep(state, loop) -> None:
+    """One sweep of a worker's connections (:meth:`GuardedHttpProtocol.expire`), the next one
+    :data:`SWEEP_SECONDS` later while any remain (a connection made starts them again)."""
+    now = loop.time()
+    for conn in tuple(state.connections):
+        expire = getattr(conn, "expire", None)
+        if expire is not None:
+            expire(now)
+    more = bool(state.connections)
+    state.uaq_sweep = loop.call_later(SWEEP_SECONDS, _sweep, state, loop) if more else None
 
 
 def _gate_of(app):
