@@ -107,6 +107,34 @@ def test_a_shed_request_is_answered_by_the_protocol_and_the_connection_goes_on(s
     assert app.server.server_state.uaq_whole == 0  # every whole request was answered
 
 
+def test_a_shed_request_gets_its_503_whatever_its_framing(served):
+    """A whole request in one read is shed from its bytes, anything else by the parser: a
+    head and body in two reads, a chunked body, two requests pipelined in one read, a
+    lower-case header, a query string. Each gets the 503 (two for the pipelined pair), none
+    reaches the app, and the connection then serves the next request with its body."""
+    app, port = served
+    chunked = (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
+               b"2\r\n{}\r\n0\r\n\r\n")  # fmt: skip
+    lower = b"POST /v1/act?x=1 HTTP/1.1\r\nhost: x\r\ncontent-length: 2\r\n\r\n{}"
+    whole = _post("/v1/act", b"{}")
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        f = s.makefile("rb")
+        app.shedding = True
+        for pieces, answers in (([whole], 1), ([whole[:-2], whole[-2:]], 1),
+                                ([chunked], 1), ([whole + whole], 2), ([lower], 1)):  # fmt: skip
+            for piece in pieces:
+                s.sendall(piece)
+                time.sleep(0.02)
+            for _ in range(answers):
+                status, _, body = _read(f)
+                assert (status, json.loads(body)) == (503, {"detail": "shed /v1/act"})
+        app.shedding = False
+        s.sendall(_post("/v1/act", b"next"))
+        assert _read(f)[:1] == (200,)
+    assert app.called == [("/v1/act", b"next")]
+    assert app.server.server_state.uaq_whole == 0
+
+
 def test_the_worker_s_count_of_waiting_requests_comes_back_to_zero(served):
     """A request answered before its body ended (its body then arrives), pipelined requests
     and a connection closed with a request unanswered: the count of whole requests not yet

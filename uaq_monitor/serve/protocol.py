@@ -127,6 +127,7 @@ if HttpToolsProtocol is not None:
             self._head_due = math.inf  # loop time the request head must be whole by
             self._idle_due = math.inf  # loop time an idle keep-alive connection closes at
             self._shed: bytes | None = None  # the 503 of the request being shed
+            self._in_message = False  # the parser holds part of a request
             self._gate = _gate_of(self.app)
             self._whole = 0  # this connection's whole requests not yet answered
             state = self.server_state
@@ -151,9 +152,49 @@ if HttpToolsProtocol is not None:
 
         def data_received(self, data: bytes) -> None:
             self._idle_due = math.inf
+            if (self._gate is not None and data[:5] == b"POST " and not self._in_message
+                    and (self.cycle is None or self.cycle.response_complete)
+                    and self._shed_whole(data)):  # fmt: skip
+                return
             super().data_received(data)
 
+        def _shed_whole(self, data: bytes) -> bool:
+            """Shed a request before the parser sees it, where it can be done from its bytes:
+            ``data`` is exactly one whole HTTP/1.1 POST (its head, a Content-Length, no
+            Transfer-Encoding, and that many bytes of body, nothing after) and the gate says
+            shed. Then the 503 is written (the connection closed if the request asked) and
+            True returned; anything else (False) goes to the parser as it came."""
+            end = data.find(b"\r\n\r\n")
+            line_end = data.find(b"\r\n")
+            if end < 0 or not data.startswith(b" HTTP/1.1", line_end - 9):
+                return False
+            head = data[line_end : end + 2].lower()  # the header lines, each after a CRLF
+            at = head.find(b"\r\ncontent-length:")
+            if (at < 0 or b"\r\ntransfer-encoding:" in head
+                    or head.find(b"\r\ncontent-length:", at + 1) >= 0):  # fmt: skip
+                return False
+            value = head[at + 17 : head.find(b"\r\n", at + 2)].strip()
+            if not value.isdigit() or len(data) != end + 4 + int(value):
+                return False
+            path = data[5 : line_end - 9].partition(b"?")[0].decode("latin-1")
+            if self.root_path and path.startswith(self.root_path):
+                path = path[len(self.root_path) :]
+            state = self.server_state
+            response = self._gate(path, state.uaq_whole, state.uaq_cost)
+            if response is None:
+                return False
+            self._head_due = math.inf
+            self.transport.write(response)
+            at = head.find(b"\r\nconnection:")
+            if at >= 0 and b"close" in head[at : head.find(b"\r\n", at + 2)]:
+                self.transport.close()
+            else:
+                state.total_requests += 1
+                self._idle_due = self.loop.time() + self.timeout_keep_alive
+            return True
+
         def on_message_begin(self) -> None:
+            self._in_message = True
             super().on_message_begin()
             if self._head_due == math.inf:  # a keep-alive connection's next request
                 self._head_due = self.loop.time() + self.head_timeout
@@ -177,6 +218,7 @@ if HttpToolsProtocol is not None:
                 super().on_body(body)
 
         def on_message_complete(self) -> None:
+            self._in_message = False
             if self._shed is not None:
                 response, self._shed = self._shed, None
                 self.transport.write(response)
