@@ -27,8 +27,11 @@ response (:class:`OneWrite`).
   under overload, measured with a counting shim). When a POST's head is parsed, the app
   says from the count and the price (``ServiceApp.shed_now``: the app owns the rule, the
   body and the counts) whether to answer it 503 at once, before any task is made, its
-  body dropped: a shed request costs its read, parse and one write, less than a decision
-  but not nothing (at twice the capacity a worker still answers about half of it 200:
+  body dropped. Where one read holds exactly one whole POST (its head, a Content-Length,
+  no Transfer-Encoding, its body) the same question is asked from the bytes, before the
+  parser sees them (``_shed_whole``); anything else goes to the parser and is judged at its
+  head. A shed request costs its read and one write, less than a decision but not nothing
+  (at twice the capacity a worker still answers about two thirds of it 200:
   docs/results/service-overload-single.md). Only where no response is in progress on the
   connection (a pipelined request waits its turn and is judged by the app).
 * **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
