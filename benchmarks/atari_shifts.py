@@ -1,21 +1,23 @@
-"""In-game shifts of an Atari agent's own game: per-state energy and the energy CUSUM alarm.
+"""In-game shifts of an Atari agent's own game: per-state energy, the frames' change score and
+the shift alarm on both.
 
     python benchmarks/atari_shifts.py --agent pong-energy-dqn --game PongNoFrameskip-v4
     python benchmarks/atari_shifts.py --agent runs/pong/model.onnx --episodes 20
 
 The agent (an ONNX artifact or a bundled name) plays --game greedily. It is calibrated as
 `uaq calibrate --env` does, on nominal games with seeds from 0: the threshold on --cal-games
-games, the energy CUSUM alarm (on frames the alarm watches the energy alone: the dynamics
-model is for vector observations) on --alarm-games games for --rate false alarms per 1,000
-steps. Then, on seeds the calibration never saw: --nominal nominal games (false alarms per
-1,000 steps, the return), and --episodes games of each shift of
-`uaq_monitor.envs.atari_shifts` (every other ALE mode and difficulty of the game and sticky
-actions 0.25 for the whole game; the frame faults from a step drawn uniformly in
-[--onset, 2 --onset)): the return under the shift (and whether it is more than 10% of the
-game's score range below nominal: the shifts the target is about), the alarm's detected
-games, early alarms and median delay, and the per-step energy AUROC (the shifted steps
-against the nominal games' steps for whole-game shifts, against the same games' steps
-before the onset for frame faults). Nothing intervenes (shadow mode).
+games, the shift alarm (on frames it watches the energy and the frames' change score, how
+far the frame stack moved in one step: the dynamics model is for vector observations) on
+--alarm-games games for --rate false alarms per 1,000 steps. Then, on seeds the calibration
+never saw: --nominal nominal games (false alarms per 1,000 steps, the return), and
+--episodes games of each shift of `uaq_monitor.envs.atari_shifts` (every other ALE mode and
+difficulty of the game and sticky actions 0.25 for the whole game; the frame faults from a
+step drawn uniformly in [--onset, 2 --onset)): the return under the shift (and whether it
+is more than 10% of the game's score range below nominal: the shifts the target is about),
+the alarm's detected games, early alarms and median delay, and the per-step AUROC of the
+energy and of the change score (the shifted steps against the nominal games' steps for
+whole-game shifts, against the same games' steps before the onset for frame faults).
+Nothing intervenes (shadow mode).
 """
 
 from __future__ import annotations
@@ -33,6 +35,12 @@ SCORE_RANGE = {"Pong": 42.0}
 
 def energies(ep) -> np.ndarray:
     return np.array([r.energy for r in ep.records], dtype=float)
+
+
+def changes(ep) -> np.ndarray:
+    """The frames' lag-1 change score per step (NaN: missing, the first step)."""
+    return np.array([np.nan if r.change is None or r.change[0] is None else r.change[0]
+                     for r in ep.records], dtype=float)  # fmt: skip
 
 
 def main() -> None:
@@ -86,6 +94,7 @@ def main() -> None:
     env.close()
     nominal_return = float(np.mean([ep.ret for ep in nominal]))
     nominal_e = [energies(ep) for ep in nominal]
+    nominal_c = [changes(ep) for ep in nominal]
     fa = false_alarms_per_1000(settings, nominal)
     span = SCORE_RANGE.get(game, max(abs(nominal_return), 1.0))
     rng = np.random.default_rng(TEST_SEED)
@@ -107,13 +116,16 @@ def main() -> None:
         ret = float(np.mean([ep.ret for ep in eps]))
         # the shifted steps against the nominal games' (whole-game shifts: onset 0, the
         # nominal games wholly negative) or the same games' steps before the fault
-        cols = [energies(ep) for ep in eps]
-        if whole_game(name):
-            cols, ons = nominal_e + cols, [len(c) for c in nominal_e] + onsets
-        else:
-            ons = onsets
-        pooled = columns_auroc(cols, ons)
-        au = float("nan") if pooled is None else pooled[1]
+        au = {}
+        for score, of, nominal_cols in (("energy", energies, nominal_e),
+                                        ("change", changes, nominal_c)):  # fmt: skip
+            cols = [of(ep) for ep in eps]
+            if whole_game(name):
+                cols, ons = nominal_cols + cols, [len(c) for c in nominal_cols] + onsets
+            else:
+                ons = onsets
+            pooled = columns_auroc(cols, ons)
+            au[score] = float("nan") if pooled is None else pooled[1]
         rows.append({"scenario": name, "n": len(eps), "return": ret,
                      "drop": (nominal_return - ret) / span,
                      "alarm": alarm_outcome(settings, eps, onsets), "auroc": au})  # fmt: skip
@@ -126,28 +138,31 @@ def main() -> None:
         f"{args.game} --episodes {args.episodes} --nominal {args.nominal} --cal-games "
         f"{args.cal_games} --alarm-games {args.alarm_games} --onset {args.onset} --rate "
         f"{args.rate}{only}` ({wall / 60:.1f} min). Threshold {cal.threshold:.4f} on "
-        f"{args.cal_games} games (seeds {CAL_SEED}..); energy CUSUM alarm calibrated for "
+        f"{args.cal_games} games (seeds {CAL_SEED}..); shift alarm ({', '.join(settings)}) "
+        f"calibrated for "
         f"{args.rate} false alarms per 1,000 steps on {cal.alarm['episodes']} nominal games "
         f"(seeds {cal.alarm['seeds'][0]}..). Nominal: {args.nominal} fresh games (seeds "
         f"{NOMINAL_SEED}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
         f"steps**. Shifted: {args.episodes} games each (seeds {TEST_SEED}..); game settings "
         f"from the reset (delay counted from step 0), frame faults from a step uniform in "
         f"[{args.onset}, {2 * args.onset}). Harm: a return more than 10% of the game's score "
-        f"range ({span:g}) below nominal. Energy AUROC one-sided (low = shifted).",
+        f"range ({span:g}) below nominal. AUROC one-sided (low = shifted).",
         "",
-        "| shift | games | return (drop) | detected | early | median delay | energy AUROC |",
-        "|---|---|---|---|---|---|---|",
+        "| shift | games | return (drop) | detected | early | median delay | energy AUROC | "
+        "change AUROC |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if not r["n"]:
-            lines.append(f"| {r['scenario']} | 0 (every game ended before the onset) | | | | | |")
+            lines.append(f"| {r['scenario']} | 0 (every game ended before the onset) | | | | | "
+                         "| |")  # fmt: skip
             continue
         a = r["alarm"]
         d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
         harm = " **harm**" if r["drop"] > HARMFUL_DROP else ""
         lines.append(f"| {r['scenario']} | {r['n']} | {r['return']:.1f} ({r['drop']:+.0%}"
                      f"{harm}) | {a['detected']}/{a['n']} | {a['early']} | {d} | "
-                     f"{r['auroc']:.3f} |")  # fmt: skip
+                     f"{r['auroc']['energy']:.3f} | {r['auroc']['change']:.3f} |")  # fmt: skip
     lines += calibration_notes(notes)
     out = args.out or f"docs/results/atari-shifts-{game}.md"
     emit("\n".join(lines) + "\n", out)

@@ -283,6 +283,34 @@ def test_an_ablation_fine_tune_starts_from_a_run_and_keeps_its_own_folder(tmp_pa
     assert start.keys() == end.keys() and any((start[k] != end[k]).any() for k in start)
 
 
+def test_frame_stacks_get_the_model_free_change_score(pong_run, pong_onnx):
+    """Without a dynamics model, a stream of frames scores how far its observation moved:
+    log1p of the mean squared one-step difference (lag 1 only), the same from one stream
+    and from B at once; 0 for a frozen stack, lower for a darker picture, missing on the
+    first step."""
+    from uaq_monitor import Guard
+    from uaq_monitor.runtime.stream import GuardStream, GuardStreams
+
+    _, result = pong_run
+    frames = result.evaluation.states[:6]
+    guard = Guard.load(pong_onnx, threshold=0.0, fallback_action=0)
+    one = GuardStream(guard, on_alarm="report")
+    got = [one.step(f).change for f in frames]
+    assert got[0] is None  # the first step has no transition
+    d = frames[1:].astype(np.float64) - frames[:-1]
+    want = np.log1p((d.reshape(len(d), -1) ** 2).mean(axis=1))
+    assert [c[1] for c in got[1:]] == [None] * 5
+    assert np.allclose([c[0] for c in got[1:]], want)
+    many = GuardStreams(guard, 2, on_alarm="report")
+    for t in range(3):
+        rec = many.step(np.stack([frames[t], frames[0]]))
+    assert rec.change[0][0] == pytest.approx(want[1]) and rec.change[1][0] == 0.0
+    assert np.isnan(rec.change[:, 1]).all()
+    dark = GuardStream(guard, on_alarm="report")
+    dark.step(frames[0] // 2)
+    assert dark.step(frames[1] // 2).change[0] < got[1][0]
+
+
 def test_calibrate_on_atari_rollouts(pong_onnx, tmp_path):
     from typer.testing import CliRunner
 
@@ -294,9 +322,11 @@ def test_calibrate_on_atari_rollouts(pong_onnx, tmp_path):
                                  str(pong_onnx), "--env", PONG, "--episodes", "2",
                                  "--alarm-episodes", "2", "-o", str(out)])  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert "the alarm watches the energy only" in r.output
+    assert "the alarm watches the energy and how far the frames move" in r.output
     guard = Guard.load(pong_onnx, out, fallback_action=0)
-    assert guard.new_alarm() is not None  # the energy CUSUM, from the calibration
+    # the energy's parts and the frames' lag-1 change score, from the calibration
+    assert {"energy", "change1"} <= set(guard.new_alarm().part_names)
+    assert "change2" not in guard.new_alarm().part_names  # no lag 2 on frames: missing
     frames = random_policy_states(PONG, 3, seed=0)
     assert guard.decide_batch(frames).energy.shape == (3,)
 

@@ -179,7 +179,8 @@ def calibrate_alarm(
     transitions (extra ``train``; ``dynamics``: the model kind,
     :data:`~uaq_monitor.train.dynamics.DYNAMICS_KINDS`) and written to :func:`dynamics_path`
     of ``out`` (the calibration file). Without either (torch missing) the alarm watches the
-    energy only, and a note says so.
+    energy only, and a note says so. On frames (no dynamics model) it watches the energy and
+    the frames' change score (:func:`~uaq_monitor.runtime.transition.frame_change`).
 
     Returns the calibration's ``alarm`` record and notes for the user.
     """
@@ -203,7 +204,7 @@ def calibrate_alarm(
     if transition_model is None and len(artifact.obs_shape) != 1:
         notes.append("note: the dynamics model is for vector observations; on "
                      f"{list(artifact.obs_shape)} observations the alarm watches the energy "
-                     "only")  # fmt: skip
+                     "and how far the frames move (the change score)")  # fmt: skip
     elif transition_model is None:
         try:
             from uaq_monitor.train.dynamics import export_dynamics, fit_dynamics
@@ -418,14 +419,21 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
         if monitor.observer_gain is not None:
             episodes["observer"] = present("observer_score")
         has = {"whiteness": monitor.has_innovation, "change": monitor.change_scale is not None}
-        for field, names in LAGGED.items():
-            if not has[field]:
-                continue
-            for i, name in enumerate(names):
-                episodes[name] = [np.array([w[i] for r in ep.records
-                                            if (w := getattr(r, field)) is not None
-                                            and w[i] is not None], float)
-                                  for ep in played]  # fmt: skip
+    else:  # frames: the stream's model-free change score where it gives one
+        has = {
+            "whiteness": False,
+            "change": any(r.change is not None for ep in played for r in ep.records),
+        }
+    for field, names in LAGGED.items():
+        if not has[field]:
+            continue
+        for i, name in enumerate(names):
+            cols = [np.array([w[i] for r in ep.records
+                              if (w := getattr(r, field)) is not None and w[i] is not None],
+                             float) for ep in played]  # fmt: skip
+            if monitor is None and not any(len(c) for c in cols):
+                continue  # frames have no lag-2 change score: no part to leave out
+            episodes[name] = cols
     return ShiftAlarm.calibrate(episodes, rate_per_1000, k, notes=notes, parts=parts)
 
 

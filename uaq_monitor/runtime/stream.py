@@ -30,7 +30,9 @@ alarm reported and counted, no action changed.
 
 One rule for the scores the alarm is given: a missing one (a stream's first step, or no
 dynamics model) leaves that part's sum alone; a non-finite one counts as the largest step
-(:func:`~uaq_monitor.runtime.alarm.cusum_step`).
+(:func:`~uaq_monitor.runtime.alarm.cusum_step`). Frames (observations with more than one
+axis), which no dynamics model scores, get the model-free change score of
+:func:`~uaq_monitor.runtime.transition.frame_change` (:func:`scores_frames`).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ from uaq_monitor.runtime.transition import (
     CHANGE_LAGS,
     WHITENESS_LAGS,
     change_scores,
+    frame_change,
     push_innovation,
     whiteness,
 )
@@ -110,7 +113,9 @@ class StepRecord(NamedTuple):
     had that many transitions; None with a dynamics model without innovations); ``change``:
     how far the observation moved in 1 and in 2 steps
     (:func:`~uaq_monitor.runtime.transition.change_scores`; None on the first step or with a
-    dynamics file without ``change_scale``, the lag-2 one None until the third).
+    dynamics file without ``change_scale``, the lag-2 one None until the third; on frames
+    without a dynamics model :func:`~uaq_monitor.runtime.transition.frame_change`, lag 1
+    only).
     ``alarm``: the shift alarm, latched (None without one); ``alarm_new``: it fired at this
     step. ``estimate``, ``innovations``, ``difference`` and ``cusum``: the stream's state
     after the step (the observer's estimate of this observation, the innovations of the
@@ -191,6 +196,13 @@ class StreamState:
     fired: bool = False
     innovations: np.ndarray | None = None
     difference: np.ndarray | None = None
+
+
+def scores_frames(guard: Guard) -> bool:
+    """Whether the stream gives ``guard``'s observations the model-free frame change score
+    (:func:`~uaq_monitor.runtime.transition.frame_change`): frames (more than one axis)
+    without a dynamics model."""
+    return guard.transition is None and len(guard.artifact.obs_shape) > 1
 
 
 def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | None) -> None:
@@ -330,8 +342,15 @@ class GuardStream:
         restarted)`` scores (None where missing); updates the observer's estimate, the
         innovations and the difference."""
         st, monitor = self.state, self.guard.transition
-        if monitor is None or st.observation is None:
+        if st.observation is None:
             return None, None, None, None, False
+        if monitor is None:
+            if not scores_frames(self.guard):
+                return None, None, None, None, False
+            with np.errstate(over="ignore", invalid="ignore"):
+                diff = np.asarray(obs, np.float32).reshape(1, -1) - st.observation.reshape(1, -1)
+            c = frame_change(diff)[0] if np.isfinite(diff).all() else (math.nan,) * 2
+            return None, None, None, tuple(None if v != v else float(v) for v in c), False
         change = None
         if monitor.change_scale is not None:
             with np.errstate(over="ignore", invalid="ignore"):
@@ -506,6 +525,7 @@ class GuardStreams:
         self.noop_action = None if noop_action is None else int(noop_action)
         self.metrics = metrics
         self._alarm = _alarm_of(guard)
+        self._frames = scores_frames(guard)
         self.reset()
 
     def reset(self, rows=None) -> None:
@@ -576,10 +596,14 @@ class GuardStreams:
             if monitor.observer_gain is not None:
                 observer[bad] = np.nan
             self._estimate, self._innov = new_est, new_innov
+        elif self._frames and has_prev.any():
+            with np.errstate(over="ignore", invalid="ignore"):
+                diff = x[has_prev] - self._prev[has_prev]
+            change[has_prev] = frame_change(diff)
         scored_t = has_prev & (monitor is not None)
         scored_o = scored_t & (monitor is not None and monitor.observer_gain is not None)
         scored_w = scored_t[:, None] & np.isfinite(white)  # a lag without one is missing
-        scored_c = scored_t[:, None] & np.isfinite(change)
+        scored_c = (scored_t | (has_prev & self._frames))[:, None] & np.isfinite(change)
         alarm = alarm_new = None
         if self._alarm is not None:
             a = self._alarm

@@ -111,6 +111,18 @@ def change_scores(difference: np.ndarray, earlier: np.ndarray, scale: np.ndarray
         return np.log1p(np.stack([(d1 * d1).mean(axis=1), (d2 * d2).mean(axis=1)], axis=1))
 
 
+def frame_change(difference: np.ndarray) -> np.ndarray:
+    """The change scores of B streams of frames (observations with more than one axis: an
+    Atari frame stack), which no dynamics model scores: :func:`change_scores` of the
+    one-step difference of the whole observation, flattened ([B, n] in grey levels), at unit
+    scale (the alarm standardises each score on its nominal values), lag 1 only (keeping a
+    frame stack's difference for lag 2 would double a stream's state for little: the lag-2
+    score is NaN, missing). A frozen camera moves it to 0, a darker picture below nominal
+    (``benchmarks/atari_shifts.py``). float64 [B, len(CHANGE_LAGS)]."""
+    d = np.asarray(difference, np.float64)
+    return change_scores(d, np.full_like(d, np.nan), 1.0)
+
+
 def difference_scale(obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
     """The per-dimension scale of nominal one-step observation differences ``next_obs -
     obs`` ([n, d] each): their robust scale (1.4826 MAD), their std where that is 0 (a
