@@ -169,7 +169,8 @@ if HttpToolsProtocol is not None:
             True returned; anything else (False) goes to the parser as it came."""
             end = data.find(b"\r\n\r\n")
             line_end = data.find(b"\r\n")
-            if end < 0 or not data.startswith(b" HTTP/1.1", line_end - 9):
+            # "POST / HTTP/1.1" is the shortest request line (15 bytes)
+            if end < 0 or line_end < 15 or not data.startswith(b" HTTP/1.1", line_end - 9):
                 return False
             head = data[line_end : end + 2].lower()  # the header lines, each after a CRLF
             at = head.find(b"\r\ncontent-length:")
