@@ -420,10 +420,7 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
             episodes["observer"] = present("observer_score")
         has = {"whiteness": monitor.has_innovation, "change": monitor.change_scale is not None}
     else:  # frames: the stream's model-free change score where it gives one
-        has = {
-            "whiteness": False,
-            "change": any(r.change is not None for ep in played for r in ep.records),
-        }
+        has = {"whiteness": False, "change": True}
     for field, names in LAGGED.items():
         if not has[field]:
             continue
@@ -432,7 +429,7 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
                               if (w := getattr(r, field)) is not None and w[i] is not None],
                              float) for ep in played]  # fmt: skip
             if monitor is None and not any(len(c) for c in cols):
-                continue  # frames have no lag-2 change score: no part to leave out
+                continue  # no such score without a model (frames: no lag 2): no part
             episodes[name] = cols
     return ShiftAlarm.calibrate(episodes, rate_per_1000, k, notes=notes, parts=parts)
 

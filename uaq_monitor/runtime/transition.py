@@ -94,11 +94,13 @@ def whiteness(innovation: np.ndarray, history: np.ndarray) -> np.ndarray:
     return (z[:, None, :] * h[:, lags]).mean(axis=2)
 
 
-def change_scores(difference: np.ndarray, earlier: np.ndarray, scale: np.ndarray) -> np.ndarray:
+def change_scores(difference: np.ndarray, earlier: np.ndarray | None,
+                  scale: np.ndarray | float) -> np.ndarray:  # fmt: skip
     """The change scores of B streams, one per lag L of :data:`CHANGE_LAGS`: ``log(1 +
     mean over dimensions of (D_L / scale)^2)``, ``D_1`` the observation's one-step difference
     ``difference`` (``obs_t - obs_{t-1}``) and ``D_2 = difference + earlier`` (``obs_t -
-    obs_{t-2}``; ``earlier`` the stream's previous difference, NaN: none yet); ``scale`` [d]
+    obs_{t-2}``; ``earlier`` the stream's previous difference, NaN: none yet, None: none
+    kept, the lag-2 score NaN); ``scale`` [d]
     the nominal one-step differences' scale (the dynamics file's ``change_scale``). Model-free:
     a fitted model that observes its world through strong white noise predicts little of the
     next observation, so its residual hardly changes when the noise becomes correlated, while
@@ -106,9 +108,14 @@ def change_scores(difference: np.ndarray, earlier: np.ndarray, scale: np.ndarray
     coefficient lag 2; a frozen sensor both). float64 [B, len(CHANGE_LAGS)], NaN where a lag
     has no difference yet; higher = more change; the alarm watches the low side."""
     d1 = np.asarray(difference, np.float64) / scale
-    d2 = d1 + np.asarray(earlier, np.float64) / scale
     with np.errstate(invalid="ignore", over="ignore"):
-        return np.log1p(np.stack([(d1 * d1).mean(axis=1), (d2 * d2).mean(axis=1)], axis=1))
+        lag1 = (d1 * d1).mean(axis=1)
+        if earlier is None:  # no lag 2 kept (frames): missing
+            lag2 = np.full_like(lag1, np.nan)
+        else:
+            d2 = d1 + np.asarray(earlier, np.float64) / scale
+            lag2 = (d2 * d2).mean(axis=1)
+        return np.log1p(np.stack([lag1, lag2], axis=1))
 
 
 def frame_change(difference: np.ndarray) -> np.ndarray:
@@ -119,8 +126,7 @@ def frame_change(difference: np.ndarray) -> np.ndarray:
     frame stack's difference for lag 2 would double a stream's state for little: the lag-2
     score is NaN, missing). A frozen camera moves it to 0, a darker picture below nominal
     (``benchmarks/atari_shifts.py``). float64 [B, len(CHANGE_LAGS)]."""
-    d = np.asarray(difference, np.float64)
-    return change_scores(d, np.full_like(d, np.nan), 1.0)
+    return change_scores(difference, None, 1.0)
 
 
 def difference_scale(obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:

@@ -27,9 +27,10 @@ response (:class:`OneWrite`).
   under overload, measured with a counting shim). When a POST's head is parsed, the app
   says from the count and the price (``ServiceApp.shed_now``: the app owns the rule, the
   body and the counts) whether to answer it 503 at once, before any task is made, its
-  body dropped. Where one read holds exactly one whole POST (its head, a Content-Length,
-  no Transfer-Encoding, its body) the same question is asked from the bytes, before the
-  parser sees them (``_shed_whole``); anything else goes to the parser and is judged at its
+  body dropped. A POST whose request line opens a read is asked about from that line,
+  before the parser sees it (``_shed_early``): shed, it is answered at once where the read
+  holds exactly the whole request (its head, a Content-Length, no Transfer-Encoding, its
+  body), else the parser frames it with the answer decided; anything else is judged at its
   head. A shed request costs its read and one write, less than a decision but not nothing
   (at twice the capacity a worker still answers about two thirds of it 200:
   docs/results/service-overload-single.md). Only where no response is in progress on the
@@ -157,35 +158,32 @@ if HttpToolsProtocol is not None:
             self._idle_due = math.inf
             if (self._gate is not None and data[:5] == b"POST " and not self._in_message
                     and (self.cycle is None or self.cycle.response_complete)
-                    and self._shed_whole(data)):  # fmt: skip
+                    and self._shed_early(data)):  # fmt: skip
                 return
             super().data_received(data)
 
-        def _shed_whole(self, data: bytes) -> bool:
-            """Shed a request before the parser sees it, where it can be done from its bytes:
-            ``data`` is exactly one whole HTTP/1.1 POST (its head, a Content-Length, no
-            Transfer-Encoding, and that many bytes of body, nothing after) and the gate says
-            shed. Then the 503 is written (the connection closed if the request asked) and
-            True returned; anything else (False) goes to the parser as it came."""
-            end = data.find(b"\r\n\r\n")
+        def _shed_early(self, data: bytes) -> bool:
+            """Ask the gate about a POST from its request line, before the parser sees it.
+            Where it sheds and ``data`` is exactly one whole HTTP/1.1 request (its head, one
+            Content-Length, no Transfer-Encoding, that many bytes of body, nothing after),
+            the 503 is written here and True returned; where it sheds a request framed
+            otherwise, the parser gets it with the answer already decided (written at its
+            end, :meth:`on_message_complete`). False: the parser gets ``data`` as it came."""
             line_end = data.find(b"\r\n")
             # "POST / HTTP/1.1" is the shortest request line (15 bytes)
-            if end < 0 or line_end < 15 or not data.startswith(b" HTTP/1.1", line_end - 9):
+            if line_end < 15 or not data.startswith(b" HTTP/1.1", line_end - 9):
                 return False
+            response = self._ask_gate(data[5 : line_end - 9])
+            if response is None:
+                return False
+            end = data.find(b"\r\n\r\n")
             head = data[line_end : end + 2].lower()  # the header lines, each after a CRLF
             at = head.find(b"\r\ncontent-length:")
-            if (at < 0 or b"\r\ntransfer-encoding:" in head
-                    or head.find(b"\r\ncontent-length:", at + 1) >= 0):  # fmt: skip
-                return False
             value = head[at + 17 : head.find(b"\r\n", at + 2)].strip()
-            if not value.isdigit() or len(data) != end + 4 + int(value):
-                return False
-            path = data[5 : line_end - 9].partition(b"?")[0].decode("latin-1")
-            if self.root_path and path.startswith(self.root_path):
-                path = path[len(self.root_path) :]
-            state = self.server_state
-            response = self._gate(path, state.uaq_whole, state.uaq_cost)
-            if response is None:
+            if (end < 0 or at < 0 or b"\r\ntransfer-encoding:" in head
+                    or head.find(b"\r\ncontent-length:", at + 1) >= 0
+                    or not value.isdigit() or len(data) != end + 4 + int(value)):  # fmt: skip
+                self._shed = response  # the parser frames it; the 503 goes at its end
                 return False
             self._head_due = math.inf
             self.transport.write(response)
@@ -193,9 +191,17 @@ if HttpToolsProtocol is not None:
             if at >= 0 and b"close" in head[at : head.find(b"\r\n", at + 2)]:
                 self.transport.close()
             else:
-                state.total_requests += 1
-                self._idle_due = self.loop.time() + self.timeout_keep_alive
+                self.on_response_complete()  # keep-alive deadline, reading resumed
             return True
+
+        def _ask_gate(self, target: bytes) -> bytes | None:
+            """The gate's answer (the whole 503, or None) for a POST to ``target`` (the
+            request line's, query and all), its path taken from under the root path."""
+            path = target.partition(b"?")[0].decode("latin-1")
+            if self.root_path and path.startswith(self.root_path):
+                path = path[len(self.root_path) :]
+            state = self.server_state
+            return self._gate(path, state.uaq_whole, state.uaq_cost)
 
         def on_message_begin(self) -> None:
             self._in_message = True
@@ -205,14 +211,11 @@ if HttpToolsProtocol is not None:
 
         def on_headers_complete(self) -> None:
             self._head_due = math.inf
-            gate = self._gate
-            if (gate is not None and self.parser.get_method() == b"POST"
+            if self._shed is not None:  # decided from its request line (_shed_early)
+                return
+            if (self._gate is not None and self.parser.get_method() == b"POST"
                     and (self.cycle is None or self.cycle.response_complete)):  # fmt: skip
-                path = self.url.partition(b"?")[0].decode("latin-1")
-                if self.root_path and path.startswith(self.root_path):
-                    path = path[len(self.root_path) :]
-                state = self.server_state
-                self._shed = gate(path, state.uaq_whole, state.uaq_cost)
+                self._shed = self._ask_gate(self.url)
                 if self._shed is not None:
                     return  # no cycle: the body is parsed and dropped, the 503 goes at its end
             super().on_headers_complete()
