@@ -37,7 +37,7 @@ MODELS = {
     # The run of benchmarks/atari.py (its checkpoint in the cache is reused when it is there).
     "pong-energy-dqn": dict(algo="energy-dqn", env="PongNoFrameskip-v4", seed=0,
                             steps=1_000_000, learning_starts=20_000, episodes=10, atari=True,
-                            alarm_episodes=10, price_episodes=10, fallback=None,
+                            alarm_episodes=None, price_episodes=10, fallback=None,
                             weights="float16"),
 }  # fmt: skip
 #: The shift alarm's asked false-alarm rate (per 1,000 nominal steps) on every bundled model.
