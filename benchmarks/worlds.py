@@ -15,7 +15,9 @@ the scenario switched on at a step drawn uniformly in [--onset, 2 --onset) (an e
 ends within 5 steps of it is redrawn): the return under the shift (and whether it is more
 than 10% below nominal: the shifts the target is about), the alarm's detected episodes,
 early alarms and median delay, and the per-step AUROC of each score (one-sided in the
-score's own direction; the whiteness two-sided). Nothing intervenes (shadow mode).
+score's own direction; the whiteness two-sided), and per dimension of the observation the
+AUROC of the one-step innovation's size (where a shift's evidence lies, and how much of it
+one step holds). Nothing intervenes (shadow mode).
 --test-seed: the shifted episodes' first seed (90,000; the fresh nominal ones' 5,000 above):
 another one gives episodes no setting of the alarm was chosen on.
 """
@@ -48,6 +50,28 @@ def trained(env_id: str, algo: str, steps: int, cache: Path, select_every: int =
             train(config, out, progress=True)
         export_onnx(out, model)
     return model
+
+
+def innovation_auroc(episodes, onsets) -> list[float | None]:
+    """Per dimension of the observation, the per-step AUROC of the one-step innovation's size
+    ``|z_i|`` (one-sided: a larger innovation as shifted; pooled like the scores): where a
+    shift's evidence lies, and how much of it one step holds."""
+    from uaq_monitor.evaluation.shift_eval import columns_auroc
+
+    def column(ep, i):
+        return np.array([-abs(float(r.innovations[0][i])) if r.transition_score is not None
+                         and r.innovations is not None and len(r.innovations) else np.nan
+                         for r in ep.records])  # fmt: skip
+
+    first = next((r.innovations for ep in episodes for r in ep.records
+                  if r.innovations is not None and len(r.innovations)), None)  # fmt: skip
+    if first is None:
+        return []
+    out = []
+    for i in range(np.asarray(first).shape[-1]):
+        v = columns_auroc([column(ep, i) for ep in episodes], onsets)
+        out.append(None if v is None else v[1])
+    return out
 
 
 def main() -> None:
@@ -88,7 +112,12 @@ def main() -> None:
         help="first shifted episode's seed (the nominal ones' is 5,000 above)",
     )
     ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/worlds"))
-    ap.add_argument("--out", default=None, help="default docs/results/worlds-<env>.md")
+    ap.add_argument(
+        "--out",
+        default=None,
+        help="default docs/results/worlds-<env>.md "
+        "(worlds-<env>-<dynamics>.md with --dynamics ridge / ensemble)",
+    )
     args = ap.parse_args()
     t_start = time.perf_counter()
     cache = Path(args.cache) / args.env.replace("/", "_")
@@ -137,7 +166,8 @@ def main() -> None:
         drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
         au = {s: v for s in STEP_SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
-                     "alarm": alarm_outcome(settings, eps, onsets), "auroc": au})  # fmt: skip
+                     "alarm": alarm_outcome(settings, eps, onsets), "auroc": au,
+                     "per_dim": innovation_auroc(eps, onsets)})  # fmt: skip
     wall = time.perf_counter() - t_start
     parts = ", ".join(settings)
     lines = [
@@ -175,8 +205,20 @@ def main() -> None:
         lines.append(f"| {r['scenario']} | {r['n']} | {r['return']:.1f} ({r['drop']:+.0%}"
                      f"{harm}) | {a['detected']}/{a['n']} | {a['early']} | {d} | "
                      + " | ".join(cells) + " |")  # fmt: skip
+    dims = max((len(r.get("per_dim") or []) for r in rows), default=0)
+    if dims:
+        lines += ["", "Where the evidence lies: per dimension of the observation, the per-step "
+                  "AUROC of the size of the one-step innovation |z_i| (one-sided, pooled like "
+                  "the table's):", "",
+                  "| scenario | " + " | ".join(f"dim {i}" for i in range(dims)) + " |",
+                  "|---|" + "---|" * dims]  # fmt: skip
+        for r in rows:
+            if r["n"]:
+                cells = ["-" if v is None else f"{v:.3f}" for v in r["per_dim"]]
+                lines.append(f"| {r['scenario']} | " + " | ".join(cells) + " |")
     lines += calibration_notes(notes)
-    out = args.out or f"docs/results/worlds-{args.env.replace('/', '_')}.md"
+    kind = "" if args.dynamics == "auto" else f"-{args.dynamics}"
+    out = args.out or f"docs/results/worlds-{args.env.replace('/', '_')}{kind}.md"
     emit("\n".join(lines) + "\n", out)
 
 
