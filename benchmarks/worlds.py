@@ -83,7 +83,6 @@ def main() -> None:
     from uaq_monitor.evaluation.shift_eval import (
         STEP_SCORES,
         alarm_outcome,
-        false_alarms_per_1000,
         pooled_auroc,
     )
     from uaq_monitor.runtime.guard import Guard
@@ -147,7 +146,10 @@ def main() -> None:
     test_seed, nominal_seed = args.test_seed, args.test_seed + NOMINAL_SEED - TEST_SEED
     nominal = [guarded_episode(stream, env, nominal_seed + i) for i in range(args.nominal)]
     nominal_return = float(np.mean([ep.ret for ep in nominal]))
-    fa = false_alarms_per_1000(settings, nominal)
+    check = lib.false_alarm_check(
+        nominal, args.rate, [nominal_seed, nominal_seed + args.nominal - 1]
+    )
+    fa, (fa_low, fa_high) = check["per_1000"], check["interval_per_1000"]
     rng = np.random.default_rng(test_seed)
     rows = []
     for name in scenario_names(args.env)[1:]:
@@ -182,8 +184,9 @@ def main() -> None:
         f"1,000 steps on {cal.alarm['episodes']} nominal episodes (seeds "
         f"{cal.alarm['seeds'][0]}..); nominal: {args.nominal} fresh episodes (seeds "
         f"{nominal_seed}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
-        f"steps**; shifted: onset uniform in [{args.onset}, {2 * args.onset}), seeds "
-        f"{test_seed}... Per-step AUROC one-sided (higher score = nominal), the whiteness "
+        f"steps** ({check['alarmed']} of {args.nominal} episodes alarmed; 95% interval "
+        f"{fa_low:.3f}-{fa_high:.3f}); shifted: onset uniform in [{args.onset}, "
+        f"{2 * args.onset}), seeds {test_seed}... Per-step AUROC one-sided (higher score = nominal), the whiteness "
         "and the change scores max(A, 1 - A).",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
