@@ -186,8 +186,8 @@ def main() -> None:
         f"{nominal_seed}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
         f"steps** ({check['alarmed']} of {args.nominal} episodes alarmed; 95% interval "
         f"{fa_low:.3f}-{fa_high:.3f}); shifted: onset uniform in [{args.onset}, "
-        f"{2 * args.onset}), seeds {test_seed}... Per-step AUROC one-sided (higher score = nominal), the whiteness "
-        "and the change scores max(A, 1 - A).",
+        f"{2 * args.onset}), seeds {test_seed}... Per-step AUROC one-sided (higher score = "
+        "nominal), the whiteness and the change scores max(A, 1 - A).",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
         "transition | observer | whiteness lag 1 | lag 2 | change lag 1 | lag 2 |",
