@@ -52,24 +52,21 @@ def trained(env_id: str, algo: str, steps: int, cache: Path, select_every: int =
     return model
 
 
-def innovation_auroc(episodes, onsets) -> list[float | None]:
-    """Per dimension of the observation, the per-step AUROC of the one-step innovation's size
-    ``|z_i|`` (one-sided: a larger innovation as shifted; pooled like the scores): where a
-    shift's evidence lies, and how much of it one step holds."""
+def innovation_auroc(episodes, onsets, dim: int) -> list[float | None]:
+    """Per dimension of the observation (``dim`` of them), the per-step AUROC of the one-step
+    innovation's size ``|z_i|`` (one-sided: a larger innovation as shifted; pooled like the
+    scores): where a shift's evidence lies, and how much of it one step holds."""
     from uaq_monitor.evaluation.shift_eval import columns_auroc
 
-    def column(ep, i):
-        return np.array([-abs(float(r.innovations[0][i])) if r.transition_score is not None
-                         and r.innovations is not None and len(r.innovations) else np.nan
-                         for r in ep.records])  # fmt: skip
+    def sizes(ep) -> np.ndarray:  # [T, dim], NaN where the step scored no transition
+        return np.array([np.full(dim, np.nan) if r.transition_score is None or r.innovations
+                         is None else -np.abs(np.asarray(r.innovations[0], float))
+                         for r in ep.records]).reshape(-1, dim)  # fmt: skip
 
-    first = next((r.innovations for ep in episodes for r in ep.records
-                  if r.innovations is not None and len(r.innovations)), None)  # fmt: skip
-    if first is None:
-        return []
+    cols = [sizes(ep) for ep in episodes]
     out = []
-    for i in range(np.asarray(first).shape[-1]):
-        v = columns_auroc([column(ep, i) for ep in episodes], onsets)
+    for i in range(dim):
+        v = columns_auroc([c[:, i] for c in cols], onsets)
         out.append(None if v is None else v[1])
     return out
 
@@ -150,6 +147,7 @@ def main() -> None:
         nominal, args.rate, [nominal_seed, nominal_seed + args.nominal - 1]
     )
     fa, (fa_low, fa_high) = check["per_1000"], check["interval_per_1000"]
+    dims = guard.transition.obs_dim
     rng = np.random.default_rng(test_seed)
     rows = []
     for name in scenario_names(args.env)[1:]:
@@ -169,7 +167,7 @@ def main() -> None:
         au = {s: v for s in STEP_SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets), "auroc": au,
-                     "per_dim": innovation_auroc(eps, onsets)})  # fmt: skip
+                     "per_dim": innovation_auroc(eps, onsets, dims)})  # fmt: skip
     wall = time.perf_counter() - t_start
     parts = ", ".join(settings)
     lines = [
@@ -208,8 +206,7 @@ def main() -> None:
         lines.append(f"| {r['scenario']} | {r['n']} | {r['return']:.1f} ({r['drop']:+.0%}"
                      f"{harm}) | {a['detected']}/{a['n']} | {a['early']} | {d} | "
                      + " | ".join(cells) + " |")  # fmt: skip
-    dims = max((len(r.get("per_dim") or []) for r in rows), default=0)
-    if dims:
+    if rows:
         lines += ["", "Where the evidence lies: per dimension of the observation, the per-step "
                   "AUROC of the size of the one-step innovation |z_i| (one-sided, pooled like "
                   "the table's):", "",
