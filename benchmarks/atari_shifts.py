@@ -52,7 +52,7 @@ def main() -> None:
     from uaq_monitor.evaluation.shift_eval import (
         alarm_outcome,
         columns_auroc,
-        false_alarms_per_1000,
+        false_alarm_check,
     )
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
@@ -95,7 +95,8 @@ def main() -> None:
     nominal_return = float(np.mean([ep.ret for ep in nominal]))
     nominal_e = [energies(ep) for ep in nominal]
     nominal_c = [changes(ep) for ep in nominal]
-    fa = false_alarms_per_1000(settings, nominal)
+    nominal_seeds = [NOMINAL_SEED, NOMINAL_SEED + args.nominal - 1]
+    fa = false_alarm_check(nominal, args.rate, nominal_seeds, settings)["per_1000"]
     span = SCORE_RANGE.get(game, max(abs(nominal_return), 1.0))
     rng = np.random.default_rng(TEST_SEED)
     rows = []

@@ -89,7 +89,7 @@ def study(kind: str, level: str, args) -> dict:
         alarm_outcome,
         alarm_statistic,
         columns_auroc,
-        false_alarms_per_1000,
+        false_alarm_check,
         pooled_auroc,
     )
     from uaq_monitor.runtime.guard import Guard
@@ -130,8 +130,10 @@ def study(kind: str, level: str, args) -> dict:
     env = make_env(name)
     nominal = [guarded_episode(stream, env, NOMINAL_SEED + i) for i in range(args.nominal)]
     row["nominal_return"] = float(np.mean([ep.ret for ep in nominal]))
+    seeds = [NOMINAL_SEED, NOMINAL_SEED + args.nominal - 1]
     row["false_alarms_per_1000"] = {
-        k: false_alarms_per_1000(a["settings"], nominal) for k, a in alarms.items()
+        k: false_alarm_check(nominal, args.rate, seeds, a["settings"])["per_1000"]
+        for k, a in alarms.items()
     }
     peers = fit_peers(stream, name, art.n_actions, args)
     for anomaly, coeffs in ANOMALIES.items():

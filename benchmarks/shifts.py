@@ -418,7 +418,7 @@ def tables(results: list[dict], a) -> str:
 def fa_text(none: dict, episodes: int) -> str:
     """The recommended alarm's false alarms on the nominal row of ``episodes`` episodes, with
     the alarmed episodes and their 95% interval (it latches: one alarm an episode at most)."""
-    from uaq_monitor.evaluation.calibrate import rate_interval
+    from uaq_monitor.evaluation.shift_eval import rate_interval
 
     d = none["detectors"]["recommended"]
     alarmed = round(d["false_alarms_per_1000"] * none["steps"] / 1000)  # its rising edges

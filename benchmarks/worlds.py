@@ -80,6 +80,7 @@ def main() -> None:
     from uaq_monitor.evaluation.shift_eval import (
         STEP_SCORES,
         alarm_outcome,
+        false_alarm_check,
         pooled_auroc,
     )
     from uaq_monitor.runtime.guard import Guard
@@ -143,9 +144,7 @@ def main() -> None:
     test_seed, nominal_seed = args.test_seed, args.test_seed + NOMINAL_SEED - TEST_SEED
     nominal = [guarded_episode(stream, env, nominal_seed + i) for i in range(args.nominal)]
     nominal_return = float(np.mean([ep.ret for ep in nominal]))
-    check = lib.false_alarm_check(
-        nominal, args.rate, [nominal_seed, nominal_seed + args.nominal - 1]
-    )
+    check = false_alarm_check(nominal, args.rate, [nominal_seed, nominal_seed + args.nominal - 1])
     fa, (fa_low, fa_high) = check["per_1000"], check["interval_per_1000"]
     dims = guard.transition.obs_dim
     rng = np.random.default_rng(test_seed)

@@ -4,7 +4,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from uaq_monitor.evaluation.shift_eval import alarm_statistic, columns_auroc, first_alarm
+from uaq_monitor.evaluation.shift_eval import (
+    alarm_statistic,
+    columns_auroc,
+    false_alarm_check,
+    first_alarm,
+)
 from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm
 
 
@@ -33,3 +38,26 @@ def test_columns_auroc_counts_the_steps_from_each_onset_as_positives():
     flipped = columns_auroc([-c for c in nominal_then_low], [5, 3])
     assert flipped[0] == 1.0 and flipped[1] == 0.0
     assert columns_auroc([np.zeros(4)], [0]) is None  # one class only
+
+
+def test_false_alarm_check_counts_an_episode_once_from_its_records_or_a_replayed_alarm():
+    from uaq_monitor.envs.rollouts import GuardedEpisode
+
+    settings = ShiftAlarm(CusumAlarm(0.0, 1.0, h=2.0)).to_dict()
+
+    def episode(energies, alarm_at=None):
+        recs = [SimpleNamespace(**vars(record(e)), alarm=t == alarm_at)
+                for t, e in enumerate(energies)]  # fmt: skip
+        return GuardedEpisode(recs, 0.0)
+
+    # one episode runs low for long (over h = 2 at step 1, latched: counted once), one stays
+    # nominal; the records say the stream that played them alarmed in the second one only
+    played = [episode([-3.0] * 50), episode([0.0] * 150, alarm_at=7)]
+    replayed = false_alarm_check(played, 0.1, [0, 1], settings)
+    recorded = false_alarm_check(played, 0.1, [0, 1])
+    assert replayed["alarmed"] == recorded["alarmed"] == 1 and replayed["steps"] == 200
+    assert replayed["per_1000"] == 5.0
+    low, high = replayed["interval_per_1000"]
+    assert 0.0 < low < 5.0 < high  # one of two episodes, 100 steps each on average
+    assert false_alarm_check(played[1:], 0.1, [1, 1], settings)["alarmed"] == 0
+    assert false_alarm_check(played[:1], 0.1, [0, 0])["alarmed"] == 0

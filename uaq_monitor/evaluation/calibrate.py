@@ -11,6 +11,7 @@ import numpy as np
 
 from uaq_monitor.artifact import ModelArtifact
 from uaq_monitor.errors import CalibrationError, ConfigError, require
+from uaq_monitor.evaluation.shift_eval import false_alarm_check
 from uaq_monitor.runtime.alarm import LAGGED, budget_groups, resolving_episodes
 from uaq_monitor.runtime.calibration import (
     Calibration,
@@ -293,29 +294,6 @@ def verdict(cal: Calibration, tpr: float) -> list[str]:
                        f" < {WEAK_AUROC}); consider `uaq finetune` (trains the energy margin "
                        "into the agent)")  # fmt: skip
     return out
-
-
-def rate_interval(alarmed: int, episodes: int, steps: int) -> tuple[float, float]:
-    """The 95% Clopper-Pearson interval of a latched alarm's false alarms per 1,000 steps,
-    ``alarmed`` of ``episodes`` nominal episodes (``steps`` in all) having alarmed: the
-    interval on the share of episodes, scaled by episodes per 1,000 steps."""
-    from scipy.stats import binomtest
-
-    ci = binomtest(int(alarmed), int(episodes)).proportion_ci(0.95)
-    per = 1000.0 * episodes / steps
-    return float(ci.low * per), float(ci.high * per)
-
-
-def false_alarm_check(played, rate_per_1000: float, seeds: list[int]) -> dict[str, Any]:
-    """The realised false alarms of an alarm on nominal episodes it was not calibrated on
-    (``GuardedEpisode``s played with it): per 1,000 steps, with a 95% interval
-    (:func:`rate_interval`; it latches, so an episode alarms at most once)."""
-    fired = sum(ep.first_alarm() is not None for ep in played)
-    steps = sum(ep.length for ep in played)
-    return {"episodes": len(played), "seeds": [seeds[0], seeds[-1]], "steps": int(steps),
-            "alarmed": int(fired), "per_1000": 1000.0 * fired / steps,
-            "interval_per_1000": list(rate_interval(fired, len(played), steps)),
-            "asked_per_1000": float(rate_per_1000)}  # fmt: skip
 
 
 def play_nominal(guard, make_env, seeds: list[int], *, on_ood: str = "report",

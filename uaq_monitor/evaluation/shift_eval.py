@@ -4,6 +4,8 @@ worlds.py``)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 #: The per-step scores of a record (``StepRecord``) the shift alarm watches, in the order
@@ -91,9 +93,32 @@ def alarm_outcome(settings: dict, episodes, onsets) -> dict:
             "median_delay": float(np.median(delays)) if delays else None}  # fmt: skip
 
 
-def false_alarms_per_1000(settings: dict, episodes) -> float:
-    """The alarm of ``settings`` replayed on nominal ``episodes``: alarms per 1,000 steps (at
-    most one an episode: it latches)."""
-    steps = sum(ep.length for ep in episodes)
-    fired = sum(first_alarm(settings, ep.records) is not None for ep in episodes)
-    return 1000.0 * fired / steps
+def rate_interval(alarmed: int, episodes: int, steps: int) -> tuple[float, float]:
+    """The 95% Clopper-Pearson interval of a latched alarm's false alarms per 1,000 steps,
+    ``alarmed`` of ``episodes`` nominal episodes (``steps`` in all) having alarmed: the
+    interval on the share of episodes, scaled by episodes per 1,000 steps."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(alarmed), int(episodes)).proportion_ci(0.95)
+    per = 1000.0 * episodes / steps
+    return float(ci.low * per), float(ci.high * per)
+
+
+def false_alarm_check(played, rate_per_1000: float, seeds: list[int],
+                      settings: dict | None = None) -> dict[str, Any]:  # fmt: skip
+    """The realised false alarms of an alarm on nominal episodes it was not calibrated on
+    (``GuardedEpisode``s): per 1,000 steps, with a 95% interval (:func:`rate_interval`; it
+    latches, so an episode alarms at most once). The alarm is the one the episodes were
+    played with (their records' ``alarm``), or ``settings`` (``ShiftAlarm.to_dict()``)
+    replayed on their records (:func:`first_alarm`): several alarms checked on one set of
+    episodes. The one count of nominal false alarms: ``uaq calibrate``'s check and every
+    benchmark's."""
+    if settings is None:
+        fired = sum(ep.first_alarm() is not None for ep in played)
+    else:
+        fired = sum(first_alarm(settings, ep.records) is not None for ep in played)
+    steps = sum(ep.length for ep in played)
+    return {"episodes": len(played), "seeds": [seeds[0], seeds[-1]], "steps": int(steps),
+            "alarmed": int(fired), "per_1000": 1000.0 * fired / steps,
+            "interval_per_1000": list(rate_interval(fired, len(played), steps)),
+            "asked_per_1000": float(rate_per_1000)}  # fmt: skip
