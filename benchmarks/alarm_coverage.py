@@ -17,8 +17,11 @@ nominal episodes (seeds 2000000..) are played once per deployment, and every cal
 alarm is replayed on their records (`false_alarm_check`; the alarm only reports, so it does
 not change what is played). The calibration is a conformal rank, so the rate holds on
 average over calibrations; one calibration's rate varies around it with the calibration
-sample, and one count on the fresh episodes with them. Printed: each calibration's realised
-rate with its count, and their mean and range.
+sample, and one count on the fresh episodes with them. With --confidence c each calibration
+plays the episodes the rate needs at that confidence (`uaq calibrate --alarm-confidence`),
+and both rules are set on those same episodes: the average rule and the rule that holds the
+rate for a calibration with probability c. Printed: each calibration's realised rate with
+its count, and their mean and range.
 """
 
 from __future__ import annotations
@@ -36,13 +39,21 @@ MODES = {"report": "default (per-state decisions reported)",
          "fallback": "fallback on every per-state OOD decision"}  # fmt: skip
 
 
+def label(confidence: float | None) -> str:
+    return "on average" if confidence is None else f"with confidence {confidence}"
+
+
 def main() -> None:
     import gymnasium as gym
 
     from uaq_monitor import Guard
     from uaq_monitor.envs import make_env
     from uaq_monitor.envs.fallbacks import cartpole_balance
-    from uaq_monitor.evaluation.calibrate import nominal_stream_alarm, play_nominal
+    from uaq_monitor.evaluation.calibrate import (
+        alarm_from_episodes,
+        nominal_stream_alarm,
+        play_nominal,
+    )
     from uaq_monitor.evaluation.shift_eval import false_alarm_check
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -56,6 +67,8 @@ def main() -> None:
         "--cal-episodes", type=int, default=None, help="default: as many as the rate needs"
     )
     ap.add_argument("--fresh", type=int, default=600)
+    ap.add_argument("--confidence", type=float, default=None,
+                    help="also the alarm that holds the rate with this probability")  # fmt: skip
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     cartpole = gym.spec(a.env).id.startswith("CartPole")
@@ -67,28 +80,37 @@ def main() -> None:
                        fallback_policy=cartpole_balance if cartpole else None)  # fmt: skip
     fresh = list(range(FRESH_SEED, FRESH_SEED + a.fresh))
     t0 = time.perf_counter()
-    rows: dict[str, list[dict]] = {}
+    rules = [None] if a.confidence is None else [None, a.confidence]
+    rows: dict[tuple[str, float | None], list[dict]] = {}
     for mode in modes:
         played = play_nominal(guard, lambda: make_env(a.env), fresh, on_ood=mode)
-        rows[mode] = []
+        for rule in rules:
+            rows[mode, rule] = []
         for i in range(a.calibrations):
             first = 30_000 + 10_000 * i
             alarm, cal = nominal_stream_alarm(guard, lambda: make_env(a.env), first, RATE,
-                                              episodes=a.cal_episodes, on_ood=mode)  # fmt: skip
-            check = false_alarm_check(played, RATE, fresh, alarm.to_dict())
-            rows[mode].append({**check, "calibration_episodes": len(cal)})
-            lo, hi = check["interval_per_1000"]
-            print(f"  calibration {i} {mode:8s} {check['per_1000']:.3f} ({check['alarmed']} of "
-                  f"{a.fresh}; {lo:.3f}-{hi:.3f})", flush=True)  # fmt: skip
+                                              episodes=a.cal_episodes, on_ood=mode,
+                                              confidence=a.confidence)  # fmt: skip
+            for rule in rules:
+                if rule != a.confidence:  # the average rule on the same episodes
+                    alarm = alarm_from_episodes(cal, guard.transition, RATE)
+                check = false_alarm_check(played, RATE, fresh, alarm.to_dict())
+                rows[mode, rule].append({**check, "calibration_episodes": len(cal)})
+                lo, hi = check["interval_per_1000"]
+                print(f"  calibration {i} {mode:8s} {label(rule):24s} {check['per_1000']:.3f} "
+                      f"({check['alarmed']} of {a.fresh}; {lo:.3f}-{hi:.3f})",
+                      flush=True)  # fmt: skip
     name = a.model if a.calibration is None else f"{a.model} with {a.calibration}"
     cmd = " ".join([
         "python benchmarks/alarm_coverage.py",
         *([f"--model {a.model}"] if a.model != MODEL else []),
         *([f"--calibration {a.calibration}"] if a.calibration else []),
         *([f"--env {a.env}"] if a.env != "CartPole-v1" else []),
+        *([f"--modes {' '.join(a.modes)}"] if a.modes else []),
         f"--calibrations {a.calibrations}",
         *([f"--cal-episodes {a.cal_episodes}"] if a.cal_episodes else []),
         f"--fresh {a.fresh}",
+        *([f"--confidence {a.confidence}"] if a.confidence is not None else []),
     ])  # fmt: skip
     lines = [
         f"# The shift alarm's false-alarm rate on fresh nominal episodes: {name}, {a.env}",
@@ -98,18 +120,19 @@ def main() -> None:
         f"{FRESH_SEED}..{FRESH_SEED + a.fresh - 1}, played once per deployment, each "
         "calibration's alarm replayed on them.",
         "",
-        "| deployment | calibration episodes | realised false alarms per 1k steps, per "
+        "| deployment | rule | calibration episodes | realised false alarms per 1k steps, per "
         "calibration (alarmed episodes) | mean | range |",
-        "|---|---|---|---|---|",
+        "|---|---|---|---|---|---|",
     ]
-    for mode, checks in rows.items():
+    for (mode, rule), checks in rows.items():
         rates = [c["per_1000"] for c in checks]
         lines.append(
-            f"| {MODES[mode]} | {' / '.join(str(c['calibration_episodes']) for c in checks)} | "
+            f"| {MODES[mode]} | {label(rule)} | "
+            f"{' / '.join(str(c['calibration_episodes']) for c in checks)} | "
             + " / ".join(f"{c['per_1000']:.3f} ({c['alarmed']})" for c in checks)
             + f" | {np.mean(rates):.3f} | {min(rates):.3f} to {max(rates):.3f} |"
         )
-    steps = {mode: checks[0]["steps"] for mode, checks in rows.items()}
+    steps = {mode: checks[0]["steps"] for (mode, _), checks in rows.items()}
     lines.append(
         "\nFresh episodes: "
         + ", ".join(

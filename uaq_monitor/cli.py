@@ -370,6 +370,14 @@ def calibrate(
             "needs to be resolved, 100 to 3000)"
         ),
     ] = None,
+    alarm_confidence: Annotated[
+        float | None,
+        typer.Option(
+            help="P(this calibration's false-alarm rate <= --alarm-rate), as --confidence "
+            "for the threshold (default: the rate holds on average over calibrations; a "
+            "confidence raises the thresholds and the episodes needed)"
+        ),
+    ] = None,
     check_episodes: Annotated[
         int,
         typer.Option(
@@ -427,7 +435,7 @@ def calibrate(
                 out=out, calibration=cal, transition_model=transition_model,
                 dynamics=dynamics, on_ood=on_ood,
                 fallback_action=fallback_action, noop_action=noop_action,
-                check_episodes=check_episodes,
+                check_episodes=check_episodes, confidence=alarm_confidence,
             )  # fmt: skip
         cal.save(out)
     except (UAQError, OSError) as exc:
@@ -449,9 +457,12 @@ def calibrate(
     if cal.alarm:
         a = cal.alarm
         watches = " + ".join(k for k, v in a["settings"].items() if v)
+        held = ("on average over calibrations" if a.get("confidence") is None
+                else f"with confidence {a['confidence']}")  # fmt: skip
         typer.echo(f"shift alarm: CUSUM on {watches}, calibrated on {a['episodes']} nominal "
-                   f"episodes for {a['rate_per_1000']} false alarms per 1,000 steps, played "
-                   f"as deployed with on_ood={a['deployment']['on_ood']}")  # fmt: skip
+                   f"episodes for {a['rate_per_1000']} false alarms per 1,000 steps "
+                   f"({held}), played as deployed with "
+                   f"on_ood={a['deployment']['on_ood']}")  # fmt: skip
         if a.get("check"):
             c = a["check"]
             lo, hi = c["interval_per_1000"]

@@ -14,10 +14,10 @@ from uaq_monitor.runtime.calibration import Calibration, calibration_files
 pytest.importorskip("torch")
 
 
-def calibrate(*args: str) -> None:
+def calibrate(*args: str, alarm_episodes: int = 8) -> None:
     r = CliRunner().invoke(app, ["calibrate", "--check-episodes", "2",
                                  *args, "--env", "CartPole-v1", "--episodes", "6",
-                                 "--alarm-episodes", "8"])  # fmt: skip
+                                 "--alarm-episodes", str(alarm_episodes)])  # fmt: skip
     assert r.exit_code == 0, r.output
     return r.output
 
@@ -84,3 +84,27 @@ def test_evaluate_refuses_another_models_calibration_in_every_mode():
         assert r.exit_code != 0 and "calibration is for model cartpole-energy-dqn" in r.output
         assert "Traceback" not in r.output
     assert json.loads(other.read_text())["model_name"] == "cartpole-energy-dqn"
+
+
+def test_an_alarm_confidence_raises_the_thresholds_on_the_same_episodes(tmp_path):
+    """`--alarm-confidence 0.95` holds the rate for this calibration with that probability:
+    on the same 40 nominal episodes (same seed) every threshold is at least the average
+    rule's, and the budget's main parts' higher; the record says which rule it used."""
+    args = ["cartpole-energy-dqn", "--alarm-rate", "1.0"]
+    calibrate(*args, "-o", str(tmp_path / "average.json"), alarm_episodes=40)
+    out = calibrate(*args, "--transition-model", str(tmp_path / "average.dynamics.onnx"),
+                    "--alarm-confidence", "0.95", "-o", str(tmp_path / "sure.json"),
+                    alarm_episodes=40)  # fmt: skip
+    assert "(with confidence 0.95)" in out
+    average = Calibration.load(tmp_path / "average.json").alarm
+    sure = Calibration.load(tmp_path / "sure.json").alarm
+    assert average["confidence"] is None and sure["confidence"] == 0.95
+    assert average["episodes"] == sure["episodes"] == 40
+    h = {name: (average["settings"][name]["h"], part["h"])
+         for name, part in sure["settings"].items()}  # fmt: skip
+    assert all(b >= a for a, b in h.values())
+    assert h["energy"][1] > h["energy"][0] and h["transition"][1] > h["transition"][0]
+    bad = ["--alarm-confidence", "1.5", "-o", str(tmp_path / "x.json")]
+    r = CliRunner().invoke(app, ["calibrate", *args, "--env", "CartPole-v1", *bad])
+    assert r.exit_code != 0 and "--alarm-confidence must be in (0, 1)" in r.output
+    assert "Traceback" not in r.output

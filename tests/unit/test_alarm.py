@@ -304,6 +304,43 @@ def test_joint_thresholds_hold_the_rate_on_fresh_episodes_and_say_when_they_cann
     assert m == 1000 and _joint_thresholds(_correlated_maxima(rng, 8, m), 0.01)[1]
 
 
+def test_with_a_confidence_the_rate_holds_for_most_calibrations_not_only_on_average():
+    """The average rule lets one calibration's rate run well above the asked 4% (about half
+    the calibrations do; on LunarLander one calibration's realised rate was 0.148 per 1,000
+    steps for 0.1 asked); with confidence 0.95 at least 95% of the calibrations hold it,
+    for one part exactly (the rate of a threshold is known here: 1 - the normal cdf) and for
+    eight correlated parts, the same count of calibration episodes reaching the rank. It
+    costs higher thresholds, and more episodes to resolve a budget."""
+    from scipy.stats import norm
+
+    from uaq_monitor.runtime.alarm import _joint_thresholds, allowed_episodes, resolving_episodes
+
+    rng = np.random.default_rng(5)
+    m, p = 400, 0.04
+    held = {None: [], 0.95: []}
+    for _ in range(400):
+        one = rng.standard_normal((1, m))
+        for c in held:
+            (h,), resolved = _joint_thresholds(one, p, c)
+            held[c].append(resolved and norm.sf(h) <= p)
+    assert np.mean(held[0.95]) >= 0.93  # 0.95 up to the draws' noise (sd 0.011)
+    assert 0.3 <= np.mean(held[None]) <= 0.7  # the average rule: about half
+    several = []
+    for _ in range(100):
+        hs, resolved = _joint_thresholds(_correlated_maxima(rng, 8, 2000), p, 0.95)
+        fresh = _correlated_maxima(rng, 8, 20_000)
+        several.append(resolved and np.mean((fresh > np.array(hs)[:, None]).any(axis=0)) <= p)
+    assert np.mean(several) >= 0.9
+    # the count: a binomial lower quantile, below the average rule's p (m + 1)
+    assert allowed_episodes(400, 0.04, None) == pytest.approx(16.04)
+    assert 9 <= allowed_episodes(400, 0.04, 0.95) < 16
+    assert allowed_episodes(10, 0.01, 0.95) == 0.0  # no count holds that: unresolved
+    need = resolving_episodes(0.01, 8, 0.95)
+    assert need > resolving_episodes(0.01, 8) == 1000
+    assert allowed_episodes(need, 0.01, 0.95) >= 10 > allowed_episodes(need - 1, 0.01, 0.95)
+    assert _joint_thresholds(_correlated_maxima(rng, 8, need), 0.01, 0.95)[1]
+
+
 def test_a_block_of_equal_maxima_does_not_use_up_the_budget():
     """A leaking sum stops at its ceiling, (max_z - k) / leak: in a deployment whose
     fallback drives some nominal episodes far off (the bundled CartPole agent with the

@@ -117,13 +117,14 @@ MIN_ALARM_EPISODES = 100
 MAX_ALARM_EPISODES = 3000
 
 
-def alarm_episodes_needed(rate_per_1000: float, mean_length: float,
-                          part_names=("energy",)) -> int:  # fmt: skip
+def alarm_episodes_needed(rate_per_1000: float, mean_length: float, part_names=("energy",),
+                          confidence: float | None = None) -> int:  # fmt: skip
     """Nominal episodes that resolve ``rate_per_1000`` false alarms per 1,000 steps on
     episodes of ``mean_length`` steps for an alarm of these parts, uncapped: the most that
-    any of its budget groups (:func:`~uaq_monitor.runtime.alarm.budget_groups`) needs."""
+    any of its budget groups (:func:`~uaq_monitor.runtime.alarm.budget_groups`) needs, at
+    its ``confidence`` (:func:`~uaq_monitor.runtime.alarm.allowed_episodes`)."""
     p = rate_per_1000 * mean_length / 1000.0
-    return max(MIN_ALARM_EPISODES, *(resolving_episodes(p * share, len(group))
+    return max(MIN_ALARM_EPISODES, *(resolving_episodes(p * share, len(group), confidence)
                                      for group, share in budget_groups(part_names)))  # fmt: skip
 
 
@@ -157,6 +158,7 @@ def calibrate_alarm(
     noop_action: int | None = None,
     check_episodes: int = 100,
     parts: tuple[str, ...] | None = None,
+    confidence: float | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Calibrate the episode-level shift alarm (:class:`~uaq_monitor.runtime.alarm.ShiftAlarm`)
     on nominal episodes of ``env_id`` for ``rate_per_1000`` false alarms per 1,000 steps,
@@ -173,6 +175,10 @@ def calibrate_alarm(
     alarm: the realised false alarms per 1,000 steps, with a 95% interval, go into the
     record's ``check`` (0: no check). ``parts``: only these of the alarm's parts
     (:data:`~uaq_monitor.runtime.alarm.PARTS`; default: all the scores support).
+    ``confidence``: None, the rate holds on average over calibrations (a conformal rank); a
+    probability, it holds for this calibration with that probability
+    (:func:`~uaq_monitor.runtime.alarm.allowed_episodes`: higher thresholds, and more
+    episodes where ``episodes`` is None); recorded as the record's ``confidence``.
 
     The transition parts need a dynamics model: ``transition_model`` (an ONNX file from
     :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal episodes
@@ -197,6 +203,8 @@ def calibrate_alarm(
         raise CalibrationError(f"--alarm-rate must be > 0, got {rate_per_1000}")
     if check_episodes < 0:
         raise CalibrationError(f"--check-episodes must be >= 0, got {check_episodes}")
+    if confidence is not None and not 0.0 < confidence < 1.0:
+        raise CalibrationError(f"--alarm-confidence must be in (0, 1), got {confidence}")
     if calibration is None:
         raise CalibrationError("the alarm is calibrated after the threshold: give calibration=")
     notes: list[str] = []
@@ -236,7 +244,7 @@ def calibrate_alarm(
     alarm, played = nominal_stream_alarm(guard, lambda: make_env(env_id), first, rate_per_1000,
                                          episodes=episodes, on_ood=on_ood,
                                          noop_action=noop_action, notes=notes,
-                                         parts=parts)  # fmt: skip
+                                         parts=parts, confidence=confidence)  # fmt: skip
     n_played = len(played)
     tm = None
     if monitor is not None:
@@ -250,6 +258,7 @@ def calibrate_alarm(
                   "fallback_policy": None if fallback_policy is None else getattr(
                       fallback_policy, "__qualname__", repr(fallback_policy))}  # fmt: skip
     record = {"settings": alarm.to_dict(), "rate_per_1000": float(rate_per_1000),
+              "confidence": confidence,
               "episodes": n_played, "seeds": [first, first + n_played - 1],
               "transition_model": tm, "deployment": deployment,
               "mean_return": float(np.mean([ep.ret for ep in played]))}  # fmt: skip
@@ -327,7 +336,7 @@ def _with_alarm(guard, record: dict | None):
 def calibrate_stream_alarm(
     guard, make_env, seeds: list[int], rate_per_1000: float, *, on_ood: str = "report",
     noop_action: int | None = None, k: float = 0.5, notes: list[str] | None = None,
-    parts: tuple[str, ...] | None = None,
+    parts: tuple[str, ...] | None = None, confidence: float | None = None,
 ):  # fmt: skip
     """The shift alarm of ``guard`` (its threshold, bounds and dynamics model; any alarm it
     has is ignored) calibrated for ``rate_per_1000`` on nominal episodes of ``make_env()``
@@ -337,13 +346,14 @@ def calibrate_stream_alarm(
     played = play_nominal(_with_alarm(guard, None), make_env, seeds, on_ood=on_ood,
                           noop_action=noop_action)  # fmt: skip
     return alarm_from_episodes(played, guard.transition, rate_per_1000, k, notes,
-                               parts), played  # fmt: skip
+                               parts, confidence), played  # fmt: skip
 
 
 def nominal_stream_alarm(
     guard, make_env, first_seed: int, rate_per_1000: float, *, episodes: int | None = None,
     on_ood: str = "report", noop_action: int | None = None, k: float = 0.5,
     notes: list[str] | None = None, parts: tuple[str, ...] | None = None,
+    confidence: float | None = None,
 ):  # fmt: skip
     """:func:`calibrate_stream_alarm` on nominal episodes of seeds ``first_seed``, ...:
     ``episodes`` of them, or (None) as many as the rate needs for the alarm's parts
@@ -355,10 +365,11 @@ def nominal_stream_alarm(
     pilot_notes: list[str] = []
     alarm, played = calibrate_stream_alarm(guard, make_env, pilot, rate_per_1000,
                                            on_ood=on_ood, noop_action=noop_action, k=k,
-                                           notes=pilot_notes, parts=parts)  # fmt: skip
+                                           notes=pilot_notes, parts=parts,
+                                           confidence=confidence)  # fmt: skip
     if episodes is None:
         mean_len = float(np.mean([ep.length for ep in played]))
-        needed = alarm_episodes_needed(rate_per_1000, mean_len, alarm.part_names)
+        needed = alarm_episodes_needed(rate_per_1000, mean_len, alarm.part_names, confidence)
         want = min(needed, MAX_ALARM_EPISODES)
         if want > len(played):
             more = list(range(first_seed + len(played), first_seed + want))
@@ -366,7 +377,7 @@ def nominal_stream_alarm(
                                    noop_action=noop_action)  # fmt: skip
             pilot_notes = []
             alarm = alarm_from_episodes(played, guard.transition, rate_per_1000, k,
-                                        pilot_notes, parts)  # fmt: skip
+                                        pilot_notes, parts, confidence)  # fmt: skip
         if needed > MAX_ALARM_EPISODES:
             notes.append(
                 f"warning: {rate_per_1000} false alarms per 1,000 steps on {mean_len:.0f}-step "
@@ -380,7 +391,8 @@ def nominal_stream_alarm(
 
 def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
                         notes: list[str] | None = None,
-                        parts: tuple[str, ...] | None = None):  # fmt: skip
+                        parts: tuple[str, ...] | None = None,
+                        confidence: float | None = None):  # fmt: skip
     """The :class:`~uaq_monitor.runtime.alarm.ShiftAlarm` of nominal episodes already played
     by a guarded step (``GuardedEpisode``s): the parts ``monitor`` (the dynamics model, or
     None) scores, at ``rate_per_1000``; a part left out is said in ``notes``."""
@@ -409,7 +421,9 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
             if monitor is None and not any(len(c) for c in cols):
                 continue  # no such score without a model (frames: no lag 2): no part
             episodes[name] = cols
-    return ShiftAlarm.calibrate(episodes, rate_per_1000, k, notes=notes, parts=parts)
+    return ShiftAlarm.calibrate(
+        episodes, rate_per_1000, k, notes=notes, parts=parts, confidence=confidence
+    )
 
 
 #: Below this AUROC on the OOD set given, ``uaq calibrate`` calls the detection weak.

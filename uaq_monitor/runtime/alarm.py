@@ -261,18 +261,51 @@ def budget_groups(part_names) -> list[tuple[tuple[str, ...], float]]:
     return [(temporal or others, 1.0)]
 
 
-def resolving_episodes(p: float, parts: int) -> int:
+def allowed_episodes(m: int, p: float, confidence: float | None = None) -> float:
+    """How many of m calibration episodes may reach the common rank of
+    :func:`_joint_thresholds` at a share ``p``: ``p (m + 1)``, a rate that holds on average
+    over calibrations (conformal); with a ``confidence``, the largest k with ``P(Binomial(m,
+    p) >= k) >= confidence`` (the energy threshold's rule,
+    :func:`~uaq_monitor.runtime.calibration.order_statistic_rank`), a rate that holds for
+    this calibration with that probability (exact for one part: its threshold is then the
+    (m + 1 - k)-th smallest maximum, and ``P(rate <= p) = P(Binomial(m, p) >= k)``); 0 where
+    no k is."""
+    if confidence is None or p >= 1.0:
+        return p * (m + 1)
+    from uaq_monitor.runtime.calibration import binomial_sf
+
+    ok = np.flatnonzero(binomial_sf(m, p)[1:] >= confidence)
+    return float(ok[-1] + 1) if ok.size else 0.0
+
+
+def resolving_episodes(p: float, parts: int, confidence: float | None = None) -> int:
     """The nominal episodes m at which a group of ``parts`` parts sharing a share ``p`` of
     them can set thresholds below its largest sums (:func:`_joint_thresholds`): each part's
-    largest sum may lie in an episode of its own, so ``p (m + 1)`` must hold ``parts`` of
-    them, and :data:`RESOLVE_EPISODES` - 1 more."""
-    return math.ceil((parts + RESOLVE_EPISODES - 1) / max(p, 1e-12))
+    largest sum may lie in an episode of its own, so the episodes allowed to reach the rank
+    (:func:`allowed_episodes`, ``p (m + 1)`` without a ``confidence``) must hold ``parts``
+    of them, and :data:`RESOLVE_EPISODES` - 1 more."""
+    need = parts + RESOLVE_EPISODES - 1
+    m = math.ceil(need / max(p, 1e-12))
+    if confidence is None:
+        return m
+    hi = m
+    while allowed_episodes(hi, p, confidence) < need:
+        hi *= 2
+    lo = m
+    while lo < hi:  # the allowed count grows with m: the smallest m that holds need
+        mid = (lo + hi) // 2
+        lo, hi = (mid + 1, hi) if allowed_episodes(mid, p, confidence) < need else (lo, mid)
+    return hi
 
 
-def _joint_thresholds(maxima: np.ndarray, p: float) -> tuple[list[float], bool]:
+def _joint_thresholds(maxima: np.ndarray, p: float,
+                      confidence: float | None = None) -> tuple[list[float], bool]:  # fmt: skip
     """Thresholds for parts whose nominal episode maxima are ``maxima`` [parts, m] such that
     a fresh nominal episode fires any of them with probability at most ``p``, and whether m
-    episodes resolve ``p``.
+    episodes resolve ``p``. Below, the rule on average over calibrations; with a
+    ``confidence`` the count ``p (m + 1)`` becomes :func:`allowed_episodes`' (the rate holds
+    for this calibration with that probability: exact for one part, and the same count of
+    calibration episodes for several).
 
     Each part's threshold is its c-th smallest maximum, one rank c for all (the parts' own
     scales do not matter); an episode *reaches* rank c where its maximum in some part ranks
@@ -303,7 +336,7 @@ def _joint_thresholds(maxima: np.ndarray, p: float) -> tuple[list[float], bool]:
         ranks[j, np.lexsort((order, x))] = np.arange(1, m + 1)
     top = np.sort(ranks.max(axis=0))
     reaching = m - np.searchsorted(top, np.arange(1, m + 1), side="left")  # reach rank c
-    ok = np.flatnonzero(reaching <= p * (m + 1) + 1e-9)
+    ok = np.flatnonzero(reaching <= allowed_episodes(m, p, confidence) + 1e-9)
     c = int(ok[0]) + 1 if ok.size else m
     return [float(v) for v in ordered[:, c - 1]], bool(ok.size)
 
@@ -421,6 +454,7 @@ class ShiftAlarm:
         k: float = 0.5,
         notes: list[str] | None = None,
         parts: tuple[str, ...] | None = None,
+        confidence: float | None = None,
     ) -> ShiftAlarm:
         """The parts' CUSUMs on nominal ``episodes`` (score name of :data:`SCORES` -> one
         array of scores per episode; ``energy`` required), calibrated together so that the
@@ -439,8 +473,13 @@ class ShiftAlarm:
         ``notes`` (the energy's is an error). ``parts``: only these of :data:`PARTS`
         (default: every part the scores support). Precision: a group of P parts at a share q
         of p needs :func:`resolving_episodes` episodes, about (P + 2) / (q p); with fewer its
-        thresholds are its largest nominal sums and ``notes`` gets a warning.
+        thresholds are its largest nominal sums and ``notes`` gets a warning. ``confidence``
+        (None: the rate holds on average over calibrations): the rate holds for this
+        calibration with that probability (:func:`allowed_episodes`; more episodes resolve
+        it).
         """
+        if confidence is not None and not 0.0 < confidence < 1.0:
+            raise ValueError(f"confidence must be in (0, 1), got {confidence}")
         if parts is not None and (set(parts) - set(PARTS) or "energy" not in parts):
             raise ValueError(f"parts must include 'energy' and be among {list(PARTS)}, "
                              f"got {list(parts)}")  # fmt: skip
@@ -470,14 +509,16 @@ class ShiftAlarm:
         p = float(np.clip(rate_per_1000 * mean_len / 1000.0, 0.0, 1.0))
         parts = {}
         for group, share in budget_groups(fits):
-            hs, resolved = _joint_thresholds(np.array([fits[n][2] for n in group]), share * p)
+            maxima = np.array([fits[n][2] for n in group])
+            hs, resolved = _joint_thresholds(maxima, share * p, confidence)
             if not resolved and notes is not None:
                 notes.append(
                     f"warning: {len(keep)} nominal episodes do not resolve {share * p:.2%} of "
                     f"them for {len(group)} alarm parts ({', '.join(group)}): their "
                     "thresholds are their largest nominal sums and a fresh nominal episode "
                     "may alarm more often than asked; calibrate on "
-                    f"{resolving_episodes(share * p, len(group))} or more")  # fmt: skip
+                    f"{resolving_episodes(share * p, len(group), confidence)} or more"
+                    + ("" if confidence is None else f" (confidence {confidence})"))  # fmt: skip
             for name, h in zip(group, hs, strict=True):
                 mu, sigma, _ = fits[name]
                 parts[name] = CusumAlarm(mu, sigma, max(h, 1e-9), k, side=PARTS[name][1],
