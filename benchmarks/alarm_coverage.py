@@ -7,7 +7,8 @@
 
 A model with its calibration (default: the bundled `cartpole-energy-dqn`; else an ONNX file
 and the file `uaq calibrate --env` wrote: its threshold, bounds and dynamics model are kept)
-gets its alarm calibrated --calibrations times, each on its own nominal episodes of --env
+gets its alarm calibrated --calibrations times (the file's own alarm, where it has one for
+the deployment, is checked beside them), each on its own nominal episodes of --env
 (seeds 30000 + 10000 i ..; as many as the rate needs, as `uaq calibrate`, or --cal-episodes),
 for 0.1 false alarms per 1,000 steps, in each deployment of --modes: 'report' (per-state
 decisions reported: the episodes are the policy's own) and, on CartPole, 'fallback' (the
@@ -39,8 +40,10 @@ MODES = {"report": "default (per-state decisions reported)",
          "fallback": "fallback on every per-state OOD decision"}  # fmt: skip
 
 
-def label(confidence: float | None) -> str:
-    return "on average" if confidence is None else f"with confidence {confidence}"
+def label(rule: float | str | None) -> str:
+    if rule == "file":
+        return "the calibration file's own"
+    return "on average" if rule is None else f"with confidence {rule}"
 
 
 def main() -> None:
@@ -81,20 +84,26 @@ def main() -> None:
     fresh = list(range(FRESH_SEED, FRESH_SEED + a.fresh))
     t0 = time.perf_counter()
     rules = [None] if a.confidence is None else [None, a.confidence]
-    rows: dict[tuple[str, float | None], list[dict]] = {}
+    rows: dict[tuple[str, float | str | None], list[dict]] = {}
     for mode in modes:
         played = play_nominal(guard, lambda: make_env(a.env), fresh, on_ood=mode)
         for rule in rules:
             rows[mode, rule] = []
+        own = (guard.calibration.alarm or {}) if a.calibration else {}
+        if own.get("deployment", {}).get("on_ood") == mode:  # the file's own alarm
+            check = false_alarm_check(played, RATE, fresh, own["settings"])
+            rows[mode, "file"] = [{**check, "calibration_episodes": own["episodes"]}]
         for i in range(a.calibrations):
             first = 30_000 + 10_000 * i
             alarm, cal = nominal_stream_alarm(guard, lambda: make_env(a.env), first, RATE,
                                               episodes=a.cal_episodes, on_ood=mode,
                                               confidence=a.confidence)  # fmt: skip
             for rule in rules:
-                if rule != a.confidence:  # the average rule on the same episodes
-                    alarm = alarm_from_episodes(cal, guard.transition, RATE)
-                check = false_alarm_check(played, RATE, fresh, alarm.to_dict())
+                if rule == a.confidence:
+                    settings = alarm.to_dict()
+                else:  # the average rule on the same episodes
+                    settings = alarm_from_episodes(cal, guard.transition, RATE).to_dict()
+                check = false_alarm_check(played, RATE, fresh, settings)
                 rows[mode, rule].append({**check, "calibration_episodes": len(cal)})
                 lo, hi = check["interval_per_1000"]
                 print(f"  calibration {i} {mode:8s} {label(rule):24s} {check['per_1000']:.3f} "

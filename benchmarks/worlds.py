@@ -103,6 +103,11 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=0.1)
     ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble")
     ap.add_argument(
+        "--alarm-confidence", type=float, default=None,
+        help="as uaq calibrate's: the rate holds for this calibration with this probability "
+        "(default: on average over calibrations)",
+    )  # fmt: skip
+    ap.add_argument(
         "--test-seed",
         type=int,
         default=TEST_SEED,
@@ -113,7 +118,8 @@ def main() -> None:
         "--out",
         default=None,
         help="default docs/results/worlds-<env>.md "
-        "(worlds-<env>-<dynamics>.md with --dynamics ridge / ensemble)",
+        "(worlds-<env>-<dynamics>.md with --dynamics ridge / ensemble, "
+        "-confidence<c> added with --alarm-confidence)",
     )
     args = ap.parse_args()
     t_start = time.perf_counter()
@@ -135,7 +141,8 @@ def main() -> None:
     cal.alarm, notes = lib.calibrate_alarm(art, args.env, episodes=None, seed=CAL_SEED,
                                            rate_per_1000=args.rate, out=cache / "cal.json",
                                            calibration=cal, check_episodes=0,
-                                           dynamics=args.dynamics)  # fmt: skip
+                                           dynamics=args.dynamics,
+                                           confidence=args.alarm_confidence)  # fmt: skip
     guard = Guard(art, cal.threshold, calibration=cal, on_ood="abstain")
     guard.transition = TransitionMonitor.load(lib.dynamics_path(cache / "cal.json"))
     stream = GuardStream(guard, on_ood="report", on_alarm="report")
@@ -168,17 +175,20 @@ def main() -> None:
                      "alarm": alarm_outcome(settings, eps, onsets), "auroc": au,
                      "per_dim": innovation_auroc(eps, onsets, dims)})  # fmt: skip
     wall = time.perf_counter() - t_start
+    c = args.alarm_confidence
+    confident = "" if c is None else f" --alarm-confidence {c}"
+    held = "on average over calibrations" if c is None else f"with confidence {c}"
     parts = ", ".join(settings)
     lines = [
         f"# Shifts in {args.env}: the agent of {label}",
         "",
         f"Produced by `python benchmarks/worlds.py --env {args.env} {cmd} "
         f"--episodes {args.episodes} --nominal {args.nominal} --onset {args.onset} "
-        f"--dynamics {args.dynamics} --test-seed {test_seed}` ({wall / 60:.1f} min). "
+        f"--dynamics {args.dynamics} --test-seed {test_seed}{confident}` ({wall / 60:.1f} min). "
         "Dynamics model: "
         f"{model_choice_text(guard.transition.metadata['fit'])}. Alarm "
         f"({parts}) calibrated for {args.rate} false alarms per "
-        f"1,000 steps on {cal.alarm['episodes']} nominal episodes (seeds "
+        f"1,000 steps ({held}) on {cal.alarm['episodes']} nominal episodes (seeds "
         f"{cal.alarm['seeds'][0]}..); nominal: {args.nominal} fresh episodes (seeds "
         f"{nominal_seed}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
         f"steps** ({check['alarmed']} of {args.nominal} episodes alarmed; 95% interval "
@@ -217,6 +227,8 @@ def main() -> None:
                 lines.append(f"| {r['scenario']} | " + " | ".join(cells) + " |")
     lines += calibration_notes(notes)
     kind = "" if args.dynamics == "auto" else f"-{args.dynamics}"
+    if args.alarm_confidence is not None:
+        kind += f"-confidence{args.alarm_confidence:g}"
     out = args.out or f"docs/results/worlds-{args.env.replace('/', '_')}{kind}.md"
     emit("\n".join(lines) + "\n", out)
 

@@ -272,6 +272,8 @@ def allowed_episodes(m: int, p: float, confidence: float | None = None) -> float
     no k is."""
     if confidence is None or p >= 1.0:
         return p * (m + 1)
+    if p <= 0.0 or m < 1:
+        return 0.0
     from uaq_monitor.runtime.calibration import binomial_sf
 
     ok = np.flatnonzero(binomial_sf(m, p)[1:] >= confidence)
