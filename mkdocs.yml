@@ -89,9 +89,12 @@ nav:
           - Realistic shifts, fresh seeds: results/shifts-eval80000.md
           - Acrobot: results/worlds-Acrobot-v1.md
           - LunarLander: results/worlds-LunarLander-v3.md
+          - LunarLander, ridge model: results/worlds-LunarLander-v3-ridge.md
+          - LunarLander, alarm at confidence 0.95: results/worlds-LunarLander-v3-confidence0.95.md
           - DEXTER's benchmark: results/peers.md
           - Calibration coverage: results/calibration-coverage.md
           - Alarm coverage: results/alarm-coverage.md
+          - Alarm coverage, LunarLander: results/alarm-coverage-LunarLander-v3.md
           - The price of guarding: results/guard-price.md
       - Speed:
           - Guard latency: results/guard-latency.md
