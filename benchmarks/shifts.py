@@ -144,8 +144,10 @@ def run_variant(args: tuple) -> dict:
         cache,
         parts,
         dyn,
+        confidence,
     ) = args
     tag = "" if parts is None else "-" + "+".join(parts)
+    tag += "" if confidence is None else f"-confidence{confidence:g}"
     path = Path(cache) / (
         f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{alarm_eps}-{rate}-{eval_seed}{tag}"
         f"-{'_'.join(scenarios)}-{dyn}-v6.json"
@@ -214,11 +216,12 @@ def run_variant(args: tuple) -> dict:
     notes: list[str] = []
     recommended, rec_played = nominal_stream_alarm(guard, nominal_env, CAL_SEED, rate,
                                                    episodes=alarm_eps, parts=parts,
-                                                   notes=notes)  # fmt: skip
+                                                   notes=notes, confidence=confidence)  # fmt: skip
     # the alarm for a deployment that falls back on every per-state OOD decision
     as_deployed, dep_played = nominal_stream_alarm(guard, nominal_env, CAL_SEED, rate,
                                                    episodes=alarm_eps, parts=parts,
-                                                   on_ood="fallback", notes=notes)  # fmt: skip
+                                                   on_ood="fallback", notes=notes,
+                                                   confidence=confidence)  # fmt: skip
 
     def with_alarm(alarm) -> Guard:
         g = Guard(art, energy_cal.threshold, fallback_policy=cartpole_balance,
@@ -351,6 +354,7 @@ def tables(results: list[dict], a) -> str:
         f"{' '.join(a.variants)} --rate {a.rate} --eval-seed {a.eval_seed} --dynamics "
         f"{a.dynamics}"
         + (f" --alarm-episodes {a.alarm_episodes}" if a.alarm_episodes else "")
+        + (f" --alarm-confidence {a.alarm_confidence}" if a.alarm_confidence else "")
         + "`. Onset uniform in "
         f"[{ONSET[0]}, {ONSET[1]}] per episode; evaluation seeds {a.eval_seed}.., calibration "
         f"seeds {CAL_SEED}.. "
@@ -494,10 +498,14 @@ def main() -> None:
                     help="the recommended alarm's parts (default: all; the previous release's: "
                     "energy transition observer)")  # fmt: skip
     ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble")
+    ap.add_argument("--alarm-confidence", type=float, default=None,
+                    help="the recommended alarm as `uaq calibrate --alarm-confidence` sets it "
+                    "(default: the rate on average over calibrations)")  # fmt: skip
     a = ap.parse_args()
     jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.alarm_episodes,
              a.rate, a.eval_seed,
-             a.runs_dir, a.parts and tuple(a.parts), a.dynamics) for v in a.variants]  # fmt: skip
+             a.runs_dir, a.parts and tuple(a.parts), a.dynamics,
+             a.alarm_confidence) for v in a.variants]  # fmt: skip
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(run_variant, jobs))
     emit(tables(results, a), a.out)

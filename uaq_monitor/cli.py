@@ -477,6 +477,11 @@ def calibrate(
                        f"({c['steps']} steps): {c['alarmed']} alarmed, {c['per_1000']:.3f} false "
                        f"alarms per 1,000 steps (95% interval {lo:.3f} to {hi:.3f}; asked "
                        f"{c['asked_per_1000']}): {verdict}")  # fmt: skip
+            if verdict == "within its interval" and a.get("confidence") is None:
+                typer.echo("note: the rate holds on average over calibrations and one "
+                           "calibration's scatters around it; --alarm-confidence 0.95 holds "
+                           "it for this calibration with probability 0.95 (higher "
+                           "thresholds)")  # fmt: skip
     if cal.heldout:
         typer.echo(f"held-out TPR: {cal.heldout['realised_tpr']:.4f} on {cal.heldout['n']} states")
     if cal.ood:
