@@ -37,6 +37,7 @@ episode is played by the product's `GuardStream` (`uaq_monitor.runtime.stream`).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -148,10 +149,10 @@ def run_variant(args: tuple) -> dict:
     ) = args
     tag = "" if parts is None else "-" + "+".join(parts)
     tag += "" if confidence is None else f"-confidence{confidence:g}"
-    path = Path(cache) / (
-        f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{alarm_eps}-{rate}-{eval_seed}{tag}"
-        f"-{'_'.join(scenarios)}-{dyn}-v6.json"
-    )
+    key = (f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{alarm_eps}-{rate}-{eval_seed}{tag}"
+           f"-{'_'.join(scenarios)}-{dyn}")  # fmt: skip
+    # the scenario list makes the key longer than a file name may be: its digest names it
+    path = Path(cache) / f"{variant}-{hashlib.sha256(key.encode()).hexdigest()[:16]}-v7.json"
     if path.is_file():
         return json.loads(path.read_text())
     import dataclasses
