@@ -177,7 +177,7 @@ def main() -> None:
     wall = time.perf_counter() - t_start
     c = args.alarm_confidence
     confident = "" if c is None else f" --alarm-confidence {c}"
-    held = "on average over calibrations" if c is None else f"with confidence {c}"
+    held = lib.alarm_rule_text(c)
     parts = ", ".join(settings)
     lines = [
         f"# Shifts in {args.env}: the agent of {label}",

@@ -457,8 +457,7 @@ def calibrate(
     if cal.alarm:
         a = cal.alarm
         watches = " + ".join(k for k, v in a["settings"].items() if v)
-        held = ("on average over calibrations" if a.get("confidence") is None
-                else f"with confidence {a['confidence']}")  # fmt: skip
+        held = lib.alarm_rule_text(a.get("confidence"))
         typer.echo(f"shift alarm: CUSUM on {watches}, calibrated on {a['episodes']} nominal "
                    f"episodes for {a['rate_per_1000']} false alarms per 1,000 steps "
                    f"({held}), played as deployed with "

@@ -128,6 +128,13 @@ def alarm_episodes_needed(rate_per_1000: float, mean_length: float, part_names=(
                                      for group, share in budget_groups(part_names)))  # fmt: skip
 
 
+def alarm_rule_text(confidence: float | None) -> str:
+    """How an alarm calibrated with ``confidence`` holds its rate, in words (``uaq
+    calibrate``'s line, the benchmarks' headers)."""
+    return ("on average over calibrations" if confidence is None
+            else f"with confidence {confidence}")  # fmt: skip
+
+
 def dynamics_path(calibration_path: str | Path) -> Path:
     """Where the dynamics model fit for a calibration file is written: beside it, named after
     it (``cal.json`` -> ``cal.dynamics.onnx``), so that two calibrations in one folder keep

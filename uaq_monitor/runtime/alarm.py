@@ -266,7 +266,7 @@ def allowed_episodes(m: int, p: float, confidence: float | None = None) -> float
     :func:`_joint_thresholds` at a share ``p``: ``p (m + 1)``, a rate that holds on average
     over calibrations (conformal); with a ``confidence``, the largest k with ``P(Binomial(m,
     p) >= k) >= confidence`` (the energy threshold's rule,
-    :func:`~uaq_monitor.runtime.calibration.order_statistic_rank`), a rate that holds for
+    :func:`~uaq_monitor.runtime.calibration.binomial_count`), a rate that holds for
     this calibration with that probability (exact for one part: its threshold is then the
     (m + 1 - k)-th smallest maximum, and ``P(rate <= p) = P(Binomial(m, p) >= k)``); 0 where
     no k is."""
@@ -274,10 +274,9 @@ def allowed_episodes(m: int, p: float, confidence: float | None = None) -> float
         return p * (m + 1)
     if p <= 0.0 or m < 1:
         return 0.0
-    from uaq_monitor.runtime.calibration import binomial_sf
+    from uaq_monitor.runtime.calibration import binomial_count
 
-    ok = np.flatnonzero(binomial_sf(m, p)[1:] >= confidence)
-    return float(ok[-1] + 1) if ok.size else 0.0
+    return float(binomial_count(m, p, confidence))
 
 
 def resolving_episodes(p: float, parts: int, confidence: float | None = None) -> int:

@@ -66,6 +66,14 @@ def binomial_sf(n: int, p: float) -> np.ndarray:
     return np.minimum(sf, 1.0)
 
 
+def binomial_count(n: int, p: float, confidence: float) -> int:
+    """The largest count k >= 1 with ``P(Binomial(n, p) >= k) >= confidence``, 0 where none
+    is: the rank rule the energy threshold (:func:`order_statistic_rank`) and the shift
+    alarm's confidence (:func:`~uaq_monitor.runtime.alarm.allowed_episodes`) share."""
+    ok = np.flatnonzero(binomial_sf(n, p)[1:] >= confidence)
+    return int(ok[-1]) + 1 if ok.size else 0
+
+
 def order_statistic_rank(n: int, tpr: float, confidence: float) -> int:
     """Largest rank k (1-based) with ``P(Binomial(n, 1 - tpr) >= k) >= confidence``.
 
@@ -76,15 +84,14 @@ def order_statistic_rank(n: int, tpr: float, confidence: float) -> int:
         raise CalibrationError(f"tpr must be in (0, 1), got {tpr}")
     if not 0.0 < confidence < 1.0:
         raise CalibrationError(f"confidence must be in (0, 1), got {confidence}")
-    sf = binomial_sf(n, 1.0 - tpr)
-    ok = np.flatnonzero(sf[1:] >= confidence)
-    if ok.size == 0:
+    k = binomial_count(n, 1.0 - tpr, confidence)
+    if k == 0:
         need = math.ceil(math.log(1.0 - confidence) / math.log(tpr))
         raise CalibrationError(
             f"{n} ID states cannot guarantee TPR >= {tpr} with confidence {confidence}; "
             f"need at least {need}"
         )
-    return int(ok[-1]) + 1
+    return k
 
 
 def guaranteed_probability(n: int, k: int, tpr: float) -> float:
