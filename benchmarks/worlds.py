@@ -153,6 +153,7 @@ def main() -> None:
     nominal_return = float(np.mean([ep.ret for ep in nominal]))
     check = false_alarm_check(nominal, args.rate, [nominal_seed, nominal_seed + args.nominal - 1])
     fa, (fa_low, fa_high) = check["per_1000"], check["interval_per_1000"]
+    low = check["low_return"]
     dims = guard.transition.obs_dim
     rng = np.random.default_rng(test_seed)
     rows = []
@@ -192,7 +193,9 @@ def main() -> None:
         f"{cal.alarm['seeds'][0]}..); nominal: {args.nominal} fresh episodes (seeds "
         f"{nominal_seed}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
         f"steps** ({check['alarmed']} of {args.nominal} episodes alarmed; 95% interval "
-        f"{fa_low:.3f}-{fa_high:.3f}); shifted: onset uniform in [{args.onset}, "
+        f"{fa_low:.3f}-{fa_high:.3f}; {low['alarmed']} of the alarmed among the "
+        f"{low['episodes']} episodes with the lowest return); shifted: onset uniform in "
+        f"[{args.onset}, "
         f"{2 * args.onset}), seeds {test_seed}... Per-step AUROC one-sided (higher score = "
         "nominal), the whiteness and the change scores max(A, 1 - A).",
         "",

@@ -476,6 +476,10 @@ def calibrate(
                        f"({c['steps']} steps): {c['alarmed']} alarmed, {c['per_1000']:.3f} false "
                        f"alarms per 1,000 steps (95% interval {lo:.3f} to {hi:.3f}; asked "
                        f"{c['asked_per_1000']}): {verdict}")  # fmt: skip
+            if (low := c.get("low_return")) and c["alarmed"]:
+                typer.echo(f"  of the alarmed, {low['alarmed']} in the {low['episodes']} "
+                           f"episodes with the lowest return ({low['share']:.0%}: the agent's "
+                           "own failures are transitions unlike nominal too)")  # fmt: skip
             if verdict == "within its interval" and a.get("confidence") is None:
                 typer.echo("note: the rate holds on average over calibrations and one "
                            "calibration's scatters around it; --alarm-confidence 0.95 holds "

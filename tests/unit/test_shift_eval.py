@@ -61,3 +61,20 @@ def test_false_alarm_check_counts_an_episode_once_from_its_records_or_a_replayed
     assert 0.0 < low < 5.0 < high  # one of two episodes, 100 steps each on average
     assert false_alarm_check(played[1:], 0.1, [1, 1], settings)["alarmed"] == 0
     assert false_alarm_check(played[:1], 0.1, [0, 0])["alarmed"] == 0
+
+
+def test_false_alarm_check_counts_the_alarms_among_the_lowest_return_episodes_apart():
+    from uaq_monitor.envs.rollouts import GuardedEpisode
+
+    def episode(ret, alarmed):
+        recs = [SimpleNamespace(**vars(record(0.0)), alarm=alarmed and t == 3) for t in range(10)]
+        return GuardedEpisode(recs, float(ret))
+
+    # 20 episodes: the two with the lowest return (10%) alarmed, and one other
+    played = [episode(-100.0 - i, True) for i in range(2)] + [
+        episode(200.0 + i, i == 5) for i in range(18)
+    ]
+    check = false_alarm_check(played, 0.1, [0, 19])
+    assert check["alarmed"] == 3
+    assert check["low_return"] == {"share": 0.1, "episodes": 2, "alarmed": 2}
+    assert false_alarm_check(played[2:3], 0.1, [2, 2])["low_return"]["episodes"] == 1

@@ -104,6 +104,12 @@ def rate_interval(alarmed: int, episodes: int, steps: int) -> tuple[float, float
     return float(ci.low * per), float(ci.high * per)
 
 
+#: The share of nominal episodes with the lowest return that :func:`false_alarm_check` counts
+#: apart: do the false alarms fall on the agent's own failures (a nominal LunarLander crash
+#: is a transition unlike the nominal ones, ``benchmarks/worlds.py``)?
+LOW_RETURN_SHARE = 0.1
+
+
 def false_alarm_check(played, rate_per_1000: float, seeds: list[int],
                       settings: dict | None = None) -> dict[str, Any]:  # fmt: skip
     """The realised false alarms of an alarm on nominal episodes it was not calibrated on
@@ -112,13 +118,19 @@ def false_alarm_check(played, rate_per_1000: float, seeds: list[int],
     played with (their records' ``alarm``), or ``settings`` (``ShiftAlarm.to_dict()``)
     replayed on their records (:func:`first_alarm`): several alarms checked on one set of
     episodes. The one count of nominal false alarms: ``uaq calibrate``'s check and every
-    benchmark's."""
+    benchmark's. ``low_return``: the alarmed among the :data:`LOW_RETURN_SHARE` of episodes
+    with the lowest return (at least one episode)."""
     if settings is None:
-        fired = sum(ep.first_alarm() is not None for ep in played)
+        hit = np.array([ep.first_alarm() is not None for ep in played], bool)
     else:
-        fired = sum(first_alarm(settings, ep.records) is not None for ep in played)
+        hit = np.array([first_alarm(settings, ep.records) is not None for ep in played], bool)
+    fired = int(hit.sum())
     steps = sum(ep.length for ep in played)
+    low = np.argsort([ep.ret for ep in played], kind="stable")
+    low = low[: max(1, round(LOW_RETURN_SHARE * len(played)))] if len(played) else low
     return {"episodes": len(played), "seeds": [seeds[0], seeds[-1]], "steps": int(steps),
-            "alarmed": int(fired), "per_1000": 1000.0 * fired / steps,
+            "alarmed": fired, "per_1000": 1000.0 * fired / steps,
             "interval_per_1000": list(rate_interval(fired, len(played), steps)),
-            "asked_per_1000": float(rate_per_1000)}  # fmt: skip
+            "asked_per_1000": float(rate_per_1000),
+            "low_return": {"share": LOW_RETURN_SHARE, "episodes": int(len(low)),
+                           "alarmed": int(hit[low].sum())}}  # fmt: skip
