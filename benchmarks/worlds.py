@@ -80,6 +80,8 @@ def main() -> None:
     from uaq_monitor.evaluation.shift_eval import (
         STEP_SCORES,
         alarm_outcome,
+        alarm_statistic,
+        columns_auroc,
         false_alarm_check,
         pooled_auroc,
     )
@@ -172,6 +174,10 @@ def main() -> None:
         ret = float(np.mean([ep.ret for ep in eps]))
         drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
         au = {s: v for s in STEP_SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
+        # the alarm's own statistic, a causal per-step score that sees the episode's past
+        stat = columns_auroc([-alarm_statistic(settings, ep) for ep in eps], onsets)
+        if stat is not None:
+            au["alarm"] = stat
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets), "auroc": au,
                      "per_dim": innovation_auroc(eps, onsets, dims)})  # fmt: skip
@@ -197,21 +203,23 @@ def main() -> None:
         f"{low['episodes']} episodes with the lowest return); shifted: onset uniform in "
         f"[{args.onset}, "
         f"{2 * args.onset}), seeds {test_seed}... Per-step AUROC one-sided (higher score = "
-        "nominal), the whiteness and the change scores max(A, 1 - A).",
+        "nominal), the whiteness and the change scores max(A, 1 - A); *alarm*: the alarm's "
+        "own statistic (the largest of its parts' sums over their thresholds, a per-step "
+        "score that sees the episode's past), one-sided.",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
-        "transition | observer | whiteness lag 1 | lag 2 | change lag 1 | lag 2 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "transition | observer | whiteness lag 1 | lag 2 | change lag 1 | lag 2 | alarm |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if not r["n"]:
             lines.append(f"| {r['scenario']} | 0 (every episode ended within 5 steps of the "
-                         "onset) | | | | | | | | | | |")  # fmt: skip
+                         "onset) | | | | | | | | | | | |")  # fmt: skip
             continue
         a = r["alarm"]
         d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
         cells = []
-        for s in STEP_SCORES:
+        for s in (*STEP_SCORES, "alarm"):
             v = r["auroc"].get(s)
             cells.append("-" if v is None else f"{v[0] if np.isnan(v[1]) else v[1]:.3f}")
         harm = " **>10%**" if r["drop"] > HARMFUL_DROP else ""
