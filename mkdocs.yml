@@ -93,6 +93,7 @@ nav:
           - LunarLander, ridge model: results/worlds-LunarLander-v3-ridge.md
           - LunarLander, alarm at confidence 0.95: results/worlds-LunarLander-v3-confidence0.95.md
           - DEXTER's benchmark: results/peers.md
+          - DEXTER's benchmark, Strong noise: results/peers-strong.md
           - Calibration coverage: results/calibration-coverage.md
           - Alarm coverage: results/alarm-coverage.md
           - Alarm coverage, LunarLander: results/alarm-coverage-LunarLander-v3.md

@@ -478,8 +478,8 @@ def calibrate(
                        f"{c['asked_per_1000']}): {verdict}")  # fmt: skip
             if (low := c.get("low_return")) and c["alarmed"]:
                 typer.echo(f"  of the alarmed, {low['alarmed']} in the {low['episodes']} "
-                           f"episodes with the lowest return ({low['share']:.0%}: the agent's "
-                           "own failures are transitions unlike nominal too)")  # fmt: skip
+                           f"episodes with the lowest return (the lowest {low['share']:.0%}: "
+                           "alarms there may be the agent's own failures)")  # fmt: skip
             if verdict == "within its interval" and a.get("confidence") is None:
                 typer.echo("note: the rate holds on average over calibrations and one "
                            "calibration's scatters around it; --alarm-confidence 0.95 holds "
