@@ -54,6 +54,8 @@ from uaq_monitor.evaluation.shift_eval import STEP_SCORES
 CAL_SEED, TEST_SEED, NOMINAL_SEED, PEER_SEED = 0, 90_000, 95_000, 80_000
 #: The peers' detectors (``--peers``), as they are named in the tables.
 PEERS = {"dexter": "DEXTER", "deedee": "DEEDEE", "pedm": "PEDM"}
+#: Where the tables go unless --out says otherwise.
+DEFAULT_OUT = "docs/results/peers.md"
 #: The previous release's parts (the "before" alarm).
 BEFORE = ("energy", "transition", "observer")
 
@@ -240,7 +242,9 @@ def table(rows: list[dict], args, wall: float) -> str:
         f"Produced by `python benchmarks/peers.py --agent {args.agent} --kinds "
         f"{' '.join(args.kinds)} --levels {' '.join(args.levels)} --episodes {args.episodes} "
         f"--nominal {args.nominal} --peers {' '.join(args.peers)} --dexter-features "
-        f"{args.dexter_features} --train {args.train}` ({wall / 60:.1f} min). Agent: "
+        f"{args.dexter_features} --train {args.train}"
+        + ("" if args.out == DEFAULT_OUT else f" --out {args.out}")
+        + f"` ({wall / 60:.1f} min). Agent: "
         + (
             "a PPO agent per world, trained on its nominal env (SB3, the RL Zoo's CartPole "
             "settings, seed 0) and imported with `uaq import sb3` (score: V(s))"
@@ -352,7 +356,7 @@ def main() -> None:
     ap.add_argument("--agent", default="cartpole-energy-dqn",
                     help="ONNX file or bundled name, or 'ppo': a PPO agent per world")  # fmt: skip
     ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/peers"))
-    ap.add_argument("--out", default="docs/results/peers.md")
+    ap.add_argument("--out", default=DEFAULT_OUT)
     ap.add_argument("--json", default=None, help="also write the rows as JSON")
     ap.add_argument("--peers", nargs="*", default=list(PEERS), choices=list(PEERS))
     ap.add_argument("--dexter-features", default="efficient", choices=["efficient", "minimal"])
