@@ -89,6 +89,7 @@ nav:
           - Realistic shifts, fresh seeds: results/shifts-eval80000.md
           - Realistic shifts, alarm at confidence 0.95: results/shifts-confidence0.95.md
           - Realistic shifts, confidence 0.95 on 4,000 episodes: results/shifts-obs-noise-confidence0.95-4000.md
+          - The same, deterministic and force jitter: results/shifts-deterministic-force-jitter-confidence0.95-4000.md
           - Acrobot: results/worlds-Acrobot-v1.md
           - LunarLander: results/worlds-LunarLander-v3.md
           - LunarLander, ridge model: results/worlds-LunarLander-v3-ridge.md
