@@ -127,7 +127,7 @@ def false_alarm_check(played, rate_per_1000: float, seeds: list[int],
     fired = int(hit.sum())
     steps = sum(ep.length for ep in played)
     low = np.argsort([ep.ret for ep in played], kind="stable")
-    low = low[: max(1, round(LOW_RETURN_SHARE * len(played)))] if len(played) else low
+    low = low[: max(1, round(LOW_RETURN_SHARE * len(played)))]
     return {"episodes": len(played), "seeds": [seeds[0], seeds[-1]], "steps": int(steps),
             "alarmed": fired, "per_1000": 1000.0 * fired / steps,
             "interval_per_1000": list(rate_interval(fired, len(played), steps)),
