@@ -89,6 +89,9 @@ def main() -> None:
     from uaq_monitor.runtime.stream import GuardStream
     from uaq_monitor.runtime.transition import TransitionMonitor, model_choice_text
 
+    # the benchmark's per-step scores: the common ones and the contact tail count (LunarLander)
+    WORLD_SCORES = (*STEP_SCORES, "tail_score")  # noqa: N806
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", required=True)
     ap.add_argument("--agent", default=None, help="ONNX file or bundled name")
@@ -173,7 +176,7 @@ def main() -> None:
             continue
         ret = float(np.mean([ep.ret for ep in eps]))
         drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
-        au = {s: v for s in STEP_SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
+        au = {s: v for s in WORLD_SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
         # the alarm's own statistic, a causal per-step score that sees the episode's past
         stat = columns_auroc([-alarm_statistic(settings, ep) for ep in eps], onsets)
         if stat is not None:
@@ -208,18 +211,18 @@ def main() -> None:
         "score that sees the episode's past), one-sided.",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
-        "transition | observer | whiteness lag 1 | lag 2 | change lag 1 | lag 2 | alarm |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "transition | observer | whiteness lag 1 | lag 2 | change lag 1 | lag 2 | tail | alarm |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if not r["n"]:
             lines.append(f"| {r['scenario']} | 0 (every episode ended within 5 steps of the "
-                         "onset) | | | | | | | | | | | |")  # fmt: skip
+                         "onset) | | | | | | | | | | | | |")  # fmt: skip
             continue
         a = r["alarm"]
         d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
         cells = []
-        for s in (*STEP_SCORES, "alarm"):
+        for s in (*WORLD_SCORES, "alarm"):
             v = r["auroc"].get(s)
             cells.append("-" if v is None else f"{v[0] if np.isnan(v[1]) else v[1]:.3f}")
         harm = " **>10%**" if r["drop"] > HARMFUL_DROP else ""

@@ -106,9 +106,20 @@ def test_calibrate_writes_the_alarm_and_its_dynamics_model_in_any_world(env, tmp
     assert {"energy", "transition"} <= set(alarm["settings"])
     assert (tmp_path / "cal.dynamics.onnx").is_file()
     assert alarm["check"]["episodes"] == 2 and "shift alarm check on 2 fresh" in r.output
+    # where a fresh episode alarmed, the check says how many of them had the lowest returns
+    assert ("of the alarmed, " in r.output) == (alarm["check"]["alarmed"] > 0)
     # both dynamics models were fit, and the file says which was kept and why
     from uaq_monitor.runtime.transition import TransitionMonitor
 
     choice = TransitionMonitor.load(tmp_path / "cal.dynamics.onnx").metadata["fit"]["model_choice"]
     assert set(choice["heldout_loglik"]) == {"ridge", "ensemble"}
     assert f"dynamics model: {choice['chosen']}" in r.output
+    # LunarLander's leg contacts are flags (those the untrained lander touched with): the file
+    # has the contact tail count, the alarm watches it (a part whose six nominal episodes never
+    # move is left out, and said so); the other worlds have none
+    mon = TransitionMonitor.load(tmp_path / "cal.dynamics.onnx")
+    tail = mon.has_tail
+    assert tail == env.startswith("LunarLander")
+    flags = mon.metadata["fit"]["tail"]["flags"] if tail else None
+    assert not tail or (set(flags) <= {6, 7} and f"contact tail count: flags {flags}" in r.output)
+    assert ("tail" in alarm["settings"] or "leaves out its tail part" in r.output) == tail

@@ -184,7 +184,8 @@ def test_batched_streams_match_single_streams_on_every_part(alarm_calibration):
     from uaq_monitor.runtime.stream import GuardStream, GuardStreams
 
     guard = Guard.load("cartpole-energy-dqn", alarm_calibration, on_ood="abstain")
-    assert guard.new_alarm().part_names == tuple(PARTS)
+    # every part but the contact tail count's (CartPole's observation has no contact flags)
+    assert guard.new_alarm().part_names == tuple(p for p in PARTS if PARTS[p][0] != "tail")
 
     def envs():
         return [ShiftedCartPole(gym.make("CartPole-v1"), "ar1-noise", 30, seed=s) for s in (1, 2)]

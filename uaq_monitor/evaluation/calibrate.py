@@ -99,6 +99,15 @@ def rollout_states(
 ALARM_SEED_OFFSET = 10_000
 FIT_SEED_OFFSET = 20_000
 CHECK_SEED_OFFSET = 30_000
+#: ... and those of the contact tail count's cells (where the observation has contact flags:
+#: :func:`~uaq_monitor.train.dynamics.fit_contact_tail`) at seed + TAIL_SEED_OFFSET: the
+#: first TAIL_QUANTILE_EPISODES set each cell's nominal range, the next
+#: TAIL_SELECTION_EPISODES choose the cells that count (greedy, as deployed). On LunarLander
+#: 200 + 300 caught gravity x1.5, wind and a weak engine as 200 + 500 did; 100 + 300 kept
+#: half the cells and lost wind (a prototype on the worlds agent).
+TAIL_SEED_OFFSET = 40_000
+TAIL_QUANTILE_EPISODES = 200
+TAIL_SELECTION_EPISODES = 300
 #: Share of random actions in the dynamics fit's episodes (coverage of the transitions).
 FIT_EPSILON = 0.1
 #: The dynamics fit's nominal episodes: at least FIT_EPISODES, and more until they hold
@@ -223,7 +232,12 @@ def calibrate_alarm(
                      "and how far the frames move (the change score)")  # fmt: skip
     elif transition_model is None:
         try:
-            from uaq_monitor.train.dynamics import export_dynamics, fit_dynamics
+            from uaq_monitor.train.dynamics import (
+                export_dynamics,
+                fit_contact_tail,
+                fit_dynamics,
+                flag_dims,
+            )
         except DependencyNotInstalled as exc:
             notes.append(f"note: the alarm watches the energy only ({exc})")
         else:
@@ -232,6 +246,18 @@ def calibrate_alarm(
                           max_episodes=MAX_FIT_EPISODES)  # fmt: skip
             model, record = fit_dynamics(fit.states, fit.actions, fit.next_states,
                                          artifact.n_actions, seed=seed, kind=dynamics)  # fmt: skip
+            if flag_dims(fit.states, fit.next_states):
+                n_q = TAIL_QUANTILE_EPISODES
+                runs = episode_runs(rollout(greedy_policy(artifact), env_id,
+                                            n_q + TAIL_SELECTION_EPISODES,
+                                            seed + TAIL_SEED_OFFSET))  # fmt: skip
+                model.tail, record["tail"] = fit_contact_tail(
+                    fit.states, fit.actions, fit.next_states, artifact.n_actions, runs[:n_q],
+                    runs[n_q:])  # fmt: skip
+                t = record["tail"]
+                notes.append(f"contact tail count: flags {t['flags']}, {t['cells_counted']} of "
+                             f"{t['cells']} cells counted (ranges from {n_q} nominal episodes, "
+                             f"cells chosen on {len(runs) - n_q} more)")  # fmt: skip
             transition_model = dynamics_path(out)
             export_dynamics(model, transition_model, env_id=env_id, fit=record)
             notes.append(f"wrote {transition_model} (dynamics model: "
@@ -276,6 +302,14 @@ def calibrate_alarm(
                              check_seeds, on_ood=on_ood, noop_action=noop_action)  # fmt: skip
         record["check"] = false_alarm_check(fresh, rate_per_1000, check_seeds)
     return record, notes
+
+
+def episode_runs(result) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """A rollout's episodes as ``(obs, actions, next_obs)`` runs."""
+    cuts = np.cumsum(result.lengths)[:-1]
+    parts = (np.split(np.asarray(v), cuts) for v in
+             (result.states, result.actions, result.next_states))  # fmt: skip
+    return list(zip(*parts, strict=True))
 
 
 def verdict(cal: Calibration, tpr: float) -> list[str]:
@@ -415,6 +449,8 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
         episodes["transition"] = present("transition_score")
         if monitor.observer_gain is not None:
             episodes["observer"] = present("observer_score")
+        if monitor.has_tail:
+            episodes["tail"] = present("tail_score")
         has = {"whiteness": monitor.has_innovation, "change": monitor.change_scale is not None}
     else:  # frames: the stream's model-free change score where it gives one
         has = {"whiteness": False, "change": True}

@@ -10,13 +10,14 @@ import numpy as np
 
 #: The per-step scores of a record (``StepRecord``) the shift alarm watches, in the order
 #: :meth:`~uaq_monitor.runtime.alarm.ShiftAlarm.update` takes them.
-ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness", "change")
+ALARM_ARGS = ("energy", "transition_score", "observer_score", "whiteness", "change",
+              "tail_score")  # fmt: skip
 #: The per-step scores the benchmarks report, each a :func:`score_column`.
 STEP_SCORES = ("energy", "transition_score", "observer_score", "whiteness1", "whiteness2",
                "change1", "change2")  # fmt: skip
 #: The scores with one direction (higher = nominal); the whiteness has none, and a change
 #: score alarms low (correlated noise) where a shift can also move it high (more noise).
-ORIENTED = ("energy", "transition_score", "observer_score")
+ORIENTED = ("energy", "transition_score", "observer_score", "tail_score")
 
 
 def score_column(episode, score: str) -> np.ndarray:
@@ -43,7 +44,7 @@ def replay(settings: dict, records):
     a = ShiftAlarm.from_dict(settings)
     parts = list(a.parts.values())
     for r in records:
-        fired = a.update(*(getattr(r, k) for k in ALARM_ARGS))
+        fired = a.update(*(getattr(r, k, None) for k in ALARM_ARGS))  # older records: None
         yield fired, max(c.s / c.h for c in parts)
 
 

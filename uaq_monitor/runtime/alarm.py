@@ -209,12 +209,15 @@ LAGGED: dict[str, tuple[str, ...]] = {"whiteness": WHITENESS_SCORES, "change": C
 #: (``change1`` / ``change2``, how far the observation moved in 1 / 2 steps,
 #: :func:`~uaq_monitor.runtime.transition.change_scores`) on its low side (the observation
 #: moves less than nominal: observation noise that became correlated, a frozen sensor;
-#: ``benchmarks/peers.py``). The ``*_fast`` parts watch the energy and the residual scores
-#: again with a short memory (:data:`LEAKS`).
+#: ``benchmarks/peers.py``), and ``tail`` the contact tail count (-1 where a transition leaves a
+#: counted cell of its contact mode: :class:`~uaq_monitor.train.dynamics.ContactTail`;
+#: where the observation has contact flags). The ``*_fast`` parts watch the energy and the
+#: residual scores again with a short memory (:data:`LEAKS`).
 PARTS: dict[str, tuple[str, str]] = {
     "energy": ("energy", "lower"),
     "transition": ("transition", "lower"),
     "observer": ("observer", "lower"),
+    "tail": ("tail", "lower"),
     "transition_upper": ("transition", "upper"),
     **{f"{w}_{side}": (w, side) for w in WHITENESS_SCORES for side in SIDES},
     **{c: (c, "lower") for c in CHANGE_SCORES},
@@ -362,9 +365,9 @@ class ShiftAlarm:
     jointly for the false-alarm budget of the whole (:meth:`calibrate`).
 
     ``update(energy, transition_score=None, observer_score=None, whiteness=None,
-    change=None) -> alarm`` (``whiteness``, ``change``: one score per lag, or None); a score
-    is None where it is missing (a stream's first steps, no dynamics model): the parts that
-    watch it keep their sums.
+    change=None, tail_score=None) -> alarm`` (``whiteness``, ``change``: one score per lag,
+    or None); a score is None where it is missing (a stream's first steps, no dynamics
+    model): the parts that watch it keep their sums.
     Latched until :meth:`reset`. One instance per stream (episode, robot, client): it holds
     that stream's sums. A part is also an
     attribute (``alarm.observer``: its :class:`CusumAlarm`, or None).
@@ -401,9 +404,10 @@ class ShiftAlarm:
         observer_score: float | None = None,
         whiteness=None,
         change=None,
+        tail_score: float | None = None,
     ) -> bool:
         given = {"energy": energy, "transition": transition_score, "observer": observer_score,
-                 **lag_scores(whiteness, change)}  # fmt: skip
+                 "tail": tail_score, **lag_scores(whiteness, change)}  # fmt: skip
         for name, c in self.parts.items():
             v = given[PARTS[name][0]]
             if v is not None:

@@ -95,6 +95,7 @@ INFO_FIELDS = (
     "observer_score",
     "whiteness",
     "change",
+    "tail_score",
     "alarm",
 )
 
@@ -115,7 +116,9 @@ class StepRecord(NamedTuple):
     (:func:`~uaq_monitor.runtime.transition.change_scores`; None on the first step or with a
     dynamics file without ``change_scale``, the lag-2 one None until the third; on frames
     without a dynamics model :func:`~uaq_monitor.runtime.transition.frame_change`, lag 1
-    only).
+    only); ``tail_score``: -1 where the transition left a counted cell of its contact mode,
+    else 0 (:class:`~uaq_monitor.train.dynamics.ContactTail`; None without contact flags, or
+    on the first step).
     ``alarm``: the shift alarm, latched (None without one); ``alarm_new``: it fired at this
     step. ``estimate``, ``innovations``, ``difference`` and ``cusum``: the stream's state
     after the step (the observer's estimate of this observation, the innovations of the
@@ -144,6 +147,7 @@ class StepRecord(NamedTuple):
     observer_restarted: bool = False
     change: tuple[float | None, ...] | None = None
     difference: np.ndarray | None = None
+    tail_score: float | None = None
 
     def to_info(self) -> dict[str, Any]:
         """``info["uaq"]`` of the wrappers: the :data:`INFO_FIELDS`."""
@@ -153,7 +157,9 @@ class StepRecord(NamedTuple):
         """A ``/v1/act`` decision: JSON values, non-finite numbers as null. The stream's
         fields where the Guard has them: ``transition_score``, ``observer_score`` and
         ``estimate`` (null without an observer, or before its first transition) with a
-        dynamics model (``transitions``), ``alarm`` and ``cusum`` with a shift alarm."""
+        dynamics model (``transitions``), ``tail_score`` where the model has a contact tail
+        count (present once the stream has a transition), ``alarm`` and ``cusum`` with a
+        shift alarm."""
         out = {
             "action": self.executed_action,
             "requested_action": self.requested_action,
@@ -169,6 +175,8 @@ class StepRecord(NamedTuple):
             out["whiteness"] = None if w is None else [_finite_or_none(v) for v in w]
             c = self.change
             out["change"] = None if c is None else [_finite_or_none(v) for v in c]
+            if self.tail_score is not None:
+                out["tail_score"] = _finite_or_none(self.tail_score)
             for name in ("estimate", "innovations", "difference"):
                 e = getattr(self, name)
                 out[name] = e.tolist() if e is not None and np.isfinite(e).all() else None
@@ -278,6 +286,7 @@ class Observed(NamedTuple):
     whiteness: tuple[float | None, ...] | None = None
     restarted: bool = False
     change: tuple[float | None, ...] | None = None
+    tail_score: float | None = None
 
     def to_info(self) -> dict[str, Any]:
         """The record's fields before an action is chosen: the model's own action as the
@@ -286,7 +295,7 @@ class Observed(NamedTuple):
         return StepRecord(
             d.energy, d.threshold, d.in_distribution, d.reason, d.requested_action, None,
             False, self.transition_score, self.observer_score, self.alarm, self.alarm_new,
-            None, None, self.whiteness, change=self.change,
+            None, None, self.whiteness, change=self.change, tail_score=self.tail_score,
         ).to_info()  # fmt: skip
 
 
@@ -339,18 +348,18 @@ class GuardStream:
 
     def _transition(self, obs):
         """The transition into ``obs``: ``(transition, observer, whiteness, change,
-        restarted)`` scores (None where missing); updates the observer's estimate, the
+        restarted, tail)`` scores (None where missing); updates the observer's estimate, the
         innovations and the difference."""
         st, monitor = self.state, self.guard.transition
         if st.observation is None:
-            return None, None, None, None, False
+            return None, None, None, None, False, None
         if monitor is None:
             if not scores_frames(self.guard):
-                return None, None, None, None, False
+                return None, None, None, None, False, None
             with np.errstate(over="ignore", invalid="ignore"):
                 diff = np.asarray(obs, np.float32).reshape(1, -1) - st.observation.reshape(1, -1)
             c = frame_change(diff)[0] if np.isfinite(diff).all() else (math.nan,) * 2
-            return None, None, None, tuple(None if v != v else float(v) for v in c), False
+            return None, None, None, tuple(None if v != v else float(v) for v in c), False, None
         change = None
         if monitor.change_scale is not None:
             with np.errstate(over="ignore", invalid="ignore"):
@@ -374,7 +383,7 @@ class GuardStream:
                           whiteness(r.innovation[None], padded)[0].tolist())  # fmt: skip
         st.estimate = r.estimate
         st.innovations = None if r.innovation is None else push_innovation(hist, r.innovation)
-        return r.transition_score, r.observer_score, w, change, bool(r.restarted)
+        return r.transition_score, r.observer_score, w, change, bool(r.restarted), r.tail_score
 
     def _update_alarm(self, given: dict[str, float | None]) -> tuple[bool | None, bool]:
         a, st = self._alarm, self.state
@@ -397,17 +406,18 @@ class GuardStream:
         """The part of the step that does not depend on the action: the decision, the
         transition into ``obs`` and the alarm. Follow each call with one :meth:`act`."""
         d = self.guard.decide(obs)
-        transition, observer, white, change, restarted = self._transition(obs)
+        transition, observer, white, change, restarted, tail = self._transition(obs)
         scores = {"energy": d.energy, "transition": transition, "observer": observer,
-                  **lag_scores(white, change)}  # fmt: skip
+                  "tail": tail, **lag_scores(white, change)}  # fmt: skip
         alarm, alarm_new = self._update_alarm(scores)
-        return Observed(obs, d, transition, observer, alarm, alarm_new, white, restarted, change)
+        return Observed(obs, d, transition, observer, alarm, alarm_new, white, restarted, change,
+                        tail)  # fmt: skip
 
     def act(self, seen: Observed, requested: int | None = None) -> StepRecord:
         """The action to execute on :meth:`observe`'s observation, given the caller's own
         ``requested`` action (None: the model's); the stream takes it as executed."""
         guard, st = self.guard, self.state
-        obs, d, transition, observer, alarm, alarm_new, white, restarted, change = seen
+        obs, d, transition, observer, alarm, alarm_new, white, restarted, change, tail = seen
         want = d.requested_action if requested is None else int(requested)
         fallback_used = False
         if alarm and self.on_alarm != "report":
@@ -438,7 +448,7 @@ class GuardStream:
             transition, observer, alarm, alarm_new,
             None if monitor is None or monitor.observer_gain is None else st.estimate,
             None if st.cusum is None else tuple(map(float, st.cusum)), white,
-            st.innovations, restarted, change, st.difference,
+            st.innovations, restarted, change, st.difference, tail,
         )  # fmt: skip
 
 
@@ -461,6 +471,7 @@ class BatchStepRecord(NamedTuple):
     whiteness: np.ndarray | None = None
     #: [B, lags]
     change: np.ndarray | None = None
+    tail_score: np.ndarray | None = None
 
     def to_info(self) -> dict[str, Any]:
         """``infos["uaq"]`` of the vector wrapper: the fields of :meth:`StepRecord.to_info`,
@@ -495,6 +506,7 @@ class BatchStepRecord(NamedTuple):
             False if self.alarm_new is None else bool(self.alarm_new[i]), None, None,
             None if self.whiteness is None else tuple(opt(v) for v in self.whiteness[i]),
             change=None if self.change is None else tuple(opt(v) for v in self.change[i]),
+            tail_score=None if self.tail_score is None else opt(self.tail_score[i]),
         )  # fmt: skip
 
 
@@ -568,6 +580,7 @@ class GuardStreams:
         observer = np.full(self.n, np.nan)
         white = np.full((self.n, len(WHITENESS_LAGS)), np.nan)
         change = np.full((self.n, len(CHANGE_LAGS)), np.nan)
+        tail = np.full(self.n, np.nan)
         has_prev = self._prev_action >= 0
         monitor = g.transition
         if monitor is not None and has_prev.any():
@@ -584,6 +597,8 @@ class GuardStreams:
                 r = monitor.step_batch(self._estimate[ok], self._prev[ok], self._prev_action[ok],
                                        x[ok])  # fmt: skip
                 trans[ok] = r.transition_score
+                if r.tail_score is not None:
+                    tail[ok] = r.tail_score
                 if r.observer_score is not None:
                     observer[ok], new_est[ok] = r.observer_score, r.estimate
                 if r.innovation is not None:
@@ -592,7 +607,7 @@ class GuardStreams:
                     new_innov[ok] = np.concatenate([r.innovation[:, None],
                                                     self._innov[ok][:, :-1]], axis=1)  # fmt: skip
             bad = has_prev & ~ok  # a non-finite observation: NaN scores, the estimate restarts
-            trans[bad] = np.nan
+            trans[bad] = tail[bad] = np.nan
             if monitor.observer_gain is not None:
                 observer[bad] = np.nan
             self._estimate, self._innov = new_est, new_innov
@@ -602,6 +617,7 @@ class GuardStreams:
             change[has_prev] = frame_change(diff)
         scored_t = has_prev & (monitor is not None)
         scored_o = scored_t & (monitor is not None and monitor.observer_gain is not None)
+        scored_l = scored_t & (monitor is not None and monitor.has_tail)
         scored_w = scored_t[:, None] & np.isfinite(white)  # a lag without one is missing
         scored_c = (scored_t | (has_prev & self._frames))[:, None] & np.isfinite(change)
         alarm = alarm_new = None
@@ -609,6 +625,7 @@ class GuardStreams:
             a = self._alarm
             cols = {"energy": (b.energy, np.ones(self.n, bool)),
                     "transition": (trans, scored_t), "observer": (observer, scored_o),
+                    "tail": (tail, scored_l),
                     **{n: (white[:, i], scored_w[:, i]) for i, n in enumerate(WHITENESS_SCORES)},
                     **{n: (change[:, i], scored_c[:, i])
                        for i, n in enumerate(CHANGE_SCORES)}}  # fmt: skip
@@ -660,4 +677,5 @@ class GuardStreams:
             b.energy, b.threshold, b.in_distribution, b.reason, want, executed, fallback_used,
             np.where(scored_t, trans, np.nan), np.where(scored_o, observer, np.nan), alarm,
             alarm_new, np.where(scored_w, white, np.nan), np.where(scored_c, change, np.nan),
+            np.where(scored_l, tail, np.nan),
         )  # fmt: skip

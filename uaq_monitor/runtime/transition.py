@@ -28,6 +28,9 @@ SCHEMA_VERSION = 3
 SCORE_OUTPUT = "transition_score"
 OBSERVER_OUTPUT = "observer_score"
 INNOVATION_OUTPUT = "innovation"
+#: The contact tail count's output: -1 where a transition leaves a counted cell of its
+#: contact mode, else 0 (higher = nominal): :class:`uaq_monitor.train.dynamics.ContactTail`.
+TAIL_OUTPUT = "tail_score"
 #: The lags of the whiteness score: the correlation of a stream's innovations with those
 #: 1 and 2 steps before (AR(2) observation noise moves lag 2 only, ``benchmarks/peers.py``).
 WHITENESS_LAGS = (1, 2)
@@ -52,14 +55,16 @@ class TransitionStep(NamedTuple):
     """One step of B streams (:meth:`TransitionMonitor.step_batch`): float64 [B] scores, the
     observer's estimates float32 [B, d] (NaN rows: restarted, see :func:`bound_estimate`),
     the innovations float32 [B, d] (the whitened one-step residuals: N(0, I) for nominal
-    transitions) and ``restarted`` bool [B]. The observer's and the innovations' parts are
-    None where the model has none (schema 1 / 2)."""
+    transitions), ``restarted`` bool [B] and the contact tail score float64 [B]
+    (:data:`TAIL_OUTPUT`). The observer's, the innovations' and the tail's parts are None
+    where the model has none (schema 1 / 2; a world without contact flags)."""
 
     transition_score: np.ndarray
     observer_score: np.ndarray | None
     estimate: np.ndarray | None
     innovation: np.ndarray | None
     restarted: np.ndarray | None
+    tail_score: np.ndarray | None = None
 
 
 def bound_estimate(estimate: np.ndarray, bounds) -> tuple[np.ndarray, np.ndarray]:
@@ -208,6 +213,12 @@ class TransitionMonitor:
         return INNOVATION_OUTPUT in {o.name for o in self.session.get_outputs()}
 
     @cached_property
+    def has_tail(self) -> bool:
+        """The graph gives the contact tail score (:data:`TAIL_OUTPUT`): the observation has
+        contact flags."""
+        return TAIL_OUTPUT in {o.name for o in self.session.get_outputs()}
+
+    @cached_property
     def change_scale(self) -> np.ndarray | None:
         """The nominal one-step observation differences' scale, float64 [d]
         (:func:`difference_scale`); None in a file written before it (no change scores)."""
@@ -253,12 +264,14 @@ class TransitionMonitor:
         NaN or inf ever comes from finite observations."""
         x, a, y = self._check(obs, actions, next_obs)
         g = self.observer_gain
-        innov = self.has_innovation
-        names = [SCORE_OUTPUT] + ([INNOVATION_OUTPUT] if innov else [])
+        innov, tail = self.has_innovation, self.has_tail
+        names = ([SCORE_OUTPUT] + ([INNOVATION_OUTPUT] if innov else [])
+                 + ([TAIL_OUTPUT] if tail else []))  # fmt: skip
         if g is None:
             out = self.outputs(names, x, a, y)
             return TransitionStep(out[0].astype(np.float64), None, None,
-                                  out[1] if innov else None, None)  # fmt: skip
+                                  out[1] if innov else None, None,
+                                  out[-1].astype(np.float64) if tail else None)  # fmt: skip
         est = x if estimates is None else np.asarray(estimates, np.float32)
         est = np.where(np.isfinite(est), est, x)
         rows = np.concatenate([x, est + g * (x - est)])
@@ -270,7 +283,8 @@ class TransitionMonitor:
         # a diverged estimate's score is the worst finite one, never NaN or inf
         obs_score = np.where(np.isfinite(obs_score), obs_score, np.finfo(np.float32).min)
         return TransitionStep(out[2][:b].astype(np.float64), obs_score, new,
-                              out[3][:b] if innov else None, restarted)  # fmt: skip
+                              out[3][:b] if innov else None, restarted,
+                              out[-1][:b].astype(np.float64) if tail else None)  # fmt: skip
 
     def step_one(self, estimate, obs, action: int, next_obs) -> TransitionStep:
         """One stream's transition ``obs --action--> next_obs`` from the observer's
@@ -282,7 +296,8 @@ class TransitionMonitor:
         observer = self.observer_gain is not None
         if not (np.isfinite(x).all() and np.isfinite(y).all()):
             nan = float("nan")
-            return TransitionStep(nan, nan if observer else None, None, None, None)
+            return TransitionStep(nan, nan if observer else None, None, None, None,
+                                  nan if self.has_tail else None)  # fmt: skip
         est = None if estimate is None else np.asarray(estimate, np.float32).reshape(1, -1)
         r = self.step_batch(est, x, [int(action)], y)
         new = None if r.estimate is None or not np.isfinite(r.estimate[0]).all() else r.estimate[0]
@@ -291,6 +306,7 @@ class TransitionMonitor:
             None if r.observer_score is None else float(r.observer_score[0]), new,
             None if r.innovation is None else r.innovation[0],
             None if r.restarted is None else bool(r.restarted[0]),
+            None if r.tail_score is None else float(r.tail_score[0]),
         )  # fmt: skip
 
     def episode_scores(self, obs, actions, next_obs) -> tuple[np.ndarray, np.ndarray | None]:

@@ -361,6 +361,10 @@ class DecisionOut(BaseModel):
         None, description="with 'previous': how far the observation moved in 1 and in 2 steps "
         "(the alarm watches the low side: correlated noise, a frozen sensor)",
     )  # fmt: skip
+    tail_score: float | None = Field(
+        None, description="with 'previous', where the observation has contact flags: -1 where the "
+        "transition left a counted cell of its contact mode, else 0",
+    )  # fmt: skip
     estimate: list[float] | None = Field(
         None, description="the observer's estimate of this observation (with a dynamics model); "
         "send it back as 'previous.estimate' with the next one",

@@ -68,6 +68,7 @@ from uaq_monitor.runtime.transition import (
     OBSERVER_OUTPUT,
     SCHEMA_VERSION,
     SCORE_OUTPUT,
+    TAIL_OUTPUT,
     bound_estimate,
     difference_scale,
 )
@@ -86,6 +87,19 @@ OBSERVER_GAINS = (0.3, 0.5, 0.7, 1.0)
 #: The dynamics models :func:`fit_dynamics` can fit; ``auto`` fits both and keeps the ridge
 #: model unless the ensemble is clearly more likely on held-out runs (:data:`ENSEMBLE_MARGIN`).
 DYNAMICS_KINDS = ("auto", "ridge", "ensemble")
+#: The contact tail count (:class:`ContactTail`): at most MAX_FLAGS contact flags make its
+#: modes (4 ** flags of them per action); a mode's own regression and its cells need
+#: MODE_ROWS rows (thinner modes take their action's regression, or the pooled one, and have
+#: no cells); the regressions' ridge penalty MODE_RIDGE is far below :data:`RIDGE`, so that a
+#: mode the world fits to float precision keeps it. A residual below its mode's nominal
+#: TAIL_QUANTILE on a dimension (or above 1 - TAIL_QUANTILE) exceeds that cell; a cell counts
+#: unless a nominal run exceeds it TAIL_RUN times within TAIL_WINDOW steps.
+MAX_FLAGS = 3
+MODE_ROWS = 200
+MODE_RIDGE = 1e-7
+TAIL_QUANTILE = 0.001
+TAIL_WINDOW = 25
+TAIL_RUN = 3
 #: The learned model: members, hidden units per layer (two layers), batch, the epochs
 #: through the fit's rows and a cap on the optimiser's steps (calibration stays seconds).
 ENSEMBLE_MEMBERS = 5
@@ -115,6 +129,9 @@ class _Dynamics(nn.Module):
         self.register_buffer("eye", torch.eye(self.n_actions))
         self.register_buffer("whiten", torch.eye(self.obs_dim))  # L, L L^T = Cov(z)^-1
         self.register_buffer("observer_whiten", torch.eye(self.obs_dim))  # the observer's L
+        # the contact tail count (:class:`ContactTail`), set where the observation has
+        # contact flags: the graph then has a ``tail_score`` output
+        self.tail: nn.Module | None = None
 
     def predict(self, obs: torch.Tensor, action: torch.Tensor):
         raise NotImplementedError
@@ -125,7 +142,9 @@ class _Dynamics(nn.Module):
         innovation = z @ self.whiten  # [B, d]: N(0, I) for nominal transitions
         score = -torch.log1p(innovation.pow(2).mean(dim=1))  # [B], higher = nominal
         obs_score = -torch.log1p((z @ self.observer_whiten).pow(2).mean(dim=1))
-        return mean, var, score, obs_score, innovation
+        if self.tail is None:
+            return mean, var, score, obs_score, innovation
+        return mean, var, score, obs_score, innovation, self.tail(obs, action, next_obs)
 
 
 class QuadraticDynamics(_Dynamics):
@@ -207,6 +226,92 @@ class EnsembleDynamics(_Dynamics):
         m = mu.mean(dim=0)
         v = lv.exp().mean(dim=0) + (mu - m).pow(2).mean(dim=0)
         return obs + self.out_mean + self.out_scale * m, v * self.out_scale.pow(2)
+
+
+def flag_dims(x: np.ndarray, y: np.ndarray) -> list[int]:
+    """The observation's contact flags: the dimensions whose nominal values are 0 and 1 only
+    (both seen; LunarLander's leg contacts), at most :data:`MAX_FLAGS` of them."""
+    both = np.concatenate([x, y])
+    binary = [i for i in range(both.shape[1])
+              if np.isin(both[:, i], (0.0, 1.0)).all()
+              and len(np.unique(both[:, i])) == 2]  # fmt: skip
+    return binary[:MAX_FLAGS]
+
+
+class ContactTail(nn.Module):
+    """The contact tail count: whether a transition's residuals leave the nominal range of
+    its contact mode (``tail_score`` -1, else 0: higher = nominal; 0 for all but a few
+    nominal steps in a thousand); the alarm's CUSUM counts such steps.
+
+    A lander in free flight obeys gravity and its engines' impulses, whose dispersion is
+    bounded; on the ground it obeys contacts. One model for both (the ridge or the ensemble
+    of :func:`fit_dynamics`) spreads the contacts' scatter over flight, where a changed
+    world (gravity x1.5, a weak engine, wind) then hides within one Gaussian scale. Here
+    each mode, the action with the contact flags before and after the step
+    (:func:`flag_dims`; a touch-down is its own mode), has its own ridge regression of the
+    continuous dimensions' change on ``[c, c_i c_j (i <= j), 1]`` (:data:`MODE_RIDGE`: a
+    mode the world fits to float precision keeps it), and each cell (contact-free mode: no
+    flag on before or after the step; continuous dimension; side) the nominal
+    :data:`TAIL_QUANTILE` (or 1 - it) of its residuals (on the ground the nominal residuals
+    scatter in ways the flags do not tell, a lander sliding on a slope with both legs down,
+    and those stretches set the alarm's threshold on nominal episodes: on LunarLander the
+    99.5% quantile of the nominal sums was 9.9 counted steps with every mode's cells, 6.1
+    with the contact-free ones, for the same counts under gravity x1.5); a
+    step that exceeds a cell counts once, however many it exceeds (a crash exceeds them all
+    at once; a changed gravity one at a time, step after step: on LunarLander the count of
+    cells set the alarm's threshold on nominal crashes and caught gravity x1.5 at a median
+    of 20 steps after the onset, the step indicator at 15.5, in a prototype). Cells whose
+    nominal exceedances come in stretches (a regime the flags do not tell: a lander resting
+    on its hull with both leg flags off) do not count (:func:`fit_contact_tail`). A mode
+    with fewer than :data:`MODE_ROWS` fit rows takes its action's regression (or the pooled
+    one) and has no cells."""
+
+    def __init__(self, obs_dim: int, n_actions: int, flags: list[int]) -> None:
+        super().__init__()
+        flags = [int(i) for i in flags]
+        cont = [i for i in range(obs_dim) if i not in flags]
+        self.flags, self.n_flags, self.n_actions = flags, len(flags), int(n_actions)
+        self.n_modes = self.n_actions * 4 ** len(flags)
+        self.register_buffer("flag_idx", torch.tensor(flags, dtype=torch.int64))
+        self.register_buffer("cont_idx", torch.tensor(cont, dtype=torch.int64))
+        self.register_buffer("bits", 2 ** torch.arange(len(flags), dtype=torch.int64))
+        iu = torch.triu_indices(len(cont), len(cont))
+        self.register_buffer("iu0", iu[0].clone())
+        self.register_buffer("iu1", iu[1].clone())
+        n_feat = len(cont) + len(cont) * (len(cont) + 1) // 2
+        self.register_buffer("feat_mean", torch.zeros(n_feat))
+        self.register_buffer("feat_scale", torch.ones(n_feat))
+        self.register_buffer("weight", torch.zeros(self.n_modes, n_feat + 1, len(cont)))
+        for name in ("low", "high", "keep_low", "keep_high"):  # the cells, [modes, c]
+            self.register_buffer(name, torch.zeros(self.n_modes, len(cont)))
+
+    def mode(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+        """The mode index [B] of each transition (:attr:`n_modes` of them)."""
+        before = ((obs[:, self.flag_idx] > 0.5).long() * self.bits).sum(dim=1)
+        after = ((next_obs[:, self.flag_idx] > 0.5).long() * self.bits).sum(dim=1)
+        side = 2**self.n_flags
+        return (action * side + before) * side + after
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[c, c_i c_j, 1]`` [B, F + 1], standardised with the fit's mean and scale."""
+        c = obs[:, self.cont_idx]
+        phi = torch.cat([c, c[:, self.iu0] * c[:, self.iu1]], dim=1)
+        phi = (phi - self.feat_mean) / self.feat_scale
+        return torch.cat([phi, torch.ones_like(phi[:, :1])], dim=1)
+
+    def residual(self, obs, action, next_obs) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mode [B], residual [B, c])``: the continuous dimensions' change less the mode's
+        regression."""
+        m = self.mode(obs, action, next_obs)
+        change = (next_obs - obs)[:, self.cont_idx]
+        pred = torch.matmul(self.features(obs).unsqueeze(1), self.weight[m]).squeeze(1)
+        return m, change - pred
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+        m, r = self.residual(obs, action, next_obs)
+        low = (r < self.low[m]).float() * self.keep_low[m]
+        high = (r > self.high[m]).float() * self.keep_high[m]
+        return -((low + high).sum(dim=1) > 0).float()
 
 
 def _segments(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
@@ -319,6 +424,94 @@ def fit_ridge(x, a, y, n_actions: int, fit: np.ndarray) -> QuadraticDynamics:
         model.linear.bias.copy_(torch.from_numpy(w[-1]))
         model.log_var.copy_(torch.from_numpy(2.0 * np.log(sd)))
     return model
+
+
+def _ridge_solve(phi: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Ridge weights [F + 1, d] of ``target`` on standardised features with a last column
+    of ones (not penalised), penalty :data:`MODE_RIDGE`."""
+    penalty = np.r_[np.ones(phi.shape[1] - 1), 0.0]
+    gram = phi.T @ phi + MODE_RIDGE * len(phi) * np.diag(penalty)
+    return np.linalg.solve(gram, phi.T @ target)
+
+
+def fit_contact_tail(
+    x, a, y, n_actions: int, quantile_runs: list[tuple], selection_runs: list[tuple],
+) -> tuple[ContactTail, dict[str, Any]] | None:  # fmt: skip
+    """The :class:`ContactTail` of a world whose observation has contact flags
+    (:func:`flag_dims` of the fit's transitions ``x, a, y``; None where it has none), and
+    its record. Its regressions are fit on those transitions; each cell's nominal range on
+    the transitions of ``quantile_runs`` (nominal runs, ``(obs, actions, next_obs)`` each, as
+    deployed), and a cell counts unless one of ``selection_runs`` (other such runs) exceeds
+    it :data:`TAIL_RUN` times within :data:`TAIL_WINDOW` steps."""
+    flags = flag_dims(x, y)
+    if not flags:
+        return None
+    tail = ContactTail(x.shape[1], n_actions, flags)
+    with torch.no_grad():
+        xt, at, yt = (torch.from_numpy(np.asarray(v)) for v in (x, a, y))
+        modes = tail.mode(xt, at, yt).numpy()
+        phi_raw = tail.features(xt)[:, :-1].double().numpy()  # unstandardised yet
+    mean, scale = _std(phi_raw)
+    phi = np.c_[(phi_raw - mean) / scale, np.ones(len(x))]
+    target = (y - x)[:, tail.cont_idx.numpy()].astype(np.float64)
+    per_action = 4**tail.n_flags
+    pooled = _ridge_solve(phi, target)
+    by_action = {}
+    for act in range(n_actions):
+        rows = a == act
+        by_action[act] = (
+            _ridge_solve(phi[rows], target[rows]) if rows.sum() >= MODE_ROWS else pooled
+        )
+    weight = np.stack([_ridge_solve(phi[modes == m], target[modes == m])
+                       if (modes == m).sum() >= MODE_ROWS else by_action[m // per_action]
+                       for m in range(tail.n_modes)])  # fmt: skip
+    with torch.no_grad():
+        tail.feat_mean.copy_(torch.from_numpy(mean))
+        tail.feat_scale.copy_(torch.from_numpy(scale))
+        tail.weight.copy_(torch.from_numpy(weight))
+
+    def residuals(runs):
+        out = []
+        with torch.no_grad():
+            for rx, ra, ry in runs:
+                m, r = tail.residual(*(torch.from_numpy(np.asarray(v)) for v in (rx, ra, ry)))
+                out.append((m.numpy(), r.double().numpy()))
+        return out
+
+    n_modes, c = tail.n_modes, len(tail.cont_idx)
+    low, high = np.full((n_modes, c), -np.inf), np.full((n_modes, c), np.inf)
+    ref = residuals(quantile_runs)
+    m_ref = np.concatenate([m for m, _ in ref])
+    r_ref = np.concatenate([r for _, r in ref])
+    for m in np.unique(m_ref):
+        rows = m_ref == m
+        if rows.sum() >= MODE_ROWS:
+            low[m], high[m] = np.quantile(r_ref[rows], [TAIL_QUANTILE, 1 - TAIL_QUANTILE], axis=0)
+    # cells in the contact-free modes only (no flag on before or after the step): on the
+    # ground the nominal residuals scatter in ways the flags do not tell (a lander sliding
+    # on a slope with both legs down), which set the alarm's threshold on nominal episodes
+    has = np.isfinite(low).all(axis=1) & (np.arange(n_modes) % per_action == 0)
+    keep = np.repeat(has[:, None, None], c, axis=1).repeat(2, axis=2)
+    for mm, r in residuals(selection_runs):
+        steps = np.arange(len(mm)) + 1
+        hits = np.zeros((len(mm) + 1, n_modes, c, 2), np.int32)
+        hits[steps, mm, :, 0] = r < low[mm]
+        hits[steps, mm, :, 1] = r > high[mm]
+        total = np.cumsum(hits, axis=0)
+        w = min(TAIL_WINDOW, len(mm))
+        keep &= (total[w:] - total[:-w]).max(axis=0) < TAIL_RUN
+    with torch.no_grad():
+        tail.low.copy_(torch.from_numpy(np.where(has[:, None], low, 0.0)))
+        tail.high.copy_(torch.from_numpy(np.where(has[:, None], high, 0.0)))
+        tail.keep_low.copy_(torch.from_numpy(keep[..., 0].astype(np.float32)))
+        tail.keep_high.copy_(torch.from_numpy(keep[..., 1].astype(np.float32)))
+    record = {"flags": flags, "modes": n_modes, "modes_with_cells": int(has.sum()),
+              "cells": int(has.sum()) * c * 2, "cells_counted": int(keep.sum()),
+              "quantile": TAIL_QUANTILE, "window": TAIL_WINDOW, "run": TAIL_RUN,
+              "mode_ridge": MODE_RIDGE, "fit_transitions": int(len(x)),
+              "quantile_runs": len(quantile_runs),
+              "selection_runs": len(selection_runs)}  # fmt: skip
+    return tail.eval(), record
 
 
 def fit_ensemble(x, a, y, n_actions: int, fit: np.ndarray, seed: int) -> EnsembleDynamics:
@@ -490,6 +683,8 @@ def export_dynamics(
     onnx = require("onnx", "train")
     d, n_act = model.obs_dim, model.n_actions
     names = ["pred_mean", "pred_var", SCORE_OUTPUT, OBSERVER_OUTPUT, INNOVATION_OUTPUT]
+    if model.tail is not None:
+        names.append(TAIL_OUTPUT)
     ex = (torch.zeros(1, d), torch.zeros(1, dtype=torch.int64), torch.zeros(1, d))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

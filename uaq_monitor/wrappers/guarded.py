@@ -79,11 +79,12 @@ class GuardedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     ``info["uaq"]`` (:meth:`~uaq_monitor.runtime.stream.StepRecord.to_info`): energy,
     threshold, in_distribution, requested_action, executed_action (None when the episode was
-    ended), fallback_used, reason, transition_score and observer_score (of the transition
-    into the current observation; None on the first step or without a dynamics model) and
-    alarm (latched; None without one). ``reset`` puts the record of the first observation,
-    with the model's own greedy action, in its info; the first ``step`` executes for that
-    same observation (one observation, one decision).
+    ended), fallback_used, reason, transition_score, observer_score and tail_score (of the
+    transition into the current observation; None on the first step or without a dynamics
+    model; the tail's without contact flags) and alarm (latched; None without one).
+    ``reset`` puts the record of the first observation, with the model's own greedy action,
+    in its info; the first ``step`` executes for that same observation (one observation, one
+    decision).
     """
 
     def __init__(
