@@ -414,8 +414,7 @@ def fit_ridge(x, a, y, n_actions: int, fit: np.ndarray) -> QuadraticDynamics:
     phi = np.c_[(phi_raw - mean) / scale, np.ones(len(x))]
     target = (y - x).astype(np.float64)
     f = phi[fit]
-    gram = f.T @ f + RIDGE * len(f) * np.diag(np.r_[np.ones(phi.shape[1] - 1), 0.0])
-    w = np.linalg.solve(gram, f.T @ target[fit])  # [F + 1, d]
+    w = _ridge_solve(f, target[fit], RIDGE)  # [F + 1, d]
     sd, _, _ = _whitening(target[~fit] - phi[~fit] @ w)
     with torch.no_grad():
         model.feat_mean.copy_(torch.from_numpy(mean))
@@ -426,11 +425,12 @@ def fit_ridge(x, a, y, n_actions: int, fit: np.ndarray) -> QuadraticDynamics:
     return model
 
 
-def _ridge_solve(phi: np.ndarray, target: np.ndarray) -> np.ndarray:
+def _ridge_solve(phi: np.ndarray, target: np.ndarray, ridge: float = MODE_RIDGE) -> np.ndarray:
     """Ridge weights [F + 1, d] of ``target`` on standardised features with a last column
-    of ones (not penalised), penalty :data:`MODE_RIDGE`."""
+    of ones (not penalised), penalty ``ridge`` per row (:data:`RIDGE` for the ridge model,
+    :data:`MODE_RIDGE` for the contact tail's regressions)."""
     penalty = np.r_[np.ones(phi.shape[1] - 1), 0.0]
-    gram = phi.T @ phi + MODE_RIDGE * len(phi) * np.diag(penalty)
+    gram = phi.T @ phi + ridge * len(phi) * np.diag(penalty)
     return np.linalg.solve(gram, phi.T @ target)
 
 
