@@ -36,7 +36,8 @@ def _outcome(f, *args):
 def test_the_pydantic_parser_agrees_with_the_hand_written_reading(value, batched, width):
     """For any JSON value as the observation(s): the same float64 array (NaN where null, inf
     beyond float64; the Guard tells float32 overflow apart) or an ObservationError with the
-    hand-written message."""
+    hand-written message; one observation whose numbers all fit float32 comes as float32
+    (the model's type), the same numbers rounded as the Guard would."""
     shape = (width,)
     raw = json.dumps({"observations" if batched else "observation": value}).encode()
     parsed = _outcome(ActParser(shape, 10**6, None, act=False).parse, raw)
@@ -51,8 +52,11 @@ def test_the_pydantic_parser_agrees_with_the_hand_written_reading(value, batched
     else:
         got, got_batched, prev = parsed
         assert got_batched == batched and prev is None
-        assert got.dtype == np.float64 and got.shape == exact.shape
-        np.testing.assert_array_equal(got, exact)  # NaN == NaN here
+        assert got.shape == exact.shape
+        fits = not batched and bool((np.abs(exact) <= np.finfo(np.float32).max).all())
+        want = exact.astype(np.float32) if fits else exact  # NaN fails `fits`: float64
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)  # NaN == NaN here
 
 
 def test_numbers_beyond_float32_have_their_own_reason():

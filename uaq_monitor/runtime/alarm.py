@@ -197,6 +197,8 @@ CHANGE_SCORES = tuple(f"change{lag}" for lag in CHANGE_LAGS)
 #: A record's per-lag fields and the named scores they hold (``StepRecord.whiteness`` ->
 #: ``whiteness1``, ``whiteness2``; ``StepRecord.change`` -> ``change1``, ``change2``).
 LAGGED: dict[str, tuple[str, ...]] = {"whiteness": WHITENESS_SCORES, "change": CHANGE_SCORES}
+#: :func:`lag_scores` of a record with neither (every named lag score missing)
+_NO_LAG_SCORES: dict[str, None] = dict.fromkeys(WHITENESS_SCORES + CHANGE_SCORES)
 #: The parts a shift alarm can have, in this order: name -> (the score it watches, the side
 #: that alarms). Scores: ``energy`` (every step), ``transition`` and ``observer`` (the
 #: dynamics model's one-step and observer scores), ``whiteness1`` / ``whiteness2`` (the
@@ -348,6 +350,8 @@ def _joint_thresholds(maxima: np.ndarray, p: float,
 def lag_scores(whiteness, change=None) -> dict[str, float | None]:
     """A record's ``whiteness`` and ``change`` (one value per lag, None / NaN where missing;
     or None) as the named scores of :data:`WHITENESS_SCORES` and :data:`CHANGE_SCORES`."""
+    if whiteness is None and change is None:  # a stream's first steps, every stateless call
+        return dict(_NO_LAG_SCORES)
     out = {}
     for names, values in zip(LAGGED.values(), (whiteness, change), strict=True):
         if values is None:

@@ -336,6 +336,17 @@ class GuardStream:
         if self._alarm is not None and self.state.cusum is None:
             self.state.cusum = [0.0] * len(self._alarm.parts)
 
+    def fork(self, state: StreamState | None = None) -> GuardStream:
+        """Another stream of this one's Guard, modes and metrics, from ``state`` (None: a
+        new stream), without checking the modes again: the service forks one per stateless
+        request from a stream it built once."""
+        new = object.__new__(GuardStream)
+        new.__dict__.update(self.__dict__)
+        new.state = state if state is not None else StreamState()
+        if new._alarm is not None and new.state.cusum is None:
+            new.state.cusum = [0.0] * len(new._alarm.parts)
+        return new
+
     @property
     def has_alarm(self) -> bool:
         return self._alarm is not None

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import math
@@ -141,6 +142,10 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             loop.add_signal_handler(signal.SIGHUP, lambda: loop.create_task(on_sighup()))
         lag = loop.create_task(app.watch_lag())
+        # What start-up made (modules, the model, the app) lives as long as the process:
+        # out of the collector's reach, so that its full collections, which the requests'
+        # short-lived objects trigger, do not walk it again and again (CPython's gc.freeze)
+        gc.freeze()
         yield
         lag.cancel()
 

@@ -79,11 +79,17 @@ def problem_of(exc: Exception) -> tuple[int, str, dict[str, str]]:
     return 500, "internal server error", {}
 
 
-async def send_json(send, status: int, body: bytes, headers: dict[str, str] | None = None):
-    raw = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(body))]
-    raw += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (headers or {}).items()]
+_JSON = (b"content-type", b"application/json")
+
+
+async def send_json(send, status: int, body: bytes, headers: dict[str, str] | None = None) -> int:
+    """Send a JSON response; returns its status (what the request's count is kept under)."""
+    raw = [_JSON, (b"content-length", b"%d" % len(body))]
+    if headers:
+        raw += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers.items()]
     await send({"type": "http.response.start", "status": status, "headers": raw})
     await send({"type": "http.response.body", "body": body})
+    return status
 
 
 def problem_body(path: str, detail: str) -> dict[str, str]:
@@ -98,14 +104,14 @@ def bearer_ok(header: str | None, key: str) -> bool:
     return scheme.lower() == "bearer" and hmac.compare_digest(token.encode(), key.encode())
 
 
-async def send_unauthorized(send, path: str, what: str = "") -> None:
-    await send_problem(send, 401, f"missing or wrong bearer token{what}",
-                       {"WWW-Authenticate": "Bearer"}, path=path)  # fmt: skip
+async def send_unauthorized(send, path: str, what: str = "") -> int:
+    return await send_problem(send, 401, f"missing or wrong bearer token{what}",
+                              {"WWW-Authenticate": "Bearer"}, path=path)  # fmt: skip
 
 
-async def send_problem(send, status: int, detail: str, headers=None, path: str = "") -> None:
+async def send_problem(send, status: int, detail: str, headers=None, path: str = "") -> int:
     body = json.dumps(problem_body(path, detail)).encode()
-    await send_json(send, status, body, headers)
+    return await send_json(send, status, body, headers)
 
 
 def _declared_length(value: bytes, max_bytes: int) -> int:
@@ -243,34 +249,36 @@ class ServiceApp(FastAPI):
             return await super().__call__(scope, receive, send)
         path = route_path(scope)
         t0 = time.perf_counter()
-        status = 0
-
-        async def sent(message) -> None:
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = message["status"]
-            await send(message)
-
+        status = 0  # what the request is counted under (0: the client went away first)
         try:
             if not self.authorized(scope, authorization):
-                return await send_unauthorized(sent, path)
+                status = await send_unauthorized(send, path)
+                return
             try:  # the whole body first: a slow one waits here, holding no slot
                 body = await self._body(length, receive, whole=RECEIVED in scope)
             except HTTPException as exc:
-                return await send_problem(sent, exc.status_code, exc.detail, path=path)
+                status = await send_problem(send, exc.status_code, exc.detail, path=path)
+                return
             except _Disconnected:
                 return
             shed = self.saturated(others=self.holding, received=scope.get(RECEIVED))
             self.holding += 1
             try:
                 if shed:
-                    return await self._shed(path, sent, shed)
+                    status = await self._shed(path, send, shed)
+                    return
                 self.in_flight += 1
                 try:
                     handler = self.hot_routes.get(path)
                     if handler is not None:
-                        return await self._hot(handler, body, sent)
-                    return await super().__call__(scope, _replay(body, receive), sent)
+                        status = await self._hot(handler, body, send)
+                        return
+                    answered = [0]  # the status FastAPI sends, even if it raises after
+                    try:
+                        await super().__call__(scope, _replay(body, receive),
+                                               _noting_status(send, answered))  # fmt: skip
+                    finally:
+                        status = answered[0]
                 finally:
                     self.in_flight -= 1
             finally:
@@ -365,12 +373,13 @@ class ServiceApp(FastAPI):
         ``shed_after``: the queue persists (both wait rules)."""
         return since is not None and now - since >= self.shed_after
 
-    async def _shed(self, path: str, send, why: str) -> None:
+    async def _shed(self, path: str, send, why: str) -> int:
         self.on_shed(path)
         detail = overloaded(why)
-        await send_problem(send, 503, detail, {"Retry-After": RETRY_AFTER_SECONDS}, path=path)
+        return await send_problem(send, 503, detail, {"Retry-After": RETRY_AFTER_SECONDS},
+                                  path=path)  # fmt: skip
 
-    async def _hot(self, handler: HotHandler, body: bytes, send) -> None:
+    async def _hot(self, handler: HotHandler, body: bytes, send) -> int:
         status, headers = 200, None
         try:
             if len(body) > THREAD_BYTES:  # parsing it would stall every other request
@@ -380,7 +389,18 @@ class ServiceApp(FastAPI):
         except Exception as exc:
             status, detail, headers = problem_of(exc)
             out = json.dumps({"detail": detail}).encode()
-        await send_json(send, status, out, headers)
+        return await send_json(send, status, out, headers)
+
+
+def _noting_status(send, answered: list[int]):
+    """``send`` that notes the response's status in ``answered[0]``."""
+
+    async def noting(message) -> None:
+        if message["type"] == "http.response.start":
+            answered[0] = message["status"]
+        await send(message)
+
+    return noting
 
 
 def _closing(send):

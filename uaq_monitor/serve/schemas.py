@@ -230,6 +230,24 @@ def _floats(value: Any) -> np.ndarray:
     return np.array(value, dtype=np.float64)
 
 
+#: The largest float32: an observation whose every number lies within it goes in as float32.
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def _observation(value: Any) -> np.ndarray:
+    """One observation: float32 where every number fits float32 (the model's type; the Guard
+    then casts nothing), else float64 (:func:`_floats`, as before: the Guard tells a NaN
+    or an infinity from a number beyond float32)."""
+    if type(value) is list and len(value) <= 64 and not any(type(v) is list for v in value):
+        # a short vector, checked in Python: a few us less than numpy's reductions
+        for v in value:
+            if v is None or not -_F32_MAX <= v <= _F32_MAX:  # null, NaN, beyond float32
+                return _floats(value)
+        return np.array(value, dtype=np.float32)
+    x = _floats(value)  # frames, nested: one pass in numpy (NaN fails the test, as it should)
+    return x.astype(np.float32) if x.size and np.abs(x).max() <= _F32_MAX else x
+
+
 class ActParser:
     """The /v1/act (``act=True``) or /v1/score body of one served model: ``parse(raw) ->
     (observation(s) float32, batched, previous or None)``, and its JSON ``schema``.
@@ -279,7 +297,7 @@ class ActParser:
             diff = None if prev.difference is None else _floats(prev.difference)
             prev = Previous(_floats(prev.observation), prev.action, est, cusum, prev.alarm,
                             innov, diff)  # fmt: skip
-        return _floats(req.observation), False, prev
+        return _observation(req.observation), False, prev
 
     def _explain(self, raw: bytes, exc: ValidationError) -> Exception:
         """The one-line reason the body was refused, from the hand-written checks."""
