@@ -25,6 +25,7 @@ another one gives episodes no setting of the alarm was chosen on.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -69,6 +70,24 @@ def innovation_auroc(episodes, onsets, dim: int) -> list[float | None]:
         v = columns_auroc([c[:, i] for c in cols], onsets)
         out.append(None if v is None else v[1])
     return out
+
+
+def episode_detail(settings: dict, ep, onset: int, seed: int) -> dict:
+    """Where a shifted episode's alarm stood: its first alarm (None: none) and, per part, the
+    largest sum over its threshold from the onset on (1 or more: that part fired)."""
+    from uaq_monitor.evaluation.shift_eval import ALARM_ARGS, first_alarm
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+
+    a = ShiftAlarm.from_dict(settings)
+    peak = dict.fromkeys(a.parts, 0.0)
+    for t, r in enumerate(ep.records):
+        a.update(*(getattr(r, k, None) for k in ALARM_ARGS))
+        if t >= onset:
+            for name, c in a.parts.items():
+                peak[name] = max(peak[name], c.s / c.h)
+    return {"seed": seed, "onset": onset, "length": ep.length, "return": round(ep.ret, 1),
+            "alarm_at": first_alarm(settings, ep.records),
+            "peak": {k: round(v, 3) for k, v in peak.items()}}  # fmt: skip
 
 
 def main() -> None:
@@ -120,6 +139,11 @@ def main() -> None:
     )
     ap.add_argument("--cache", default=str(Path.home() / ".cache/uaq-monitor/worlds"))
     ap.add_argument(
+        "--details", default=None,
+        help="also write, per scenario, each shifted episode's seed, onset, length, return, "
+        "first alarm and each part's largest sum over its threshold after the onset (JSON)",
+    )  # fmt: skip
+    ap.add_argument(
         "--out",
         default=None,
         help="default docs/results/worlds-<env>.md "
@@ -161,16 +185,20 @@ def main() -> None:
     low = check["low_return"]
     dims = guard.transition.obs_dim
     rng = np.random.default_rng(test_seed)
-    rows = []
+    rows, details = [], {}
     for name in scenario_names(args.env)[1:]:
-        eps, onsets, seed = [], [], test_seed
+        eps, onsets, seeds, seed = [], [], [], test_seed
         while len(eps) < args.episodes and seed < test_seed + 20 * args.episodes:
             t0 = int(rng.integers(args.onset, 2 * args.onset))
             ep = guarded_episode(stream, make_shifted(args.env, name, t0, seed=seed), seed)
-            seed += 1
             if ep.length - t0 >= 5:
                 eps.append(ep)
                 onsets.append(t0)
+                seeds.append(seed)
+            seed += 1
+        if args.details:
+            details[name] = [episode_detail(settings, ep, t0, s)
+                             for ep, t0, s in zip(eps, onsets, seeds, strict=True)]  # fmt: skip
         if not eps:
             rows.append({"scenario": name, "n": 0})
             continue
@@ -245,6 +273,9 @@ def main() -> None:
         kind += f"-confidence{args.alarm_confidence:g}"
     out = args.out or f"docs/results/worlds-{args.env.replace('/', '_')}{kind}.md"
     emit("\n".join(lines) + "\n", out)
+    if args.details:
+        Path(args.details).write_text(json.dumps(details, indent=1))
+        print(f"wrote {args.details}")
 
 
 if __name__ == "__main__":
