@@ -93,6 +93,7 @@ nav:
           - Acrobot: results/worlds-Acrobot-v1.md
           - LunarLander: results/worlds-LunarLander-v3.md
           - LunarLander, ridge model: results/worlds-LunarLander-v3-ridge.md
+          - LunarLander, ensemble model: results/worlds-LunarLander-v3-ensemble.md
           - LunarLander, alarm at confidence 0.95: results/worlds-LunarLander-v3-confidence0.95.md
           - LunarLander, ridge model, alarm at confidence 0.95: results/worlds-LunarLander-v3-ridge-confidence0.95.md
           - DEXTER's benchmark: results/peers.md
