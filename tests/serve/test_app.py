@@ -1,3 +1,4 @@
+import gc
 import json
 
 import numpy as np
@@ -428,3 +429,16 @@ def test_v2_integer_data_that_is_integral_is_taken(client):
     body = {"inputs": [{"name": "obs", "shape": [1, 4], "datatype": "INT64",
                         "data": [0.0, 1, 0, 0]}]}  # fmt: skip
     assert client.post("/v2/models/cartpole-energy-dqn/infer", json=body).status_code == 200
+
+
+def test_start_up_is_frozen_out_of_the_collector_until_a_reload_or_the_end():
+    """While serving, what start-up made is out of the cyclic collector's walks; a reload
+    (whose old model may be garbage now) and the shutdown hand it back, so nothing leaks."""
+    s = Settings(api_key="k", admin_reload=True)
+    with TestClient(create_app(s)) as c:
+        assert gc.get_freeze_count() > 0
+        assert c.post("/admin/reload", headers={"Authorization": "Bearer k"}).status_code == 200
+        assert gc.get_freeze_count() == 0
+    with TestClient(create_app(Settings())):
+        assert gc.get_freeze_count() > 0
+    assert gc.get_freeze_count() == 0

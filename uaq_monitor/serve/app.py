@@ -144,10 +144,14 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         lag = loop.create_task(app.watch_lag())
         # What start-up made (modules, the model, the app) lives as long as the process:
         # out of the collector's reach, so that its full collections, which the requests'
-        # short-lived objects trigger, do not walk it again and again (CPython's gc.freeze)
+        # short-lived objects trigger, do not walk it again and again (CPython's gc.freeze;
+        # undone at shutdown and by a reload, whose old model must be collectable again)
         gc.freeze()
-        yield
-        lag.cancel()
+        try:
+            yield
+        finally:
+            lag.cancel()
+            gc.unfreeze()
 
     async def reload(new: Settings | None = None) -> dict:
         cfg = new or Settings(**settings.model_dump())
@@ -169,6 +173,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
                 "(set UAQ_RELOAD_NEW_SHAPE=true to allow)"
             )  # fmt: skip
         install(guard)
+        gc.unfreeze()  # the previous model, made at start-up, may now be garbage
         return {"model": _model_ref(guard).model_dump(), "threshold": guard.threshold}
 
     app = ServiceApp(title="uaq-monitor", version=__version__, lifespan=lifespan)
