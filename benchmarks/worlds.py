@@ -75,19 +75,19 @@ def innovation_auroc(episodes, onsets, dim: int) -> list[float | None]:
 def episode_detail(settings: dict, ep, onset: int, seed: int) -> dict:
     """Where a shifted episode's alarm stood: its first alarm (None: none) and, per part, the
     largest sum over its threshold from the onset on (1 or more: that part fired)."""
-    from uaq_monitor.evaluation.shift_eval import ALARM_ARGS, first_alarm
+    from uaq_monitor.evaluation.shift_eval import ALARM_ARGS
     from uaq_monitor.runtime.alarm import ShiftAlarm
 
     a = ShiftAlarm.from_dict(settings)
-    peak = dict.fromkeys(a.parts, 0.0)
-    for t, r in enumerate(ep.records):
-        a.update(*(getattr(r, k, None) for k in ALARM_ARGS))
+    peak, alarm_at = dict.fromkeys(a.parts, 0.0), None
+    for t, r in enumerate(ep.records):  # one replay, as shift_eval.replay steps it
+        if a.update(*(getattr(r, k, None) for k in ALARM_ARGS)) and alarm_at is None:
+            alarm_at = t
         if t >= onset:
             for name, c in a.parts.items():
                 peak[name] = max(peak[name], c.s / c.h)
     return {"seed": seed, "onset": onset, "length": ep.length, "return": round(ep.ret, 1),
-            "alarm_at": first_alarm(settings, ep.records),
-            "peak": {k: round(v, 3) for k, v in peak.items()}}  # fmt: skip
+            "alarm_at": alarm_at, "peak": {k: round(v, 3) for k, v in peak.items()}}  # fmt: skip
 
 
 def main() -> None:

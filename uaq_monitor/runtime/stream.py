@@ -332,9 +332,14 @@ class GuardStream:
         self.noop_action = None if noop_action is None else int(noop_action)
         self.metrics = metrics
         self._alarm = _alarm_of(guard)
-        self.state = state if state is not None else StreamState()
-        if self._alarm is not None and self.state.cusum is None:
-            self.state.cusum = [0.0] * len(self._alarm.parts)
+        self.state = self._started(state)
+
+    def _started(self, state: StreamState | None) -> StreamState:
+        """``state`` (None: a new stream's) with the alarm's sums at 0 where it has none."""
+        state = state if state is not None else StreamState()
+        if self._alarm is not None and state.cusum is None:
+            state.cusum = [0.0] * len(self._alarm.parts)
+        return state
 
     def fork(self, state: StreamState | None = None) -> GuardStream:
         """Another stream of this one's Guard, modes and metrics, from ``state`` (None: a
@@ -342,9 +347,7 @@ class GuardStream:
         request from a stream it built once."""
         new = object.__new__(GuardStream)
         new.__dict__.update(self.__dict__)
-        new.state = state if state is not None else StreamState()
-        if new._alarm is not None and new.state.cusum is None:
-            new.state.cusum = [0.0] * len(new._alarm.parts)
+        new.state = self._started(state)
         return new
 
     @property
@@ -353,9 +356,7 @@ class GuardStream:
 
     def reset(self) -> None:
         """The stream starts again (a new episode): no previous observation, sums at 0."""
-        self.state = StreamState(
-            cusum=None if self._alarm is None else [0.0] * len(self._alarm.parts)
-        )
+        self.state = self._started(None)
 
     def _transition(self, obs):
         """The transition into ``obs``: ``(transition, observer, whiteness, change,

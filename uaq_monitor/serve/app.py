@@ -30,6 +30,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from uaq_monitor import __version__
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.guard import Guard
+from uaq_monitor.runtime.stream import GuardStream
 from uaq_monitor.serve import schemas as S
 from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp, problem_body
 from uaq_monitor.serve.metrics import Metrics, energy_buckets
@@ -44,8 +45,6 @@ log = logging.getLogger("uaq_monitor.serve")
 def load_guard(settings: Settings) -> Guard:
     """The served Guard; its stream modes (``settings.on_ood`` / ``on_alarm``) are checked
     here, so that a setting that cannot be served fails the start."""
-    from uaq_monitor.runtime.stream import GuardStream
-
     report = settings.on_ood == "report"
     guard = Guard.load(
         settings.model,
@@ -72,6 +71,9 @@ class Served:
     tail: bytes
     #: the /v1 body parsers (and their schemas) for this model: path -> ActParser
     parsers: dict[str, S.ActParser]
+    #: a stream of the guard with the service's modes and metrics, checked once: each
+    #: single-observation /v1/act forks it (``GuardStream.fork``)
+    stream: GuardStream
 
 
 @dataclass
@@ -122,7 +124,9 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
         parsers = {"/v1/act": S.ActParser(a.obs_shape, batch, n_actions, act=True,
                                           n_parts=parts),
                    "/v1/score": S.ActParser(a.obs_shape, batch, None, act=False)}  # fmt: skip
-        state.served = Served(guard, ref, tail.encode(), parsers)
+        stream = GuardStream(guard, on_ood=settings.on_ood, on_alarm=settings.on_alarm,
+                             metrics=state.metrics)  # fmt: skip
+        state.served = Served(guard, ref, tail.encode(), parsers, stream)
         # what follows the served model (a reload may change its shape): the body limit and
         # the OpenAPI document's request bodies
         app.max_body_bytes = settings.body_limit(math.prod(a.obs_shape))

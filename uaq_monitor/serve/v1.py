@@ -13,7 +13,7 @@ import orjson
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
-from uaq_monitor.runtime.stream import GuardStream, GuardStreams, StreamState
+from uaq_monitor.runtime.stream import GuardStreams, StreamState
 from uaq_monitor.serve import schemas as S
 from uaq_monitor.serve.asgi import HotHandler
 
@@ -34,21 +34,6 @@ def router(
         served = current()
         return (served, *served.parsers[path].parse(body))
 
-    # (the served model, a stream of it): its modes checked once; one tuple, swapped whole
-    built: list[tuple[Served, GuardStream] | None] = [None]
-
-    def _stream(served: Served, st: StreamState) -> GuardStream:
-        pair = built[0]
-        if pair is None or pair[0] is not served:  # the first request, or one after a reload
-            s = state.settings
-            pair = built[0] = (
-                served,
-                GuardStream(
-                    served.guard, on_ood=s.on_ood, on_alarm=s.on_alarm, metrics=state.metrics
-                ),
-            )
-        return pair[1].fork(st)
-
     def _finite(e: float) -> float | None:
         return e if math.isfinite(e) else None
 
@@ -68,7 +53,7 @@ def router(
             st = StreamState() if previous is None else StreamState(
                 previous.observation, previous.action, previous.estimate, previous.cusum,
                 previous.alarm, previous.innovations, previous.difference)  # fmt: skip
-            stream = _stream(served, st)
+            stream = served.stream.fork(st)
             decisions = [stream.step(x).to_json(transitions=guard.transition is not None)]
         m.inference_seconds.observe(time.perf_counter() - t1)
         return b'{"decisions": ' + orjson.dumps(decisions) + served.tail
