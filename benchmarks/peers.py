@@ -89,7 +89,7 @@ def study(kind: str, level: str, args) -> dict:
     from uaq_monitor.evaluation import calibrate as lib
     from uaq_monitor.evaluation.shift_eval import (
         alarm_outcome,
-        alarm_statistic,
+        alarm_trace,
         columns_auroc,
         false_alarm_check,
         pooled_auroc,
@@ -153,12 +153,14 @@ def study(kind: str, level: str, args) -> dict:
         for sc in STEP_SCORES:
             if (v := pooled_auroc(eps, onsets, sc)) is not None:
                 out["auroc"][sc] = v
+        # the "after" alarm replayed once: where it fires and its statistic
+        traces = [alarm_trace(alarms["after"]["settings"], ep) for ep in eps]
         for k, a in alarms.items():
-            out[k] = alarm_outcome(a["settings"], eps, onsets)
+            hits = [tr.first for tr in traces] if k == "after" else None
+            out[k] = alarm_outcome(a["settings"], eps, onsets, hits)
         out["peers"] = peer_aurocs(peers, eps, onsets)
         # our alarm's own statistic (causal: it sees the past, as the peers' windows do theirs)
-        stat = [-alarm_statistic(alarms["after"]["settings"], ep) for ep in eps]
-        out["alarm_statistic"] = columns_auroc(stat, onsets)
+        out["alarm_statistic"] = columns_auroc([-tr.statistic for tr in traces], onsets)
         # the stream's own alarm is the "after" alarm, replayed
         own = sum(ep.first_alarm() is not None and ep.first_alarm() >= t
                   for ep, t in zip(eps, onsets, strict=True))  # fmt: skip

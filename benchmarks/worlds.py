@@ -72,22 +72,15 @@ def innovation_auroc(episodes, onsets, dim: int) -> list[float | None]:
     return out
 
 
-def episode_detail(settings: dict, ep, onset: int, seed: int) -> dict:
-    """Where a shifted episode's alarm stood: its first alarm (None: none) and, per part, the
-    largest sum over its threshold from the onset on (1 or more: that part fired)."""
-    from uaq_monitor.evaluation.shift_eval import ALARM_ARGS
-    from uaq_monitor.runtime.alarm import ShiftAlarm
-
-    a = ShiftAlarm.from_dict(settings)
-    peak, alarm_at = dict.fromkeys(a.parts, 0.0), None
-    for t, r in enumerate(ep.records):  # one replay, as shift_eval.replay steps it
-        if a.update(*(getattr(r, k, None) for k in ALARM_ARGS)) and alarm_at is None:
-            alarm_at = t
-        if t >= onset:
-            for name, c in a.parts.items():
-                peak[name] = max(peak[name], c.s / c.h)
+def episode_detail(trace, ep, onset: int, seed: int) -> dict:
+    """Where a shifted episode's alarm stood (its :func:`alarm_trace`): its first alarm
+    (None: none) and, per part, the largest sum over its threshold from the onset on (1 or
+    more: that part fired)."""
+    after = trace.ratios[onset:]
+    peak = after.max(axis=0) if len(after) else np.zeros(len(trace.parts))
+    peaks = {k: round(float(v), 3) for k, v in zip(trace.parts, peak, strict=True)}
     return {"seed": seed, "onset": onset, "length": ep.length, "return": round(ep.ret, 1),
-            "alarm_at": alarm_at, "peak": {k: round(v, 3) for k, v in peak.items()}}  # fmt: skip
+            "alarm_at": trace.first, "peak": peaks}  # fmt: skip
 
 
 def main() -> None:
@@ -99,7 +92,7 @@ def main() -> None:
     from uaq_monitor.evaluation.shift_eval import (
         STEP_SCORES,
         alarm_outcome,
-        alarm_statistic,
+        alarm_trace,
         columns_auroc,
         false_alarm_check,
         pooled_auroc,
@@ -196,9 +189,10 @@ def main() -> None:
                 onsets.append(t0)
                 seeds.append(seed)
             seed += 1
+        traces = [alarm_trace(settings, ep) for ep in eps]  # one replay per episode
         if args.details:
-            details[name] = [episode_detail(settings, ep, t0, s)
-                             for ep, t0, s in zip(eps, onsets, seeds, strict=True)]  # fmt: skip
+            details[name] = [episode_detail(tr, ep, t0, s) for tr, ep, t0, s
+                             in zip(traces, eps, onsets, seeds, strict=True)]  # fmt: skip
         if not eps:
             rows.append({"scenario": name, "n": 0})
             continue
@@ -206,11 +200,12 @@ def main() -> None:
         drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
         au = {s: v for s in WORLD_SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
         # the alarm's own statistic, a causal per-step score that sees the episode's past
-        stat = columns_auroc([-alarm_statistic(settings, ep) for ep in eps], onsets)
+        stat = columns_auroc([-tr.statistic for tr in traces], onsets)
         if stat is not None:
             au["alarm"] = stat
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
-                     "alarm": alarm_outcome(settings, eps, onsets), "auroc": au,
+                     "alarm": alarm_outcome(settings, eps, onsets, [tr.first for tr in traces]),
+                     "auroc": au,
                      "per_dim": innovation_auroc(eps, onsets, dims)})  # fmt: skip
     wall = time.perf_counter() - t_start
     c = args.alarm_confidence

@@ -442,3 +442,12 @@ def test_start_up_is_frozen_out_of_the_collector_until_a_reload_or_the_end():
     with TestClient(create_app(Settings())):
         assert gc.get_freeze_count() > 0
     assert gc.get_freeze_count() == 0
+
+
+def test_a_mode_the_served_guard_cannot_serve_fails_the_start_with_its_reason():
+    # an abstaining Guard (no fallback_action) has nothing to execute once the alarm fires
+    with pytest.raises(ConfigError, match="on_alarm='fallback' needs a Guard with a fallback"):
+        create_app(Settings(on_alarm="fallback"))
+    with pytest.raises(ConfigError, match="on_ood='fallback' needs"):
+        create_app(Settings(on_ood="fallback"))
+    assert create_app(Settings(on_alarm="fallback", fallback_action=0)).state.uaq.served

@@ -5,7 +5,8 @@ from types import SimpleNamespace
 import numpy as np
 
 from uaq_monitor.evaluation.shift_eval import (
-    alarm_statistic,
+    alarm_outcome,
+    alarm_trace,
     columns_auroc,
     false_alarm_check,
     first_alarm,
@@ -24,11 +25,19 @@ def test_the_replay_fires_where_the_statistic_crosses_one_and_keeps_missing_scor
     # the transition is missing until step 3 (its sum stays 0), then runs low by z = 3
     # (+2.5: over its h = 2 at once)
     recs = [record(-1.5)] * 3 + [record(-0.5, -3.0)] + [record(0.0, 0.0)] * 2
-    stat = alarm_statistic(settings, SimpleNamespace(records=recs))
+    trace = alarm_trace(settings, SimpleNamespace(records=recs))
+    stat = trace.statistic
     np.testing.assert_allclose(stat[:4], [1 / 3, 2 / 3, 1.0, 2.5 / 2.0])
-    assert len(stat) == len(recs)
-    assert first_alarm(settings, recs) == 3 == int(np.argmax(stat > 1.0))
+    assert len(stat) == len(recs) and trace.parts == ("energy", "transition")
+    np.testing.assert_allclose(trace.ratios[:4, 1], [0.0, 0.0, 0.0, 2.5 / 2.0])  # missing: 0
+    assert first_alarm(settings, recs) == 3 == trace.first == int(np.argmax(stat > 1.0))
     assert first_alarm(settings, recs[:3]) is None  # at h, not over it
+    assert alarm_trace(settings, SimpleNamespace(records=recs[:3])).first is None
+    # the outcome from the replayed first alarms equals the one that replays them itself
+    eps, onsets = [SimpleNamespace(records=recs), SimpleNamespace(records=recs[:3])], [2, 0]
+    outcome = alarm_outcome(settings, eps, onsets)
+    assert outcome == alarm_outcome(settings, eps, onsets, [3, None])
+    assert outcome == {"detected": 1, "early": 0, "n": 2, "median_delay": 1.0}
 
 
 def test_columns_auroc_counts_the_steps_from_each_onset_as_positives():

@@ -246,14 +246,15 @@ def calibrate_alarm(
                           max_episodes=MAX_FIT_EPISODES)  # fmt: skip
             model, record = fit_dynamics(fit.states, fit.actions, fit.next_states,
                                          artifact.n_actions, seed=seed, kind=dynamics)  # fmt: skip
-            if flag_dims(fit.states, fit.next_states):
+            flags = flag_dims(fit.states, fit.next_states)
+            if flags:
                 n_q = TAIL_QUANTILE_EPISODES
                 runs = episode_runs(rollout(greedy_policy(artifact), env_id,
                                             n_q + TAIL_SELECTION_EPISODES,
                                             seed + TAIL_SEED_OFFSET))  # fmt: skip
                 model.tail, record["tail"] = fit_contact_tail(
                     fit.states, fit.actions, fit.next_states, artifact.n_actions, runs[:n_q],
-                    runs[n_q:])  # fmt: skip
+                    runs[n_q:], flags=flags)  # fmt: skip
                 t = record["tail"]
                 notes.append(f"contact tail count: flags {t['flags']}, {t['cells_counted']} of "
                              f"{t['cells']} cells counted (ranges from {n_q} nominal episodes, "

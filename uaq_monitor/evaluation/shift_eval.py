@@ -4,7 +4,7 @@ worlds.py``)."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -37,15 +37,16 @@ def score_column(episode, score: str) -> np.ndarray:
 def replay(settings: dict, records):
     """The alarm of ``settings`` (``ShiftAlarm.to_dict()``) stepped along recorded steps as
     the stream steps it (a missing score leaves its parts alone), so that several alarms can
-    be replayed on one set of episodes: yields ``(fired, statistic)`` per step, the
-    statistic ``max_j S_j / h_j`` over its parts (above 1: a part is over its threshold)."""
+    be replayed on one set of episodes: yields ``(fired, ratios)`` per step, ``ratios`` each
+    part's sum over its threshold ``S_j / h_j`` (above 1: that part is over its threshold),
+    in the order of the alarm's parts."""
     from uaq_monitor.runtime.alarm import ShiftAlarm
 
     a = ShiftAlarm.from_dict(settings)
     parts = list(a.parts.values())
     for r in records:
         fired = a.update(*(getattr(r, k, None) for k in ALARM_ARGS))  # older records: None
-        yield fired, max(c.s / c.h for c in parts)
+        yield fired, [c.s / c.h for c in parts]
 
 
 def first_alarm(settings: dict, records) -> int | None:
@@ -54,11 +55,36 @@ def first_alarm(settings: dict, records) -> int | None:
     return next((t for t, (fired, _) in enumerate(replay(settings, records)) if fired), None)
 
 
-def alarm_statistic(settings: dict, episode) -> np.ndarray:
-    """The alarm's statistic at each step of a ``GuardedEpisode`` (float64 [T],
-    :func:`replay`): a causal per-step score that sees the episode's past (the peers'
-    window scores: their window)."""
-    return np.array([stat for _, stat in replay(settings, episode.records)], float)
+class AlarmTrace(NamedTuple):
+    """One replay of an alarm along an episode (:func:`alarm_trace`)."""
+
+    #: the step at which it first fires (None: never)
+    first: int | None
+    #: [T, parts]: each part's sum over its threshold at each step
+    ratios: np.ndarray
+    #: the parts' names, the columns of ``ratios``
+    parts: tuple[str, ...]
+
+    @property
+    def statistic(self) -> np.ndarray:
+        """The alarm's statistic at each step (float64 [T]): ``max_j S_j / h_j``, a causal
+        per-step score that sees the episode's past (the peers' window scores: their
+        window)."""
+        return self.ratios.max(axis=1) if self.ratios.shape[1] else np.zeros(len(self.ratios))
+
+
+def alarm_trace(settings: dict, episode) -> AlarmTrace:
+    """The alarm of ``settings`` replayed once along a ``GuardedEpisode`` (:func:`replay`):
+    where it fires, and where each part stood at each step."""
+    from uaq_monitor.runtime.alarm import ShiftAlarm
+
+    names = tuple(ShiftAlarm.from_dict(settings).parts)
+    first, rows = None, []
+    for t, (fired, ratios) in enumerate(replay(settings, episode.records)):
+        if fired and first is None:
+            first = t
+        rows.append(ratios)
+    return AlarmTrace(first, np.array(rows, float).reshape(len(rows), len(names)), names)
 
 
 def pooled_auroc(episodes, onsets, score: str) -> tuple[float, float] | None:
@@ -84,10 +110,13 @@ def columns_auroc(columns, onsets, oriented: bool = True) -> tuple[float, float]
     return max(a, 1.0 - a), (a if oriented else float("nan"))
 
 
-def alarm_outcome(settings: dict, episodes, onsets) -> dict:
+def alarm_outcome(settings: dict, episodes, onsets, hits=None) -> dict:
     """The alarm of ``settings`` replayed on shifted ``episodes``: detected (an alarm at or
-    after the onset), early (before it: a false alarm), the median delay in steps."""
-    hits = [first_alarm(settings, ep.records) for ep in episodes]
+    after the onset), early (before it: a false alarm), the median delay in steps. ``hits``:
+    the episodes' first alarms where the caller has replayed them already
+    (:attr:`AlarmTrace.first`)."""
+    if hits is None:
+        hits = [first_alarm(settings, ep.records) for ep in episodes]
     delays = [h - t for h, t in zip(hits, onsets, strict=True) if h is not None and h >= t]
     early = sum(h is not None and h < t for h, t in zip(hits, onsets, strict=True))
     return {"detected": len(delays), "early": early, "n": len(episodes),

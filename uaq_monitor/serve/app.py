@@ -30,7 +30,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from uaq_monitor import __version__
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.guard import Guard
-from uaq_monitor.runtime.stream import GuardStream
+from uaq_monitor.runtime.stream import GuardStream, check_modes
 from uaq_monitor.serve import schemas as S
 from uaq_monitor.serve.asgi import ERROR_STATUS, BodyLimit, ServiceApp, problem_body
 from uaq_monitor.serve.metrics import Metrics, energy_buckets
@@ -56,7 +56,7 @@ def load_guard(settings: Settings) -> Guard:
         fallback_action=settings.fallback_action,
         intra_op_threads=settings.intra_op_threads,
     )  # fmt: skip
-    GuardStream(guard, on_ood=settings.on_ood, on_alarm=settings.on_alarm)  # validates
+    check_modes(guard, settings.on_ood, settings.on_alarm, None)
     return guard
 
 

@@ -436,14 +436,16 @@ def _ridge_solve(phi: np.ndarray, target: np.ndarray, ridge: float = MODE_RIDGE)
 
 def fit_contact_tail(
     x, a, y, n_actions: int, quantile_runs: list[tuple], selection_runs: list[tuple],
+    flags: list[int] | None = None,
 ) -> tuple[ContactTail, dict[str, Any]] | None:  # fmt: skip
     """The :class:`ContactTail` of a world whose observation has contact flags
     (:func:`flag_dims` of the fit's transitions ``x, a, y``; None where it has none), and
     its record. Its regressions are fit on those transitions; each cell's nominal range on
     the transitions of ``quantile_runs`` (nominal runs, ``(obs, actions, next_obs)`` each, as
     deployed), and a cell counts unless one of ``selection_runs`` (other such runs) exceeds
-    it :data:`TAIL_RUN` times within :data:`TAIL_WINDOW` steps."""
-    flags = flag_dims(x, y)
+    it :data:`TAIL_RUN` times within :data:`TAIL_WINDOW` steps. ``flags``: the caller's
+    :func:`flag_dims` of the same transitions, where it has them already."""
+    flags = flag_dims(x, y) if flags is None else flags
     if not flags:
         return None
     tail = ContactTail(x.shape[1], n_actions, flags)
