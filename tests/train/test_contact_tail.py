@@ -10,13 +10,14 @@ DT, THRUST = 0.05, 12.0
 
 
 def hopper_runs(n_runs: int, seed: int, gravity: float = 9.8, resting: int = 0, steps=200,
-                clock: bool = False):  # fmt: skip
+                clock: bool = False, push: float = 0.0):  # fmt: skip
     """Runs of a body over the ground, state ``[height, velocity, contact]``: in flight it
     falls, and thrust (action 1) pushes it up by an impulse with a +-50% uniform dispersion
     (as LunarLander's engines); on the ground it rests with the flag on until thrust lifts
     it. ``resting``: that many steps of each run rest on the ground with the flag *off*
     (a regime the flag does not tell). ``clock``: a fourth dimension, the run's time (the
-    bundled CartPole agent's observation size, for a guarded stream)."""
+    bundled CartPole agent's observation size, for a guarded stream). ``push``: a velocity
+    change added to every step in flight without thrust (a wind from below)."""
     rng = np.random.default_rng(seed)
     runs = []
     for _ in range(n_runs):
@@ -29,6 +30,7 @@ def hopper_runs(n_runs: int, seed: int, gravity: float = 9.8, resting: int = 0, 
                 y, a = np.array([0.0, 0.0, 0.0], np.float32), 0
             else:
                 v = v - gravity * DT + (a * THRUST * rng.uniform(0.5, 1.5) * DT)
+                v += push if (a == 0 and not c) else 0.0
                 h = h + v * DT
                 if h <= 0.0:
                     h, v, c = 0.0, 0.0, 1.0
@@ -101,18 +103,28 @@ def test_the_tail_count_sees_a_changed_gravity_in_flight_and_stays_quiet_on_nomi
     assert heavier > 0.25
 
 
-def test_cells_whose_nominal_exceedances_come_in_stretches_do_not_count(tmp_path):
+def test_cells_whose_nominal_exceedances_come_in_stretches_are_widened_past_them(tmp_path):
     # some nominal runs rest on the ground with the flag off: the free-fall regression is
-    # wrong there every step (a regime the flag does not tell)
+    # wrong there every step, by gravity's velocity change (+0.49; a regime the flag does
+    # not tell)
     selection = hopper_runs(140, seed=2) + hopper_runs(10, seed=3, resting=30)
     _, record, mon = fitted(tmp_path / "with", selection)
     _, plain, plain_mon = fitted(tmp_path / "plain")
-    assert record["tail"]["cells_counted"] < plain["tail"]["cells_counted"]
+    assert record["tail"]["cells_widened"] > plain["tail"]["cells_widened"]
+    assert record["tail"]["cells_counted"] == plain["tail"]["cells_counted"]
     x, a, y = stack(hopper_runs(5, seed=11, resting=30))
-    rest = np.zeros(len(x), bool)
-    rest[np.r_[[np.arange(30) + 200 * i for i in range(5)]].ravel()] = True
+    rest = np.zeros(len(x), bool)  # the resting steps after each run's first (its fall)
+    rest[np.r_[[np.arange(1, 30) + 200 * i for i in range(5)]].ravel()] = True
     assert (plain_mon.step_batch(None, x, a, y).tail_score[rest] < 0).mean() > 0.5
     assert (mon.step_batch(None, x, a, y).tail_score[rest] < 0).mean() == 0.0
+    # the widened cell still counts what lies beyond the regime: a push from below of 0.75
+    # a step on the flight steps without thrust (dropping the cell would lose it)
+    x, a, y = stack(hopper_runs(20, seed=12, push=0.75))
+    coast = (x[:, 2] == 0) & (y[:, 2] == 0) & (a == 0)
+    assert (mon.step_batch(None, x, a, y).tail_score[coast] < 0).mean() > 0.9
+    x, a, y = stack(hopper_runs(20, seed=12))
+    coast = (x[:, 2] == 0) & (y[:, 2] == 0) & (a == 0)
+    assert (mon.step_batch(None, x, a, y).tail_score[coast] < 0).mean() < 0.01
 
 
 def test_a_world_without_contact_flags_gets_no_tail(tmp_path):

@@ -256,9 +256,9 @@ def calibrate_alarm(
                     fit.states, fit.actions, fit.next_states, artifact.n_actions, runs[:n_q],
                     runs[n_q:], flags=flags)  # fmt: skip
                 t = record["tail"]
-                notes.append(f"contact tail count: flags {t['flags']}, {t['cells_counted']} of "
-                             f"{t['cells']} cells counted (ranges from {n_q} nominal episodes, "
-                             f"cells chosen on {len(runs) - n_q} more)")  # fmt: skip
+                notes.append(f"contact tail count: flags {t['flags']}, {t['cells']} cells "
+                             f"(ranges from {n_q} nominal episodes, {t['cells_widened']} "
+                             f"widened past stretches in {len(runs) - n_q} more)")  # fmt: skip
             transition_model = dynamics_path(out)
             export_dynamics(model, transition_model, env_id=env_id, fit=record)
             notes.append(f"wrote {transition_model} (dynamics model: "

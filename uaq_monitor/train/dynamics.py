@@ -92,8 +92,8 @@ DYNAMICS_KINDS = ("auto", "ridge", "ensemble")
 #: MODE_ROWS rows (thinner modes take their action's regression, or the pooled one, and have
 #: no cells); the regressions' ridge penalty MODE_RIDGE is far below :data:`RIDGE`, so that a
 #: mode the world fits to float precision keeps it. A residual below its mode's nominal
-#: TAIL_QUANTILE on a dimension (or above 1 - TAIL_QUANTILE) exceeds that cell; a cell counts
-#: unless a nominal run exceeds it TAIL_RUN times within TAIL_WINDOW steps.
+#: TAIL_QUANTILE on a dimension (or above 1 - TAIL_QUANTILE) exceeds that cell; a cell's
+#: range is widened until no nominal run exceeds it TAIL_RUN times within TAIL_WINDOW steps.
 MAX_FLAGS = 3
 MODE_ROWS = 200
 MODE_RIDGE = 1e-7
@@ -260,9 +260,10 @@ class ContactTail(nn.Module):
     step that exceeds a cell counts once, however many it exceeds (a crash exceeds them all
     at once; a changed gravity one at a time, step after step: on LunarLander the count of
     cells set the alarm's threshold on nominal crashes and caught gravity x1.5 at a median
-    of 20 steps after the onset, the step indicator at 15.5, in a prototype). Cells whose
+    of 20 steps after the onset, the step indicator at 15.5, in a prototype). A cell whose
     nominal exceedances come in stretches (a regime the flags do not tell: a lander resting
-    on its hull with both leg flags off) do not count (:func:`fit_contact_tail`). A mode
+    on its hull with both leg flags off) has its range widened past them
+    (:func:`fit_contact_tail`): it still counts what lies beyond. A mode
     with fewer than :data:`MODE_ROWS` fit rows takes its action's regression (or the pooled
     one) and has no cells."""
 
@@ -442,8 +443,11 @@ def fit_contact_tail(
     (:func:`flag_dims` of the fit's transitions ``x, a, y``; None where it has none), and
     its record. Its regressions are fit on those transitions; each cell's nominal range on
     the transitions of ``quantile_runs`` (nominal runs, ``(obs, actions, next_obs)`` each, as
-    deployed), and a cell counts unless one of ``selection_runs`` (other such runs) exceeds
-    it :data:`TAIL_RUN` times within :data:`TAIL_WINDOW` steps. ``flags``: the caller's
+    deployed), widened where one of ``selection_runs`` (other such runs) would exceed it
+    :data:`TAIL_RUN` times within :data:`TAIL_WINDOW` steps: to the :data:`TAIL_RUN`-th
+    largest (smallest) of the cell's residuals in any such window (dropping those cells,
+    as an earlier rule did, lost LunarLander's no-op horizontal-velocity cell, which the
+    widening moves by 1.5%, and with it a wind blowing one way). ``flags``: the caller's
     :func:`flag_dims` of the same transitions, where it has them already."""
     flags = flag_dims(x, y) if flags is None else flags
     if not flags:
@@ -494,14 +498,25 @@ def fit_contact_tail(
     # on a slope with both legs down), which set the alarm's threshold on nominal episodes
     has = np.isfinite(low).all(axis=1) & (np.arange(n_modes) % per_action == 0)
     keep = np.repeat(has[:, None, None], c, axis=1).repeat(2, axis=2)
+    q_low, q_high = low.copy(), high.copy()
+    cells = np.flatnonzero(has)
     for mm, r in residuals(selection_runs):
-        steps = np.arange(len(mm)) + 1
-        hits = np.zeros((len(mm) + 1, n_modes, c, 2), np.int32)
-        hits[steps, mm, :, 0] = r < low[mm]
-        hits[steps, mm, :, 1] = r > high[mm]
-        total = np.cumsum(hits, axis=0)
+        # each cell's range widened to what no selection run exceeds TAIL_RUN times within
+        # TAIL_WINDOW steps: the TAIL_RUN-th largest (smallest) of the cell's residuals in
+        # any window of the run, its other modes' steps left out
+        if len(mm) < TAIL_RUN:  # too short to exceed any cell that often
+            continue
         w = min(TAIL_WINDOW, len(mm))
-        keep &= (total[w:] - total[:-w]).max(axis=0) < TAIL_RUN
+        mine = mm[:, None] == cells[None, :]  # [T, cells]
+        up = np.where(mine[..., None], r[:, None, :], -np.inf)  # [T, cells, c]
+        down = np.where(mine[..., None], -r[:, None, :], -np.inf)
+        for side, v in ((high, up), (low, down)):
+            win = np.lib.stride_tricks.sliding_window_view(v, w, axis=0)  # [W, cells, c, w]
+            kth = (-np.partition(-win, TAIL_RUN - 1, axis=-1)[..., TAIL_RUN - 1]).max(axis=0)
+            if side is high:
+                high[cells] = np.maximum(high[cells], kth)
+            else:
+                low[cells] = np.minimum(low[cells], -kth)
     with torch.no_grad():
         tail.low.copy_(torch.from_numpy(np.where(has[:, None], low, 0.0)))
         tail.high.copy_(torch.from_numpy(np.where(has[:, None], high, 0.0)))
@@ -509,6 +524,8 @@ def fit_contact_tail(
         tail.keep_high.copy_(torch.from_numpy(keep[..., 1].astype(np.float32)))
     record = {"flags": flags, "modes": n_modes, "modes_with_cells": int(has.sum()),
               "cells": int(has.sum()) * c * 2, "cells_counted": int(keep.sum()),
+              "cells_widened": int((low[has] < q_low[has]).sum()
+                                   + (high[has] > q_high[has]).sum()),
               "quantile": TAIL_QUANTILE, "window": TAIL_WINDOW, "run": TAIL_RUN,
               "mode_ridge": MODE_RIDGE, "fit_transitions": int(len(x)),
               "quantile_runs": len(quantile_runs),
