@@ -95,7 +95,6 @@ nav:
           - LunarLander, ridge model: results/worlds-LunarLander-v3-ridge.md
           - LunarLander, ensemble model: results/worlds-LunarLander-v3-ensemble.md
           - LunarLander, alarm at confidence 0.95: results/worlds-LunarLander-v3-confidence0.95.md
-          - LunarLander, ridge model, alarm at confidence 0.95: results/worlds-LunarLander-v3-ridge-confidence0.95.md
           - DEXTER's benchmark: results/peers.md
           - DEXTER's benchmark, Strong noise: results/peers-strong.md
           - Calibration coverage: results/calibration-coverage.md
