@@ -435,6 +435,13 @@ def _ridge_solve(phi: np.ndarray, target: np.ndarray, ridge: float = MODE_RIDGE)
     return np.linalg.solve(gram, phi.T @ target)
 
 
+def _kth_in_windows(v: np.ndarray, w: int) -> np.ndarray:
+    """The largest, over the ``w``-step windows of ``v`` [T, ...], of each window's
+    :data:`TAIL_RUN`-th largest value ([...]; -inf where no window holds that many)."""
+    win = np.lib.stride_tricks.sliding_window_view(v, w, axis=0)
+    return (-np.partition(-win, TAIL_RUN - 1, axis=-1)[..., TAIL_RUN - 1]).max(axis=0)
+
+
 def fit_contact_tail(
     x, a, y, n_actions: int, quantile_runs: list[tuple], selection_runs: list[tuple],
     flags: list[int] | None = None,
@@ -510,13 +517,8 @@ def fit_contact_tail(
         mine = mm[:, None] == cells[None, :]  # [T, cells]
         up = np.where(mine[..., None], r[:, None, :], -np.inf)  # [T, cells, c]
         down = np.where(mine[..., None], -r[:, None, :], -np.inf)
-        for side, v in ((high, up), (low, down)):
-            win = np.lib.stride_tricks.sliding_window_view(v, w, axis=0)  # [W, cells, c, w]
-            kth = (-np.partition(-win, TAIL_RUN - 1, axis=-1)[..., TAIL_RUN - 1]).max(axis=0)
-            if side is high:
-                high[cells] = np.maximum(high[cells], kth)
-            else:
-                low[cells] = np.minimum(low[cells], -kth)
+        high[cells] = np.maximum(high[cells], _kth_in_windows(up, w))
+        low[cells] = np.minimum(low[cells], -_kth_in_windows(down, w))
     with torch.no_grad():
         tail.low.copy_(torch.from_numpy(np.where(has[:, None], low, 0.0)))
         tail.high.copy_(torch.from_numpy(np.where(has[:, None], high, 0.0)))
