@@ -7,7 +7,7 @@ import pytest
 
 from uaq_monitor import Guard
 from uaq_monitor.envs.fallbacks import cartpole_balance
-from uaq_monitor.envs.rollouts import guarded_episode
+from uaq_monitor.envs.rollouts import guarded_episode, guarded_episodes
 from uaq_monitor.envs.shifts import ShiftedCartPole
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.stream import GuardStream, GuardStreams
@@ -166,6 +166,25 @@ def test_batched_streams_match_single_streams(guard):
             assert same(b[i].to_info(), singles[i][t].to_info()), (t, i)
         obs = np.stack([e.step(int(a))[0] for e, a in zip(envs, b.executed_action,
                                                              strict=True)])  # fmt: skip
+
+
+@pytest.mark.parametrize("width", [3, 8])
+def test_episodes_played_side_by_side_are_the_episodes_played_one_by_one(width):
+    # the calibration's rollouts: rows whose episodes end (the env's end, or an abstaining
+    # step: here at the first state below a threshold that one state in ten is below)
+    # start the next seed's; spare rows are read by no episode
+    strict = Guard.load("cartpole-energy-dqn", threshold=113.85, on_ood="abstain")
+    seeds = [3, 4, 5, 6, 7, 8, 9]
+    singles = [guarded_episode(GuardStream(strict, on_ood="abstain"), gym.make("CartPole-v1"),
+                               s) for s in seeds]  # fmt: skip
+    side = guarded_episodes(GuardStreams(strict, width, on_ood="abstain"),
+                            lambda: gym.make("CartPole-v1"), seeds)  # fmt: skip
+    assert len({ep.length for ep in singles}) > 2 and any(ep.ended_by_guard for ep in singles)
+    for one, many in zip(singles, side, strict=True):
+        assert (many.length, many.ret, many.ended_by_guard) == (
+            one.length, one.ret, one.ended_by_guard)
+        assert all(same(b.to_info(), a.to_info()) for a, b in zip(one.records, many.records))
+        assert all(np.array_equal(a, b) for a, b in zip(one.observations, many.observations))
 
 
 def test_out_of_bounds_and_float32_overflow_have_their_own_reasons(guard):

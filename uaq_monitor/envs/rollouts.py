@@ -144,3 +144,55 @@ def guarded_episode(stream, env, seed: int | None, policy: Callable | None = Non
         ep.ret += float(reward)
         if terminated or truncated:
             return ep
+
+
+def guarded_episodes(streams, make_env: Callable, seeds: list[int]) -> list[GuardedEpisode]:
+    """The episodes of :func:`guarded_episode`, one per seed (in their order), played side by
+    side by ``streams`` (a :class:`~uaq_monitor.runtime.stream.GuardStreams` of width B:
+    one batched Guard call and one batched transition call a step for B episodes, the same
+    rule row by row) on B envs of ``make_env()``; a row whose episode ends (the env's end,
+    or nothing to execute: an abstaining step) starts the next seed's. Once no seed is
+    left, the finished rows are stepped on their last observation and read by no episode."""
+    if not seeds:
+        return []
+    envs = [make_env() for _ in range(streams.n)]
+    episodes: list[GuardedEpisode | None] = [None] * len(seeds)
+    current: list[int | None] = [None] * streams.n  # the index into seeds each row plays
+    obs: list = [None] * streams.n
+    starts = np.zeros(streams.n, bool)
+    queue = iter(range(len(seeds)))
+
+    def start(row: int) -> None:
+        i = next(queue, None)
+        current[row] = i
+        if i is not None:
+            obs[row], _ = envs[row].reset(seed=seeds[i])
+            episodes[i] = GuardedEpisode([], 0.0)
+            starts[row] = True
+
+    try:
+        for row in range(streams.n):
+            start(row)
+            if current[row] is None:  # more rows than seeds: a copy of the first's
+                obs[row] = obs[0]
+        while any(i is not None for i in current):
+            batch = streams.step(np.stack([np.asarray(o) for o in obs]), starts=starts)
+            starts[:] = False
+            for row, i in enumerate(current):
+                if i is None:
+                    continue
+                ep, rec = episodes[i], batch[row]
+                ep.records.append(rec)
+                ep.observations.append(obs[row])
+                if rec.executed_action is None:
+                    ep.ended_by_guard = True
+                    start(row)
+                    continue
+                obs[row], reward, terminated, truncated, _ = envs[row].step(rec.executed_action)
+                ep.ret += float(reward)
+                if terminated or truncated:
+                    start(row)
+    finally:
+        for env in envs:
+            env.close()
+    return episodes

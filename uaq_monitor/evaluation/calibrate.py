@@ -124,6 +124,9 @@ MAX_FIT_EPISODES = 2_000
 #: most MAX_ALARM_EPISODES (a warning says when that binds).
 MIN_ALARM_EPISODES = 100
 MAX_ALARM_EPISODES = 3000
+#: Nominal episodes played side by side by :func:`play_nominal` (one batched Guard and
+#: transition call a step for all of them).
+PLAY_WIDTH = 16
 
 
 def alarm_episodes_needed(rate_per_1000: float, mean_length: float, part_names=("energy",),
@@ -350,19 +353,18 @@ def verdict(cal: Calibration, tpr: float) -> list[str]:
 def play_nominal(guard, make_env, seeds: list[int], *, on_ood: str = "report",
                  noop_action: int | None = None) -> list:  # fmt: skip
     """Nominal episodes of ``make_env()`` (one per seed) played by ``guard``'s guarded step
-    with the deployment's ``on_ood`` and the alarm only reported (``GuardedEpisode``s)."""
-    from uaq_monitor.envs.rollouts import guarded_episode
-    from uaq_monitor.runtime.stream import GuardStream
+    with the deployment's ``on_ood`` and the alarm only reported (``GuardedEpisode``s),
+    :data:`PLAY_WIDTH` side by side (the vector env's guarded step: the same rule as one
+    stream's, row by row)."""
+    from uaq_monitor.envs.rollouts import guarded_episodes
+    from uaq_monitor.runtime.stream import GuardStreams
 
     try:
-        stream = GuardStream(guard, on_ood=on_ood, on_alarm="report", noop_action=noop_action)
+        streams = GuardStreams(guard, max(min(PLAY_WIDTH, len(seeds)), 1), on_ood=on_ood,
+                               on_alarm="report", noop_action=noop_action)  # fmt: skip
     except ConfigError as exc:
         raise CalibrationError(f"the deployment to calibrate for: {exc}") from exc
-    env = make_env()
-    try:
-        return [guarded_episode(stream, env, s) for s in seeds]
-    finally:
-        env.close()
+    return guarded_episodes(streams, make_env, seeds)
 
 
 def _with_alarm(guard, record: dict | None):
