@@ -183,8 +183,10 @@ def test_episodes_played_side_by_side_are_the_episodes_played_one_by_one(width):
     for one, many in zip(singles, side, strict=True):
         assert (many.length, many.ret, many.ended_by_guard) == (
             one.length, one.ret, one.ended_by_guard)
-        assert all(same(b.to_info(), a.to_info()) for a, b in zip(one.records, many.records, strict=True))
-        assert all(np.array_equal(a, b) for a, b in zip(one.observations, many.observations, strict=True))
+        pairs = zip(one.records, many.records, strict=True)
+        assert all(same(b.to_info(), a.to_info()) for a, b in pairs)
+        pairs = zip(one.observations, many.observations, strict=True)
+        assert all(np.array_equal(a, b) for a, b in pairs)
 
 
 def test_out_of_bounds_and_float32_overflow_have_their_own_reasons(guard):
