@@ -182,7 +182,10 @@ def test_episodes_played_side_by_side_are_the_episodes_played_one_by_one(width):
     assert len({ep.length for ep in singles}) > 2 and any(ep.ended_by_guard for ep in singles)
     for one, many in zip(singles, side, strict=True):
         assert (many.length, many.ret, many.ended_by_guard) == (
-            one.length, one.ret, one.ended_by_guard)
+            one.length,
+            one.ret,
+            one.ended_by_guard,
+        )
         pairs = zip(one.records, many.records, strict=True)
         assert all(same(b.to_info(), a.to_info()) for a, b in pairs)
         pairs = zip(one.observations, many.observations, strict=True)
