@@ -22,6 +22,12 @@ def calibrate(*args: str, alarm_episodes: int = 8) -> None:
     return r.output
 
 
+#: The bundled agent's fitted dynamics model: the tests of how the alarm's episodes are played
+#: take it instead of fitting one per calibration (the first test fits them).
+DYNAMICS = ("--transition-model",
+            str(bundled_dir() / "cartpole-energy-dqn" / "calibration.dynamics.onnx"))  # fmt: skip
+
+
 def test_two_calibrations_in_one_folder_both_load(tmp_path):
     calibrate("cartpole-energy-dqn", "-o", str(tmp_path / "ours.json"))
     calibrate("cartpole-dqn", "-o", str(tmp_path / "vanilla.json"))
@@ -35,10 +41,10 @@ def test_two_calibrations_in_one_folder_both_load(tmp_path):
 
 
 def test_the_alarm_is_calibrated_on_the_deployments_own_episodes(tmp_path):
-    out = calibrate("cartpole-energy-dqn", "-o", str(tmp_path / "report.json"))
+    out = calibrate("cartpole-energy-dqn", *DYNAMICS, "-o", str(tmp_path / "report.json"))
     assert "as deployed with on_ood=report" in out
-    calibrate("cartpole-energy-dqn", "-o", str(tmp_path / "fallback.json"), "--on-ood",
-              "fallback", "--fallback-action", "0")  # fmt: skip
+    calibrate("cartpole-energy-dqn", *DYNAMICS, "-o", str(tmp_path / "fallback.json"),
+              "--on-ood", "fallback", "--fallback-action", "0")  # fmt: skip
     report = Calibration.load(tmp_path / "report.json").alarm
     fallback = Calibration.load(tmp_path / "fallback.json").alarm
     assert report["deployment"]["on_ood"] == "report"
@@ -90,10 +96,9 @@ def test_an_alarm_confidence_raises_the_thresholds_on_the_same_episodes(tmp_path
     """`--alarm-confidence 0.95` holds the rate for this calibration with that probability:
     on the same 40 nominal episodes (same seed) every threshold is at least the average
     rule's, and the budget's main parts' higher; the record says which rule it used."""
-    args = ["cartpole-energy-dqn", "--alarm-rate", "1.0"]
+    args = ["cartpole-energy-dqn", "--alarm-rate", "1.0", *DYNAMICS]
     calibrate(*args, "-o", str(tmp_path / "average.json"), alarm_episodes=40)
-    out = calibrate(*args, "--transition-model", str(tmp_path / "average.dynamics.onnx"),
-                    "--alarm-confidence", "0.95", "-o", str(tmp_path / "sure.json"),
+    out = calibrate(*args, "--alarm-confidence", "0.95", "-o", str(tmp_path / "sure.json"),
                     alarm_episodes=40)  # fmt: skip
     assert "(with confidence 0.95)" in out
     average = Calibration.load(tmp_path / "average.json").alarm

@@ -55,11 +55,12 @@ def test_calibrate_episodes(tmp_path):
     one_line_error(run("calibrate", "--check-episodes", "2",
                        "cartpole-energy-dqn", "--env", "CartPole-v1",
                        "--episodes", "0"), "--episodes must be at least 1")  # fmt: skip
-    r = run("calibrate", "--check-episodes", "2", "--alarm-episodes", "20",
+    # the energy threshold's episodes: the alarm (tests/train/test_shift_alarm.py) left out
+    r = run("calibrate", "--no-alarm",
             "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "1",
             "-o", str(tmp_path / "c.json"))  # fmt: skip
     assert r.exit_code == 0 and "correlated" in r.output and "optimistic" in r.output
-    r = run("calibrate", "--check-episodes", "2", "--alarm-episodes", "20",
+    r = run("calibrate", "--no-alarm",
             "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "20",
             "-o", str(tmp_path / "c.json"))  # fmt: skip
     assert r.exit_code == 0 and "correlated" not in r.output
@@ -83,7 +84,7 @@ def test_any_box_env_gets_a_report_and_a_warning_when_not_learned(tmp_path):
 def test_calibrate_plot(tmp_path):
     pytest.importorskip("matplotlib")
     png = tmp_path / "cal.png"
-    r = run("calibrate", "--check-episodes", "2", "--alarm-episodes", "20",
+    r = run("calibrate", "--no-alarm",
             "cartpole-energy-dqn", "--env", "CartPole-v1", "--episodes", "10",
             "--ood-scenario", "cartpole-diagonal", "--plot", str(png),
             "-o", str(tmp_path / "c.json"))  # fmt: skip
