@@ -236,7 +236,13 @@ def test_the_noise_structure_parts_get_their_share_and_the_episode_count_resolve
     import numpy as np
 
     from uaq_monitor.evaluation.calibrate import alarm_episodes_needed
-    from uaq_monitor.runtime.alarm import TEMPORAL, TEMPORAL_SHARE, ShiftAlarm, budget_groups
+    from uaq_monitor.runtime.alarm import (
+        TEMPORAL,
+        TEMPORAL_SHARE,
+        ShiftAlarm,
+        budget_groups,
+        cusum_step,
+    )
 
     rng = np.random.default_rng(1)
     m = 1500  # 0.1 per 1,000 on 200-step episodes: 2% may alarm; the temporal parts 0.4%
@@ -248,17 +254,17 @@ def test_the_noise_structure_parts_get_their_share_and_the_episode_count_resolve
     assert not notes  # 1,500 episodes resolve both groups
     fresh = {k: [rng.normal(0, 1, 200) for _ in range(m)] for k in eps}
 
-    def fires(names):
-        n = 0
-        for i in range(m):
-            parts = [a.parts[p] for p in names]
-            for c in parts:
-                c.reset()
-            score = {"energy": "energy", "transition": "transition",
-                     "transition_upper": "transition"}  # fmt: skip
-            n += any(c.update(v) for p, c in zip(names, parts, strict=True)
-                     for v in fresh[score.get(p, "whiteness1")][i])  # fmt: skip
-        return n / m
+    score = {"energy": "energy", "transition": "transition", "transition_upper": "transition"}
+
+    def fires(names):  # the share of fresh episodes on which any of the parts fires
+        hit = np.zeros(m, bool)
+        for p in names:  # each part's CUSUM, all episodes at once (cusum_step's arrays)
+            c, x = a.parts[p], np.stack(fresh[score.get(p, "whiteness1")])
+            s = np.zeros(m)
+            for t in range(x.shape[1]):
+                s = cusum_step(s, x[:, t], c.mu, c.signed_sigma, c.k, c.max_z, c.leak)
+                hit |= s > c.h
+        return hit.mean()
 
     temporal = [p for p in a.part_names if p not in ("energy", "transition")]
     assert fires(temporal) <= 0.02 * TEMPORAL_SHARE * 2.5  # about 0.4%, not 2%
