@@ -126,7 +126,7 @@ MIN_ALARM_EPISODES = 100
 MAX_ALARM_EPISODES = 3000
 #: Nominal episodes played side by side by :func:`play_nominal` (one batched Guard and
 #: transition call a step for all of them).
-PLAY_WIDTH = 16
+PLAY_WIDTH = 32
 
 
 def alarm_episodes_needed(rate_per_1000: float, mean_length: float, part_names=("energy",),
