@@ -150,12 +150,13 @@ def guarded_episodes(streams, make_env: Callable, seeds: list[int]) -> list[Guar
     """The episodes of :func:`guarded_episode`, one per seed (in their order), played side by
     side by ``streams`` (a :class:`~uaq_monitor.runtime.stream.GuardStreams` of width B:
     one batched Guard call and one batched transition call a step for B episodes, the same
-    rule row by row) on B envs of ``make_env()``; a row whose episode ends (the env's end,
-    or nothing to execute: an abstaining step) starts the next seed's. Once no seed is
-    left, the finished rows are stepped on their last observation and read by no episode."""
+    rule row by row) on an env of ``make_env()`` per row (B, or one per seed where fewer); a
+    row whose episode ends (the env's end, or nothing to execute: an abstaining step) starts
+    the next seed's. Once no seed is left, the streams of the finished rows (and of rows
+    beyond the seeds) step their last observation again, read by no episode."""
     if not seeds:
         return []
-    envs = [make_env() for _ in range(streams.n)]
+    envs = [make_env() for _ in range(min(streams.n, len(seeds)))]
     episodes: list[GuardedEpisode | None] = [None] * len(seeds)
     current: list[int | None] = [None] * streams.n  # the index into seeds each row plays
     obs: list = [None] * streams.n
@@ -173,7 +174,7 @@ def guarded_episodes(streams, make_env: Callable, seeds: list[int]) -> list[Guar
     try:
         for row in range(streams.n):
             start(row)
-            if current[row] is None:  # more rows than seeds: a copy of the first's
+            if current[row] is None:  # more rows than seeds: the first's observation
                 obs[row] = obs[0]
         while any(i is not None for i in current):
             batch = streams.step(np.stack([np.asarray(o) for o in obs]), starts=starts)
