@@ -133,17 +133,23 @@ def guarded_episode(stream, env, seed: int | None, policy: Callable | None = Non
     obs, _ = env.reset(seed=seed, options=options)
     stream.reset()
     ep = GuardedEpisode([], 0.0)
-    while True:
-        rec = stream.step(obs, None if policy is None else int(policy(obs)))
-        ep.records.append(rec)
-        ep.observations.append(obs)
-        if rec.executed_action is None:
-            ep.ended_by_guard = True
-            return ep
-        obs, reward, terminated, truncated, _ = env.step(rec.executed_action)
-        ep.ret += float(reward)
-        if terminated or truncated:
-            return ep
+    while obs is not None:
+        obs = _play(ep, stream.step(obs, None if policy is None else int(policy(obs))), obs, env)
+    return ep
+
+
+def _play(ep: GuardedEpisode, rec, obs, env):
+    """One guarded step of ``ep``: the record ``rec`` of ``obs`` kept and its executed action
+    executed on ``env``; the next observation, or None where the episode ends (nothing to
+    execute: an abstaining step; or the env's end)."""
+    ep.records.append(rec)
+    ep.observations.append(obs)
+    if rec.executed_action is None:
+        ep.ended_by_guard = True
+        return None
+    obs, reward, terminated, truncated, _ = env.step(rec.executed_action)
+    ep.ret += float(reward)
+    return None if terminated or truncated else obs
 
 
 def guarded_episodes(streams, make_env: Callable, seeds: list[int]) -> list[GuardedEpisode]:
@@ -182,17 +188,11 @@ def guarded_episodes(streams, make_env: Callable, seeds: list[int]) -> list[Guar
             for row, i in enumerate(current):
                 if i is None:
                     continue
-                ep, rec = episodes[i], batch[row]
-                ep.records.append(rec)
-                ep.observations.append(obs[row])
-                if rec.executed_action is None:
-                    ep.ended_by_guard = True
+                nxt = _play(episodes[i], batch[row], obs[row], envs[row])
+                if nxt is None:
                     start(row)
-                    continue
-                obs[row], reward, terminated, truncated, _ = envs[row].step(rec.executed_action)
-                ep.ret += float(reward)
-                if terminated or truncated:
-                    start(row)
+                else:
+                    obs[row] = nxt
     finally:
         for env in envs:
             env.close()
