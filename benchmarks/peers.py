@@ -24,7 +24,9 @@ For each noise kind (ARNO: white noise on the observation; ARNS: on the state) a
   of it is redrawn), the agent's greedy actions, nothing intervening (shadow mode);
 * per-step AUROC pooled over the test episodes (labels: steps from the injection on), both as
   DEXTER reports it, max(AUROC, 1 - AUROC), and one-sided in our score's own direction
-  (higher = nominal; the whiteness has no one direction);
+  (higher = nominal; the whiteness has no one direction); and the null, the same AUROCs on
+  the fresh nominal episodes split at an injection step drawn the same way (what a score
+  reads when nothing changed);
 * the alarm (replayed on the recorded scores, before and after): anomalous episodes detected
   (an alarm at or after the injection; one before it is a false alarm), median delay in
   steps, and false alarms per 1,000 steps on --nominal fresh nominal episodes.
@@ -138,6 +140,7 @@ def study(kind: str, level: str, args) -> dict:
         for k, a in alarms.items()
     }
     peers = fit_peers(stream, name, art.n_actions, args)
+    row["null"] = null_row(nominal, lo, hi, peers, alarms["after"]["settings"])
     for anomaly, coeffs in ANOMALIES.items():
         eps, onsets, seed = [], [], TEST_SEED
         while len(eps) < args.episodes:
@@ -219,6 +222,27 @@ def fit_peers(stream, name: str, n_actions: int, args) -> dict:
     return out
 
 
+def null_row(nominal, lo: int, hi: int, peers: dict, settings: dict) -> dict | None:
+    """The null: every per-step AUROC of a row on the fresh nominal episodes, each split at
+    an injection step drawn as the anomalous episodes' are (uniform in [lo, hi), its own draws
+    from NOMINAL_SEED; an episode that ends within 5 steps of it left out): what a column
+    reads when nothing changed (a score whose nominal level moves along an episode reads
+    away from 0.5, both ways under max(A, 1 - A))."""
+    from uaq_monitor.evaluation.shift_eval import alarm_trace, columns_auroc, pooled_auroc
+
+    rng = np.random.default_rng(NOMINAL_SEED)
+    drawn = [int(rng.integers(lo, hi)) for _ in nominal]
+    kept = [(ep, t) for ep, t in zip(nominal, drawn, strict=True) if ep.length - t >= 5]
+    if not kept:
+        return None
+    eps, onsets = [ep for ep, _ in kept], [t for _, t in kept]
+    traces = [alarm_trace(settings, ep) for ep in eps]
+    return {"n": len(eps),
+            "auroc": {sc: v for sc in STEP_SCORES if (v := pooled_auroc(eps, onsets, sc))},
+            "peers": peer_aurocs(peers, eps, onsets),
+            "alarm_statistic": columns_auroc([-tr.statistic for tr in traces], onsets)}  # fmt: skip
+
+
 def peer_aurocs(peers: dict, eps, onsets) -> dict:
     """Each peer's pooled per-step AUROC on the test episodes, as :func:`pooled_auroc`."""
     import peer_detectors as pd_
@@ -235,6 +259,18 @@ def peer_aurocs(peers: dict, eps, onsets) -> dict:
         if (v := columns_auroc([-c for c in cols], onsets)) is not None:
             out[key] = v
     return out
+
+
+#: The per-step tables' null row (:func:`null_row`), first in each env.
+NULL_ROW = "*none (nominal, injection drawn)*"
+
+
+def with_null(row: dict):
+    """``(i, (anomaly, result))`` for the per-step tables: the null first (``i`` -1), then
+    the anomalies (``i`` their index, DEXTER's published numbers' too)."""
+    if row.get("null"):
+        yield -1, (NULL_ROW, row["null"])
+    yield from enumerate(row["anomalies"].items())
 
 
 def table(rows: list[dict], args, wall: float) -> str:
@@ -263,14 +299,16 @@ def table(rows: list[dict], args, wall: float) -> str:
         "part.",
         "",
         "Per-step AUROC, DEXTER's way max(A, 1 - A) (one-sided in our score's direction in "
-        "brackets; the whiteness and the change scores two-sided only):",
+        "brackets; the whiteness and the change scores two-sided only). Each env's first row "
+        "is the null: the same AUROCs on the fresh nominal episodes, each split at an "
+        "injection step drawn the same way, what a column reads when nothing changed:",
         "",
         "| env | anomaly | energy | transition | observer | whiteness lag 1 | lag 2 | "
         "change lag 1 | lag 2 | best | DEXTER |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        for i, (an, o) in enumerate(r["anomalies"].items()):
+        for i, (an, o) in with_null(r):
             cells = []
             for s in STEP_SCORES:
                 v = o["auroc"].get(s)
@@ -279,7 +317,7 @@ def table(rows: list[dict], args, wall: float) -> str:
                 else:
                     cells.append(f"{v[0]:.3f}" + ("" if np.isnan(v[1]) else f" ({v[1]:.3f})"))
             best = max(v[0] for v in o["auroc"].values())
-            dexter = DEXTER.get((r["kind"], r["level"]))
+            dexter = DEXTER.get((r["kind"], r["level"])) if i >= 0 else None
             lines.append(f"| {r['kind']} {r['level']} ({r['strength']}) | {an} | "
                          + " | ".join(cells) + f" | {best:.3f} | "
                          + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
@@ -302,13 +340,13 @@ def table(rows: list[dict], args, wall: float) -> str:
             "|---|---|" + "---|" * len(names) + "---|---|---|",
         ]
         for r in rows:
-            for i, (an, o) in enumerate(r["anomalies"].items()):
+            for i, (an, o) in with_null(r):
                 cells = []
                 for k in peer_keys:
                     v = o["peers"].get(k)
                     cells.append("-" if v is None else f"{v[0]:.3f} ({v[1]:.3f})")
                 best = max(v[0] for v in o["auroc"].values())
-                dexter = DEXTER.get((r["kind"], r["level"]))
+                dexter = DEXTER.get((r["kind"], r["level"])) if i >= 0 else None
                 st = o["alarm_statistic"]
                 st = "-" if st is None else f"{st[0]:.3f} ({st[1]:.3f})"
                 lines.append(f"| {r['kind']} {r['level']} | {an} | " + " | ".join(cells)

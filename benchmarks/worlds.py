@@ -17,7 +17,9 @@ than 10% below nominal: the shifts the target is about), the alarm's detected ep
 early alarms and median delay, and the per-step AUROC of each score (one-sided in the
 score's own direction; the whiteness two-sided), and per dimension of the observation the
 AUROC of the one-step innovation's size (where a shift's evidence lies, and how much of it
-one step holds). Nothing intervenes (shadow mode).
+one step holds). The table's first row is the null: the same per-step AUROCs on the fresh
+nominal episodes, each split at an onset drawn the same way (from their first seed), what
+each column reads when nothing changed. Nothing intervenes (shadow mode).
 --test-seed: the shifted episodes' first seed (90,000; the fresh nominal ones' 5,000 above):
 another one gives episodes no setting of the alarm was chosen on.
 """
@@ -33,6 +35,8 @@ import numpy as np
 from report import HARMFUL_DROP, calibration_notes, emit
 
 CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
+#: The table's first row: no shift, the fresh nominal episodes split at a drawn onset.
+NULL_ROW = "none (nominal, onset drawn)"
 
 
 def trained(env_id: str, algo: str, steps: int, cache: Path, select_every: int = 0) -> Path:
@@ -90,12 +94,14 @@ def main() -> None:
     from uaq_monitor.envs.scenarios import make_shifted, scenario_names
     from uaq_monitor.evaluation import calibrate as lib
     from uaq_monitor.evaluation.shift_eval import (
+        ORIENTED,
         STEP_SCORES,
         alarm_outcome,
         alarm_trace,
         columns_auroc,
         false_alarm_check,
-        pooled_auroc,
+        matched_columns_auroc,
+        score_column,
     )
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
@@ -177,6 +183,38 @@ def main() -> None:
     fa, (fa_low, fa_high) = check["per_1000"], check["interval_per_1000"]
     low = check["low_return"]
     dims = guard.transition.obs_dim
+
+    def step_columns(eps, traces) -> dict[str, list[np.ndarray]]:
+        cols = {s: [score_column(ep, s) for ep in eps] for s in WORLD_SCORES}
+        # the alarm's own statistic, a causal per-step score that sees the episode's past
+        cols["alarm"] = [-tr.statistic for tr in traces]
+        return cols
+
+    def step_aurocs(cols, onsets, against=None) -> dict:
+        """Each column's pooled per-step AUROC; ``against`` (the null's columns and onsets):
+        against the nominal steps of the same phase instead."""
+        au = {}
+        for s, c in cols.items():
+            oriented = s in ORIENTED or s == "alarm"
+            v = (columns_auroc(c, onsets, oriented) if against is None else
+                 matched_columns_auroc(c, onsets, against[0][s], against[1], oriented))  # fmt: skip
+            if v is not None:
+                au[s] = v
+        return au
+
+    # the null row: the same per-step AUROCs on the fresh nominal episodes, each split at an
+    # onset drawn as the shifted episodes' are (its own draws: the scenarios' stay as they were)
+    null_rng = np.random.default_rng(nominal_seed)
+    null_onsets = [int(null_rng.integers(args.onset, 2 * args.onset)) for _ in nominal]
+    kept = [i for i, (ep, t0) in enumerate(zip(nominal, null_onsets, strict=True))
+            if ep.length - t0 >= 5]  # fmt: skip
+    null_eps, null_onsets = [nominal[i] for i in kept], [null_onsets[i] for i in kept]
+    null = None
+    if null_eps:
+        null_cols = step_columns(null_eps, [alarm_trace(settings, ep) for ep in null_eps])
+        null = {"scenario": NULL_ROW, "n": len(null_eps), "return": nominal_return,
+                "auroc": step_aurocs(null_cols, null_onsets), "columns": null_cols,
+                "per_dim": innovation_auroc(null_eps, null_onsets, dims)}  # fmt: skip
     rng = np.random.default_rng(test_seed)
     rows, details = [], {}
     for name in scenario_names(args.env)[1:]:
@@ -198,14 +236,12 @@ def main() -> None:
             continue
         ret = float(np.mean([ep.ret for ep in eps]))
         drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
-        au = {s: v for s in WORLD_SCORES if (v := pooled_auroc(eps, onsets, s)) is not None}
-        # the alarm's own statistic, a causal per-step score that sees the episode's past
-        stat = columns_auroc([-tr.statistic for tr in traces], onsets)
-        if stat is not None:
-            au["alarm"] = stat
+        cols = step_columns(eps, traces)
+        matched = None if null is None else step_aurocs(cols, onsets, (null["columns"],
+                                                                       null_onsets))  # fmt: skip
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets, [tr.first for tr in traces]),
-                     "auroc": au,
+                     "auroc": step_aurocs(cols, onsets), "matched": matched,
                      "per_dim": innovation_auroc(eps, onsets, dims)})  # fmt: skip
     wall = time.perf_counter() - t_start
     c = args.alarm_confidence
@@ -231,12 +267,28 @@ def main() -> None:
         f"{2 * args.onset}), seeds {test_seed}... Per-step AUROC one-sided (higher score = "
         "nominal), the whiteness and the change scores max(A, 1 - A); *alarm*: the alarm's "
         "own statistic (the largest of its parts' sums over their thresholds, a per-step "
-        "score that sees the episode's past), one-sided.",
+        "score that sees the episode's past), one-sided. The first row plays no shift: the "
+        "same AUROCs on the fresh nominal episodes, each split at an onset drawn the same "
+        "way, what a column reads when nothing changed (a score whose nominal level differs "
+        "between an episode's first steps and its later ones, the descent and the landing, "
+        "reads far from 0.5 there, and a shift's AUROC in that column measures the episode's "
+        "phase as much as the shift).",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
         "transition | observer | whiteness lag 1 | lag 2 | change lag 1 | lag 2 | tail | alarm |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def auroc_cells(r, key="auroc") -> str:
+        cells = []
+        for s in (*WORLD_SCORES, "alarm"):
+            v = r[key].get(s)
+            cells.append("-" if v is None else f"{v[0] if np.isnan(v[1]) else v[1]:.3f}")
+        return " | ".join(cells)
+
+    if null is not None:
+        lines.append(f"| *{NULL_ROW}* | {null['n']} | {null['return']:.1f} | - | - | - | "
+                     + auroc_cells(null) + " |")  # fmt: skip
     for r in rows:
         if not r["n"]:
             lines.append(f"| {r['scenario']} | 0 (every episode ended within 5 steps of the "
@@ -244,24 +296,30 @@ def main() -> None:
             continue
         a = r["alarm"]
         d = "-" if a["median_delay"] is None else f"{a['median_delay']:.0f}"
-        cells = []
-        for s in (*WORLD_SCORES, "alarm"):
-            v = r["auroc"].get(s)
-            cells.append("-" if v is None else f"{v[0] if np.isnan(v[1]) else v[1]:.3f}")
         harm = " **>10%**" if r["drop"] > HARMFUL_DROP else ""
         lines.append(f"| {r['scenario']} | {r['n']} | {r['return']:.1f} ({r['drop']:+.0%}"
                      f"{harm}) | {a['detected']}/{a['n']} | {a['early']} | {d} | "
-                     + " | ".join(cells) + " |")  # fmt: skip
+                     + auroc_cells(r) + " |")  # fmt: skip
+    if null is not None and any(r["n"] for r in rows):
+        lines += ["", "The same per-step AUROCs against the fresh nominal episodes' steps from "
+                  "their drawn onsets on, instead of the shifted episodes' own steps before "
+                  "theirs (the same phase of an episode on both sides; 0.5 on the null row by "
+                  "construction):", "",
+                  "| scenario | energy | transition | observer | whiteness lag 1 | lag 2 | "
+                  "change lag 1 | lag 2 | tail | alarm |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [f"| {r['scenario']} | {auroc_cells(r, 'matched')} |" for r in rows if r["n"]]
     if rows:
         lines += ["", "Where the evidence lies: per dimension of the observation, the per-step "
                   "AUROC of the size of the one-step innovation |z_i| (one-sided, pooled like "
                   "the table's):", "",
                   "| scenario | " + " | ".join(f"dim {i}" for i in range(dims)) + " |",
                   "|---|" + "---|" * dims]  # fmt: skip
-        for r in rows:
+        for r in ([null] if null is not None else []) + rows:
             if r["n"]:
                 cells = ["-" if v is None else f"{v:.3f}" for v in r["per_dim"]]
-                lines.append(f"| {r['scenario']} | " + " | ".join(cells) + " |")
+                name = f"*{r['scenario']}*" if r is null else r["scenario"]
+                lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += calibration_notes(notes)
     kind = "" if args.dynamics == "auto" else f"-{args.dynamics}"
     if args.alarm_confidence is not None:

@@ -10,6 +10,7 @@ from uaq_monitor.evaluation.shift_eval import (
     columns_auroc,
     false_alarm_check,
     first_alarm,
+    matched_columns_auroc,
 )
 from uaq_monitor.runtime.alarm import CusumAlarm, ShiftAlarm
 
@@ -47,6 +48,25 @@ def test_columns_auroc_counts_the_steps_from_each_onset_as_positives():
     flipped = columns_auroc([-c for c in nominal_then_low], [5, 3])
     assert flipped[0] == 1.0 and flipped[1] == 0.0
     assert columns_auroc([np.zeros(4)], [0]) is None  # one class only
+
+
+def test_the_matched_auroc_reads_no_shift_where_the_nominal_level_moves_along_an_episode():
+    # a score whose nominal level falls as an episode goes on (a world's descent, then its
+    # landing): steps before an onset score 0, later ones -1 in every episode, shifted or not
+    rng = np.random.default_rng(0)
+    onsets = [int(t) for t in rng.integers(3, 6, 20)]
+    phase = [np.where(np.arange(12) < 4, 0.0, -1.0) + 0.01 * rng.standard_normal(12)
+             for _ in onsets]  # fmt: skip
+    nominal = [np.where(np.arange(12) < 4, 0.0, -1.0) + 0.01 * rng.standard_normal(12)
+               for _ in onsets]  # fmt: skip
+    # against the episodes' own early steps, a world with no shift reads as one...
+    assert columns_auroc(nominal, onsets)[1] > 0.8
+    # ...against the nominal steps of the same phase it reads as none
+    assert abs(matched_columns_auroc(phase, onsets, nominal, onsets)[1] - 0.5) < 0.1
+    # and a real shift on top of the phase still reads as one
+    shifted = [c - 0.5 * (np.arange(12) >= t) for c, t in zip(phase, onsets, strict=True)]
+    assert matched_columns_auroc(shifted, onsets, nominal, onsets)[1] > 0.95
+    assert matched_columns_auroc(shifted, onsets, nominal, [12] * len(onsets)) is None
 
 
 def test_false_alarm_check_counts_an_episode_once_from_its_records_or_a_replayed_alarm():

@@ -110,6 +110,19 @@ def columns_auroc(columns, onsets, oriented: bool = True) -> tuple[float, float]
     return max(a, 1.0 - a), (a if oriented else float("nan"))
 
 
+def matched_columns_auroc(columns, onsets, nominal_columns, nominal_onsets,
+                          oriented: bool = True) -> tuple[float, float] | None:  # fmt: skip
+    """:func:`columns_auroc` with the negatives taken from nominal episodes instead of the
+    shifted episodes' own steps before their onsets: the steps of ``columns`` from their
+    ``onsets`` on against those of ``nominal_columns`` from theirs on (onsets drawn the same
+    way: the same phase of an episode on both sides). Where a score's nominal level moves
+    along an episode (a world's descent and landing), :func:`columns_auroc` reads that move
+    as evidence on a nominal episode too; this one does not."""
+    pos = [np.asarray(c, float)[t:] for c, t in zip(columns, onsets, strict=True)]
+    neg = [np.asarray(c, float)[t:] for c, t in zip(nominal_columns, nominal_onsets, strict=True)]
+    return columns_auroc(pos + neg, [0] * len(pos) + [len(c) for c in neg], oriented)
+
+
 def alarm_outcome(settings: dict, episodes, onsets, hits=None) -> dict:
     """The alarm of ``settings`` replayed on shifted ``episodes``: detected (an alarm at or
     after the onset), early (before it: a false alarm), the median delay in steps. ``hits``:
