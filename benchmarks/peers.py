@@ -26,7 +26,8 @@ For each noise kind (ARNO: white noise on the observation; ARNS: on the state) a
   DEXTER reports it, max(AUROC, 1 - AUROC), and one-sided in our score's own direction
   (higher = nominal; the whiteness has no one direction); and the null, the same AUROCs on
   the fresh nominal episodes split at an injection step drawn the same way (what a score
-  reads when nothing changed);
+  reads when nothing changed), and each anomaly's AUROCs against those nominal steps from
+  their drawn injections on instead of its own earlier steps (the same phase on both sides);
 * the alarm (replayed on the recorded scores, before and after): anomalous episodes detected
   (an alarm at or after the injection; one before it is a false alarm), median delay in
   steps, and false alarms per 1,000 steps on --nominal fresh nominal episodes.
@@ -89,13 +90,7 @@ def study(kind: str, level: str, args) -> dict:
     from uaq_monitor.envs.peers import ANOMALIES, STRENGTHS, env_id
     from uaq_monitor.envs.rollouts import guarded_episode
     from uaq_monitor.evaluation import calibrate as lib
-    from uaq_monitor.evaluation.shift_eval import (
-        alarm_outcome,
-        alarm_trace,
-        columns_auroc,
-        false_alarm_check,
-        pooled_auroc,
-    )
+    from uaq_monitor.evaluation.shift_eval import alarm_outcome, alarm_trace, false_alarm_check
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
     from uaq_monitor.runtime.transition import TransitionMonitor
@@ -152,23 +147,23 @@ def study(kind: str, level: str, args) -> dict:
                 continue
             eps.append(ep)
             onsets.append(t0)
-        out = {"return": float(np.mean([ep.ret for ep in eps])), "auroc": {}}
-        for sc in STEP_SCORES:
-            if (v := pooled_auroc(eps, onsets, sc)) is not None:
-                out["auroc"][sc] = v
         # the "after" alarm replayed once: where it fires and its statistic
         traces = [alarm_trace(alarms["after"]["settings"], ep) for ep in eps]
+        cols = step_columns(eps, peers, traces)
+        out = {"return": float(np.mean([ep.ret for ep in eps])),
+               **split(step_aurocs(cols, onsets))}  # fmt: skip
+        if row["null"] is not None:
+            out["matched"] = split(step_aurocs(cols, onsets, row["null"]["against"]))
         for k, a in alarms.items():
             hits = [tr.first for tr in traces] if k == "after" else None
             out[k] = alarm_outcome(a["settings"], eps, onsets, hits)
-        out["peers"] = peer_aurocs(peers, eps, onsets)
-        # our alarm's own statistic (causal: it sees the past, as the peers' windows do theirs)
-        out["alarm_statistic"] = columns_auroc([-tr.statistic for tr in traces], onsets)
         # the stream's own alarm is the "after" alarm, replayed
         own = sum(ep.first_alarm() is not None and ep.first_alarm() >= t
                   for ep, t in zip(eps, onsets, strict=True))  # fmt: skip
         assert own == out["after"]["detected"], (own, out["after"])
         row["anomalies"][anomaly] = out
+    if row["null"] is not None:
+        del row["null"]["against"]  # the null's columns: not a result
     row["notes"] = sorted(set(notes))
     return row
 
@@ -222,43 +217,70 @@ def fit_peers(stream, name: str, n_actions: int, args) -> dict:
     return out
 
 
+def step_columns(eps, peers: dict, traces) -> dict[str, list[np.ndarray]]:
+    """Every per-step score of a row's episodes, higher = nominal: ours (:data:`STEP_SCORES`),
+    each peer's (``peer:<key>``; theirs are higher = anomalous, negated) and our alarm's
+    own statistic (``alarm_statistic``, from the episodes' replayed alarm ``traces``: causal,
+    it sees the past, as the peers' windows do theirs)."""
+    import peer_detectors as pd_
+
+    from uaq_monitor.evaluation.shift_eval import score_column
+
+    cols = {sc: [score_column(ep, sc) for ep in eps] for sc in STEP_SCORES}
+    for key, det in peers.items():
+        if key == "pedm":
+            scores = [pd_.pedm_scores(det, ep) for ep in eps]
+        else:
+            scores = det.score_many([np.asarray(ep.observations, float) for ep in eps])
+        cols[f"peer:{key}"] = [-np.asarray(c, float) for c in scores]
+    cols["alarm_statistic"] = [-tr.statistic for tr in traces]
+    return cols
+
+
+def step_aurocs(cols: dict, onsets, against=None) -> dict:
+    """Each column's pooled per-step AUROC ``(max(A, 1 - A), one-sided)`` as
+    :func:`~uaq_monitor.evaluation.shift_eval.columns_auroc` (the steps from each injection on
+    against the same episodes' earlier ones); ``against`` (the null's columns and onsets):
+    against the nominal episodes' steps from their drawn injections on instead (the same
+    phase of an episode on both sides)."""
+    from uaq_monitor.evaluation.shift_eval import ORIENTED, columns_auroc, matched_columns_auroc
+
+    out = {}
+    for name, c in cols.items():
+        oriented = name in ORIENTED or name not in STEP_SCORES
+        v = (columns_auroc(c, onsets, oriented) if against is None else
+             matched_columns_auroc(c, onsets, against[0][name], against[1], oriented))  # fmt: skip
+        if v is not None:
+            out[name] = v
+    return out
+
+
+def split(aurocs: dict) -> dict:
+    """:func:`step_aurocs`' record as the tables read it: ours under ``auroc``, the peers'
+    under ``peers``, the alarm statistic's."""
+    return {"auroc": {k: v for k, v in aurocs.items() if k in STEP_SCORES},
+            "peers": {k.removeprefix("peer:"): v for k, v in aurocs.items()
+                      if k.startswith("peer:")},
+            "alarm_statistic": aurocs.get("alarm_statistic")}  # fmt: skip
+
+
 def null_row(nominal, lo: int, hi: int, peers: dict, settings: dict) -> dict | None:
     """The null: every per-step AUROC of a row on the fresh nominal episodes, each split at
     an injection step drawn as the anomalous episodes' are (uniform in [lo, hi), its own draws
     from NOMINAL_SEED; an episode that ends within 5 steps of it left out): what a column
     reads when nothing changed (a score whose nominal level moves along an episode reads
-    away from 0.5, both ways under max(A, 1 - A))."""
-    from uaq_monitor.evaluation.shift_eval import alarm_trace, columns_auroc, pooled_auroc
-
+    away from 0.5, both ways under max(A, 1 - A)). Keeps its columns and onsets
+    (``against``) for the anomalies' same-phase AUROCs."""
     rng = np.random.default_rng(NOMINAL_SEED)
     drawn = [int(rng.integers(lo, hi)) for _ in nominal]
     kept = [(ep, t) for ep, t in zip(nominal, drawn, strict=True) if ep.length - t >= 5]
     if not kept:
         return None
+    from uaq_monitor.evaluation.shift_eval import alarm_trace
+
     eps, onsets = [ep for ep, _ in kept], [t for _, t in kept]
-    traces = [alarm_trace(settings, ep) for ep in eps]
-    return {"n": len(eps),
-            "auroc": {sc: v for sc in STEP_SCORES if (v := pooled_auroc(eps, onsets, sc))},
-            "peers": peer_aurocs(peers, eps, onsets),
-            "alarm_statistic": columns_auroc([-tr.statistic for tr in traces], onsets)}  # fmt: skip
-
-
-def peer_aurocs(peers: dict, eps, onsets) -> dict:
-    """Each peer's pooled per-step AUROC on the test episodes, as :func:`pooled_auroc`."""
-    import peer_detectors as pd_
-
-    from uaq_monitor.evaluation.shift_eval import columns_auroc
-
-    out = {}
-    for key, det in peers.items():
-        if key == "pedm":
-            cols = [pd_.pedm_scores(det, ep) for ep in eps]
-        else:
-            cols = det.score_many([np.asarray(ep.observations, float) for ep in eps])
-        # the peers' scores are higher = anomalous; columns_auroc wants higher = nominal
-        if (v := columns_auroc([-c for c in cols], onsets)) is not None:
-            out[key] = v
-    return out
+    cols = step_columns(eps, peers, [alarm_trace(settings, ep) for ep in eps])
+    return {"n": len(eps), **split(step_aurocs(cols, onsets)), "against": (cols, onsets)}
 
 
 #: The per-step tables' null row (:func:`null_row`), first in each env.
@@ -352,6 +374,34 @@ def table(rows: list[dict], args, wall: float) -> str:
                 lines.append(f"| {r['kind']} {r['level']} | {an} | " + " | ".join(cells)
                              + f" | {best:.3f} | {st} | "
                              + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
+    if any("matched" in o for r in rows for o in r["anomalies"].values()):
+        names = ["ours (best part)"] + [PEERS[k] for k in peer_keys] + ["ours (alarm statistic)"]
+        lines += [
+            "",
+            "The same per-step AUROCs against the fresh nominal episodes' steps from their "
+            "drawn injection steps on (the null row's), instead of the anomalous episodes' own "
+            "steps before theirs: the same phase of an episode on both sides, so a score whose "
+            "nominal level moves along an episode gains nothing from it; max(A, 1 - A), "
+            "one-sided in brackets:",
+            "",
+            "| env | anomaly | " + " | ".join(names) + " |",
+            "|---|---|" + "---|" * len(names),
+        ]
+
+        def both(v):
+            return (
+                "-" if v is None else f"{v[0]:.3f}" + ("" if np.isnan(v[1]) else f" ({v[1]:.3f})")
+            )
+
+        for r in rows:
+            for an, o in r["anomalies"].items():
+                m = o.get("matched")
+                if m is None:
+                    continue
+                cells = [f"{max(v[0] for v in m['auroc'].values()):.3f}"]
+                cells += [both(m["peers"].get(k)) for k in peer_keys]
+                cells.append(both(m["alarm_statistic"]))
+                lines.append(f"| {r['kind']} {r['level']} | {an} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "The shift alarm (detected of the anomalous episodes; early: alarms before the "
