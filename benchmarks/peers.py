@@ -90,7 +90,12 @@ def study(kind: str, level: str, args) -> dict:
     from uaq_monitor.envs.peers import ANOMALIES, STRENGTHS, env_id
     from uaq_monitor.envs.rollouts import guarded_episode
     from uaq_monitor.evaluation import calibrate as lib
-    from uaq_monitor.evaluation.shift_eval import alarm_outcome, alarm_trace, false_alarm_check
+    from uaq_monitor.evaluation.shift_eval import (
+        alarm_outcome,
+        alarm_trace,
+        columns_aurocs,
+        false_alarm_check,
+    )
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
     from uaq_monitor.runtime.transition import TransitionMonitor
@@ -151,9 +156,9 @@ def study(kind: str, level: str, args) -> dict:
         traces = [alarm_trace(alarms["after"]["settings"], ep) for ep in eps]
         cols = step_columns(eps, peers, traces)
         out = {"return": float(np.mean([ep.ret for ep in eps])),
-               **split(step_aurocs(cols, onsets))}  # fmt: skip
+               **split(columns_aurocs(cols, onsets))}  # fmt: skip
         if row["null"] is not None:
-            out["matched"] = split(step_aurocs(cols, onsets, row["null"]["against"]))
+            out["matched"] = split(columns_aurocs(cols, onsets, row["null"]["against"]))
         for k, a in alarms.items():
             hits = [tr.first for tr in traces] if k == "after" else None
             out[k] = alarm_outcome(a["settings"], eps, onsets, hits)
@@ -237,27 +242,9 @@ def step_columns(eps, peers: dict, traces) -> dict[str, list[np.ndarray]]:
     return cols
 
 
-def step_aurocs(cols: dict, onsets, against=None) -> dict:
-    """Each column's pooled per-step AUROC ``(max(A, 1 - A), one-sided)`` as
-    :func:`~uaq_monitor.evaluation.shift_eval.columns_auroc` (the steps from each injection on
-    against the same episodes' earlier ones); ``against`` (the null's columns and onsets):
-    against the nominal episodes' steps from their drawn injections on instead (the same
-    phase of an episode on both sides)."""
-    from uaq_monitor.evaluation.shift_eval import ORIENTED, columns_auroc, matched_columns_auroc
-
-    out = {}
-    for name, c in cols.items():
-        oriented = name in ORIENTED or name not in STEP_SCORES
-        v = (columns_auroc(c, onsets, oriented) if against is None else
-             matched_columns_auroc(c, onsets, against[0][name], against[1], oriented))  # fmt: skip
-        if v is not None:
-            out[name] = v
-    return out
-
-
 def split(aurocs: dict) -> dict:
-    """:func:`step_aurocs`' record as the tables read it: ours under ``auroc``, the peers'
-    under ``peers``, the alarm statistic's."""
+    """:func:`~uaq_monitor.evaluation.shift_eval.columns_aurocs`' record as the tables read
+    it: ours under ``auroc``, the peers' under ``peers``, the alarm statistic's."""
     return {"auroc": {k: v for k, v in aurocs.items() if k in STEP_SCORES},
             "peers": {k.removeprefix("peer:"): v for k, v in aurocs.items()
                       if k.startswith("peer:")},
@@ -276,11 +263,11 @@ def null_row(nominal, lo: int, hi: int, peers: dict, settings: dict) -> dict | N
     kept = [(ep, t) for ep, t in zip(nominal, drawn, strict=True) if ep.length - t >= 5]
     if not kept:
         return None
-    from uaq_monitor.evaluation.shift_eval import alarm_trace
+    from uaq_monitor.evaluation.shift_eval import alarm_trace, columns_aurocs
 
     eps, onsets = [ep for ep, _ in kept], [t for _, t in kept]
     cols = step_columns(eps, peers, [alarm_trace(settings, ep) for ep in eps])
-    return {"n": len(eps), **split(step_aurocs(cols, onsets)), "against": (cols, onsets)}
+    return {"n": len(eps), **split(columns_aurocs(cols, onsets)), "against": (cols, onsets)}
 
 
 #: The per-step tables' null row (:func:`null_row`), first in each env.

@@ -94,13 +94,11 @@ def main() -> None:
     from uaq_monitor.envs.scenarios import make_shifted, scenario_names
     from uaq_monitor.evaluation import calibrate as lib
     from uaq_monitor.evaluation.shift_eval import (
-        ORIENTED,
         STEP_SCORES,
         alarm_outcome,
         alarm_trace,
-        columns_auroc,
+        columns_aurocs,
         false_alarm_check,
-        matched_columns_auroc,
         score_column,
     )
     from uaq_monitor.runtime.guard import Guard
@@ -190,18 +188,6 @@ def main() -> None:
         cols["alarm"] = [-tr.statistic for tr in traces]
         return cols
 
-    def step_aurocs(cols, onsets, against=None) -> dict:
-        """Each column's pooled per-step AUROC; ``against`` (the null's columns and onsets):
-        against the nominal steps of the same phase instead."""
-        au = {}
-        for s, c in cols.items():
-            oriented = s in ORIENTED or s == "alarm"
-            v = (columns_auroc(c, onsets, oriented) if against is None else
-                 matched_columns_auroc(c, onsets, against[0][s], against[1], oriented))  # fmt: skip
-            if v is not None:
-                au[s] = v
-        return au
-
     # the null row: the same per-step AUROCs on the fresh nominal episodes, each split at an
     # onset drawn as the shifted episodes' are (its own draws: the scenarios' stay as they were)
     null_rng = np.random.default_rng(nominal_seed)
@@ -213,7 +199,7 @@ def main() -> None:
     if null_eps:
         null_cols = step_columns(null_eps, [alarm_trace(settings, ep) for ep in null_eps])
         null = {"scenario": NULL_ROW, "n": len(null_eps), "return": nominal_return,
-                "auroc": step_aurocs(null_cols, null_onsets), "columns": null_cols,
+                "auroc": columns_aurocs(null_cols, null_onsets), "columns": null_cols,
                 "per_dim": innovation_auroc(null_eps, null_onsets, dims)}  # fmt: skip
     rng = np.random.default_rng(test_seed)
     rows, details = [], {}
@@ -237,11 +223,11 @@ def main() -> None:
         ret = float(np.mean([ep.ret for ep in eps]))
         drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
         cols = step_columns(eps, traces)
-        matched = None if null is None else step_aurocs(cols, onsets, (null["columns"],
-                                                                       null_onsets))  # fmt: skip
+        against = None if null is None else (null["columns"], null_onsets)
+        matched = None if against is None else columns_aurocs(cols, onsets, against)
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets, [tr.first for tr in traces]),
-                     "auroc": step_aurocs(cols, onsets), "matched": matched,
+                     "auroc": columns_aurocs(cols, onsets), "matched": matched,
                      "per_dim": innovation_auroc(eps, onsets, dims)})  # fmt: skip
     wall = time.perf_counter() - t_start
     c = args.alarm_confidence

@@ -123,6 +123,26 @@ def matched_columns_auroc(columns, onsets, nominal_columns, nominal_onsets,
     return columns_auroc(pos + neg, [0] * len(pos) + [len(c) for c in neg], oriented)
 
 
+def columns_aurocs(columns: dict[str, list], onsets, against=None) -> dict[str, tuple]:
+    """:func:`columns_auroc` of each named score's columns (``name -> [float [T] per
+    episode]``, higher = nominal), two-sided for the :data:`STEP_SCORES` without a direction
+    (the whiteness, the change scores) and one-sided for every other name (the oriented
+    scores, an alarm's statistic, a peer's negated score); ``against`` (a null's columns by
+    the same names, and its onsets): :func:`matched_columns_auroc` instead. A name whose
+    AUROC cannot be had is left out."""
+    two_sided = set(STEP_SCORES) - set(ORIENTED)
+    out = {}
+    for name, cols in columns.items():
+        oriented = name not in two_sided
+        if against is None:
+            v = columns_auroc(cols, onsets, oriented)
+        else:
+            v = matched_columns_auroc(cols, onsets, against[0][name], against[1], oriented)
+        if v is not None:
+            out[name] = v
+    return out
+
+
 def alarm_outcome(settings: dict, episodes, onsets, hits=None) -> dict:
     """The alarm of ``settings`` replayed on shifted ``episodes``: detected (an alarm at or
     after the onset), early (before it: a false alarm), the median delay in steps. ``hits``:
