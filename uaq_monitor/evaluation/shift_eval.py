@@ -87,18 +87,11 @@ def alarm_trace(settings: dict, episode) -> AlarmTrace:
     return AlarmTrace(first, np.array(rows, float).reshape(len(rows), len(names)), names)
 
 
-def pooled_auroc(episodes, onsets, score: str) -> tuple[float, float] | None:
-    """The per-step AUROC of ``score`` pooled over ``episodes`` (``GuardedEpisode``s; the
-    steps from each onset on are the positives; missing scores left out): ``(max(A, 1 - A),
-    one-sided A with low scores as shifted, NaN for a score without a direction)``; None
-    where the score is missing throughout or one class is empty."""
-    cols = [score_column(ep, score) for ep in episodes]
-    return columns_auroc(cols, onsets, oriented=score in ORIENTED)
-
-
 def columns_auroc(columns, onsets, oriented: bool = True) -> tuple[float, float] | None:
-    """:func:`pooled_auroc` of per-step score columns (float [T] each, higher = nominal
-    where ``oriented``; NaN: missing) with their onsets."""
+    """The per-step AUROC of score columns (float [T] per episode, higher = nominal where
+    ``oriented``; NaN: missing, left out) pooled over episodes, the steps from each onset on
+    the positives: ``(max(A, 1 - A), one-sided A with low scores as shifted, NaN where not
+    ``oriented``)``; None where the score is missing throughout or one class is empty."""
     from sklearn.metrics import roc_auc_score
 
     col = np.concatenate(columns)
