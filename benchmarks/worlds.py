@@ -19,7 +19,9 @@ score's own direction; the whiteness two-sided), and per dimension of the observ
 AUROC of the one-step innovation's size (where a shift's evidence lies, and how much of it
 one step holds). The table's first row is the null: the same per-step AUROCs on the fresh
 nominal episodes, each split at an onset drawn the same way (from their first seed), what
-each column reads when nothing changed. Nothing intervenes (shadow mode).
+each column reads when nothing changed; a second table has each scenario's AUROCs against
+those nominal steps from their drawn onsets on (the same phase of an episode on both
+sides). Nothing intervenes (shadow mode).
 --test-seed: the shifted episodes' first seed (90,000; the fresh nominal ones' 5,000 above):
 another one gives episodes no setting of the alarm was chosen on.
 """
@@ -255,10 +257,10 @@ def main() -> None:
         "own statistic (the largest of its parts' sums over their thresholds, a per-step "
         "score that sees the episode's past), one-sided. The first row plays no shift: the "
         "same AUROCs on the fresh nominal episodes, each split at an onset drawn the same "
-        "way, what a column reads when nothing changed (a score whose nominal level differs "
-        "between an episode's first steps and its later ones, the descent and the landing, "
-        "reads far from 0.5 there, and a shift's AUROC in that column measures the episode's "
-        "phase as much as the shift).",
+        "way, what a column reads when nothing changed (a score whose nominal level moves "
+        "along an episode, as LunarLander's does between its descent and its landing, reads "
+        "far from 0.5 there, and a shift's AUROC in that column measures the episode's phase "
+        "as much as the shift).",
         "",
         "| scenario | episodes | return (drop) | detected | early | median delay | energy | "
         "transition | observer | whiteness lag 1 | lag 2 | change lag 1 | lag 2 | tail | alarm |",
