@@ -331,9 +331,10 @@ def table(rows: list[dict], args, wall: float) -> str:
                          + " | ".join(cells) + f" | {best:.3f} | "
                          + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
     peer_keys = [k for k in PEERS if k in args.peers]
+    peer_names = [PEERS[k] + (f" ({args.dexter_features})" if k == "dexter" else "")
+                  for k in peer_keys]  # fmt: skip
     if peer_keys:
-        names = [PEERS[k] + (f" ({args.dexter_features})" if k == "dexter" else "")
-                 for k in peer_keys]  # fmt: skip
+        names = peer_names
         lines += [
             "",
             f"The peers' detectors re-run here (fit on {args.train} nominal episodes of their "
@@ -362,7 +363,7 @@ def table(rows: list[dict], args, wall: float) -> str:
                              + f" | {best:.3f} | {st} | "
                              + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
     if any("matched" in o for r in rows for o in r["anomalies"].values()):
-        names = ["ours (best part)"] + [PEERS[k] for k in peer_keys] + ["ours (alarm statistic)"]
+        names = ["ours (best part)", *peer_names, "ours (alarm statistic)"]
         lines += [
             "",
             "The same per-step AUROCs against the fresh nominal episodes' steps from their "
