@@ -140,7 +140,7 @@ def study(kind: str, level: str, args) -> dict:
         for k, a in alarms.items()
     }
     peers = fit_peers(stream, name, art.n_actions, args)
-    row["null"] = null_row(nominal, lo, hi, peers, alarms["after"]["settings"])
+    row["null"], against = null_row(nominal, lo, hi, peers, alarms["after"]["settings"])
     for anomaly, coeffs in ANOMALIES.items():
         eps, onsets, seed = [], [], TEST_SEED
         while len(eps) < args.episodes:
@@ -157,8 +157,8 @@ def study(kind: str, level: str, args) -> dict:
         cols = step_columns(eps, peers, traces)
         out = {"return": float(np.mean([ep.ret for ep in eps])),
                **split(columns_aurocs(cols, onsets))}  # fmt: skip
-        if row["null"] is not None:
-            out["matched"] = split(columns_aurocs(cols, onsets, row["null"]["against"]))
+        if against is not None:
+            out["matched"] = split(columns_aurocs(cols, onsets, against))
         for k, a in alarms.items():
             hits = [tr.first for tr in traces] if k == "after" else None
             out[k] = alarm_outcome(a["settings"], eps, onsets, hits)
@@ -167,8 +167,6 @@ def study(kind: str, level: str, args) -> dict:
                   for ep, t in zip(eps, onsets, strict=True))  # fmt: skip
         assert own == out["after"]["detected"], (own, out["after"])
         row["anomalies"][anomaly] = out
-    if row["null"] is not None:
-        del row["null"]["against"]  # the null's columns: not a result
     row["notes"] = sorted(set(notes))
     return row
 
@@ -251,23 +249,33 @@ def split(aurocs: dict) -> dict:
             "alarm_statistic": aurocs.get("alarm_statistic")}  # fmt: skip
 
 
-def null_row(nominal, lo: int, hi: int, peers: dict, settings: dict) -> dict | None:
+def null_row(nominal, lo: int, hi: int, peers: dict, settings: dict):
     """The null: every per-step AUROC of a row on the fresh nominal episodes, each split at
     an injection step drawn as the anomalous episodes' are (uniform in [lo, hi), its own draws
-    from NOMINAL_SEED; an episode that ends within 5 steps of it left out): what a column
+    from NOMINAL_SEED: :func:`~uaq_monitor.evaluation.shift_eval.drawn_onsets`): what a column
     reads when nothing changed (a score whose nominal level moves along an episode reads
-    away from 0.5, both ways under max(A, 1 - A)). Keeps its columns and onsets
-    (``against``) for the anomalies' same-phase AUROCs."""
-    rng = np.random.default_rng(NOMINAL_SEED)
-    drawn = [int(rng.integers(lo, hi)) for _ in nominal]
-    kept = [(ep, t) for ep, t in zip(nominal, drawn, strict=True) if ep.length - t >= 5]
-    if not kept:
-        return None
-    from uaq_monitor.evaluation.shift_eval import alarm_trace, columns_aurocs
+    away from 0.5, both ways under max(A, 1 - A)). Returns ``(record, against)``, against
+    the null's columns and onsets for the anomalies' same-phase AUROCs; ``(None, None)``
+    where no episode is long enough."""
+    from uaq_monitor.evaluation.shift_eval import alarm_trace, columns_aurocs, drawn_onsets
 
-    eps, onsets = [ep for ep, _ in kept], [t for _, t in kept]
+    eps, onsets = drawn_onsets(nominal, lo, hi, NOMINAL_SEED)
+    if not eps:
+        return None, None
     cols = step_columns(eps, peers, [alarm_trace(settings, ep) for ep in eps])
-    return {"n": len(eps), **split(columns_aurocs(cols, onsets)), "against": (cols, onsets)}
+    return {"n": len(eps), **split(columns_aurocs(cols, onsets))}, (cols, onsets)
+
+
+def auroc_cell(v) -> str:
+    """A per-step AUROC cell: max(A, 1 - A), the one-sided A in brackets where there is one."""
+    if v is None:
+        return "-"
+    return f"{v[0]:.3f}" + ("" if np.isnan(v[1]) else f" ({v[1]:.3f})")
+
+
+def best_part(aurocs: dict) -> float:
+    """Our best part's max(A, 1 - A) among a row's scores."""
+    return max(v[0] for v in aurocs.values())
 
 
 #: The per-step tables' null row (:func:`null_row`), first in each env.
@@ -318,14 +326,8 @@ def table(rows: list[dict], args, wall: float) -> str:
     ]
     for r in rows:
         for i, (an, o) in with_null(r):
-            cells = []
-            for s in STEP_SCORES:
-                v = o["auroc"].get(s)
-                if v is None:
-                    cells.append("-")
-                else:
-                    cells.append(f"{v[0]:.3f}" + ("" if np.isnan(v[1]) else f" ({v[1]:.3f})"))
-            best = max(v[0] for v in o["auroc"].values())
+            cells = [auroc_cell(o["auroc"].get(s)) for s in STEP_SCORES]
+            best = best_part(o["auroc"])
             dexter = DEXTER.get((r["kind"], r["level"])) if i >= 0 else None
             lines.append(f"| {r['kind']} {r['level']} ({r['strength']}) | {an} | "
                          + " | ".join(cells) + f" | {best:.3f} | "
@@ -334,7 +336,6 @@ def table(rows: list[dict], args, wall: float) -> str:
     peer_names = [PEERS[k] + (f" ({args.dexter_features})" if k == "dexter" else "")
                   for k in peer_keys]  # fmt: skip
     if peer_keys:
-        names = peer_names
         lines += [
             "",
             f"The peers' detectors re-run here (fit on {args.train} nominal episodes of their "
@@ -345,20 +346,16 @@ def table(rows: list[dict], args, wall: float) -> str:
             "their 10-step window, up to 9 steps ahead):",
             "",
             "| env | anomaly | "
-            + " | ".join(names)
+            + " | ".join(peer_names)
             + " | ours (best part) | ours (alarm statistic) | DEXTER published |",
-            "|---|---|" + "---|" * len(names) + "---|---|---|",
+            "|---|---|" + "---|" * len(peer_names) + "---|---|---|",
         ]
         for r in rows:
             for i, (an, o) in with_null(r):
-                cells = []
-                for k in peer_keys:
-                    v = o["peers"].get(k)
-                    cells.append("-" if v is None else f"{v[0]:.3f} ({v[1]:.3f})")
-                best = max(v[0] for v in o["auroc"].values())
+                cells = [auroc_cell(o["peers"].get(k)) for k in peer_keys]
+                best = best_part(o["auroc"])
                 dexter = DEXTER.get((r["kind"], r["level"])) if i >= 0 else None
-                st = o["alarm_statistic"]
-                st = "-" if st is None else f"{st[0]:.3f} ({st[1]:.3f})"
+                st = auroc_cell(o["alarm_statistic"])
                 lines.append(f"| {r['kind']} {r['level']} | {an} | " + " | ".join(cells)
                              + f" | {best:.3f} | {st} | "
                              + ("-" if dexter is None else f"{dexter[i]:.2f}") + " |")  # fmt: skip
@@ -376,19 +373,14 @@ def table(rows: list[dict], args, wall: float) -> str:
             "|---|---|" + "---|" * len(names),
         ]
 
-        def both(v):
-            return (
-                "-" if v is None else f"{v[0]:.3f}" + ("" if np.isnan(v[1]) else f" ({v[1]:.3f})")
-            )
-
         for r in rows:
             for an, o in r["anomalies"].items():
                 m = o.get("matched")
                 if m is None:
                     continue
-                cells = [f"{max(v[0] for v in m['auroc'].values()):.3f}"]
-                cells += [both(m["peers"].get(k)) for k in peer_keys]
-                cells.append(both(m["alarm_statistic"]))
+                cells = [f"{best_part(m['auroc']):.3f}"]
+                cells += [auroc_cell(m["peers"].get(k)) for k in peer_keys]
+                cells.append(auroc_cell(m["alarm_statistic"]))
                 lines.append(f"| {r['kind']} {r['level']} | {an} | " + " | ".join(cells) + " |")
     lines += [
         "",

@@ -100,6 +100,7 @@ def main() -> None:
         alarm_outcome,
         alarm_trace,
         columns_aurocs,
+        drawn_onsets,
         false_alarm_check,
         score_column,
     )
@@ -192,16 +193,13 @@ def main() -> None:
 
     # the null row: the same per-step AUROCs on the fresh nominal episodes, each split at an
     # onset drawn as the shifted episodes' are (its own draws: the scenarios' stay as they were)
-    null_rng = np.random.default_rng(nominal_seed)
-    null_onsets = [int(null_rng.integers(args.onset, 2 * args.onset)) for _ in nominal]
-    kept = [i for i, (ep, t0) in enumerate(zip(nominal, null_onsets, strict=True))
-            if ep.length - t0 >= 5]  # fmt: skip
-    null_eps, null_onsets = [nominal[i] for i in kept], [null_onsets[i] for i in kept]
-    null = None
+    null_eps, null_onsets = drawn_onsets(nominal, args.onset, 2 * args.onset, nominal_seed)
+    null = against = None
     if null_eps:
         null_cols = step_columns(null_eps, [alarm_trace(settings, ep) for ep in null_eps])
+        against = (null_cols, null_onsets)
         null = {"scenario": NULL_ROW, "n": len(null_eps), "return": nominal_return,
-                "auroc": columns_aurocs(null_cols, null_onsets), "columns": null_cols,
+                "auroc": columns_aurocs(null_cols, null_onsets),
                 "per_dim": innovation_auroc(null_eps, null_onsets, dims)}  # fmt: skip
     rng = np.random.default_rng(test_seed)
     rows, details = [], {}
@@ -225,7 +223,6 @@ def main() -> None:
         ret = float(np.mean([ep.ret for ep in eps]))
         drop = (nominal_return - ret) / max(abs(nominal_return), 1e-9)
         cols = step_columns(eps, traces)
-        against = None if null is None else (null["columns"], null_onsets)
         matched = None if against is None else columns_aurocs(cols, onsets, against)
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets, [tr.first for tr in traces]),

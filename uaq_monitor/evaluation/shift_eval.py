@@ -116,6 +116,17 @@ def matched_columns_auroc(columns, onsets, nominal_columns, nominal_onsets,
     return columns_auroc(pos + neg, [0] * len(pos) + [len(c) for c in neg], oriented)
 
 
+def drawn_onsets(episodes, lo: int, hi: int, seed: int, min_after: int = 5):
+    """The null's split of nominal ``episodes``: an onset for each drawn uniformly in [lo,
+    hi) (``numpy.random.default_rng(seed)``, one draw per episode in order), the episodes
+    that end within ``min_after`` steps of theirs left out, as a benchmark leaves out such
+    shifted episodes. Returns ``(episodes, onsets)`` of those kept."""
+    rng = np.random.default_rng(seed)
+    drawn = [int(rng.integers(lo, hi)) for _ in episodes]
+    kept = [(ep, t) for ep, t in zip(episodes, drawn, strict=True) if ep.length - t >= min_after]
+    return [ep for ep, _ in kept], [t for _, t in kept]
+
+
 def columns_aurocs(columns: dict[str, list], onsets, against=None) -> dict[str, tuple]:
     """:func:`columns_auroc` of each named score's columns (``name -> [float [T] per
     episode]``, higher = nominal), two-sided for the :data:`STEP_SCORES` without a direction
