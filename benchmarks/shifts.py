@@ -498,7 +498,7 @@ def main() -> None:
     ap.add_argument("--parts", nargs="+", default=None,
                     help="the recommended alarm's parts (default: all; the previous release's: "
                     "energy transition observer)")  # fmt: skip
-    ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble")
+    ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble | hybrid")
     ap.add_argument("--alarm-confidence", type=float, default=None,
                     help="the recommended alarm as `uaq calibrate --alarm-confidence` sets it "
                     "(default: the rate on average over calibrations)")  # fmt: skip

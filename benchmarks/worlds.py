@@ -125,7 +125,7 @@ def main() -> None:
     ap.add_argument("--nominal", type=int, default=50)
     ap.add_argument("--onset", type=int, default=30)
     ap.add_argument("--rate", type=float, default=0.1)
-    ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble")
+    ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble | hybrid")
     ap.add_argument(
         "--alarm-confidence", type=float, default=None,
         help="as uaq calibrate's: the rate holds for this calibration with this probability "

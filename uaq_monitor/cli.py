@@ -392,8 +392,9 @@ def calibrate(
     dynamics: Annotated[
         str,
         typer.Option(
-            help="the dynamics model to fit: auto (both; the ensemble where its held-out "
-            "likelihood is clearly higher, else ridge) | ridge | ensemble"
+            help="the dynamics model to fit: auto (all three; the more likely learned one "
+            "where its held-out likelihood is clearly higher than ridge's, else ridge) | ridge "
+            "| ensemble | hybrid (the ensemble on the ridge model's residual)"
         ),
     ] = "auto",
     on_ood: Annotated[

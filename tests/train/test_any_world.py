@@ -112,7 +112,7 @@ def test_calibrate_writes_the_alarm_and_its_dynamics_model_in_any_world(env, tmp
     from uaq_monitor.runtime.transition import TransitionMonitor
 
     choice = TransitionMonitor.load(tmp_path / "cal.dynamics.onnx").metadata["fit"]["model_choice"]
-    assert set(choice["heldout_loglik"]) == {"ridge", "ensemble"}
+    assert set(choice["heldout_loglik"]) == {"ridge", "ensemble", "hybrid"}
     assert f"dynamics model: {choice['chosen']}" in r.output
     # LunarLander's leg contacts are flags (those the untrained lander touched with): the file
     # has the contact tail count, the alarm watches it (a part whose six nominal episodes never

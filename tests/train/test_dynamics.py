@@ -166,26 +166,36 @@ def contact_system(rng, runs, steps=60):
     return np.asarray(xs, np.float32), np.asarray(acts), np.asarray(ys, np.float32)
 
 
-def test_the_fit_chooses_by_held_out_likelihood_and_the_ensemble_exports_with_parity(
+def test_the_fit_chooses_by_held_out_likelihood_and_the_learned_models_export_with_parity(
     tmp_path, monitor
 ):
     rng = np.random.default_rng(4)
     x, a, y = contact_system(rng, 80)
     model, record = fit_dynamics(x, a, y, n_actions=2)
     choice = record["model_choice"]
-    assert choice["chosen"] == "ensemble" and record["kind"] == "mlp-ensemble-gaussian"
-    assert choice["heldout_loglik"]["ensemble"] > choice["heldout_loglik"]["ridge"] + 1.0
+    lik = choice["heldout_loglik"]
+    # a learned model, the more likely of the two, clearly ahead of the ridge model
+    assert choice["chosen"] == max(("ensemble", "hybrid"), key=lik.__getitem__)
+    assert lik[choice["chosen"]] > lik["ridge"] + 1.0
+    kinds = {"ensemble": "mlp-ensemble-gaussian", "hybrid": "ridge-plus-mlp-ensemble-gaussian"}
+    assert record["kind"] == kinds[choice["chosen"]]
     # where the world is what the ridge model can write, the ridge model is kept
     assert monitor[1].metadata["fit"]["model_choice"]["chosen"] == "ridge"
-    export_dynamics(model, tmp_path / "ens.onnx", env_id="test", fit=record)
-    mon = TransitionMonitor.load(tmp_path / "ens.onnx")
-    assert mon.metadata["kind"] == "mlp-ensemble-gaussian"
     fx, fa, fy = contact_system(rng, 20)
+    other = "hybrid" if choice["chosen"] == "ensemble" else "ensemble"
+    fits = {choice["chosen"]: (model, record), other: fit_dynamics(x, a, y, 2, kind=other)}
+    for kind, (m, rec) in fits.items():
+        export_dynamics(m, tmp_path / f"{kind}.onnx", env_id="test", fit=rec)
+        loaded = TransitionMonitor.load(tmp_path / f"{kind}.onnx")
+        assert loaded.metadata["kind"] == kinds[kind]
+        got = loaded.outputs(["transition_score", "innovation", "pred_var"], fx, fa, fy)
+        with torch.no_grad():
+            want = m(*(torch.from_numpy(v) for v in (fx, fa, fy)))
+        np.testing.assert_allclose(got[0], want[2].numpy(), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(got[1], want[4].numpy(), rtol=1e-3, atol=1e-3)
+        if kind == "ensemble":
+            mon = loaded
     got = mon.outputs(["transition_score", "innovation", "pred_var"], fx, fa, fy)
-    with torch.no_grad():
-        want = model(*(torch.from_numpy(v) for v in (fx, fa, fy)))
-    np.testing.assert_allclose(got[0], want[2].numpy(), rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(got[1], want[4].numpy(), rtol=1e-3, atol=1e-3)
     # calibrated: fresh nominal innovations have about unit variance; the predicted
     # variance follows the state (the rough floor's is far larger)
     assert 0.6 < got[1].var() < 1.6
@@ -206,5 +216,5 @@ def test_the_fit_chooses_by_held_out_likelihood_and_the_ensemble_exports_with_pa
         )
 
     assert drop(mon) > 1.0 and drop(mon) > 3 * drop(ridge_mon)
-    with pytest.raises(ConfigError, match="one of auto, ridge, ensemble"):
+    with pytest.raises(ConfigError, match="one of auto, ridge, ensemble, hybrid"):
         fit_dynamics(x, a, y, n_actions=2, kind="gp")

@@ -3,8 +3,9 @@
 "This state is unlike training" is the energy's question; "this world is unlike training" is
 a question about transitions (PEDM, Haider et al. 2023; Danesh & Fern 2021). The model
 predicts the next observation after an action as a Gaussian, ``s' ~ N(mean(s, a),
-var(s, a))``, in one of two kinds (:func:`fit_dynamics` fits both and keeps the one with
-the clearly higher held-out likelihood, recorded in the file):
+var(s, a))``, in one of three kinds (:func:`fit_dynamics` fits them all and keeps the
+ridge model unless a learned one has the clearly higher held-out likelihood, recorded in the
+file):
 
 * :class:`QuadraticDynamics`, ``mean = s + W phi(s, a)``, ``phi(s, a) = [1, s, onehot(a),
   s_i s_j (i <= j), s (x) onehot(a)]``: a ridge regression on quadratic features (closed
@@ -14,6 +15,9 @@ the clearly higher held-out likelihood, recorded in the file):
   ensemble), inputs and targets standardised per dimension, fit with torch at calibrate
   time; its variance depends on the state (contacts, velocity limits: Acrobot,
   LunarLander).
+* :class:`HybridDynamics`: the ridge model with the ensemble fit on its residual (what the
+  quadratic features cannot write: CartPole's trigonometry, Acrobot's coupled links), the
+  ensemble's variance.
 
 The residual ``z = (s' - mean) / sqrt(var)`` is whitened with its covariance on held-out
 nominal runs: the monitor is calibrated against nominal noise, not against a perfect fit.
@@ -77,6 +81,9 @@ from uaq_monitor.runtime.transition import (
 RIDGE = 1e-3
 #: Fraction of the transitions kept out of the fit to estimate the residual variance.
 HELDOUT = 0.2
+#: Fraction of the fit's transitions (whole runs) on which the learned model's training
+#: keeps its best weights.
+VALIDATION = 0.1
 #: Shrinkage of the residual correlation towards the identity (keeps Sigma invertible).
 COV_RIDGE = 1e-5
 #: The observer's gains g (how far each step's estimate is pulled towards the observation),
@@ -84,9 +91,10 @@ COV_RIDGE = 1e-5
 #: kept. g = 1 is the one-step model itself (the estimate is the prediction from the
 #: observation), stable wherever the one-step prediction is.
 OBSERVER_GAINS = (0.3, 0.5, 0.7, 1.0)
-#: The dynamics models :func:`fit_dynamics` can fit; ``auto`` fits both and keeps the ridge
-#: model unless the ensemble is clearly more likely on held-out runs (:data:`ENSEMBLE_MARGIN`).
-DYNAMICS_KINDS = ("auto", "ridge", "ensemble")
+#: The dynamics models :func:`fit_dynamics` can fit; ``auto`` fits the three and keeps the
+#: ridge model unless the more likely of the learned ones (the ensemble, the hybrid) is
+#: clearly more likely on held-out runs (:data:`ENSEMBLE_MARGIN`).
+DYNAMICS_KINDS = ("auto", "ridge", "ensemble", "hybrid")
 #: The contact tail count (:class:`ContactTail`): at most MAX_FLAGS contact flags make its
 #: modes (4 ** flags of them per action); a mode's own regression and its cells need
 #: MODE_ROWS rows (thinner modes take their action's regression, or the pooled one, and have
@@ -107,8 +115,15 @@ ENSEMBLE_HIDDEN = 128
 ENSEMBLE_BATCH = 256
 ENSEMBLE_EPOCHS = 30
 ENSEMBLE_STEPS = 4000
-#: ``auto`` keeps the ridge model unless the ensemble's held-out log-likelihood is higher by
-#: this much per transition (nats): the simpler, deterministic model where the two tie
+#: Adam's learning rate, decayed to zero along the steps (cosine). 1e-3 held constant left
+#: the members short of their fit at this budget (held-out log-likelihood per transition of
+#: the ensemble, before -> after, with validation on whole runs: deterministic CartPole 33.8
+#: -> 39.6, Acrobot 21.7 -> 28.0; LunarLander 40.0 -> 37.7, where the hybrid is the more
+#: likely, 42.4).
+ENSEMBLE_LR = 1e-2
+#: ``auto`` keeps the ridge model unless the more likely learned model's (the ensemble's or
+#: the hybrid's) held-out log-likelihood is higher by this much per transition (nats): the
+#: simpler, deterministic model where they tie
 #: (white observation noise dominates both: DEXTER's ARNO CartPole, 0.658 vs 0.651).
 ENSEMBLE_MARGIN = 0.1
 
@@ -228,6 +243,25 @@ class EnsembleDynamics(_Dynamics):
         return obs + self.out_mean + self.out_scale * m, v * self.out_scale.pow(2)
 
 
+class HybridDynamics(_Dynamics):
+    """The ridge model with the learned one on its residual: ``mean = ridge mean + the
+    ensemble's predicted residual``, the ensemble's variance. The ridge part keeps what it
+    writes to float precision (a position integrated from its velocity, CartPole's nearly
+    linear swing); the ensemble learns the rest (CartPole's trigonometry, Acrobot's
+    coupled links) and the state's own noise. Fit by :func:`fit_hybrid`."""
+
+    KIND = "ridge-plus-mlp-ensemble-gaussian"
+
+    def __init__(self, base: QuadraticDynamics, residual: EnsembleDynamics) -> None:
+        super().__init__(base.obs_dim, base.n_actions)
+        self.base, self.residual = base, residual
+
+    def predict(self, obs: torch.Tensor, action: torch.Tensor):
+        mean, _ = self.base.predict(obs, action)
+        step, var = self.residual.predict(obs, action)  # obs + the predicted residual
+        return mean + (step - obs), var
+
+
 def flag_dims(x: np.ndarray, y: np.ndarray) -> list[int]:
     """The observation's contact flags: the dimensions whose nominal values are 0 and 1 only
     (both seen; LunarLander's leg contacts), at most :data:`MAX_FLAGS` of them."""
@@ -323,15 +357,16 @@ def _segments(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
     return np.split(np.arange(len(x)), cuts)
 
 
-def _heldout(segments: list[np.ndarray], n: int, seed: int) -> np.ndarray:
-    """A mask of about :data:`HELDOUT` of the transitions, taken as whole runs (the observer
-    is run along them): random runs, or the tail of the only run."""
+def _heldout(segments: list[np.ndarray], n: int, seed: int,
+             fraction: float = HELDOUT) -> np.ndarray:  # fmt: skip
+    """A mask of about ``fraction`` of the transitions, taken as whole runs (the observer is
+    run along them): random runs, or the tail of the only run."""
     held = np.zeros(n, bool)
     if len(segments) == 1:
-        held[int((1.0 - HELDOUT) * n) :] = True
+        held[int((1.0 - fraction) * n) :] = True
         return held
     for i in np.random.default_rng(seed).permutation(len(segments)):
-        if held.sum() >= HELDOUT * n:
+        if held.sum() >= fraction * n:
             break
         held[segments[i]] = True
     return held
@@ -535,22 +570,40 @@ def fit_contact_tail(
     return tail.eval(), record
 
 
-def fit_ensemble(x, a, y, n_actions: int, fit: np.ndarray, seed: int) -> EnsembleDynamics:
+def fit_ensemble(x, a, y, n_actions: int, fit: np.ndarray, seed: int,
+                 target: np.ndarray | None = None) -> EnsembleDynamics:  # fmt: skip
     """The learned model on the rows ``fit`` (a mask): inputs and targets standardised per
     dimension on them, each member trained on its own bootstrap batches by Gaussian
     likelihood (Adam), :data:`ENSEMBLE_STEPS` steps at most, keeping the weights with the
-    best likelihood on a tenth of the rows kept for it."""
+    best likelihood on whole runs of about a tenth of the rows kept for it (random rows
+    of the same runs would not see a model that learns its training episodes instead of
+    the world: on LunarLander four times the steps at lr 3e-3 took the held-out likelihood
+    from 41.0 to 33.2). ``target``: what the members learn as the next observation (default ``y``;
+    :func:`fit_hybrid`'s residual)."""
     rows = np.flatnonzero(fit)
     gen = np.random.default_rng(seed)
-    gen.shuffle(rows)
-    n_val = max(len(rows) // 10, 1)
-    val, train = rows[:n_val], rows[n_val:]
+    val_mask = _heldout(_segments(x[rows], y[rows]), len(rows), seed, VALIDATION)
+    val, train = rows[val_mask], rows[~val_mask]
     threads = torch.get_num_threads()
     try:  # a small model: one thread is several times faster than contended ones
         torch.set_num_threads(1)
-        return _train_ensemble(x, a, y, n_actions, train, val, gen, seed)
+        return _train_ensemble(x, a, y if target is None else target, n_actions, train, val,
+                               gen, seed)  # fmt: skip
     finally:
         torch.set_num_threads(threads)
+
+
+def fit_hybrid(x, a, y, n_actions: int, fit: np.ndarray, seed: int,
+               base: QuadraticDynamics | None = None) -> HybridDynamics:  # fmt: skip
+    """The ridge model (``base``, or :func:`fit_ridge` on the same rows) and the learned
+    model fit, the same way as :func:`fit_ensemble`, on its residual ``next_obs - ridge
+    mean``."""
+    base = fit_ridge(x, a, y, n_actions, fit) if base is None else base
+    with torch.no_grad():
+        mean, _ = base.predict(torch.from_numpy(x), torch.from_numpy(a))
+    target = (x + (y - mean.numpy())).astype(np.float32)  # the ensemble's "next obs"
+    residual = fit_ensemble(x, a, y, n_actions, fit, seed, target=target)
+    return HybridDynamics(base, residual).eval()
 
 
 def _train_ensemble(x, a, y, n_actions: int, train, val, gen, seed: int) -> EnsembleDynamics:
@@ -571,8 +624,9 @@ def _train_ensemble(x, a, y, n_actions: int, train, val, gen, seed: int) -> Ense
             mu, lv = model.members(xt[idx], at[idx])
             return ((mu - target[idx]).pow(2) * torch.exp(-lv) + lv).mean()
 
-        opt = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-5)
+        opt = torch.optim.Adam(model.parameters(), lr=ENSEMBLE_LR, weight_decay=1e-5)
         steps = int(np.clip(ENSEMBLE_EPOCHS * len(train) / ENSEMBLE_BATCH, 500, ENSEMBLE_STEPS))
+        decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
         k = ENSEMBLE_MEMBERS
         val_idx = torch.from_numpy(np.tile(val, (k, 1)))
         best, best_state = float("inf"), None
@@ -582,6 +636,7 @@ def _train_ensemble(x, a, y, n_actions: int, train, val, gen, seed: int) -> Ense
             opt.zero_grad()
             loss.backward()
             opt.step()
+            decay.step()
             if (step + 1) % 250 == 0 or step == steps - 1:
                 with torch.no_grad():
                     v = float(nll(val_idx))
@@ -634,9 +689,10 @@ def fit_dynamics(
     """Fit the model on nominal transitions (obs [n, d], actions [n], next_obs [n, d]), in
     the order they happened (consecutive transitions of an episode next to each other: the
     observer's residuals are measured along them). ``kind``: ``"ridge"``
-    (:class:`QuadraticDynamics`), ``"ensemble"`` (:class:`EnsembleDynamics`) or ``"auto"``:
-    both, and the ensemble where its held-out likelihood (:func:`heldout_loglik`) is higher
-    by more than :data:`ENSEMBLE_MARGIN`, else the ridge model; the
+    (:class:`QuadraticDynamics`), ``"ensemble"`` (:class:`EnsembleDynamics`), ``"hybrid"``
+    (:class:`HybridDynamics`) or ``"auto"``: the three, and the more likely learned one where
+    its held-out likelihood (:func:`heldout_loglik`) is higher than the ridge model's by more
+    than :data:`ENSEMBLE_MARGIN`, else the ridge model; the
     residual covariances come from held-out runs of about :data:`HELDOUT` of the
     transitions. Returns the model and a record of the fit (the choice and each model's
     held-out likelihood in ``model_choice``)."""
@@ -659,15 +715,21 @@ def fit_dynamics(
     runs = [i[held[i]] for i in segments if held[i].any()]  # held-out runs (or a run's tail)
     hx, ha, hy = x[held], a[held], y[held]
     folds = [np.searchsorted(np.flatnonzero(held), f) for f in _folds(runs)]
-    fits = {"ridge": lambda: fit_ridge(x, a, y, n_actions, ~held),
-            "ensemble": lambda: fit_ensemble(x, a, y, n_actions, ~held, seed)}  # fmt: skip
-    tried = [kind] if kind != "auto" else list(fits)
-    models = {k: fits[k]() for k in tried}
+    models: dict[str, _Dynamics] = {}
+    if kind in ("auto", "ridge", "hybrid"):
+        models["ridge"] = fit_ridge(x, a, y, n_actions, ~held)
+    if kind in ("auto", "ensemble"):
+        models["ensemble"] = fit_ensemble(x, a, y, n_actions, ~held, seed)
+    if kind in ("auto", "hybrid"):
+        models["hybrid"] = fit_hybrid(x, a, y, n_actions, ~held, seed, base=models["ridge"])
+    if kind == "hybrid":
+        del models["ridge"]  # its base only
     on_held = {k: _standardised(m, hx, ha, hy) for k, m in models.items()}
     lik = {k: heldout_loglik(z, lv, folds) for k, (z, lv, _) in on_held.items()}
     finite = {k: v if np.isfinite(v) else -np.inf for k, v in lik.items()}
     if kind == "auto":
-        chosen = "ensemble" if finite["ensemble"] > finite["ridge"] + ENSEMBLE_MARGIN else "ridge"
+        learned = max(("hybrid", "ensemble"), key=finite.__getitem__)
+        chosen = learned if finite[learned] > finite["ridge"] + ENSEMBLE_MARGIN else "ridge"
     else:
         chosen = kind
     model = models[chosen]
@@ -685,8 +747,9 @@ def fit_dynamics(
     record = {"kind": model.KIND,
               "model_choice": {"heldout_loglik": {k: round(v, 4) for k, v in lik.items()},
                                "chosen": chosen, "asked": kind,
-                               "rule": "the ensemble where its held-out log-likelihood per "
-                                       f"transition is higher by > {ENSEMBLE_MARGIN}, else ridge"},
+                               "rule": "the more likely of the ensemble and the hybrid where its "
+                                      "held-out log-likelihood per transition is higher than "
+                                      f"ridge's by > {ENSEMBLE_MARGIN}, else ridge"},
               "n_transitions": int(len(x)), "n_heldout": int(held.sum()),
               "n_runs": len(segments), "residual_std": resid.std(axis=0).tolist(),
               "residual_corr": np.round(corr, 4).tolist(), "observer_gain": gain,
