@@ -124,7 +124,8 @@ ENSEMBLE_LR = 1e-2
 #: ``auto`` keeps the ridge model unless the more likely learned model's (the ensemble's or
 #: the hybrid's) held-out log-likelihood is higher by this much per transition (nats): the
 #: simpler, deterministic model where they tie
-#: (white observation noise dominates both: DEXTER's ARNO CartPole, 0.658 vs 0.651).
+#: (white noise dominates them all: DEXTER's ARNS Light CartPole, ridge 14.743, hybrid
+#: 14.741, ensemble 14.738).
 ENSEMBLE_MARGIN = 0.1
 
 
