@@ -218,3 +218,29 @@ def test_the_fit_chooses_by_held_out_likelihood_and_the_learned_models_export_wi
     assert drop(mon) > 1.0 and drop(mon) > 3 * drop(ridge_mon)
     with pytest.raises(ConfigError, match="one of auto, ridge, ensemble, hybrid"):
         fit_dynamics(x, a, y, n_actions=2, kind="gp")
+
+
+def test_the_hybrid_keeps_what_the_ridge_model_writes_and_learns_the_rest():
+    # a position integrated exactly from its velocity (the ridge model's case) and a velocity
+    # driven by a force the quadratic features cannot write (sin 3x, the ensemble's case)
+    rng = np.random.default_rng(5)
+    xs, acts, ys = [], [], []
+    for _ in range(60):
+        s = rng.uniform(-1, 1, 2).astype(np.float32)
+        for _ in range(60):
+            a = int(rng.integers(2))
+            v = 0.9 * s[1] + 0.1 * np.sin(3 * s[0]) + 0.05 * (2 * a - 1) + rng.normal(0, 1e-3)
+            nxt = np.array([s[0] + 0.1 * s[1], v], np.float32)
+            xs.append(s), acts.append(a), ys.append(nxt)
+            s = nxt
+    x, a, y = np.asarray(xs, np.float32), np.asarray(acts), np.asarray(ys, np.float32)
+    _, record = fit_dynamics(x, a, y, n_actions=2)
+    lik = record["model_choice"]["heldout_loglik"]
+    assert record["model_choice"]["chosen"] == "hybrid"
+    assert lik["hybrid"] > max(lik["ridge"], lik["ensemble"])
+    # the exact dimension stays exact (the ensemble alone learns it to its own precision),
+    # the force is learnt (the ridge model alone leaves it in the velocity's residual)
+    sd = {k: fit_dynamics(x, a, y, n_actions=2, kind=k)[1]["residual_std"]
+          for k in ("ridge", "ensemble")}  # fmt: skip
+    assert record["residual_std"][0] < sd["ensemble"][0] / 10
+    assert record["residual_std"][1] < sd["ridge"][1] / 3
