@@ -595,11 +595,9 @@ def fit_ensemble(x, a, y, n_actions: int, fit: np.ndarray, seed: int,
 
 
 def fit_hybrid(x, a, y, n_actions: int, fit: np.ndarray, seed: int,
-               base: QuadraticDynamics | None = None) -> HybridDynamics:  # fmt: skip
-    """The ridge model (``base``, or :func:`fit_ridge` on the same rows) and the learned
-    model fit, the same way as :func:`fit_ensemble`, on its residual ``next_obs - ridge
-    mean``."""
-    base = fit_ridge(x, a, y, n_actions, fit) if base is None else base
+               base: QuadraticDynamics) -> HybridDynamics:  # fmt: skip
+    """The ridge model ``base`` (:func:`fit_ridge` on the same rows) and the learned model
+    fit, the same way as :func:`fit_ensemble`, on its residual ``next_obs - ridge mean``."""
     with torch.no_grad():
         mean, _ = base.predict(torch.from_numpy(x), torch.from_numpy(a))
     target = (x + (y - mean.numpy())).astype(np.float32)  # the ensemble's "next obs"
