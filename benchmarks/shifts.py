@@ -47,6 +47,10 @@ from pathlib import Path
 import numpy as np
 from report import HARMFUL_DROP, emit
 
+#: The run cache's version: raised whenever the code changes a cached run's result (8: the
+#: nominal variants' noise follows each episode's seed).
+CACHE_VERSION = 8
+
 MODEL = "cartpole-energy-dqn"
 FIT_SEED, CAL_SEED, EVAL_SEED = 50_000, 60_000, 70_000
 ONSET = (50, 150)
@@ -152,7 +156,8 @@ def run_variant(args: tuple) -> dict:
     key = (f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{alarm_eps}-{rate}-{eval_seed}{tag}"
            f"-{'_'.join(scenarios)}-{dyn}")  # fmt: skip
     # the scenario list makes the key longer than a file name may be: its digest names it
-    path = Path(cache) / f"{variant}-{hashlib.sha256(key.encode()).hexdigest()[:16]}-v7.json"
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    path = Path(cache) / f"{variant}-{digest}-v{CACHE_VERSION}.json"
     if path.is_file():
         return json.loads(path.read_text())
     import dataclasses

@@ -46,3 +46,37 @@ def test_unknown_scenarios_and_worlds_are_refused_with_the_known_ones():
         make_shifted("Acrobot-v1", "nope", 5)
     assert "sensor-noise" in scenario_names("CartPole-v1")
     assert isinstance(make_shifted("Acrobot-v1", "actuator", 5), ShiftedEnv)
+
+
+NOISY = {  # envs with noise of their own, built alike (the same construction seed)
+    "obs-noise variant": lambda: _nominal_variant(),
+    "CartPole sensor noise": lambda: make_shifted("CartPole-v1", "sensor-noise", 0, seed=0),
+    "Acrobot sensor noise": lambda: make_shifted("Acrobot-v1", "sensor-noise", 0, seed=0),
+    "DEXTER ARNO": lambda: _dexter(),
+}
+
+
+def _nominal_variant():
+    import gymnasium as gym
+
+    from uaq_monitor.envs.shifts import NominalVariant
+
+    return NominalVariant(gym.make("CartPole-v1"), "obs-noise", seed=0)
+
+
+def _dexter():
+    from uaq_monitor.envs import make_env, peers
+
+    return make_env(peers.env_id("ARNO", "Light"))
+
+
+@pytest.mark.parametrize("make", list(NOISY.values()), ids=list(NOISY))
+def test_an_episodes_noise_follows_its_seed_not_the_envs_history(make):
+    # a calibration plays its seeds on envs built alike, several episodes on each: an
+    # episode must be its seed's whichever env plays it and whatever it played before
+    actions = np.zeros(30, int)
+    reused = make()
+    first = play(reused, 1, 30, actions)
+    second = play(reused, 2, 30, actions)
+    assert np.array_equal(play(make(), 2, 30, actions), second)
+    assert np.array_equal(play(make(), 1, 30, actions), first)

@@ -8,7 +8,7 @@ import pytest
 from uaq_monitor import Guard
 from uaq_monitor.envs.fallbacks import cartpole_balance
 from uaq_monitor.envs.rollouts import guarded_episode, guarded_episodes
-from uaq_monitor.envs.shifts import ShiftedCartPole
+from uaq_monitor.envs.shifts import NominalVariant, ShiftedCartPole
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.stream import GuardStream, GuardStreams
 from uaq_monitor.wrappers import GuardedEnv, GuardedPolicy, GuardedVectorEnv
@@ -168,17 +168,24 @@ def test_batched_streams_match_single_streams(guard):
                                                              strict=True)])  # fmt: skip
 
 
+def noisy_cartpole():
+    # the obs-noise nominal variant: noise of its own, every env built with the same seed,
+    # as a calibration's make_env() builds them
+    return NominalVariant(gym.make("CartPole-v1"), "obs-noise", seed=0)
+
+
+@pytest.mark.parametrize("make_env", [lambda: gym.make("CartPole-v1"), noisy_cartpole],
+                         ids=["deterministic", "obs-noise"])  # fmt: skip
 @pytest.mark.parametrize("width", [3, 8])
-def test_episodes_played_side_by_side_are_the_episodes_played_one_by_one(width):
+def test_episodes_played_side_by_side_are_the_episodes_played_one_by_one(width, make_env):
     # the calibration's rollouts: rows whose episodes end (the env's end, or an abstaining
     # step: here at the first state below a threshold that one state in ten is below)
-    # start the next seed's; spare rows are read by no episode
+    # start the next seed's on the same env; spare rows are read by no episode
     strict = Guard.load("cartpole-energy-dqn", threshold=113.85, on_ood="abstain")
     seeds = [3, 4, 5, 6, 7, 8, 9]
-    singles = [guarded_episode(GuardStream(strict, on_ood="abstain"), gym.make("CartPole-v1"),
-                               s) for s in seeds]  # fmt: skip
-    side = guarded_episodes(GuardStreams(strict, width, on_ood="abstain"),
-                            lambda: gym.make("CartPole-v1"), seeds)  # fmt: skip
+    singles = [guarded_episode(GuardStream(strict, on_ood="abstain"), make_env(), s)
+               for s in seeds]  # fmt: skip
+    side = guarded_episodes(GuardStreams(strict, width, on_ood="abstain"), make_env, seeds)
     assert len({ep.length for ep in singles}) > 2 and any(ep.ended_by_guard for ep in singles)
     for one, many in zip(singles, side, strict=True):
         assert (many.length, many.ret, many.ended_by_guard) == (

@@ -29,6 +29,16 @@ def register_envs() -> None:
     peers.register()
 
 
+def episode_rng(rng, seed: int | None):
+    """A wrapper's random stream for the episode that ``reset(seed=seed)`` starts: drawn afresh
+    from ``seed`` where one is given, else ``rng`` continued. An episode's noise then follows
+    its seed, not the env's history: episodes played one by one, side by side or on a reused
+    env are the same episodes (a calibration's rows on envs built alike draw their own)."""
+    import numpy as np
+
+    return rng if seed is None else np.random.default_rng(seed)
+
+
 def is_atari(env_id: str) -> bool:
     """True for ALE ids (``ALE/Pong-v5``, ``PongNoFrameskip-v4``)."""
     return env_id.startswith("ALE/") or "NoFrameskip" in env_id

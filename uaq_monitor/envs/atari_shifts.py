@@ -22,6 +22,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from uaq_monitor.envs import episode_rng
+
 #: Frame faults: name -> what it does to the stack (from the onset on).
 FRAME_FAULTS = {
     "pixel-noise": "Gaussian noise of std 25 grey levels on every pixel, clipped to 0..255",
@@ -85,6 +87,7 @@ class FrameFault(gym.Wrapper):
         self.t, self._frozen = 0, None
 
     def reset(self, **kwargs):
+        self.rng = episode_rng(self.rng, kwargs.get("seed"))
         obs, info = self.env.reset(**kwargs)
         self.t, self._frozen = 0, None
         return self._fault(obs), info

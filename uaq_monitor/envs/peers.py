@@ -21,6 +21,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
+from uaq_monitor.envs import episode_rng
+
 #: Per-dimension noise std before the strength factor (DEXTER's ``mod_noise_std``).
 NOISE_STD = {
     "ARNO": 0.25 * np.array([0.75, 0.5, 0.25, 0.4]),
@@ -96,8 +98,7 @@ class ARNoiseCartPole(CartPoleEnv):
         )
 
     def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        self._rng = episode_rng(self._rng, seed)
         obs, info = super().reset(seed=seed, options=options)
         self.t = 0
         self._draw()

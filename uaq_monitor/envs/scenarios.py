@@ -23,6 +23,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from uaq_monitor.envs import episode_rng
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -235,6 +237,7 @@ class ShiftedEnv(gym.Wrapper):
             self._restore()
             self._restore = None
         self.t = 0
+        self.rng = episode_rng(self.rng, seed)
         obs, info = self.env.reset(seed=seed, options=options)
         dim = int(np.prod(self.observation_space.shape))
         self._ctx = {"rng": self.rng, "base": base, "sensors": _sensors(base, dim, self.rng)}

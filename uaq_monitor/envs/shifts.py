@@ -22,6 +22,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from uaq_monitor.envs import episode_rng
+
 SCENARIOS = (
     "paper-ood",
     "sensor-noise",
@@ -115,6 +117,7 @@ class ShiftedCartPole(gym.Wrapper):
         return obs
 
     def reset(self, *, seed=None, options=None):
+        self.rng = episode_rng(self.rng, seed)
         self.t = 0
         self.sensor = int(self.rng.integers(4))
         if self.scenario == "ar1-noise":  # (other scenarios keep their random streams)
@@ -166,6 +169,7 @@ class NominalVariant(gym.Wrapper):
         )
 
     def reset(self, *, seed=None, options=None):
+        self.rng = episode_rng(self.rng, seed)
         obs, info = self.env.reset(seed=seed, options=options)
         return self._noisy(obs), info
 
