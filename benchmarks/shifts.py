@@ -480,6 +480,7 @@ def target_lines(results: list[dict]) -> list[str]:
 
 def main() -> None:
     from uaq_monitor.envs.shifts import MORE_SCENARIOS, SCENARIOS, NominalVariant
+    from uaq_monitor.train.dynamics import DYNAMICS_KINDS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=100)
@@ -503,7 +504,8 @@ def main() -> None:
     ap.add_argument("--parts", nargs="+", default=None,
                     help="the recommended alarm's parts (default: all; the previous release's: "
                     "energy transition observer)")  # fmt: skip
-    ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble | hybrid")
+    ap.add_argument("--dynamics", default="auto", choices=DYNAMICS_KINDS,
+                    help="the dynamics model to fit, as uaq calibrate --dynamics")  # fmt: skip
     ap.add_argument("--alarm-confidence", type=float, default=None,
                     help="the recommended alarm as `uaq calibrate --alarm-confidence` sets it "
                     "(default: the rate on average over calibrations)")  # fmt: skip

@@ -107,6 +107,7 @@ def main() -> None:
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
     from uaq_monitor.runtime.transition import TransitionMonitor, model_choice_text
+    from uaq_monitor.train.dynamics import DYNAMICS_KINDS
 
     # the benchmark's per-step scores: the common ones and the contact tail count (LunarLander)
     WORLD_SCORES = (*STEP_SCORES, "tail_score")  # noqa: N806
@@ -125,7 +126,8 @@ def main() -> None:
     ap.add_argument("--nominal", type=int, default=50)
     ap.add_argument("--onset", type=int, default=30)
     ap.add_argument("--rate", type=float, default=0.1)
-    ap.add_argument("--dynamics", default="auto", help="auto | ridge | ensemble | hybrid")
+    ap.add_argument("--dynamics", default="auto", choices=DYNAMICS_KINDS,
+                    help="the dynamics model to fit, as uaq calibrate --dynamics")  # fmt: skip
     ap.add_argument(
         "--alarm-confidence", type=float, default=None,
         help="as uaq calibrate's: the rate holds for this calibration with this probability "
