@@ -9,6 +9,11 @@ gymnasium extra becomes a one-line error. Atari ids get the preprocessing of
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+
 CHAIN_ENV_ID = "uaq/Chain-v0"
 
 
@@ -29,7 +34,7 @@ def register_envs() -> None:
     peers.register()
 
 
-def episode_rng(rng, seed: int | None):
+def episode_rng(rng: np.random.Generator, seed: int | None) -> np.random.Generator:
     """A wrapper's random stream for the episode that ``reset(seed=seed)`` starts: drawn afresh
     from ``seed`` where one is given, else ``rng`` continued. An episode's noise then follows
     its seed, not the env's history: episodes played one by one, side by side or on a reused
