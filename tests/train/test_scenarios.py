@@ -48,14 +48,6 @@ def test_unknown_scenarios_and_worlds_are_refused_with_the_known_ones():
     assert isinstance(make_shifted("Acrobot-v1", "actuator", 5), ShiftedEnv)
 
 
-NOISY = {  # envs with noise of their own, built alike (the same construction seed)
-    "obs-noise variant": lambda: _nominal_variant(),
-    "CartPole sensor noise": lambda: make_shifted("CartPole-v1", "sensor-noise", 0, seed=0),
-    "Acrobot sensor noise": lambda: make_shifted("Acrobot-v1", "sensor-noise", 0, seed=0),
-    "DEXTER ARNO": lambda: _dexter(),
-}
-
-
 def _nominal_variant():
     import gymnasium as gym
 
@@ -68,6 +60,14 @@ def _dexter():
     from uaq_monitor.envs import make_env, peers
 
     return make_env(peers.env_id("ARNO", "Light"))
+
+
+NOISY = {  # envs with noise of their own, built alike (the same construction seed)
+    "obs-noise variant": _nominal_variant,
+    "CartPole sensor noise": lambda: make_shifted("CartPole-v1", "sensor-noise", 0, seed=0),
+    "Acrobot sensor noise": lambda: make_shifted("Acrobot-v1", "sensor-noise", 0, seed=0),
+    "DEXTER ARNO": _dexter,
+}
 
 
 @pytest.mark.parametrize("make", list(NOISY.values()), ids=list(NOISY))
