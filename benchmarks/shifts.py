@@ -48,8 +48,9 @@ import numpy as np
 from report import HARMFUL_DROP, emit
 
 #: The run cache's version: raised whenever the code changes a cached run's result (8: the
-#: nominal variants' noise follows each episode's seed).
-CACHE_VERSION = 8
+#: nominal variants' noise follows each episode's seed; 9: each wrapper draws a stream of its
+#: own, not the env's nor another wrapper's).
+CACHE_VERSION = 9
 
 MODEL = "cartpole-energy-dqn"
 FIT_SEED, CAL_SEED, EVAL_SEED = 50_000, 60_000, 70_000

@@ -3,6 +3,7 @@ episode alone before its onset, changes it from the onset on, and is undone by t
 
 import numpy as np
 import pytest
+from noisy_envs import obs_noise_cartpole
 
 from uaq_monitor.envs.scenarios import SCENARIOS, ShiftedEnv, make_shifted, scenario_names
 
@@ -48,22 +49,22 @@ def test_unknown_scenarios_and_worlds_are_refused_with_the_known_ones():
     assert isinstance(make_shifted("Acrobot-v1", "actuator", 5), ShiftedEnv)
 
 
-def _nominal_variant():
-    import gymnasium as gym
-
-    from uaq_monitor.envs.shifts import NominalVariant
-
-    return NominalVariant(gym.make("CartPole-v1"), "obs-noise", seed=0)
-
-
 def _dexter():
     from uaq_monitor.envs import make_env, peers
 
     return make_env(peers.env_id("ARNO", "Light"))
 
 
+def _pixel_noise():
+    pytest.importorskip("ale_py")
+    from uaq_monitor.envs.atari_shifts import make_atari_shifted
+
+    return make_atari_shifted("PongNoFrameskip-v4", "pixel-noise", 0, seed=0)
+
+
 NOISY = {  # envs with noise of their own, built alike (the same construction seed)
-    "obs-noise variant": _nominal_variant,
+    "obs-noise variant": obs_noise_cartpole,
+    "Atari pixel noise": _pixel_noise,
     "CartPole sensor noise": lambda: make_shifted("CartPole-v1", "sensor-noise", 0, seed=0),
     "Acrobot sensor noise": lambda: make_shifted("Acrobot-v1", "sensor-noise", 0, seed=0),
     "DEXTER ARNO": _dexter,
@@ -80,3 +81,27 @@ def test_an_episodes_noise_follows_its_seed_not_the_envs_history(make):
     second = play(reused, 2, 30, actions)
     assert np.array_equal(play(make(), 2, 30, actions), second)
     assert np.array_equal(play(make(), 1, 30, actions), first)
+
+
+def test_a_wrappers_noise_is_its_own_not_the_envs_nor_another_wrappers():
+    # gymnasium seeds the env's np_random with default_rng(seed); a wrapper seeded from the
+    # same seed must not replay those draws (LunarLander draws its engine dispersion from
+    # them) nor those of another wrapper given the same seed (a nominal variant under a shift)
+    import gymnasium as gym
+
+    from uaq_monitor.envs.shifts import NominalVariant, ShiftedCartPole
+
+    built = [
+        NominalVariant(gym.make("CartPole-v1"), "obs-noise", seed=3),
+        ShiftedCartPole(gym.make("CartPole-v1"), "sensor-noise", onset=0, seed=3),
+        make_shifted("Acrobot-v1", "sensor-noise", 0, seed=3),
+    ]
+    reset = NominalVariant(gym.make("CartPole-v1"), "force-jitter", seed=0)
+    reset.reset(seed=3)  # draws nothing at the reset: its stream as the seed made it
+    draws = [w.rng.normal(size=8) for w in [*built, reset]]
+    env_stream = np.random.default_rng(3).normal(size=8)
+    for i, d in enumerate(draws):
+        assert not np.allclose(d, env_stream), i
+        for j in range(i):
+            if j < len(built) and i < len(built):  # two wrappers of one seed
+                assert not np.allclose(d, draws[j]), (i, j)

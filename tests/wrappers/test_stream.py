@@ -4,11 +4,12 @@ rollouts all step `GuardStream`, so they give the same record for the same obser
 import gymnasium as gym
 import numpy as np
 import pytest
+from noisy_envs import obs_noise_cartpole
 
 from uaq_monitor import Guard
 from uaq_monitor.envs.fallbacks import cartpole_balance
 from uaq_monitor.envs.rollouts import guarded_episode, guarded_episodes
-from uaq_monitor.envs.shifts import NominalVariant, ShiftedCartPole
+from uaq_monitor.envs.shifts import ShiftedCartPole
 from uaq_monitor.errors import ConfigError
 from uaq_monitor.runtime.stream import GuardStream, GuardStreams
 from uaq_monitor.wrappers import GuardedEnv, GuardedPolicy, GuardedVectorEnv
@@ -168,13 +169,7 @@ def test_batched_streams_match_single_streams(guard):
                                                              strict=True)])  # fmt: skip
 
 
-def noisy_cartpole():
-    # the obs-noise nominal variant: noise of its own, every env built with the same seed,
-    # as a calibration's make_env() builds them
-    return NominalVariant(gym.make("CartPole-v1"), "obs-noise", seed=0)
-
-
-@pytest.mark.parametrize("make_env", [lambda: gym.make("CartPole-v1"), noisy_cartpole],
+@pytest.mark.parametrize("make_env", [lambda: gym.make("CartPole-v1"), obs_noise_cartpole],
                          ids=["deterministic", "obs-noise"])  # fmt: skip
 @pytest.mark.parametrize("width", [3, 8])
 def test_episodes_played_side_by_side_are_the_episodes_played_one_by_one(width, make_env):

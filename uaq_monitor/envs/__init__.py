@@ -34,14 +34,26 @@ def register_envs() -> None:
     peers.register()
 
 
-def episode_rng(rng: np.random.Generator, seed: int | None) -> np.random.Generator:
-    """A wrapper's random stream for the episode that ``reset(seed=seed)`` starts: drawn afresh
-    from ``seed`` where one is given, else ``rng`` continued. An episode's noise then follows
-    its seed, not the env's history: episodes played one by one, side by side or on a reused
-    env are the same episodes (a calibration's rows on envs built alike draw their own)."""
+def wrapper_rng(seed: int | None, stream: str) -> np.random.Generator:
+    """A wrapper's own random stream from ``seed`` (None: fresh entropy), named ``stream``:
+    independent of the env's ``np_random``, which gymnasium seeds from the same seed, and of
+    every other wrapper's (a wrapper drawing from ``default_rng(seed)`` would replay the
+    env's own draws, e.g. LunarLander's engine dispersion, and those of a wrapper stacked on
+    it given the same seed)."""
+    import zlib
+
     import numpy as np
 
-    return rng if seed is None else np.random.default_rng(seed)
+    return np.random.default_rng(None if seed is None else [int(seed), zlib.crc32(stream.encode())])
+
+
+def episode_rng(rng: np.random.Generator, seed: int | None, stream: str) -> np.random.Generator:
+    """A wrapper's random stream for the episode that ``reset(seed=seed)`` starts: drawn afresh
+    from ``seed`` where one is given (:func:`wrapper_rng`), else ``rng`` continued. An
+    episode's noise then follows its seed, not the env's history: episodes played one by
+    one, side by side or on a reused env are the same episodes (a calibration's rows on envs
+    built alike draw their own)."""
+    return rng if seed is None else wrapper_rng(seed, stream)
 
 
 def is_atari(env_id: str) -> bool:

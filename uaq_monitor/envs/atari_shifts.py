@@ -22,7 +22,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from uaq_monitor.envs import episode_rng
+from uaq_monitor.envs import episode_rng, wrapper_rng
 
 #: Frame faults: name -> what it does to the stack (from the onset on).
 FRAME_FAULTS = {
@@ -83,11 +83,11 @@ class FrameFault(gym.Wrapper):
             raise ValueError(f"onset must be >= 0, got {onset}")
         super().__init__(env)
         self.fault, self.onset = fault, int(onset)
-        self.rng = np.random.default_rng(seed)
+        self.rng = wrapper_rng(seed, "FrameFault")
         self.t, self._frozen = 0, None
 
     def reset(self, **kwargs):
-        self.rng = episode_rng(self.rng, kwargs.get("seed"))
+        self.rng = episode_rng(self.rng, kwargs.get("seed"), "FrameFault")
         obs, info = self.env.reset(**kwargs)
         self.t, self._frozen = 0, None
         return self._fault(obs), info

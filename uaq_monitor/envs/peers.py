@@ -98,7 +98,7 @@ class ARNoiseCartPole(CartPoleEnv):
         )
 
     def reset(self, *, seed=None, options=None):
-        self._rng = episode_rng(self._rng, seed)
+        self._rng = episode_rng(self._rng, seed, "ARNoiseCartPole")
         obs, info = super().reset(seed=seed, options=options)
         self.t = 0
         self._draw()

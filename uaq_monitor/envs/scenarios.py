@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from uaq_monitor.envs import episode_rng
+from uaq_monitor.envs import episode_rng, wrapper_rng
 
 
 @dataclass(frozen=True)
@@ -212,7 +212,7 @@ class ShiftedEnv(gym.Wrapper):
         super().__init__(env)
         self.scenario = None if scenario == "none" else SCENARIOS[env_id][scenario]
         self.onset = int(onset)
-        self.rng = np.random.default_rng(seed)
+        self.rng = wrapper_rng(seed, "ShiftedEnv")
         self.t = 0
         self._restore: Callable[[], None] | None = None
         self._ctx: dict[str, Any] = {}
@@ -237,7 +237,7 @@ class ShiftedEnv(gym.Wrapper):
             self._restore()
             self._restore = None
         self.t = 0
-        self.rng = episode_rng(self.rng, seed)
+        self.rng = episode_rng(self.rng, seed, "ShiftedEnv")
         obs, info = self.env.reset(seed=seed, options=options)
         dim = int(np.prod(self.observation_space.shape))
         self._ctx = {"rng": self.rng, "base": base, "sensors": _sensors(base, dim, self.rng)}

@@ -22,7 +22,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from uaq_monitor.envs import episode_rng
+from uaq_monitor.envs import episode_rng, wrapper_rng
 
 SCENARIOS = (
     "paper-ood",
@@ -71,7 +71,7 @@ class ShiftedCartPole(gym.Wrapper):
         super().__init__(env)
         self.scenario = scenario
         self.onset = int(onset)
-        self.rng = np.random.default_rng(seed)
+        self.rng = wrapper_rng(seed, "ShiftedCartPole")
         base = env.unwrapped
         physics = ("gravity", "length", "polemass_length", "force_mag", "masscart", "total_mass")
         self._nominal = {k: getattr(base, k) for k in physics}
@@ -117,7 +117,7 @@ class ShiftedCartPole(gym.Wrapper):
         return obs
 
     def reset(self, *, seed=None, options=None):
-        self.rng = episode_rng(self.rng, seed)
+        self.rng = episode_rng(self.rng, seed, "ShiftedCartPole")
         self.t = 0
         self.sensor = int(self.rng.integers(4))
         if self.scenario == "ar1-noise":  # (other scenarios keep their random streams)
@@ -159,7 +159,7 @@ class NominalVariant(gym.Wrapper):
             raise ValueError(f"unknown nominal variant {variant!r}; known: {self.VARIANTS}")
         super().__init__(env)
         self.variant = variant
-        self.rng = np.random.default_rng(seed)
+        self.rng = wrapper_rng(seed, "NominalVariant")
 
     def _noisy(self, obs):
         if self.variant != "obs-noise":
@@ -169,7 +169,7 @@ class NominalVariant(gym.Wrapper):
         )
 
     def reset(self, *, seed=None, options=None):
-        self.rng = episode_rng(self.rng, seed)
+        self.rng = episode_rng(self.rng, seed, "NominalVariant")
         obs, info = self.env.reset(seed=seed, options=options)
         return self._noisy(obs), info
 
