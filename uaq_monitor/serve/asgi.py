@@ -8,7 +8,9 @@ request holds a slot only while it is worked on, never while its body trickles i
 clients cannot shut out the others.
 
 ``/v1/act`` and ``/v1/score`` are answered by ``ServiceApp`` before FastAPI's middleware stack
-and router: on a single-observation request that stack costs more than the model call. Their
+and router: on a single-observation request that stack costs more than the model call. With
+the service's protocol a small one whose body came with its head is answered before any of
+this, in the protocol (``answer_now`` / ``respond_now``; :mod:`uaq_monitor.serve.protocol`). Their
 handlers take the raw body and return the JSON body; every exception becomes a JSON problem
 response through the same table as the rest of the app. The other POST routes get the body
 already read (``_replay``).
@@ -58,6 +60,10 @@ RETRY_AFTER = ((b"retry-after", RETRY_AFTER_SECONDS.encode()),)
 
 #: Bodies larger than this are parsed and answered in a worker thread, off the event loop.
 THREAD_BYTES = 64 * 1024
+#: Bodies up to this size may be answered in the server's protocol (``answer_now``): a single
+#: observation or a few, whose answer costs less than the task and the ASGI messages of the
+#: app's path; larger batches keep that path, its queue and its wait rules.
+FAST_BYTES = 4096
 
 #: (raw body, Authorization header or None) -> JSON response body; raises on a problem.
 HotHandler = Callable[[bytes], bytes]
@@ -220,14 +226,14 @@ class ServiceApp(FastAPI):
     #: the paths that answer without the token (the probes, by default: settings.open_paths)
     open_paths: frozenset[str] = frozenset()
 
-    def authorized(self, scope, authorization: bytes | None) -> bool:
+    def authorized(self, path: str, authorization: bytes | None) -> bool:
         """The one bearer-token check, on the request head before anything else (a wrong
         token is answered at once, not after a slow or never-ending body, and costs no
-        in-flight slot), with the head's ``authorization`` value (:func:`_head`). /metrics
-        has its own key (``metrics_api_key``, checked there)."""
+        in-flight slot), with the head's ``authorization`` value (:func:`_head`) for the
+        route ``path`` (:func:`route_path`). /metrics has its own key (``metrics_api_key``,
+        checked there)."""
         if self.api_key is None:
             return True
-        path = route_path(scope)
         if path in self.open_paths or path == "/metrics":
             return True
         return authorization is not None and bearer_ok(authorization.decode("latin-1"),
@@ -244,14 +250,14 @@ class ServiceApp(FastAPI):
             send = _closing(send)
         authorization, length = _head(scope)
         if scope["method"] != "POST":
-            if not self.authorized(scope, authorization):
+            if not self.authorized(route_path(scope), authorization):
                 return await send_unauthorized(send, route_path(scope))
             return await super().__call__(scope, receive, send)
         path = route_path(scope)
         t0 = time.perf_counter()
         status = 0  # what the request is counted under (0: the client went away first)
         try:
-            if not self.authorized(scope, authorization):
+            if not self.authorized(path, authorization):
                 status = await send_unauthorized(send, path)
                 return
             try:  # the whole body first: a slow one waits here, holding no slot
@@ -367,6 +373,38 @@ class ServiceApp(FastAPI):
             response = self._shed_responses[key] = json_response(503, body, RETRY_AFTER,
                                                                  close=False)  # fmt: skip
         return response
+
+    def answer_now(self, path: str, authorization: bytes | None,
+                   declared: int) -> HotHandler | None:  # fmt: skip
+        """The hot handler that answers this POST in the server's protocol, once its body of
+        ``declared`` bytes is whole, with no task and no ASGI messages (:meth:`respond_now`),
+        or None: the request takes the app's path. Called by the protocol at the request's
+        head, after :meth:`shed_now` took it. Only the plain case: a hot route, the right
+        token, a body of at most :data:`FAST_BYTES` within the limit, no queue (no other
+        POST inside the app, the event loop not late for ``shed_after``; else the app's
+        path, whose slots and wait rules judge it), not draining. A request answered here
+        is worked on at once: nothing waits between its parse and its answer."""
+        handler = self.hot_routes.get(path)
+        if (handler is None or declared > FAST_BYTES or declared > self.max_body_bytes
+                or self.holding or self._persists(self.lag_since, time.monotonic())
+                or self.draining()
+                or not self.authorized(path, authorization)):  # fmt: skip
+            return None
+        return handler
+
+    def respond_now(self, path: str, handler: HotHandler,
+                    body: bytes) -> tuple[int, bytes, dict[str, str] | None]:  # fmt: skip
+        """(status, JSON body, headers) of ``handler`` on ``body`` (:meth:`answer_now`):
+        what ``_hot`` answers on the app's path, counted the same way."""
+        t0 = time.perf_counter()
+        status, headers = 200, None
+        try:
+            out = handler(body)
+        except Exception as exc:
+            status, detail, headers = problem_of(exc)
+            out = json.dumps({"detail": detail}).encode()
+        self.on_request(path, status, time.perf_counter() - t0)
+        return status, out, headers
 
     def _persists(self, since: float | None, now: float) -> bool:
         """A wait over ``max_lag`` since ``since`` (None: not over it) has lasted

@@ -35,6 +35,14 @@ response (:class:`OneWrite`).
   (at twice the capacity a worker still answers about two thirds of it 200:
   docs/results/service-overload-single.md). Only where no response is in progress on the
   connection (a pipelined request waits its turn and is judged by the app).
+* **The hot routes answered here.** A single-observation ``POST /v1/act`` or ``/v1/score``
+  whose body comes whole with its head, to a worker with nothing queued, is answered by the
+  protocol: the app says at the head whether it takes it (``ServiceApp.answer_now``: the
+  token, the size, no queue, not draining) and makes the answer from the body
+  (``respond_now``), counted as on the app's path; no task, no ASGI messages, no
+  middleware (py-spy on ``uaq serve`` under wrk: uvicorn's request cycle and the ASGI
+  wrapper took about 40% of the worker, the decision itself 19%). A body still on its way
+  at the end of the read goes the app's path after all (``_demote``), with its deadline.
 * **JSON 400s.** Malformed framing is answered by uvicorn itself, before the app, with
   ``text/plain`` "Invalid HTTP request received."; here the same status with the body every
   other error of the service has: ``{"detail": ...}``.
@@ -46,7 +54,9 @@ these; ``protocol_for`` says which.
 from __future__ import annotations
 
 import functools
+import http
 import json
+import logging
 import math
 import time
 
@@ -64,14 +74,25 @@ SWEEP_SECONDS = 0.25
 #: The weight of each interval in the moving average of a queued request's cost (``uaq_cost``).
 COST_EWMA = 0.05
 
-STATUS = {400: b"400 Bad Request", 408: b"408 Request Timeout", 503: b"503 Service Unavailable"}
+
+def _status_line(status: int) -> bytes:
+    try:
+        phrase = http.HTTPStatus(status).phrase
+    except ValueError:
+        phrase = ""
+    return f"{status} {phrase}".rstrip().encode("latin-1")
+
+
+#: Status lines of the responses the protocol writes itself (made once each).
+STATUS = {code: _status_line(code) for code in (200, 400, 401, 408, 409, 413, 422, 500, 503)}
 
 
 def json_response(status: int, body: bytes, headers=(), close: bool = True) -> bytes:
     """A whole HTTP/1.1 response with a JSON ``body`` (``headers``: (name, value) bytes
     pairs), closing the connection unless ``close`` is False: what the protocol writes
     itself, before or without the app."""
-    head = [b"HTTP/1.1 " + STATUS[status] + b"\r\n"]
+    line = STATUS.get(status) or _status_line(status)
+    head = [b"HTTP/1.1 " + line + b"\r\n"]
     head += [name + b": " + value + b"\r\n" for name, value in headers]
     head += [b"content-type: application/json\r\n", b"content-length: %d\r\n" % len(body)]
     if close:
@@ -133,6 +154,10 @@ if HttpToolsProtocol is not None:
             self._shed: bytes | None = None  # the 503 of the request being shed
             self._in_message = False  # the parser holds part of a request
             self._gate = _gate_of(self.app)
+            self._lane = _lane_of(self.app)  # the app's answer_now / respond_now, or None
+            self._fast = None  # the hot handler answering the request being read here
+            self._fast_path = ""  # ... its route
+            self._fast_body: list[bytes] = []
             self._whole = 0  # this connection's whole requests not yet answered
             state = self.server_state
             if not hasattr(state, "uaq_whole"):  # the worker's (shared by its connections):
@@ -161,6 +186,17 @@ if HttpToolsProtocol is not None:
                     and self._shed_early(data)):  # fmt: skip
                 return
             super().data_received(data)
+            if self._fast is not None:  # its body did not come whole with its head
+                self._demote()
+
+        def _demote(self) -> None:
+            """A request :meth:`_take_fast` took whose body is still on its way goes the app's
+            path after all, with what came of its body: there it holds no slot while the rest
+            trickles in and gets its 408 at the body deadline."""
+            chunks, self._fast, self._fast_body = self._fast_body, None, []
+            HttpToolsProtocol.on_headers_complete(self)  # the cycle and its task, as uvicorn
+            for chunk in chunks:
+                HttpToolsProtocol.on_body(self, chunk)
 
         def _shed_early(self, data: bytes) -> bool:
             """Ask the gate about a POST from its request line, before the parser sees it.
@@ -218,14 +254,53 @@ if HttpToolsProtocol is not None:
                 self._shed = self._ask_gate(self.url)
                 if self._shed is not None:
                     return  # no cycle: the body is parsed and dropped, the 503 goes at its end
+                if self._lane is not None and self._take_fast():
+                    return  # no cycle: the body is kept, the answer made at its end
             super().on_headers_complete()
 
+        def _take_fast(self) -> bool:
+            """Whether the app answers this POST here (``answer_now``), the plain case only:
+            HTTP/1.1, one Content-Length, no Transfer-Encoding or Expect, a path without
+            escapes, no access log (uvicorn writes its lines from the ASGI response: one
+            is written where its logger has a handler and takes INFO)."""
+            if self.parser.get_http_version() != "1.1" or (
+                    self.access_log and self.access_logger.isEnabledFor(logging.INFO)):  # fmt: skip
+                return False
+            authorization = length = None
+            for name, value in self.headers:
+                if name == b"authorization":
+                    if authorization is None:
+                        authorization = value
+                elif name == b"content-length":
+                    if length is not None:
+                        return False
+                    length = value
+                elif name in (b"transfer-encoding", b"expect"):
+                    return False
+            if length is None or not length.isdigit():
+                return False
+            path = self.url.partition(b"?")[0].decode("latin-1")
+            if "%" in path:
+                return False
+            if self.root_path and path.startswith(self.root_path):
+                path = path[len(self.root_path) :]
+            self._fast = self._lane[0](path, authorization, int(length))
+            if self._fast is None:
+                return False
+            self._fast_path, self._fast_body = path, []
+            return True
+
         def on_body(self, body: bytes) -> None:
-            if self._shed is None:
+            if self._fast is not None:
+                self._fast_body.append(body)
+            elif self._shed is None:
                 super().on_body(body)
 
         def on_message_complete(self) -> None:
             self._in_message = False
+            if self._fast is not None:
+                self._answer_fast()
+                return
             if self._shed is not None:
                 response, self._shed = self._shed, None
                 self.transport.write(response)
@@ -241,6 +316,24 @@ if HttpToolsProtocol is not None:
                 self._whole += 1
                 self.server_state.uaq_whole += 1
             super().on_message_complete()
+
+        def _answer_fast(self) -> None:
+            """The answer of the request :meth:`_take_fast` took, written here: uvicorn's
+            default headers (server, date) as on the app's path, the connection kept or
+            closed as the client and the server's connection age say."""
+            handler, self._fast = self._fast, None
+            body, self._fast_body = b"".join(self._fast_body), []
+            status, out, headers = self._lane[1](self._fast_path, handler, body)
+            keep = self.parser.should_keep_alive() and time.monotonic() < self.deadline
+            extra = [] if not headers else [(k.lower().encode("latin-1"), v.encode("latin-1"))
+                                            for k, v in headers.items()]  # fmt: skip
+            if not self.transport.is_closing():
+                head = [*self.server_state.default_headers, *extra]
+                self.transport.write(json_response(status, out, head, close=not keep))
+            if keep:
+                self.on_response_complete()  # keep-alive deadline, reading resumed
+            else:
+                self.transport.close()
 
         def on_response_complete(self) -> None:
             if self._whole:
@@ -279,6 +372,7 @@ if HttpToolsProtocol is not None:
 
         def send_400_response(self, msg: str) -> None:
             self._head_due = math.inf
+            self._fast, self._fast_body = None, []
             self.transport.write(problem_response(400, msg, self.server_state.default_headers))
             self.transport.close()
 
@@ -314,6 +408,17 @@ def _gate_of(app):
         gate = getattr(app, "shed_now", None)
         if gate is not None:
             return gate
+        app = getattr(app, "app", None)
+    return None
+
+
+def _lane_of(app):
+    """The served app's ``(answer_now, respond_now)`` (found as :func:`_gate_of` finds its
+    gate), or None: no request is answered in the protocol."""
+    for _ in range(8):
+        answer = getattr(app, "answer_now", None)
+        if answer is not None:
+            return answer, app.respond_now
         app = getattr(app, "app", None)
     return None
 
