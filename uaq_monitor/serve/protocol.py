@@ -127,6 +127,15 @@ class OneWrite:
         else:
             self._pending.append(data)
 
+    def write_whole(self, data: bytes) -> None:
+        """A whole response: written at once, unless writes of this turn wait (then after
+        them, in order)."""
+        if self._pending is None:
+            if not self._transport.is_closing():
+                self._transport.write(data)
+        else:
+            self._pending.append(data)
+
     def _flush(self) -> None:
         pending, self._pending = self._pending, None
         if pending and not self._transport.is_closing():
@@ -329,7 +338,7 @@ if HttpToolsProtocol is not None:
                                             for k, v in headers.items()]  # fmt: skip
             if not self.transport.is_closing():
                 head = [*self.server_state.default_headers, *extra]
-                self.transport.write(json_response(status, out, head, close=not keep))
+                self.transport.write_whole(json_response(status, out, head, close=not keep))
             if keep:
                 self.on_response_complete()  # keep-alive deadline, reading resumed
             else:
