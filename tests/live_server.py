@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -28,6 +30,41 @@ def request(url, body=None, timeout=5.0, headers=None):
             return r.status, r.read().decode()
     except urllib.error.HTTPError as e:
         return e.code, e.read().decode()
+
+
+def read_response(f) -> tuple[int, dict[str, str], bytes]:
+    """One HTTP/1.1 response off a socket's binary file: (status, headers lower-cased, body
+    of its Content-Length)."""
+    status = int(f.readline().split()[1])
+    headers = {}
+    while (line := f.readline()) not in (b"\r\n", b""):
+        k, v = line.decode().rstrip("\r\n").split(": ", 1)
+        headers[k.lower()] = v
+    return status, headers, f.read(int(headers["content-length"]))
+
+
+@contextlib.contextmanager
+def in_thread(app, head_timeout: float = 10.0, **config):
+    """``app`` under uvicorn with the service's protocol on a free loopback port, in a thread
+    of this process (so a test can read the app's state); yields the port."""
+    import uvicorn
+
+    from uaq_monitor.serve.protocol import protocol_for
+
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port,
+                                           http=protocol_for(head_timeout), log_level="warning",
+                                           **config))  # fmt: skip
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        yield server, port
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
 
 
 def wait_ready(proc: subprocess.Popen, url: str, timeout: float = 30.0) -> None:

@@ -5,10 +5,10 @@ A real uvicorn server on a loopback port with the guarded protocol and the servi
 
 import json
 import socket
-import threading
 import time
 
 import pytest
+from live_server import in_thread, read_response
 
 pytest.importorskip("httptools")
 
@@ -18,10 +18,7 @@ BAD = b'{"observation": [0.0, 0.1, 0.0]}'
 
 @pytest.fixture
 def served():
-    import uvicorn
-
     from uaq_monitor.serve.app import create_app
-    from uaq_monitor.serve.protocol import protocol_for
     from uaq_monitor.serve.settings import Settings
 
     app = create_app(Settings(api_key="k"))
@@ -33,41 +30,14 @@ def served():
         return respond(path, handler, body)
 
     app.respond_now = spy
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    config = uvicorn.Config(
-        app,
-        host="127.0.0.1",
-        port=port,
-        http=protocol_for(10.0),
-        log_level="warning",
-        access_log=False,
-    )  # as uaq serve's default
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    yield app, port, lane
-    server.should_exit = True
-    thread.join(timeout=10)
+    with in_thread(app, access_log=False) as (_, port):  # uaq serve's default: no access log
+        yield app, port, lane
 
 
 def _post(path: str, body: bytes, token: bytes = b"k", close: bool = False) -> bytes:
     extra = b"Connection: close\r\n" if close else b""
     head = b"POST %s HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer %s\r\n" % (path.encode(), token)
     return head + extra + b"Content-Length: %d\r\n\r\n%s" % (len(body), body)
-
-
-def _read(f) -> tuple[int, dict[str, str], bytes]:
-    status = int(f.readline().split()[1])
-    headers = {}
-    while (line := f.readline()) not in (b"\r\n", b""):
-        k, v = line.decode().rstrip("\r\n").split(": ", 1)
-        headers[k.lower()] = v
-    return status, headers, f.read(int(headers["content-length"]))
 
 
 def _in_app(body: bytes, path: str = "/v1/act") -> tuple[int, bytes]:
@@ -94,7 +64,7 @@ def test_the_protocol_answers_as_the_app_does_and_counts_alike(served):
         f = s.makefile("rb")
         for (path, body), want in zip(bodies, expected, strict=True):
             s.sendall(_post(path, body))
-            status, headers, got = _read(f)
+            status, headers, got = read_response(f)
             assert (status, got) == want, (path, body)
             assert headers["content-type"] == "application/json" and "date" in headers
     assert lane == [p for p, _ in bodies]  # every one answered by the protocol
@@ -109,7 +79,7 @@ def test_pipelined_requests_are_answered_in_order_and_a_close_is_honoured(served
     with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
         f = s.makefile("rb")
         s.sendall(_post("/v1/act", OBS) + _post("/v1/act", BAD) + _post("/v1/act", OBS, close=True))
-        answers = [_read(f) for _ in range(3)]
+        answers = [read_response(f) for _ in range(3)]
         assert [a[0] for a in answers] == [200, 422, 200]
         assert answers[2][1]["connection"] == "close" and "connection" not in answers[0][1]
         assert f.read() == b""  # the server closed the connection after the third
@@ -127,10 +97,10 @@ def test_a_body_that_does_not_come_with_its_head_takes_the_apps_path(served):
         s.sendall(request[:-20])
         time.sleep(0.2)
         s.sendall(request[-20:])
-        status, _, body = _read(f)
+        status, _, body = read_response(f)
         assert (status, body) == want
         s.sendall(request)  # whole: the protocol's again
-        assert _read(f)[0] == 200
+        assert read_response(f)[0] == 200
     assert lane == ["/v1/act"]
 
 
@@ -139,10 +109,10 @@ def test_a_wrong_token_or_another_route_takes_the_apps_path(served):
     with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
         f = s.makefile("rb")
         s.sendall(_post("/v1/act", OBS, token=b"nope"))
-        status, headers, body = _read(f)
+        status, headers, body = read_response(f)
         assert status == 401 and headers["www-authenticate"] == "Bearer"
         s.sendall(_post("/admin/reload", b"{}"))  # not a hot route: FastAPI's (404: off)
-        assert _read(f)[0] == 404
+        assert read_response(f)[0] == 404
     assert lane == []
 
 

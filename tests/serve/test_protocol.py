@@ -3,10 +3,10 @@ on a loopback port with the guarded protocol and a small app that says when to s
 
 import json
 import socket
-import threading
 import time
 
 import pytest
+from live_server import in_thread, read_response
 
 pytest.importorskip("httptools")
 
@@ -49,41 +49,16 @@ class App:
 
 @pytest.fixture
 def served():
-    import uvicorn
-
-    from uaq_monitor.serve.protocol import protocol_for
-
     app = App()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, http=protocol_for(10.0),
-                            lifespan="off", log_level="warning")  # fmt: skip
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 10
-    while not server.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    app.server = server
-    yield app, port
-    server.should_exit = True
-    thread.join(timeout=10)
+    with in_thread(app, lifespan="off") as (server, port):
+        app.server = server
+        yield app, port
 
 
 def _post(path: str, body: bytes, close: bool = False) -> bytes:
     extra = b"Connection: close\r\n" if close else b""
     return (b"POST %s HTTP/1.1\r\nHost: x\r\n%sContent-Length: %d\r\n\r\n%s"
             % (path.encode(), extra, len(body), body))  # fmt: skip
-
-
-def _read(f) -> tuple[int, dict[str, str], bytes]:
-    status = int(f.readline().split()[1])
-    headers = {}
-    while (line := f.readline()) not in (b"\r\n", b""):
-        k, v = line.decode().rstrip("\r\n").split(": ", 1)
-        headers[k.lower()] = v
-    return status, headers, f.read(int(headers["content-length"]))
 
 
 def test_a_shed_request_is_answered_by_the_protocol_and_the_connection_goes_on(served):
@@ -95,14 +70,14 @@ def test_a_shed_request_is_answered_by_the_protocol_and_the_connection_goes_on(s
         f = s.makefile("rb")
         app.shedding = True
         s.sendall(_post("/v1/act", b'{"observation": [1, 2]}'))
-        status, headers, body = _read(f)
+        status, headers, body = read_response(f)
         assert status == 503 and headers["retry-after"] == "1"
         assert json.loads(body) == {"detail": "shed /v1/act"}
         s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")  # not a POST: never shed here
-        assert _read(f)[0] == 200
+        assert read_response(f)[0] == 200
         app.shedding = False
         s.sendall(_post("/v1/act", b"next"))
-        assert _read(f)[:1] == (200,)
+        assert read_response(f)[:1] == (200,)
     assert app.called == [("/healthz", b""), ("/v1/act", b"next")]
     assert app.server.server_state.uaq_whole == 0  # every whole request was answered
 
@@ -126,11 +101,11 @@ def test_a_shed_request_gets_its_503_whatever_its_framing(served):
                 s.sendall(piece)
                 time.sleep(0.02)
             for _ in range(answers):
-                status, _, body = _read(f)
+                status, _, body = read_response(f)
                 assert (status, json.loads(body)) == (503, {"detail": "shed /v1/act"})
         app.shedding = False
         s.sendall(_post("/v1/act", b"next"))
-        assert _read(f)[:1] == (200,)
+        assert read_response(f)[:1] == (200,)
     assert app.called == [("/v1/act", b"next")]
     assert app.server.server_state.uaq_whole == 0
 
@@ -144,12 +119,12 @@ def test_the_worker_s_count_of_waiting_requests_comes_back_to_zero(served):
     with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
         f = s.makefile("rb")
         s.sendall(b"POST /early HTTP/1.1\r\nHost: x\r\nContent-Length: 10\r\n\r\n12345")
-        assert _read(f)[0] == 401
+        assert read_response(f)[0] == 401
         time.sleep(0.05)
         try:
             s.sendall(b"67890")  # the rest of the body, after its answer
             s.sendall(_post("/v1/act", b"a") + _post("/v1/act", b"b"))  # pipelined
-            got = [_read(f)[0] for _ in range(2)]
+            got = [read_response(f)[0] for _ in range(2)]
         except (OSError, ValueError, IndexError):
             got = None  # the server closed the connection after the early answer: fine too
         assert got in (None, [200, 200])
@@ -167,7 +142,7 @@ def test_a_shed_request_that_asked_to_close_gets_its_503_then_the_close(served):
     with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
         s.sendall(_post("/v1/act", b"{}", close=True))
         f = s.makefile("rb")
-        assert _read(f)[0] == 503
+        assert read_response(f)[0] == 503
         assert f.read() == b""  # closed by the server
     assert app.called == []
 
@@ -238,14 +213,14 @@ def test_requests_queued_behind_each_other_price_their_work_a_slow_body_nothing(
         s.sendall(b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Length: 4\r\n\r\nab")
         time.sleep(0.3)
         s.sendall(b"cd")
-        assert _read(s.makefile("rb"))[0] == 200
+        assert read_response(s.makefile("rb"))[0] == 200
     assert state.uaq_cost == 0.0
     conns = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(4)]
     time.sleep(0.2)  # all four accepted before any request is sent
     try:
         for c in conns:
             c.sendall(_post("/work", b"x"))
-        assert [_read(c.makefile("rb"))[0] for c in conns] == [200] * 4
+        assert [read_response(c.makefile("rb"))[0] for c in conns] == [200] * 4
     finally:
         for c in conns:
             c.close()
