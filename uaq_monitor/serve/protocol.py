@@ -333,7 +333,10 @@ if HttpToolsProtocol is not None:
             handler, self._fast = self._fast, None
             body, self._fast_body = b"".join(self._fast_body), []
             status, out, headers = self._lane[1](self._fast_path, handler, body)
-            keep = self.parser.should_keep_alive() and time.monotonic() < self.deadline
+            # uvicorn's connection age limit (``deadline``: recent versions only)
+            keep = self.parser.should_keep_alive() and (
+                time.monotonic() < getattr(self, "deadline", math.inf)
+            )
             extra = [] if not headers else [(k.lower().encode("latin-1"), v.encode("latin-1"))
                                             for k, v in headers.items()]  # fmt: skip
             if not self.transport.is_closing():
