@@ -397,12 +397,7 @@ class ServiceApp(FastAPI):
         """(status, JSON body, headers) of ``handler`` on ``body`` (:meth:`answer_now`):
         what ``_hot`` answers on the app's path, counted the same way."""
         t0 = time.perf_counter()
-        status, headers = 200, None
-        try:
-            out = handler(body)
-        except Exception as exc:
-            status, detail, headers = problem_of(exc)
-            out = json.dumps({"detail": detail}).encode()
+        status, out, headers = answer(handler, body)
         self.on_request(path, status, time.perf_counter() - t0)
         return status, out, headers
 
@@ -418,16 +413,21 @@ class ServiceApp(FastAPI):
                                   path=path)  # fmt: skip
 
     async def _hot(self, handler: HotHandler, body: bytes, send) -> int:
-        status, headers = 200, None
-        try:
-            if len(body) > THREAD_BYTES:  # parsing it would stall every other request
-                out = await asyncio.to_thread(handler, body)
-            else:
-                out = handler(body)
-        except Exception as exc:
-            status, detail, headers = problem_of(exc)
-            out = json.dumps({"detail": detail}).encode()
+        if len(body) > THREAD_BYTES:  # parsing it would stall every other request
+            status, out, headers = await asyncio.to_thread(answer, handler, body)
+        else:
+            status, out, headers = answer(handler, body)
         return await send_json(send, status, out, headers)
+
+
+def answer(handler: HotHandler, body: bytes) -> tuple[int, bytes, dict[str, str] | None]:
+    """(status, JSON body, headers) of a hot handler on ``body``: its answer, or the problem
+    response of what it raised (the app's path and the protocol's alike)."""
+    try:
+        return 200, handler(body), None
+    except Exception as exc:
+        status, detail, headers = problem_of(exc)
+        return status, json.dumps({"detail": detail}).encode(), headers
 
 
 def _noting_status(send, answered: list[int]):
