@@ -21,7 +21,8 @@ one step holds). The table's first row is the null: the same per-step AUROCs on 
 nominal episodes, each split at an onset drawn the same way (from their first seed), what
 each column reads when nothing changed; a second table has each scenario's AUROCs against
 those nominal steps from their drawn onsets on (the same phase of an episode on both
-sides). Nothing intervenes (shadow mode).
+sides), and a third the one-step transition score's AUROCs by the action taken (where a
+world's noise lies in one action). Nothing intervenes (shadow mode).
 --test-seed: the shifted episodes' first seed (90,000; the fresh nominal ones' 5,000 above):
 another one gives episodes no setting of the alarm was chosen on.
 """
@@ -75,6 +76,36 @@ def innovation_auroc(episodes, onsets, dim: int) -> list[float | None]:
     for i in range(dim):
         v = columns_auroc([c[:, i] for c in cols], onsets)
         out.append(None if v is None else v[1])
+    return out
+
+
+def by_action(ep, column: np.ndarray, action: int) -> np.ndarray:
+    """``column`` (a per-step transition score of ``ep``) where the transition into the
+    step was taken with ``action`` (the previous step's executed action), NaN elsewhere."""
+    taken = np.array([-1] + [-1 if r.executed_action is None else r.executed_action
+                             for r in ep.records[:-1]])  # fmt: skip
+    return np.where(taken == action, column, np.nan)
+
+
+def action_aurocs(eps, onsets, null_eps, null_onsets, n_actions: int) -> list[tuple]:
+    """Per action, the one-step transition score's per-step AUROC among the transitions
+    taken with it, the shifted steps from the onset on against the fresh nominal steps of
+    the same phase (:func:`matched_columns_auroc`), and the share of the shifted steps that
+    took it: ``(auroc or None, share)`` per action. A world whose noise lies in one action
+    (LunarLander's main engine: each firing's impulse is drawn within +-50% of its mean)
+    caps the pooled AUROC at that action's."""
+    from uaq_monitor.evaluation.shift_eval import matched_columns_auroc, score_column
+
+    cols = [score_column(ep, "transition_score") for ep in eps]
+    null = [score_column(ep, "transition_score") for ep in null_eps]
+    after = sum(int(np.isfinite(c[t:]).sum()) for c, t in zip(cols, onsets, strict=True))
+    out = []
+    for k in range(n_actions):
+        pos = [by_action(ep, c, k) for ep, c in zip(eps, cols, strict=True)]
+        neg = [by_action(ep, c, k) for ep, c in zip(null_eps, null, strict=True)]
+        v = matched_columns_auroc(pos, onsets, neg, null_onsets)
+        n = sum(int(np.isfinite(c[t:]).sum()) for c, t in zip(pos, onsets, strict=True))
+        out.append((None if v is None else v[1], n / max(after, 1)))
     return out
 
 
@@ -186,6 +217,7 @@ def main() -> None:
     fa, (fa_low, fa_high) = check["per_1000"], check["interval_per_1000"]
     low = check["low_return"]
     dims = guard.transition.obs_dim
+    n_actions = art.n_actions
 
     def step_columns(eps, traces) -> dict[str, list[np.ndarray]]:
         cols = {s: [score_column(ep, s) for ep in eps] for s in WORLD_SCORES}
@@ -229,7 +261,9 @@ def main() -> None:
         rows.append({"scenario": name, "n": len(eps), "return": ret, "drop": drop,
                      "alarm": alarm_outcome(settings, eps, onsets, [tr.first for tr in traces]),
                      "auroc": columns_aurocs(cols, onsets), "matched": matched,
-                     "per_dim": innovation_auroc(eps, onsets, dims)})  # fmt: skip
+                     "per_dim": innovation_auroc(eps, onsets, dims),
+                     "by_action": None if against is None else action_aurocs(
+                         eps, onsets, null_eps, null_onsets, n_actions)})  # fmt: skip
     wall = time.perf_counter() - t_start
     c = args.alarm_confidence
     confident = "" if c is None else f" --alarm-confidence {c}"
@@ -307,6 +341,19 @@ def main() -> None:
                 cells = ["-" if v is None else f"{v:.3f}" for v in r["per_dim"]]
                 name = f"*{r['scenario']}*" if r is null else r["scenario"]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if any(r["n"] and r["by_action"] for r in rows):
+        lines += ["", "By the action taken: the one-step transition score's per-step AUROC "
+                  "among the transitions of each action, against the fresh nominal steps of "
+                  "the same phase (as the second table), and in brackets the share of the "
+                  "shifted steps that took it (a world whose noise lies in one action caps "
+                  "the pooled AUROC near that action's):", "",
+                  "| scenario | " + " | ".join(f"action {k}" for k in range(n_actions)) + " |",
+                  "|---|" + "---|" * n_actions]  # fmt: skip
+        for r in rows:
+            if r["n"] and r["by_action"]:
+                cells = [("-" if v is None else f"{v:.3f}") + f" ({share:.0%})"
+                         for v, share in r["by_action"]]  # fmt: skip
+                lines.append(f"| {r['scenario']} | " + " | ".join(cells) + " |")
     lines += calibration_notes(notes)
     kind = "" if args.dynamics == "auto" else f"-{args.dynamics}"
     if args.alarm_confidence is not None:
