@@ -26,7 +26,8 @@ the method: the distance to the 5 nearest nominal training states (scikit-learn)
 and with a CUSUM. Per scenario and detector: episodes detected (an alarm at or after the
 onset), median and 90th-percentile delay in steps, false alarms per 1,000 nominal steps
 (alarm rising edges on the nominal row), and the per-step AUROC with the steps from the
-onset on as positives, sign-aware (the detector's own OOD direction, no max(AUROC, 1-AUROC)).
+onset on as positives, sign-aware (the detector's own OOD direction, no max(AUROC, 1-AUROC)),
+and the same on the nominal row split at the onsets the scenarios draw (the null).
 Returns: the agent alone, and under the per-state Guard and the default guarded step (the
 fallback once the recommended alarm fires) with a balancing controller as the fallback; on
 the nominal row, the price of guarding and the alarm's false alarms in both modes (and
@@ -49,8 +50,8 @@ from report import HARMFUL_DROP, emit
 
 #: The run cache's version: raised whenever the code changes a cached run's result (8: the
 #: nominal variants' noise follows each episode's seed; 9: each wrapper draws a stream of its
-#: own, not the env's nor another wrapper's).
-CACHE_VERSION = 9
+#: own, not the env's nor another wrapper's; 10: the nominal row's per-step AUROCs, the null).
+CACHE_VERSION = 10
 
 MODEL = "cartpole-energy-dqn"
 FIT_SEED, CAL_SEED, EVAL_SEED = 50_000, 60_000, 70_000
@@ -283,7 +284,8 @@ def run_variant(args: tuple) -> dict:
         fa = {"per-state (alarm for report)": [0, 0], "per-state (alarm as deployed)": [0, 0]}
         for i in range(episodes):
             seed = eval_seed + i
-            onset = onset_of(rng) if sc_name != "none" else 10**9
+            drawn = onset_of(rng)  # on the nominal row, where the null splits the episode
+            onset = drawn if sc_name != "none" else 10**9
             start = min(onset, 10**6)
 
             def env():
@@ -298,6 +300,8 @@ def run_variant(args: tuple) -> dict:
                 p = per[det]
                 if sc_name == "none":
                     p["edges"] += rising_edges(flags)
+                    p["pos"].append(stat[drawn:])
+                    p["neg"].append(stat[:drawn])
                     continue
                 hit = np.flatnonzero(flags[onset:]) if onset < len(flags) else np.array([])
                 p["detected"].append(hit.size > 0)
@@ -322,12 +326,13 @@ def run_variant(args: tuple) -> dict:
         if sc_name == "none":
             row["false_alarms_guarded"] = {k: 1000.0 * n / t for k, (n, t) in fa.items()}
         for det, p in per.items():
-            if sc_name == "none":
-                row["detectors"][det] = {"false_alarms_per_1000": 1000.0 * p["edges"] / steps}
-                continue
-            d = np.asarray(p["delay"], float)
             pos = np.concatenate(p["pos"]) if p["pos"] else np.array([])
             neg = np.concatenate(p["neg"]) if p["neg"] else np.array([])
+            if sc_name == "none":
+                row["detectors"][det] = {"false_alarms_per_1000": 1000.0 * p["edges"] / steps,
+                                         "auroc": auroc(pos, neg)}  # fmt: skip
+                continue
+            d = np.asarray(p["delay"], float)
             row["detectors"][det] = {
                 "detected": float(np.mean(p["detected"])),
                 "delay_median": float(np.median(d)) if d.size else float("nan"),
@@ -395,13 +400,18 @@ def tables(results: list[dict], a) -> str:
                 f"{row['return_guarded_state']:.0f} / {row['return_guarded_recommended']:.0f} |"
             )
         lines += ["", "Per-step AUROC (post-onset steps positive; sign-aware) and the 90th "
-                  "percentile of the delay:", "",
+                  "percentile of the delay; the first row is the null: the nominal episodes "
+                  "split at the onsets the scenarios draw (the same draws, seed by seed), what "
+                  "a column reads when nothing changed:", "",
                   "| scenario | " + " | ".join(DETECTORS) + " |",
                   "|---" * (len(DETECTORS) + 1) + "|"]  # fmt: skip
         for sc, row in res["rows"].items():
-            if sc == "none":
-                continue
             dets = row["detectors"]
+            if sc == "none":  # the null: nominal episodes split at the onsets drawn
+                if "auroc" in dets[DETECTORS[0]]:  # a cached result from before: none
+                    cells = [f(dets[d]["auroc"], ".3f") for d in DETECTORS]
+                    lines.append("| *none (nominal, onset drawn)* | " + " | ".join(cells) + " |")
+                continue
             cells = [f"{f(dets[d]['auroc'], '.3f')} (p90 {f(dets[d]['delay_p90'], '.0f')})"
                      for d in DETECTORS]  # fmt: skip
             lines.append(f"| {sc} | " + " | ".join(cells) + " |")
