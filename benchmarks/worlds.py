@@ -42,11 +42,16 @@ CAL_SEED, NOMINAL_SEED, TEST_SEED = 0, 95_000, 90_000
 NULL_ROW = "none (nominal, onset drawn)"
 
 
-def trained(env_id: str, algo: str, steps: int, cache: Path, select_every: int = 0) -> Path:
+def trained(env_id: str, algo: str, steps: int, cache: Path, select_every: int = 0,
+            select_episodes: int | None = None) -> Path:  # fmt: skip
     """The agent of `uaq train --env ENV --algo ALGO --steps STEPS --seed 0` (with
-    ``--set select_every=N``: the weights of its best greedy evaluation), exported; trained
-    here where missing."""
-    out = cache / (f"{algo}-s0-{steps}" + (f"-select{select_every}" if select_every else ""))
+    ``--set select_every=N``: the weights of its best greedy evaluation on
+    ``select_episodes`` episodes, None: TrainConfig's default), exported; trained here where
+    missing."""
+    name = f"{algo}-s0-{steps}" + (f"-select{select_every}" if select_every else "")
+    if select_every and select_episodes:
+        name += f"x{select_episodes}"
+    out = cache / name
     model = out / "model.onnx"
     if not model.is_file():
         from uaq_monitor.train import train
@@ -54,7 +59,9 @@ def trained(env_id: str, algo: str, steps: int, cache: Path, select_every: int =
         from uaq_monitor.train.export import export_onnx
 
         if not (out / "weights.safetensors").is_file():  # trained, not yet exported: export
-            config = preset(algo, env_id, seed=0, total_steps=steps, select_every=select_every)
+            more = {"select_episodes": select_episodes} if select_episodes else {}
+            config = preset(algo, env_id, seed=0, total_steps=steps, select_every=select_every,
+                            **more)  # fmt: skip
             train(config, out, progress=True)
         export_onnx(out, model)
     return model
@@ -153,6 +160,9 @@ def main() -> None:
         help="without --agent: keep the weights of its best greedy evaluation, one every N "
         "steps (TrainConfig.select_every; 0: its last weights)",
     )  # fmt: skip
+    ap.add_argument("--select-episodes", type=int, default=None,
+                    help="with --select-every: greedy episodes per evaluation "
+                    "(TrainConfig.select_episodes; default its default)")  # fmt: skip
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--nominal", type=int, default=50)
     ap.add_argument("--onset", type=int, default=30)
@@ -188,12 +198,17 @@ def main() -> None:
     cache = Path(args.cache) / args.env.replace("/", "_")
     cache.mkdir(parents=True, exist_ok=True)
     if args.agent is None:
-        args.agent = str(trained(args.env, args.algo, args.steps, cache, args.select_every))
+        args.agent = str(trained(args.env, args.algo, args.steps, cache, args.select_every,
+                                 args.select_episodes))  # fmt: skip
         select = f" --set select_every={args.select_every}" if args.select_every else ""
+        more = bool(args.select_every and args.select_episodes)
+        select += f" --set select_episodes={args.select_episodes}" if more else ""
         label = (f"`uaq train --env {args.env} --algo {args.algo} --steps {args.steps} --seed 0"
                  f"{select}`")  # fmt: skip
-        cmd = f"--algo {args.algo} --steps {args.steps}" + (
-            f" --select-every {args.select_every}" if args.select_every else ""
+        cmd = (
+            f"--algo {args.algo} --steps {args.steps}"
+            + (f" --select-every {args.select_every}" if args.select_every else "")
+            + (f" --select-episodes {args.select_episodes}" if more else "")
         )
     else:
         label = cmd = f"--agent {args.agent}"
