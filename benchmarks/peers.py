@@ -135,10 +135,8 @@ def study(kind: str, level: str, args) -> dict:
     nominal = [guarded_episode(stream, env, NOMINAL_SEED + i) for i in range(args.nominal)]
     row["nominal_return"] = float(np.mean([ep.ret for ep in nominal]))
     seeds = [NOMINAL_SEED, NOMINAL_SEED + args.nominal - 1]
-    row["false_alarms_per_1000"] = {
-        k: false_alarm_check(nominal, args.rate, seeds, a["settings"])["per_1000"]
-        for k, a in alarms.items()
-    }
+    row["false_alarms"] = {k: false_alarm_check(nominal, args.rate, seeds, a["settings"])
+                           for k, a in alarms.items()}  # fmt: skip
     peers = fit_peers(stream, name, art.n_actions, args)
     row["null"], against = null_row(nominal, lo, hi, peers, alarms["after"]["settings"])
     for anomaly, coeffs in ANOMALIES.items():
@@ -401,14 +399,23 @@ def table(rows: list[dict], args, wall: float) -> str:
             lines.append(f"| {r['kind']} {r['level']} | {an} | {o['return']:.1f} | "
                          f"{cell(o['before'])} | {cell(o['no change'])} | "
                          f"{cell(o['after'])} |")  # fmt: skip
-    lines += ["", "| env | nominal return | alarm episodes | false alarms / 1,000 steps: "
+    lines += ["", "False alarms per 1,000 steps on the fresh nominal episodes (alarmed episodes; "
+              "95% interval):", "",
+              "| env | nominal return | alarm episodes | false alarms / 1,000 steps: "
               "before | no change | after | parts after |",
               "|---|---|---|---|---|---|---|"]  # fmt: skip
+
+    def fa_cell(check: dict) -> str:  # the rate, its alarmed episodes and 95% interval
+        lo, hi = check["interval_per_1000"]
+        return (f"{check['per_1000']:.3f} ({check['alarmed']} of {check['episodes']}; "
+                f"{lo:.3f}-{hi:.3f})")  # fmt: skip
+
     for r in rows:
-        fa = r["false_alarms_per_1000"]
+        fa = r["false_alarms"]
         lines.append(f"| {r['kind']} {r['level']} | {r['nominal_return']:.1f} | "
-                     f"{r['alarm_episodes']} | {fa['before']:.3f} | {fa['no change']:.3f} | "
-                     f"{fa['after']:.3f} | {', '.join(r['parts']['after'])} |")  # fmt: skip
+                     f"{r['alarm_episodes']} | {fa_cell(fa['before'])} | "
+                     f"{fa_cell(fa['no change'])} | {fa_cell(fa['after'])} | "
+                     f"{', '.join(r['parts']['after'])} |")  # fmt: skip
     notes = sorted({n for r in rows for n in r["notes"] if n.startswith(("warning", "note"))})
     if notes:
         lines += ["", "Calibration notes:", "", *[f"- {n}" for n in notes]]
