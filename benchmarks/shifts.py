@@ -408,9 +408,8 @@ def tables(results: list[dict], a) -> str:
         for sc, row in res["rows"].items():
             dets = row["detectors"]
             if sc == "none":  # the null: nominal episodes split at the onsets drawn
-                if "auroc" in dets[DETECTORS[0]]:  # a cached result from before: none
-                    cells = [f(dets[d]["auroc"], ".3f") for d in DETECTORS]
-                    lines.append("| *none (nominal, onset drawn)* | " + " | ".join(cells) + " |")
+                cells = [f(dets[d]["auroc"], ".3f") for d in DETECTORS]
+                lines.append("| *none (nominal, onset drawn)* | " + " | ".join(cells) + " |")
                 continue
             cells = [f"{f(dets[d]['auroc'], '.3f')} (p90 {f(dets[d]['delay_p90'], '.0f')})"
                      for d in DETECTORS]  # fmt: skip
