@@ -59,6 +59,9 @@ CAL_SEED, TEST_SEED, NOMINAL_SEED, PEER_SEED = 0, 90_000, 95_000, 80_000
 PEERS = {"dexter": "DEXTER", "deedee": "DEEDEE", "pedm": "PEDM"}
 #: Where the tables go unless --out says otherwise.
 DEFAULT_OUT = "docs/results/peers.md"
+#: Steps past the injection that split the anomalous episodes in the alarm table's last
+#: columns (the "after" alarm on the episodes that last this long, and on the shorter).
+LONG_AFTER = 25
 #: The previous release's parts (the "before" alarm).
 BEFORE = ("energy", "transition", "observer")
 
@@ -160,6 +163,14 @@ def study(kind: str, level: str, args) -> dict:
         for k, a in alarms.items():
             hits = [tr.first for tr in traces] if k == "after" else None
             out[k] = alarm_outcome(a["settings"], eps, onsets, hits)
+        # the "after" alarm on the episodes that last LONG_AFTER steps or more past the
+        # injection, and on those that end sooner (an anomaly that topples the pole at once
+        # leaves an alarm few steps)
+        pairs = [(tr.first is not None and tr.first >= t, ep.length - t >= LONG_AFTER)
+                 for tr, ep, t in zip(traces, eps, onsets, strict=True)]  # fmt: skip
+        out["by_length"] = {key: [sum(c for c, lg in pairs if lg == side),
+                                  sum(lg == side for _, lg in pairs)]
+                            for key, side in (("long", True), ("short", False))}  # fmt: skip
         # the stream's own alarm is the "after" alarm, replayed
         own = sum(ep.first_alarm() is not None and ep.first_alarm() >= t
                   for ep, t in zip(eps, onsets, strict=True))  # fmt: skip
@@ -383,11 +394,13 @@ def table(rows: list[dict], args, wall: float) -> str:
     lines += [
         "",
         "The shift alarm (detected of the anomalous episodes; early: alarms before the "
-        "injection; delay: median steps from the injection):",
+        "injection; delay: median steps from the injection; the last two columns: the *after* "
+        f"alarm's detected among the episodes that last {LONG_AFTER} steps or more after the "
+        "injection, and among those that end sooner):",
         "",
         "| env | anomaly | return | before: detected | early | delay | no change: detected | "
-        "early | delay | after: detected | early | delay |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"early | delay | after: detected | early | delay | {LONG_AFTER}+ steps left | fewer |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(a):
@@ -396,9 +409,10 @@ def table(rows: list[dict], args, wall: float) -> str:
 
     for r in rows:
         for an, o in r["anomalies"].items():
+            (hl, nl), (hs, ns) = o["by_length"]["long"], o["by_length"]["short"]
             lines.append(f"| {r['kind']} {r['level']} | {an} | {o['return']:.1f} | "
                          f"{cell(o['before'])} | {cell(o['no change'])} | "
-                         f"{cell(o['after'])} |")  # fmt: skip
+                         f"{cell(o['after'])} | {hl}/{nl} | {hs}/{ns} |")  # fmt: skip
     lines += ["", "False alarms per 1,000 steps on the fresh nominal episodes (alarmed episodes; "
               "95% interval):", "",
               "| env | nominal return | alarm episodes | false alarms / 1,000 steps: "
