@@ -166,11 +166,14 @@ def study(kind: str, level: str, args) -> dict:
         # the "after" alarm on the episodes that last LONG_AFTER steps or more past the
         # injection, and on those that end sooner (an anomaly that topples the pole at once
         # leaves an alarm few steps)
-        pairs = [(tr.first is not None and tr.first >= t, ep.length - t >= LONG_AFTER)
-                 for tr, ep, t in zip(traces, eps, onsets, strict=True)]  # fmt: skip
-        out["by_length"] = {key: [sum(c for c, lg in pairs if lg == side),
-                                  sum(lg == side for _, lg in pairs)]
-                            for key, side in (("long", True), ("short", False))}  # fmt: skip
+        hits = [tr.first for tr in traces]
+        out["by_length"] = {}
+        for key, long in (("long", True), ("short", False)):
+            keep = [i for i, (ep, t) in enumerate(zip(eps, onsets, strict=True))
+                    if (ep.length - t >= LONG_AFTER) == long]  # fmt: skip
+            sub = alarm_outcome(alarms["after"]["settings"], [eps[i] for i in keep],
+                                [onsets[i] for i in keep], [hits[i] for i in keep])  # fmt: skip
+            out["by_length"][key] = [sub["detected"], sub["n"]]
         # the stream's own alarm is the "after" alarm, replayed
         own = sum(ep.first_alarm() is not None and ep.first_alarm() >= t
                   for ep, t in zip(eps, onsets, strict=True))  # fmt: skip

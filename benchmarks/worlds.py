@@ -94,17 +94,17 @@ def by_action(ep, column: np.ndarray, action: int) -> np.ndarray:
     return np.where(taken == action, column, np.nan)
 
 
-def action_aurocs(eps, onsets, null_eps, null_onsets, n_actions: int) -> list[tuple]:
+def action_aurocs(eps, cols, onsets, null_eps, null, null_onsets,
+                  n_actions: int) -> list[tuple]:  # fmt: skip
     """Per action, the one-step transition score's per-step AUROC among the transitions
-    taken with it, the shifted steps from the onset on against the fresh nominal steps of
-    the same phase (:func:`matched_columns_auroc`), and the share of the shifted steps that
-    took it: ``(auroc or None, share)`` per action. A world whose noise lies in one action
-    (LunarLander's main engine: each firing's impulse is drawn within +-50% of its mean)
-    caps the pooled AUROC at that action's."""
-    from uaq_monitor.evaluation.shift_eval import matched_columns_auroc, score_column
+    taken with it (``cols`` / ``null``: the score's columns of the shifted ``eps`` and of
+    the fresh nominal ``null_eps``), the shifted steps from the onset on against the nominal
+    steps of the same phase (:func:`matched_columns_auroc`), and the share of the shifted
+    steps that took it: ``(auroc or None, share)`` per action. A world whose noise lies in
+    one action (LunarLander's main engine: each firing's impulse is drawn within +-50% of
+    its mean) caps the pooled AUROC at that action's."""
+    from uaq_monitor.evaluation.shift_eval import matched_columns_auroc
 
-    cols = [score_column(ep, "transition_score") for ep in eps]
-    null = [score_column(ep, "transition_score") for ep in null_eps]
     after = sum(int(np.isfinite(c[t:]).sum()) for c, t in zip(cols, onsets, strict=True))
     out = []
     for k in range(n_actions):
@@ -278,7 +278,8 @@ def main() -> None:
                      "auroc": columns_aurocs(cols, onsets), "matched": matched,
                      "per_dim": innovation_auroc(eps, onsets, dims),
                      "by_action": None if against is None else action_aurocs(
-                         eps, onsets, null_eps, null_onsets, n_actions)})  # fmt: skip
+                         eps, cols["transition_score"], onsets, null_eps,
+                         against[0]["transition_score"], null_onsets, n_actions)})  # fmt: skip
     wall = time.perf_counter() - t_start
     c = args.alarm_confidence
     confident = "" if c is None else f" --alarm-confidence {c}"
