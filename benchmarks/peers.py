@@ -30,7 +30,8 @@ For each noise kind (ARNO: white noise on the observation; ARNS: on the state) a
   their drawn injections on instead of its own earlier steps (the same phase on both sides);
 * the alarm (replayed on the recorded scores, before and after): anomalous episodes detected
   (an alarm at or after the injection; one before it is a false alarm), median delay in
-  steps, and false alarms per 1,000 steps on --nominal fresh nominal episodes.
+  steps, and false alarms per 1,000 steps on --fa-nominal fresh nominal episodes (default
+  --nominal; the null rows take the first --nominal of them).
 
 The peers' detectors run beside ours (`benchmarks/peer_detectors.py`: DEXTER's tsfresh
 features and isolation forests, DEEDEE's two statistics, PEDM's ensemble dynamics error),
@@ -133,12 +134,14 @@ def study(kind: str, level: str, args) -> dict:
            "alarm_episodes": alarms["after"]["episodes"],
            "parts": {k: list(v["settings"]) for k, v in alarms.items()},
            "anomalies": {}}  # fmt: skip
-    # fresh nominal episodes: the false alarms of both alarms
-    env = make_env(name)
-    nominal = [guarded_episode(stream, env, NOMINAL_SEED + i) for i in range(args.nominal)]
-    row["nominal_return"] = float(np.mean([ep.ret for ep in nominal]))
-    seeds = [NOMINAL_SEED, NOMINAL_SEED + args.nominal - 1]
-    row["false_alarms"] = {k: false_alarm_check(nominal, args.rate, seeds, a["settings"])
+    # fresh nominal episodes: the false alarms of every alarm on all of them (played side
+    # by side), the AUROCs' null on the first --nominal
+    fresh = lib.play_nominal(guard, lambda: make_env(name),
+                             [NOMINAL_SEED + i for i in range(fa_episodes(args))])  # fmt: skip
+    nominal = fresh[: args.nominal]
+    row["nominal_return"] = float(np.mean([ep.ret for ep in fresh]))
+    seeds = [NOMINAL_SEED, NOMINAL_SEED + len(fresh) - 1]
+    row["false_alarms"] = {k: false_alarm_check(fresh, args.rate, seeds, a["settings"])
                            for k, a in alarms.items()}  # fmt: skip
     peers = fit_peers(stream, name, art.n_actions, args)
     row["null"], against = null_row(nominal, lo, hi, peers, alarms["after"]["settings"])
@@ -261,6 +264,12 @@ def split(aurocs: dict) -> dict:
             "alarm_statistic": aurocs.get("alarm_statistic")}  # fmt: skip
 
 
+def fa_episodes(args) -> int:
+    """The fresh nominal episodes the false alarms are counted on (--fa-nominal, at least
+    --nominal)."""
+    return max(args.fa_nominal or 0, args.nominal)
+
+
 def null_row(nominal, lo: int, hi: int, peers: dict, settings: dict):
     """The null: every per-step AUROC of a row on the fresh nominal episodes, each split at
     an injection step drawn as the anomalous episodes' are (uniform in [lo, hi), its own draws
@@ -308,7 +317,9 @@ def table(rows: list[dict], args, wall: float) -> str:
         "",
         f"Produced by `python benchmarks/peers.py --agent {args.agent} --kinds "
         f"{' '.join(args.kinds)} --levels {' '.join(args.levels)} --episodes {args.episodes} "
-        f"--nominal {args.nominal} --peers {' '.join(args.peers)} --dexter-features "
+        f"--nominal {args.nominal} "
+        + (f"--fa-nominal {args.fa_nominal} " if args.fa_nominal else "")
+        + f"--peers {' '.join(args.peers)} --dexter-features "
         f"{args.dexter_features} --train {args.train}"
         + ("" if args.out == DEFAULT_OUT else f" --out {args.out}")
         + f"` ({wall / 60:.1f} min). Agent: "
@@ -322,8 +333,8 @@ def table(rows: list[dict], args, wall: float) -> str:
         "Test: DEXTER's protocol (see the script's docstring), "
         f"{args.episodes} anomalous episodes per row, seeds {TEST_SEED}.., nothing "
         f"intervening. Alarm: {args.rate} false alarms per 1,000 steps asked, calibrated on "
-        f"nominal seeds {CAL_SEED + 10_000}..; false alarms on {args.nominal} fresh nominal "
-        f"episodes (seeds {NOMINAL_SEED}..). *before*: the parts {', '.join(BEFORE)}; "
+        f"nominal seeds {CAL_SEED + 10_000}..; false alarms on {fa_episodes(args)} fresh nominal "
+        f"episodes (seeds {NOMINAL_SEED}..; the null rows on the first {args.nominal}). *before*: the parts {', '.join(BEFORE)}; "
         "*no change*: every part but the change scores (`change1`, `change2`); *after*: every "
         "part.",
         "",
@@ -446,6 +457,8 @@ def main() -> None:
                     choices=["Light", "Medium", "Strong"])  # fmt: skip
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--nominal", type=int, default=100)
+    ap.add_argument("--fa-nominal", type=int, default=None,
+                    help="fresh nominal episodes for the false alarms (default: --nominal)")
     ap.add_argument("--rate", type=float, default=0.1)
     ap.add_argument("--agent", default="cartpole-energy-dqn",
                     help="ONNX file or bundled name, or 'ppo': a PPO agent per world")  # fmt: skip
