@@ -50,8 +50,9 @@ from report import HARMFUL_DROP, emit
 
 #: The run cache's version: raised whenever the code changes a cached run's result (8: the
 #: nominal variants' noise follows each episode's seed; 9: each wrapper draws a stream of its
-#: own, not the env's nor another wrapper's; 10: the nominal row's per-step AUROCs, the null).
-CACHE_VERSION = 10
+#: own, not the env's nor another wrapper's; 10: the nominal row's per-step AUROCs, the null;
+#: 11: the whiteness scores are the autoregression likelihood ratio).
+CACHE_VERSION = 11
 
 MODEL = "cartpole-energy-dqn"
 FIT_SEED, CAL_SEED, EVAL_SEED = 50_000, 60_000, 70_000

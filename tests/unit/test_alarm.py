@@ -153,13 +153,28 @@ def test_the_upper_side_alarms_on_a_score_that_runs_high_and_round_trips():
         CusumAlarm(mu=0.0, sigma=1.0, h=1.0, side="both")
 
 
-def test_whiteness_is_about_zero_for_white_innovations_and_follows_their_correlation():
+def test_whiteness_is_the_autoregression_likelihood_ratio_and_follows_the_correlation():
+    """A lag's mean score is the expected log-likelihood ratio of an autoregression with
+    coefficient r at that lag against white noise, -log(1 - r^2) / 2 + r (rho - r) / (1 -
+    r^2) for innovations whose correlation at the lag is rho: below 0 for white ones, above
+    for correlated ones; large uncorrelated innovations do not read as correlation."""
+    import math
+
     import numpy as np
 
-    from uaq_monitor.runtime.transition import WHITENESS_LAGS, push_innovation, whiteness
+    from uaq_monitor.runtime.transition import (
+        WHITENESS_LAGS,
+        WHITENESS_RHO,
+        push_innovation,
+        whiteness,
+    )
 
     rng = np.random.default_rng(0)
     lags = max(WHITENESS_LAGS)
+    r = WHITENESS_RHO
+
+    def expected(rho):
+        return -0.5 * math.log(1 - r * r) + r * (rho - r) / (1 - r * r)
 
     def mean_scores(z):  # z [T, d]: one stream's innovations -> mean score per lag
         hist, out = None, []
@@ -173,9 +188,14 @@ def test_whiteness_is_about_zero_for_white_innovations_and_follows_their_correla
     ar2 = np.zeros_like(white)  # x_t = 0.9 x_{t-2} + e: lag 1 uncorrelated, lag 2 0.9
     for t in range(2, len(ar2)):
         ar2[t] = 0.9 * ar2[t - 2] + np.sqrt(1 - 0.81) * white[t]
-    assert np.abs(mean_scores(white)).max() < 0.05
+    np.testing.assert_allclose(mean_scores(white), expected(0.0), atol=0.05)
     lag1, lag2 = mean_scores(ar2)
-    assert abs(lag1) < 0.1 and lag2 == pytest.approx(0.9, abs=0.1)
+    assert lag1 == pytest.approx(expected(0.0), abs=0.1)
+    assert lag2 == pytest.approx(expected(0.9), abs=0.1) and lag2 > 0 > lag1
+    # one large innovation after a small one: the bare product is 0.9 (all of the
+    # correlation score), the ratio says the pair is less likely correlated than white
+    big = whiteness(np.full((1, 3), 3.0), np.full((1, lags, 3), 0.3))[0, 0]
+    assert big < expected(0.0)
     missing = np.full((1, lags, 3), np.nan)
     missing[0, 0] = 1.0  # only the lag-1 innovation is known yet
     w = whiteness(white[:1], missing)[0]

@@ -201,8 +201,8 @@ LAGGED: dict[str, tuple[str, ...]] = {"whiteness": WHITENESS_SCORES, "change": C
 _NO_LAG_SCORES: dict[str, None] = dict.fromkeys(WHITENESS_SCORES + CHANGE_SCORES)
 #: The parts a shift alarm can have, in this order: name -> (the score it watches, the side
 #: that alarms). Scores: ``energy`` (every step), ``transition`` and ``observer`` (the
-#: dynamics model's one-step and observer scores), ``whiteness1`` / ``whiteness2`` (the
-#: lag-1 / lag-2 correlation of its innovations,
+#: dynamics model's one-step and observer scores), ``whiteness1`` / ``whiteness2`` (how
+#: likely its innovations are correlated at lag 1 / 2, a likelihood ratio,
 #: :func:`~uaq_monitor.runtime.transition.whiteness`). The energy and the residual scores
 #: alarm low (a state or a transition unlike nominal); the one-step score also alarms high
 #: (residuals persistently *smaller* than nominal: autocorrelated observation noise, a

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -31,9 +32,13 @@ from uaq_monitor.versioned import read_versioned
 
 FORMAT = "uaq-calibration"
 #: 2 adds ``method``, ``n_episodes`` and ``alarm``; version 1 files still load (state-level
-#: method, no alarm).
-FORMAT_VERSION = 2
-READS_VERSIONS = (1, 2)
+#: method, no alarm). 3: the alarm's whiteness parts watch the innovations' autoregression
+#: likelihood ratio (:func:`~uaq_monitor.runtime.transition.whiteness`); version 2's watched
+#: their bare product, whose thresholds mean nothing to the ratio, so a version-2 alarm loads
+#: without its whiteness parts (its other parts stand, and fire less often without them; a
+#: warning says to recalibrate).
+FORMAT_VERSION = 3
+READS_VERSIONS = (1, 2, 3)
 #: The episode-level bound needs this many episodes at least.
 MIN_EPISODES = 5
 
@@ -180,6 +185,23 @@ def episode_threshold(
     return float(s_sorted[starts[ok[-1]]])
 
 
+def _without_product_whiteness(alarm: Any, path: Path) -> Any:
+    """A version-2 alarm record without the parts that watched the innovations' bare product
+    (:data:`FORMAT_VERSION`), with a warning naming them; anything else as it is."""
+    from uaq_monitor.runtime.alarm import PARTS, WHITENESS_SCORES
+
+    settings = alarm.get("settings") if isinstance(alarm, dict) else None
+    if not isinstance(settings, dict):
+        return alarm
+    old = sorted(n for n in settings if PARTS.get(n, ("",))[0] in WHITENESS_SCORES)
+    if not old:
+        return alarm
+    warnings.warn(f"{path}: a version-2 calibration: its alarm's parts {', '.join(old)} watched "
+                  "another whiteness score and are left out; run `uaq calibrate` again to "
+                  "watch the innovations' correlation", stacklevel=3)  # fmt: skip
+    return {**alarm, "settings": {k: v for k, v in settings.items() if k not in old}}
+
+
 @dataclass
 class Calibration:
     """A calibrated threshold for one model (paired by the ONNX file's SHA-256)."""
@@ -226,6 +248,8 @@ class Calibration:
         p = Path(path)
         data = read_versioned(p, format=FORMAT, version=READS_VERSIONS, error=CalibrationError)
         fields = {k: v for k, v in data.items() if k not in ("format", "format_version")}
+        if data["format_version"] < 3:
+            fields["alarm"] = _without_product_whiteness(fields.get("alarm"), p)
         try:
             cal = cls(**fields)
         except TypeError as exc:

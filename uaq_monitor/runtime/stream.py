@@ -108,8 +108,9 @@ class StepRecord(NamedTuple):
     """What one guarded step decided and saw. Scores: higher = in-distribution / nominal.
 
     ``transition_score`` / ``observer_score``: of the transition into this observation (None
-    on a stream's first step or without a dynamics model); ``whiteness``: the correlation of
-    its innovation with those of the previous transitions, one per lag
+    on a stream's first step or without a dynamics model); ``whiteness``: how likely its
+    innovation is correlated with those of the previous transitions (an autoregression's
+    log-likelihood ratio against white noise), one per lag
     (:func:`~uaq_monitor.runtime.transition.whiteness`; a lag's None until the stream has
     had that many transitions; None with a dynamics model without innovations); ``change``:
     how far the observation moved in 1 and in 2 steps

@@ -11,6 +11,7 @@ still load; their tracks give the one-step score only."""
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -37,9 +38,14 @@ WHITENESS_LAGS = (1, 2)
 #: The lags of the change scores: how far the observation moved in 1 and in 2 steps
 #: (:func:`change_scores`).
 CHANGE_LAGS = (1, 2)
-#: Innovations are clipped to +-this before the whiteness products, so that one heavy-tailed
+#: Innovations are clipped to +-this before the whiteness scores, so that one heavy-tailed
 #: residual (a contact, a wall) does not dominate the correlation.
 INNOVATION_CLIP = 4.0
+#: The alternative the whiteness scores weigh white innovations against: an autoregression
+#: with this coefficient at the score's lag. Chosen between 0.5 and 0.8 on DEXTER's Medium
+#: worlds (each lag's CUSUM alone at one false-alarm share): alike on ARNS, 0.8 ahead on
+#: ARNO; both far ahead of the bare product the scores were before.
+WHITENESS_RHO = 0.8
 
 
 def model_choice_text(fit: dict[str, Any]) -> str:
@@ -86,17 +92,26 @@ def bound_estimate(estimate: np.ndarray, bounds) -> tuple[np.ndarray, np.ndarray
 
 def whiteness(innovation: np.ndarray, history: np.ndarray) -> np.ndarray:
     """The whiteness scores of B streams, one per lag L of :data:`WHITENESS_LAGS`: the mean
-    over dimensions of ``clip(z_t) * clip(z_{t-L})`` (z the innovations), about 0 for white
-    innovations and the innovations' own lag-L autocorrelation where the nominal ones are
-    not white; it moves when the correlation structure changes (DEXTER's AR(1) noise moves
-    lag 1, AR(2) noise lag 2). ``innovation`` [B, d]; ``history`` [B, len(lags), d] the
-    streams' earlier innovations (lag 1 first; NaN: none yet). float64 [B, len(lags)], NaN
-    where a lag has no innovation yet (a missing score). The alarm watches both sides."""
-    c = INNOVATION_CLIP
-    z = np.clip(np.asarray(innovation, np.float64), -c, c)
-    h = np.clip(np.asarray(history, np.float64), -c, c)
-    lags = np.asarray(WHITENESS_LAGS) - 1
-    return (z[:, None, :] * h[:, lags]).mean(axis=2)
+    over dimensions of the log-likelihood ratio of the innovation ``z_t`` under a lag-L
+    autoregression with coefficient r (:data:`WHITENESS_RHO`) against white noise::
+
+        -log(1 - r^2) / 2 - ((z_t - r z_{t-L})^2 / (1 - r^2) - z_t^2) / 2
+
+    (z clipped to +-:data:`INNOVATION_CLIP`; -1.27 a step on average for white innovations,
+    +0.51 where they are that correlated, and higher beyond). The ratio weighs the product
+    ``z_t z_{t-L}`` against the two innovations' sizes, so that a large nominal residual
+    alone does not read as correlation (a bare product's heavy tails set a CUSUM's
+    thresholds high, and correlated noise took many steps to cross them: DEXTER's worlds,
+    ``benchmarks/peers.py``). ``innovation`` [B, d];
+    ``history`` [B, len(lags), d] the streams' earlier innovations (lag 1 first; NaN: none
+    yet). float64 [B, len(lags)], NaN where a lag has no innovation yet (a missing score).
+    The alarm watches both sides: high, the correlation at that lag grew (DEXTER's AR(1)
+    noise moves lag 1 and 2, AR(2) noise lag 2); low, it fell or turned negative."""
+    c, r = INNOVATION_CLIP, WHITENESS_RHO
+    z = np.clip(np.asarray(innovation, np.float64), -c, c)[:, None, :]
+    h = np.clip(np.asarray(history, np.float64), -c, c)[:, np.asarray(WHITENESS_LAGS) - 1]
+    llr = -0.5 * math.log(1.0 - r * r) - ((z - r * h) ** 2 / (1.0 - r * r) - z * z) / 2.0
+    return llr.mean(axis=2)
 
 
 def change_scores(difference: np.ndarray, earlier: np.ndarray | None,

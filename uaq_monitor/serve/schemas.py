@@ -372,8 +372,9 @@ class DecisionOut(BaseModel):
         None, description="with 'previous': the observer score, higher = nominal dynamics"
     )
     whiteness: list[float | None] | None = Field(
-        None, description="with 'previous': the correlation of this transition's innovation "
-        "with those 1 and 2 transitions before (the alarm watches both sides of each)",
+        None, description="with 'previous': how likely this transition's innovation is "
+        "correlated with those 1 and 2 transitions before (an autoregression's "
+        "log-likelihood ratio against white noise; the alarm watches both sides of each)",
     )  # fmt: skip
     change: list[float | None] | None = Field(
         None, description="with 'previous': how far the observation moved in 1 and in 2 steps "
