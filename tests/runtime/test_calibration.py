@@ -138,10 +138,30 @@ def test_version_1_calibration_files_still_load(tmp_path):
     (tmp_path / "v1.json").write_text(json.dumps(d))
     old = Calibration.load(tmp_path / "v1.json")
     assert old.method == "state" and old.threshold == cal.threshold
+    d["format_version"] = 4
+    (tmp_path / "v4.json").write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="reads 1 or 2 or 3"):
+        Calibration.load(tmp_path / "v4.json")
+
+
+def test_a_version_2_alarm_loads_without_the_parts_that_watched_the_bare_product(tmp_path):
+    """Version 2's whiteness parts were calibrated on another score: loaded as they were,
+    their thresholds would be read against the likelihood ratio. They are left out, with a
+    warning that names them; the other parts and a version-3 file load as written."""
+    part = {"mu": 0.0, "sigma": 1.0, "h": 5.0, "k": 0.5}
+    settings = {"energy": part, "transition": part,
+                "whiteness1_upper": {**part, "side": "upper"}, "whiteness2_lower": part}
+    d = calibrate_scores(np.arange(100.0), model_sha256="a" * 64).to_dict()
+    d["alarm"] = {"settings": settings, "rate_per_1000": 0.1, "episodes": 100}
+    d["format_version"] = 2
+    (tmp_path / "v2.json").write_text(json.dumps(d))
+    with pytest.warns(UserWarning, match="whiteness1_upper, whiteness2_lower .* left out"):
+        old = Calibration.load(tmp_path / "v2.json")
+    assert sorted(old.alarm["settings"]) == ["energy", "transition"]
+    assert old.alarm["rate_per_1000"] == 0.1
     d["format_version"] = 3
     (tmp_path / "v3.json").write_text(json.dumps(d))
-    with pytest.raises(CalibrationError, match="reads 1 or 2"):
-        Calibration.load(tmp_path / "v3.json")
+    assert Calibration.load(tmp_path / "v3.json").alarm["settings"] == settings
 
 
 def test_evaluation_intervals_resample_whole_episodes(model_path):
