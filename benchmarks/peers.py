@@ -333,8 +333,9 @@ def table(rows: list[dict], args, wall: float) -> str:
         "Test: DEXTER's protocol (see the script's docstring), "
         f"{args.episodes} anomalous episodes per row, seeds {TEST_SEED}.., nothing "
         f"intervening. Alarm: {args.rate} false alarms per 1,000 steps asked, calibrated on "
-        f"nominal seeds {CAL_SEED + 10_000}..; false alarms on {fa_episodes(args)} fresh nominal "
-        f"episodes (seeds {NOMINAL_SEED}..; the null rows on the first {args.nominal}). *before*: the parts {', '.join(BEFORE)}; "
+        f"nominal seeds {CAL_SEED + 10_000}..; false alarms on {fa_episodes(args)} fresh "
+        f"nominal episodes (seeds {NOMINAL_SEED}..; the null rows on the first "
+        f"{args.nominal}). *before*: the parts {', '.join(BEFORE)}; "
         "*no change*: every part but the change scores (`change1`, `change2`); *after*: every "
         "part.",
         "",
@@ -458,7 +459,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--nominal", type=int, default=100)
     ap.add_argument("--fa-nominal", type=int, default=None,
-                    help="fresh nominal episodes for the false alarms (default: --nominal)")
+                    help="fresh nominal episodes for the false alarms (default: --nominal)")  # fmt: skip
     ap.add_argument("--rate", type=float, default=0.1)
     ap.add_argument("--agent", default="cartpole-energy-dqn",
                     help="ONNX file or bundled name, or 'ppo': a PPO agent per world")  # fmt: skip
