@@ -149,8 +149,9 @@ def test_a_version_2_alarm_loads_without_the_parts_that_watched_the_bare_product
     their thresholds would be read against the likelihood ratio. They are left out, with a
     warning that names them; the other parts and a version-3 file load as written."""
     part = {"mu": 0.0, "sigma": 1.0, "h": 5.0, "k": 0.5}
-    settings = {"energy": part, "transition": part,
-                "whiteness1_upper": {**part, "side": "upper"}, "whiteness2_lower": part}  # fmt: skip
+    up = {**part, "side": "upper"}
+    settings = {"energy": part, "transition": part, "whiteness1_upper": up,
+                "whiteness2_lower": part}  # fmt: skip
     d = calibrate_scores(np.arange(100.0), model_sha256="a" * 64).to_dict()
     d["alarm"] = {"settings": settings, "rate_per_1000": 0.1, "episodes": 100}
     d["format_version"] = 2
