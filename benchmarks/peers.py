@@ -459,7 +459,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--nominal", type=int, default=100)
     ap.add_argument("--fa-nominal", type=int, default=None,
-                    help="fresh nominal episodes for the false alarms (default --nominal)")  # fmt: skip
+                    help="nominal episodes for the false alarms (default --nominal)")  # fmt: skip
     ap.add_argument("--rate", type=float, default=0.1)
     ap.add_argument("--agent", default="cartpole-energy-dqn",
                     help="ONNX file or bundled name, or 'ppo': a PPO agent per world")  # fmt: skip
