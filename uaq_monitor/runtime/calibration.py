@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from uaq_monitor.errors import CalibrationError
+from uaq_monitor.runtime.alarm import PARTS, WHITENESS_SCORES
 from uaq_monitor.versioned import read_versioned
 
 FORMAT = "uaq-calibration"
@@ -188,8 +189,6 @@ def episode_threshold(
 def _without_product_whiteness(alarm: Any, path: Path) -> Any:
     """A version-2 alarm record without the parts that watched the innovations' bare product
     (:data:`FORMAT_VERSION`), with a warning naming them; anything else as it is."""
-    from uaq_monitor.runtime.alarm import PARTS, WHITENESS_SCORES
-
     settings = alarm.get("settings") if isinstance(alarm, dict) else None
     if not isinstance(settings, dict):
         return alarm

@@ -46,6 +46,9 @@ INNOVATION_CLIP = 4.0
 #: worlds (each lag's CUSUM alone at one false-alarm share): alike on ARNS, 0.8 ahead on
 #: ARNO; both far ahead of the bare product the scores were before.
 WHITENESS_RHO = 0.8
+#: The ratio's constant term and variance under the alternative, computed once (the score
+#: runs on every step of every stream).
+_AR_CONST, _AR_VAR = -0.5 * math.log(1.0 - WHITENESS_RHO**2), 1.0 - WHITENESS_RHO**2
 
 
 def model_choice_text(fit: dict[str, Any]) -> str:
@@ -110,7 +113,7 @@ def whiteness(innovation: np.ndarray, history: np.ndarray) -> np.ndarray:
     c, r = INNOVATION_CLIP, WHITENESS_RHO
     z = np.clip(np.asarray(innovation, np.float64), -c, c)[:, None, :]
     h = np.clip(np.asarray(history, np.float64), -c, c)[:, np.asarray(WHITENESS_LAGS) - 1]
-    llr = -0.5 * math.log(1.0 - r * r) - ((z - r * h) ** 2 / (1.0 - r * r) - z * z) / 2.0
+    llr = _AR_CONST - ((z - r * h) ** 2 / _AR_VAR - z * z) / 2.0
     return llr.mean(axis=2)
 
 
