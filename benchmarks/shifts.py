@@ -31,8 +31,13 @@ and the same on the nominal row split at the onsets the scenarios draw (the null
 Returns: the agent alone, and under the per-state Guard and the default guarded step (the
 fallback once the recommended alarm fires) with a balancing controller as the fallback; on
 the nominal row, the price of guarding and the alarm's false alarms in both modes (and
-with an alarm calibrated on per-state-fallback episodes: calibration as deployed). Every
-episode is played by the product's `GuardStream` (`uaq_monitor.runtime.stream`).
+with an alarm calibrated on per-state-fallback episodes: calibration as deployed). With
+--fa-nominal N the recommended alarm's false alarms are also counted on N fresh nominal
+episodes (seeds FA_SEED..), played side by side in shadow mode with its settings replayed on
+their records (`false_alarm_check`, as `uaq calibrate`'s check): the nominal row's count on
+--episodes episodes cannot resolve a rate of 0.1 per 1,000 steps (five alarmed episodes in
+a hundred, give or take two). Every episode is played by the product's `GuardStream`
+(`uaq_monitor.runtime.stream`).
 """
 
 from __future__ import annotations
@@ -56,6 +61,9 @@ CACHE_VERSION = 11
 
 MODEL = "cartpole-energy-dqn"
 FIT_SEED, CAL_SEED, EVAL_SEED = 50_000, 60_000, 70_000
+#: The first seed of the fresh nominal episodes the recommended alarm's false alarms are
+#: counted on with --fa-nominal (apart from every seed range above).
+FA_SEED = 2_000_000
 ONSET = (50, 150)
 #: The per-step scores (higher = nominal) each detector family is built on.
 KINDS = ("energy", "transition", "observer", "kNN")
@@ -139,28 +147,30 @@ def part_statistic(values: np.ndarray, c, first_missing: bool) -> np.ndarray:
     return out
 
 
-def run_variant(args: tuple) -> dict:
-    (
-        variant,
-        scenarios,
-        episodes,
-        fit_eps,
-        cal_eps,
-        alarm_eps,
-        rate,
-        eval_seed,
-        cache,
-        parts,
-        dyn,
-        confidence,
-    ) = args
+def run_path(args: tuple) -> Path:
+    """The cached result of one variant's run (``run_variant``'s arguments); the run's
+    dynamics model lies beside it (:func:`dynamics_path`)."""
+    (variant, scenarios, episodes, fit_eps, cal_eps, alarm_eps, rate, eval_seed, cache, parts,
+     dyn, confidence) = args  # fmt: skip
     tag = "" if parts is None else "-" + "+".join(parts)
     tag += "" if confidence is None else f"-confidence{confidence:g}"
     key = (f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{alarm_eps}-{rate}-{eval_seed}{tag}"
            f"-{'_'.join(scenarios)}-{dyn}")  # fmt: skip
     # the scenario list makes the key longer than a file name may be: its digest names it
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    path = Path(cache) / f"{variant}-{digest}-v{CACHE_VERSION}.json"
+    return Path(cache) / f"{variant}-{digest}-v{CACHE_VERSION}.json"
+
+
+def dynamics_path(run: Path) -> Path:
+    """The dynamics model of the run cached at ``run`` (one file per run: runs of one
+    variant with other settings, side by side or later, leave it alone)."""
+    return run.with_name(f"dynamics-{run.stem}.onnx")
+
+
+def run_variant(args: tuple) -> dict:
+    (variant, scenarios, episodes, fit_eps, cal_eps, alarm_eps, rate, eval_seed, cache, parts,
+     dyn, confidence) = args  # fmt: skip
+    path = run_path(args)
     if path.is_file():
         return json.loads(path.read_text())
     import dataclasses
@@ -199,7 +209,7 @@ def run_variant(args: tuple) -> dict:
     a = np.concatenate([np.asarray(e.actions) for e in fit])
     y = np.concatenate([np.stack(e.obs[1:]) for e in fit])
     model, record = fit_dynamics(x, a, y, art.n_actions, kind=dyn)
-    dyn_path = Path(cache) / f"dynamics-{variant}.onnx"
+    dyn_path = dynamics_path(path)
     export_dynamics(model, dyn_path, env_id="CartPole-v1", fit=record)
     monitor = TransitionMonitor.load(dyn_path)
     knn = NearestNeighbors(n_neighbors=5).fit(x)
@@ -353,6 +363,32 @@ def run_variant(args: tuple) -> dict:
     return result
 
 
+def fresh_false_alarms(job: tuple, result: dict, n: int) -> dict:
+    """The recommended alarm of the run ``job`` (its cached ``result``) on ``n`` fresh
+    nominal episodes of its variant (seeds :data:`FA_SEED`..): played side by side by the
+    guarded step in shadow mode, the alarm's settings replayed on their records
+    (``false_alarm_check``; it only reports, so what is played does not depend on it).
+    Cached beside the run."""
+    run = run_path(job)
+    path = run.with_name(f"{run.stem}-fa{n}.json")
+    if path.is_file():
+        return json.loads(path.read_text())
+    from uaq_monitor import Guard
+    from uaq_monitor.artifact import load_artifact
+    from uaq_monitor.evaluation.calibrate import play_nominal
+    from uaq_monitor.evaluation.shift_eval import false_alarm_check
+    from uaq_monitor.runtime.transition import TransitionMonitor
+
+    variant, rate = job[0], job[6]
+    shadow = Guard(load_artifact(MODEL), 0.0, on_ood="abstain")  # report: nothing changes
+    shadow.transition = TransitionMonitor.load(dynamics_path(run))
+    seeds = list(range(FA_SEED, FA_SEED + n))
+    fresh = play_nominal(shadow, lambda: make_env(variant, "none", 10**6, FA_SEED), seeds)
+    check = false_alarm_check(fresh, rate, seeds, result["recommended"])
+    path.write_text(json.dumps(check, indent=1))
+    return check
+
+
 def f(v: float, fmt: str) -> str:
     return "-" if v is None or v != v else format(v, fmt)
 
@@ -368,6 +404,7 @@ def tables(results: list[dict], a) -> str:
         f"{a.dynamics}"
         + (f" --alarm-episodes {a.alarm_episodes}" if a.alarm_episodes else "")
         + (f" --alarm-confidence {a.alarm_confidence}" if a.alarm_confidence else "")
+        + (f" --fa-nominal {a.fa_nominal}" if a.fa_nominal else "")
         + "`. Onset uniform in "
         f"[{ONSET[0]}, {ONSET[1]}] per episode; evaluation seeds {a.eval_seed}.., calibration "
         f"seeds {CAL_SEED}.. "
@@ -431,6 +468,8 @@ def tables(results: list[dict], a) -> str:
                       "with that same alarm, "
                       f"{fa['per-state (alarm as deployed)']:.2f} with an alarm calibrated "
                       "on episodes played with the per-state fallback (as deployed)."]  # fmt: skip
+            if res.get("fresh_false_alarms"):
+                lines[-1] += " " + fresh_text(res["fresh_false_alarms"])
         lines.append(f"\nRun time {res['seconds']:.0f} s.")
     lines += ["", "## Targets", "", *target_lines(results)]
     return "\n".join(lines) + "\n"
@@ -448,16 +487,37 @@ def fa_text(none: dict, episodes: int) -> str:
             f"interval {lo:.2f}-{hi:.2f})")  # fmt: skip
 
 
+def fresh_text(check: dict) -> str:
+    """The recommended alarm's false alarms on the fresh nominal episodes of --fa-nominal."""
+    lo, hi = check["interval_per_1000"]
+    return (f"On {check['episodes']} fresh nominal episodes (seeds {check['seeds'][0]}.."
+            f"{check['seeds'][1]}) it raises {check['per_1000']:.3f} per 1,000 steps "
+            f"({check['alarmed']} alarmed; 95% interval {lo:.3f}-{hi:.3f}), asked "
+            f"{check['asked_per_1000']:g}.")  # fmt: skip
+
+
 def target_lines(results: list[dict]) -> list[str]:
     """The issue's targets for the recommended alarm, checked per nominal variant: >= 95% of
     the episodes of every scenario whose shift lowers the unguarded return by more than 10%
-    detected, median delay <= 25 steps, <= 1 false alarm per 1,000 nominal steps; gravity x5
+    detected, median delay <= 25 steps, <= 1 false alarm per 1,000 nominal steps (counted on
+    the fresh episodes of --fa-nominal where there are, else on the nominal row); gravity x5
     and wind caught; better detection than per-state energy on every scenario."""
     out = []
     for res in results:
         rows = res["rows"]
         base = rows["none"]["return"]
-        fa = rows["none"]["detectors"]["recommended"]["false_alarms_per_1000"]
+        fresh = res.get("fresh_false_alarms")
+        fa = (fresh["per_1000"] if fresh else
+              rows["none"]["detectors"]["recommended"]["false_alarms_per_1000"])  # fmt: skip
+        if fresh:
+            asked = fresh["asked_per_1000"]
+            counted = (
+                f"on {fresh['episodes']} fresh nominal episodes, "
+                + ("at or under" if fa <= asked else "over")
+                + f" the asked {asked:g}"
+            )
+        else:
+            counted = "on the nominal row"
         harmful = [sc for sc, r in rows.items()
                    if sc != "none" and r["return"] < (1 - HARMFUL_DROP) * base]  # fmt: skip
         misses = []
@@ -472,7 +532,8 @@ def target_lines(results: list[dict]) -> list[str]:
                   and r["detectors"]["recommended"]["detected"]
                   < r["detectors"]["energy"]["detected"]]  # fmt: skip
         out += [
-            f"- {res['variant']}: {fa:.2f} false alarms per 1,000 nominal steps "
+            f"- {res['variant']}: {fa:.{3 if fresh else 2}f} false alarms per 1,000 nominal "
+            f"steps {counted} "
             f"({'met' if fa <= 1 else 'missed'}: <= 1; aim 0.1). Shifts that lower the return "
             f"by more than 10% (from {base:.0f}): {', '.join(harmful) or 'none'}; "
             + (
@@ -517,6 +578,9 @@ def main() -> None:
                     "energy transition observer)")  # fmt: skip
     ap.add_argument("--dynamics", default="auto", choices=DYNAMICS_KINDS,
                     help="the dynamics model to fit, as uaq calibrate --dynamics")  # fmt: skip
+    ap.add_argument("--fa-nominal", type=int, default=0,
+                    help="also count the recommended alarm's false alarms on this many fresh "
+                    "nominal episodes (seeds FA_SEED..)")  # fmt: skip
     ap.add_argument("--alarm-confidence", type=float, default=None,
                     help="the recommended alarm as `uaq calibrate --alarm-confidence` sets it "
                     "(default: the rate on average over calibrations)")  # fmt: skip
@@ -527,6 +591,10 @@ def main() -> None:
              a.alarm_confidence) for v in a.variants]  # fmt: skip
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(run_variant, jobs))
+        if a.fa_nominal:
+            checks = pool.map(fresh_false_alarms, jobs, results, [a.fa_nominal] * len(jobs))
+            for res, check in zip(results, checks, strict=True):
+                res["fresh_false_alarms"] = check
     emit(tables(results, a), a.out)
 
 
