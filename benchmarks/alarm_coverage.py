@@ -50,7 +50,7 @@ def main() -> None:
     import gymnasium as gym
 
     from uaq_monitor import Guard
-    from uaq_monitor.envs import make_env
+    from uaq_monitor.envs import make_env, register_envs
     from uaq_monitor.envs.fallbacks import cartpole_balance
     from uaq_monitor.evaluation.calibrate import (
         alarm_from_episodes,
@@ -74,7 +74,11 @@ def main() -> None:
                     help="also the alarm that holds the rate with this probability")  # fmt: skip
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
-    cartpole = gym.spec(a.env).id.startswith("CartPole")
+    register_envs()  # the package's own ids (uaq/...) as make_env knows them
+    try:
+        cartpole = gym.spec(a.env).id.startswith("CartPole")
+    except gym.error.Error as exc:
+        ap.error(f"--env {a.env}: {exc}")
     modes = a.modes or (list(MODES) if cartpole else ["report"])
     if "fallback" in modes and not cartpole:
         ap.error("--modes fallback: the bundled fallback policy is CartPole's")
