@@ -380,6 +380,9 @@ def fresh_false_alarms(job: tuple, result: dict, n: int) -> dict:
     from uaq_monitor.runtime.transition import TransitionMonitor
 
     variant, rate = job[0], job[6]
+    if not dynamics_path(run).is_file():
+        raise SystemExit(f"{run} was cached without its own dynamics model "
+                         f"({dynamics_path(run).name}): delete it to run it again")  # fmt: skip
     shadow = Guard(load_artifact(MODEL), 0.0, on_ood="abstain")  # report: nothing changes
     shadow.transition = TransitionMonitor.load(dynamics_path(run))
     seeds = list(range(FA_SEED, FA_SEED + n))
