@@ -215,13 +215,17 @@ def main() -> None:
     art = load_artifact(args.agent)
     states, source = lib.rollout_states(art, args.env, 20, CAL_SEED)
     cal = lib.calibrate_model(art, states, source=source, seed=CAL_SEED)
+    # the dynamics model is written beside this path, one per setting: runs of the same world
+    # with another --dynamics or --alarm-confidence, side by side or later, leave it alone
+    confidence = "" if args.alarm_confidence is None else f"-confidence{args.alarm_confidence:g}"
+    cal_path = cache / f"cal-{args.dynamics}{confidence}.json"
     cal.alarm, notes = lib.calibrate_alarm(art, args.env, episodes=None, seed=CAL_SEED,
-                                           rate_per_1000=args.rate, out=cache / "cal.json",
+                                           rate_per_1000=args.rate, out=cal_path,
                                            calibration=cal, check_episodes=0,
                                            dynamics=args.dynamics,
                                            confidence=args.alarm_confidence)  # fmt: skip
     guard = Guard(art, cal.threshold, calibration=cal, on_ood="abstain")
-    guard.transition = TransitionMonitor.load(lib.dynamics_path(cache / "cal.json"))
+    guard.transition = TransitionMonitor.load(lib.dynamics_path(cal_path))
     stream = GuardStream(guard, on_ood="report", on_alarm="report")
     settings = cal.alarm["settings"]
     env = make_env(args.env)
