@@ -49,6 +49,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from report import HARMFUL_DROP, emit
@@ -147,18 +148,33 @@ def part_statistic(values: np.ndarray, c, first_missing: bool) -> np.ndarray:
     return out
 
 
-def run_path(args: tuple) -> Path:
-    """The cached result of one variant's run (``run_variant``'s arguments); the run's
-    dynamics model lies beside it (:func:`dynamics_path`)."""
-    (variant, scenarios, episodes, fit_eps, cal_eps, alarm_eps, rate, eval_seed, cache, parts,
-     dyn, confidence) = args  # fmt: skip
-    tag = "" if parts is None else "-" + "+".join(parts)
-    tag += "" if confidence is None else f"-confidence{confidence:g}"
-    key = (f"{variant}-{episodes}-{fit_eps}-{cal_eps}-{alarm_eps}-{rate}-{eval_seed}{tag}"
-           f"-{'_'.join(scenarios)}-{dyn}")  # fmt: skip
+class Job(NamedTuple):
+    """One variant's run: what its result depends on (its cache key but ``cache``)."""
+
+    variant: str
+    scenarios: list[str]
+    episodes: int
+    fit_eps: int
+    cal_eps: int
+    alarm_eps: int | None
+    rate: float
+    eval_seed: int
+    cache: str
+    parts: tuple[str, ...] | None
+    dyn: str
+    confidence: float | None
+
+
+def run_path(job: Job) -> Path:
+    """The cached result of one variant's run; the run's dynamics model lies beside it
+    (:func:`dynamics_path`)."""
+    tag = "" if job.parts is None else "-" + "+".join(job.parts)
+    tag += "" if job.confidence is None else f"-confidence{job.confidence:g}"
+    key = (f"{job.variant}-{job.episodes}-{job.fit_eps}-{job.cal_eps}-{job.alarm_eps}-"
+           f"{job.rate}-{job.eval_seed}{tag}-{'_'.join(job.scenarios)}-{job.dyn}")  # fmt: skip
     # the scenario list makes the key longer than a file name may be: its digest names it
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    return Path(cache) / f"{variant}-{digest}-v{CACHE_VERSION}.json"
+    return Path(job.cache) / f"{job.variant}-{digest}-v{CACHE_VERSION}.json"
 
 
 def dynamics_path(run: Path) -> Path:
@@ -167,10 +183,10 @@ def dynamics_path(run: Path) -> Path:
     return run.with_name(f"dynamics-{run.stem}.onnx")
 
 
-def run_variant(args: tuple) -> dict:
+def run_variant(job: Job) -> dict:
     (variant, scenarios, episodes, fit_eps, cal_eps, alarm_eps, rate, eval_seed, cache, parts,
-     dyn, confidence) = args  # fmt: skip
-    path = run_path(args)
+     dyn, confidence) = job  # fmt: skip
+    path = run_path(job)
     if path.is_file():
         return json.loads(path.read_text())
     import dataclasses
@@ -363,7 +379,7 @@ def run_variant(args: tuple) -> dict:
     return result
 
 
-def fresh_false_alarms(job: tuple, result: dict, n: int) -> dict:
+def fresh_false_alarms(job: Job, result: dict, n: int) -> dict:
     """The recommended alarm of the run ``job`` (its cached ``result``) on ``n`` fresh
     nominal episodes of its variant (seeds :data:`FA_SEED`..): played side by side by the
     guarded step in shadow mode, the alarm's settings replayed on their records
@@ -379,7 +395,7 @@ def fresh_false_alarms(job: tuple, result: dict, n: int) -> dict:
     from uaq_monitor.evaluation.shift_eval import false_alarm_check
     from uaq_monitor.runtime.transition import TransitionMonitor
 
-    variant, rate = job[0], job[6]
+    variant, rate = job.variant, job.rate
     if not dynamics_path(run).is_file():
         raise SystemExit(f"{run} was cached without its own dynamics model "
                          f"({dynamics_path(run).name}): delete it to run it again")  # fmt: skip
@@ -588,10 +604,9 @@ def main() -> None:
                     help="the recommended alarm as `uaq calibrate --alarm-confidence` sets it "
                     "(default: the rate on average over calibrations)")  # fmt: skip
     a = ap.parse_args()
-    jobs = [(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.alarm_episodes,
-             a.rate, a.eval_seed,
-             a.runs_dir, a.parts and tuple(a.parts), a.dynamics,
-             a.alarm_confidence) for v in a.variants]  # fmt: skip
+    jobs = [Job(v, a.scenarios, a.episodes, a.fit_episodes, a.cal_episodes, a.alarm_episodes,
+                a.rate, a.eval_seed, a.runs_dir, a.parts and tuple(a.parts), a.dynamics,
+                a.alarm_confidence) for v in a.variants]  # fmt: skip
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(run_variant, jobs))
         if a.fa_nominal:

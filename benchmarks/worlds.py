@@ -215,10 +215,13 @@ def main() -> None:
     art = load_artifact(args.agent)
     states, source = lib.rollout_states(art, args.env, 20, CAL_SEED)
     cal = lib.calibrate_model(art, states, source=source, seed=CAL_SEED)
-    # the dynamics model is written beside this path, one per setting: runs of the same world
-    # with another --dynamics or --alarm-confidence, side by side or later, leave it alone
-    confidence = "" if args.alarm_confidence is None else f"-confidence{args.alarm_confidence:g}"
-    cal_path = cache / f"cal-{args.dynamics}{confidence}.json"
+    # the setting's name (the results file's suffix); the dynamics model is written beside
+    # cal_path, one per setting: runs of the same world with another --dynamics or
+    # --alarm-confidence, side by side or later, leave it alone
+    kind = "" if args.dynamics == "auto" else f"-{args.dynamics}"
+    if args.alarm_confidence is not None:
+        kind += f"-confidence{args.alarm_confidence:g}"
+    cal_path = cache / f"cal{kind}.json"
     cal.alarm, notes = lib.calibrate_alarm(art, args.env, episodes=None, seed=CAL_SEED,
                                            rate_per_1000=args.rate, out=cal_path,
                                            calibration=cal, check_episodes=0,
@@ -375,9 +378,6 @@ def main() -> None:
                          for v, share in r["by_action"]]  # fmt: skip
                 lines.append(f"| {r['scenario']} | " + " | ".join(cells) + " |")
     lines += calibration_notes(notes)
-    kind = "" if args.dynamics == "auto" else f"-{args.dynamics}"
-    if args.alarm_confidence is not None:
-        kind += f"-confidence{args.alarm_confidence:g}"
     out = args.out or f"docs/results/worlds-{args.env.replace('/', '_')}{kind}.md"
     emit("\n".join(lines) + "\n", out)
     if args.details:
