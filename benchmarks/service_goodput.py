@@ -4,8 +4,8 @@ serves, with load shedding (the default) and without.
     python benchmarks/service_goodput.py --seconds 10 --connections 256 --repeats 3
 
 Needs Debian's ``h2load`` (nghttp2-client). With the default shedding (``max_in_flight`` 64,
-``max_queue_ms`` 5) and without it (both unbounded), alternating, ``--repeats`` times:
-``uaq serve`` with the bundled model, one worker,
+``max_queue_ms`` 5, ``max_turn_ms`` 20) and without it (all three unbounded), alternating,
+``--repeats`` times: ``uaq serve`` with the bundled model, one worker,
 on a free loopback port; h2load (HTTP/1.1, one thread) sends single-observation ``POST
 /v1/act`` requests, first on 16 connections (below ``max_in_flight`` 64: nothing is shed, the
 capacity), then at ``--factor`` times that rate, paced, on ``--connections`` connections
@@ -45,8 +45,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-#: No shedding: no bound on the requests in flight, none on the event loop's lag.
-NO_SHEDDING = {"UAQ_MAX_IN_FLIGHT": "1000000000", "UAQ_MAX_QUEUE_MS": "1e9"}
+#: No shedding: no bound on the requests in flight, none on the queue or a turn's wait.
+NO_SHEDDING = {"UAQ_MAX_IN_FLIGHT": "1000000000", "UAQ_MAX_QUEUE_MS": "1e9",
+               "UAQ_MAX_TURN_MS": "1e9"}  # fmt: skip
 
 
 def serve(shedding: bool) -> tuple[subprocess.Popen, str]:
@@ -129,7 +130,8 @@ def main() -> None:
         "|---|---|---|---|---|---|",
     ]
     d = Settings()
-    on = f"on (default: {d.max_in_flight} in flight, {d.max_queue_ms:g} ms lag)"
+    on = (f"on (default: {d.max_in_flight} in flight, {d.max_queue_ms:g} ms queued, "
+          f"{d.max_turn_ms:g} ms unread)")  # fmt: skip
     for shedding, label in ((True, on), (False, "off")):
         cap, good = med(shedding, "capacity"), med(shedding, "goodput")
         errored = max(r["errored"] for r in runs[shedding])

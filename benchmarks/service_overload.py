@@ -15,8 +15,9 @@ compiled here with ``cc``; up to 1,024 connections, a request unanswered 1 s aft
 scheduled time given up and counted as timed out), which can offer twice the capacity of
 single-observation requests (``--batch 1``) from the same 2-core machine; the capacity is
 then measured with h2load (16 connections, closed loop), which the asyncio client cannot
-saturate either. Reports, per setting ``max_in_flight:max_queue_ms`` (``off`` = no shedding, the old
-behaviour): accepted requests/s, their p50 / p99 latency, the 503s and their p99 latency,
+saturate either. Reports, per setting ``max_in_flight:max_queue_ms[:max_turn_ms]`` (``off`` = no
+shedding, the old behaviour; ``max_turn_ms`` the served default where not given): accepted
+requests/s, their p50 / p99 latency, the 503s and their p99 latency,
 and socket errors. The client shares the 2-core machine with the server: its own delays are
 in the latencies too.
 Targets at 2x: accepted p99 <= 50 ms, the rest 503 quickly, 0 socket errors; with the C
@@ -52,8 +53,10 @@ def free_port() -> int:
 
 def start(setting: str) -> tuple[subprocess.Popen, int]:
     port = free_port()
-    cap, queue = ("1000000", "1e9") if setting == "off" else setting.split(":")
+    cap, queue, *turn = ("1000000", "1e9", "1e9") if setting == "off" else setting.split(":")
     env = {**os.environ, "UAQ_MAX_IN_FLIGHT": cap, "UAQ_MAX_QUEUE_MS": queue}
+    if turn:
+        env["UAQ_MAX_TURN_MS"] = turn[0]
     proc = subprocess.Popen([sys.executable, "-m", "uaq_monitor.cli", "serve", "--port",
                              str(port)], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)  # fmt: skip
@@ -256,7 +259,7 @@ def main() -> None:
         "--settings",
         nargs="+",
         default=["off", "64:20", "16:10"],
-        help="max_in_flight:max_queue_ms, or off",
+        help="max_in_flight:max_queue_ms[:max_turn_ms], or off",
     )
     ap.add_argument("--client", default="asyncio", choices=["asyncio", "c"])
     ap.add_argument("--repeats", type=int, default=1, help="runs per setting, alternating")
@@ -302,8 +305,8 @@ def main() -> None:
         f"Produced by `python benchmarks/service_overload.py --seconds {args.seconds:g} "
         f"--batch {args.batch} --client {args.client} --settings {' '.join(args.settings)}`. "
         "Latency from the scheduled send time (open loop); setting = "
-        "max_in_flight:max_queue_ms, off = no shedding. The client runs on the same 2-core "
-        "machine as the server"
+        "max_in_flight:max_queue_ms[:max_turn_ms], off = no shedding. The client runs on the "
+        "same 2-core machine as the server"
         + (
             f"; the C client (`openload.c`, up to {C_CONNECTIONS} connections) gives a request "
             f"up {C_TIMEOUT_MS} ms after its scheduled time (timed out); capacity by h2load, 16 "
@@ -343,11 +346,11 @@ def main() -> None:
 
 
 def default_setting() -> str:
-    """The served defaults as a ``max_in_flight:max_queue_ms`` setting."""
+    """The served defaults as a ``max_in_flight:max_queue_ms:max_turn_ms`` setting."""
     from uaq_monitor.serve import Settings
 
     d = Settings()
-    return f"{d.max_in_flight}:{d.max_queue_ms:g}"
+    return f"{d.max_in_flight}:{d.max_queue_ms:g}:{d.max_turn_ms:g}"
 
 
 if __name__ == "__main__":

@@ -162,28 +162,44 @@ def _responses(f, n: int) -> list[tuple[int, dict[str, str], bytes]]:
     return out
 
 
-def test_a_queue_of_small_requests_is_shed_by_its_wait(tmp_path):
-    """3,000 single-observation requests pipelined on one connection queue inside the server
+#: Pipelined requests: at about 25 us each, 300 ms of the worker's time, more than
+#: shed_after's 100 ms on a machine several times faster than the one that measured it.
+N_PIPELINED = 12_000
+
+
+@pytest.mark.parametrize(
+    ("env", "reason"),
+    [
+        ({}, "the request waited more than 20 ms before it was read"),
+        ({"UAQ_MAX_TURN_MS": "1e9"}, "queued"),
+    ],
+    ids=["turn", "queue"],
+)
+def test_a_queue_of_small_requests_is_shed_by_its_wait(tmp_path, env, reason):
+    """12,000 single-observation requests pipelined on one connection queue inside the server
     (parsed together, each run after the one before it; together far more than the default
-    max_queue_ms of work): the first is served, and once the requests taken have waited
-    longer than max_queue_ms for 100 ms (a queue that persists), the others that waited that long
-    are answered 503 with Retry-After and the reason, in order, none lost. (Before the wait was
+    max_queue_ms of work): the first is served, and the others that waited too long are
+    answered 503 with Retry-After and the reason, in order, none lost: with the defaults
+    those parsed more than max_turn_ms (20) into the loop's turn that read them; without
+    that bound, once the requests taken have waited longer than max_queue_ms for 100 ms (a
+    queue that persists), the others that waited that long. (Before the wait was
     measured, the only queue signal was the loop's lag beside another request inside the
     app, which a queue of requests decided without yielding never shows: all were served,
-    the last after the whole queue.)"""
-    proc, base = start(tmp_path)
+    the last after the whole queue; 3,000 of them took less than the 100 ms on a faster
+    machine.)"""
+    proc, base = start(tmp_path, env=env)
     try:
         host, port = base.removeprefix("http://").split(":")
         one = (b"POST /v1/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
                b"Content-Length: %d\r\n\r\n%s" % (len(OBS), OBS))  # fmt: skip
         with socket.create_connection((host, int(port)), timeout=10) as s:
-            s.sendall(one * 3000)
-            answers = _responses(s.makefile("rb"), 3000)
+            s.sendall(one * N_PIPELINED)
+            answers = _responses(s.makefile("rb"), N_PIPELINED)
         statuses = [status for status, _, _ in answers]
         assert set(statuses) <= {200, 503} and statuses[0] == 200
         shed = [(h, body) for status, h, body in answers if status == 503]
         assert len(shed) >= 100, statuses
         assert all(h["retry-after"] == "1" for h, _ in shed)
-        assert "queued" in json.loads(shed[0][1])["detail"]
+        assert reason in json.loads(shed[0][1])["detail"]
     finally:
         stop(proc)

@@ -17,13 +17,26 @@ class App:
     def __init__(self) -> None:
         self.shedding = False
         self.called = []
+        self.unread = []  # (path, unread) of each ask
 
-    def shed_now(self, path: str, busy: int, cost: float):
+    def shed_now(self, path: str, busy: int, cost: float, unread: float):
+        self.unread.append((path, unread))
+        if path == "/slow":  # a turn's costly answer: 30 ms of the worker's time here
+            time.sleep(0.03)
+        if path == "/hold" and unread == 0.0:  # the loop held while other requests come
+            time.sleep(0.3)
         if not self.shedding:
             return None
         body = json.dumps({"detail": f"shed {path}"}).encode()
         return (b"HTTP/1.1 503 Service Unavailable\r\ncontent-length: %d\r\nretry-after: 1"
                 b"\r\n\r\n%s" % (len(body), body))  # fmt: skip
+
+    def answer_now(self, path: str, authorization, declared: int):
+        """/slow is answered by the protocol (no task), as the service's hot routes are."""
+        return (lambda body: b"ok") if path == "/slow" else None
+
+    def respond_now(self, path: str, handler, body: bytes):
+        return 200, handler(body), None
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -147,20 +160,51 @@ def test_a_shed_request_that_asked_to_close_gets_its_503_then_the_close(served):
     assert app.called == []
 
 
+def test_the_gate_hears_how_long_a_request_waited_unread_in_its_turn(served):
+    """Two requests that come while the loop is held are read in one turn and answered by
+    the protocol: the one read second is told it waited at least the first one's 60 ms of
+    the worker (two asks of 30 ms); a request alone in a later turn starts that turn's
+    clock (0)."""
+    app, port = served
+    with (socket.create_connection(("127.0.0.1", port), timeout=5) as hold,
+          socket.create_connection(("127.0.0.1", port), timeout=5) as a,
+          socket.create_connection(("127.0.0.1", port), timeout=5) as b):  # fmt: skip
+        time.sleep(0.1)  # all three accepted (libuv accepts one connection a turn)
+        hold.sendall(_post("/hold", b"h"))
+        time.sleep(0.1)  # the loop is inside /hold's ask for 0.3 s
+        a.sendall(_post("/slow", b"a"))
+        b.sendall(_post("/slow", b"b"))
+        for s in (hold, a, b):
+            assert read_response(s.makefile("rb"))[0] == 200
+        pair = [u for path, u in app.unread if path == "/slow"]
+        app.unread.clear()
+        a.sendall(_post("/v1/act", b"alone"))
+        assert read_response(a.makefile("rb"))[0] == 200
+    assert len(pair) == 4 and max(pair) >= 0.06, pair  # two asks each (request line, head)
+    alone = [u for path, u in app.unread if path == "/v1/act"]
+    assert alone and alone[0] == 0.0 and max(alone) < 0.03, alone
+
+
 def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop():
     """ServiceApp.shed_now, from the worker's whole requests not yet answered: None while
     they are at most max_queue_ms of work (their count times the cost of one) and the
     loop is on time, late for less than shed_after (a stall), or
     late with one request waiting (one slow call is no queue), and while draining; else
-    the whole 503 with Retry-After and the reason, the V2 body on /v2, each counted."""
+    the whole 503 with Retry-After and the reason, the V2 body on /v2, each counted; and a
+    request read more than max_turn_ms into the loop's turn, whatever the queue."""
     from prometheus_client import generate_latest
 
     from uaq_monitor.serve import Settings, create_app
 
-    app = create_app(Settings(max_queue_ms=20))  # no lifespan: nothing measures the loop
+    app = create_app(Settings(max_queue_ms=20, max_turn_ms=30))  # no lifespan: no loop lag
     ms = 0.001  # 1 ms a request: 20 of them are the 20 ms of max_queue_ms
     full = 21
     assert app.shed_now("/v1/act", 20, ms) is None  # on time, not more than 20 ms of work
+    assert app.shed_now("/v1/act", 0, ms, 0.029) is None  # read 29 ms into a turn
+    turn = app.shed_now("/v1/act", 0, ms, 0.031).partition(b"\r\n\r\n")[2]
+    assert json.loads(turn)["detail"] == (
+        "overloaded: the request waited more than 30 ms before it was read; retry shortly"
+    )
     head, _, body = app.shed_now("/v1/act", full, ms).partition(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 503") and b"retry-after: 1" in head
     assert b"content-length: %d" % len(body) in head
@@ -177,9 +221,10 @@ def test_the_service_sheds_at_the_parse_a_full_queue_or_a_persisting_late_loop()
     assert "overloaded" in json.loads(v2)["error"]
     app.state.uaq.draining = True
     assert app.shed_now("/v1/act", full, ms) is None
+    assert app.shed_now("/v1/act", 0, ms, 1.0) is None
     text = generate_latest(app.state.uaq.metrics.registry).decode()
     shed = [line for line in text.splitlines() if line.startswith("uaq_requests_shed_total{")]
-    assert any('endpoint="/v1/act"' in line and line.endswith(" 2.0") for line in shed), shed
+    assert any('endpoint="/v1/act"' in line and line.endswith(" 3.0") for line in shed), shed
 
 
 def test_a_queued_request_is_priced_at_the_worker_s_time_between_answers():

@@ -185,6 +185,7 @@ def create_app(settings: Settings | None = None) -> ServiceApp:
     install(load_guard(settings))
     app.max_in_flight = settings.max_in_flight
     app.max_lag = settings.max_queue_ms / 1000
+    app.max_turn = settings.max_turn_ms / 1000
     app.body_timeout = settings.body_timeout_seconds
     app.min_body_rate = settings.min_body_rate
     app.api_key = api_key

@@ -208,14 +208,17 @@ class ServiceApp(FastAPI):
     #: ... once the wait has stayed over ``max_lag`` this long (seconds; CoDel's interval,
     #: Nichols & Jacobson 2012): a queue that persists, not one stall of the machine
     shed_after: float = 0.1
+    #: shed a POST read this far (seconds) into one turn of the event loop: it waited at
+    #: least that long unread while the turn answered the connections before it
+    max_turn: float = Settings.model_fields["max_turn_ms"].default / 1000
     loop_lag: float = 0.0
     #: since when (monotonic) the event loop runs more than ``max_lag`` late (None: on time)
     lag_since: float | None = None
     #: since when the requests taken waited more than ``max_lag`` (None: the last one did not)
     _late_since: float | None = None
-    #: the shed 503s, by (the loop runs late, a /v2 path): made at the first of each (this
-    #: app's own dict, made at its first shed)
-    _shed_responses: dict[tuple[bool, bool], bytes] | None = None
+    #: the shed 503s, by (why: "queue", "late" or "turn"; a /v2 path): made at the first of
+    #: each (this app's own dict, made at its first shed)
+    _shed_responses: dict[tuple[str, bool], bytes] | None = None
     #: called with the path of each shed request (the metrics count them)
     on_shed: Callable[[str], None] = staticmethod(lambda path: None)
     #: called once per POST request with its path, its status (0: the client went away
@@ -340,36 +343,46 @@ class ServiceApp(FastAPI):
             late = waited > self.max_lag and others > 0
         return f"queued {waited * 1000:.0f} ms" if late else None
 
-    def shed_now(self, path: str, whole: int, cost: float) -> bytes | None:
+    def shed_now(self, path: str, whole: int, cost: float, unread: float = 0.0) -> bytes | None:
         """The whole 503 response (HTTP/1.1 bytes, keep-alive) for a POST to ``path`` whose
         head the server just parsed, or None to take it. ``whole``: the worker's requests
         read to their last byte and not yet answered (queued in the server or in the app),
-        ``cost``: the worker's seconds per such request while they queue (both measured by
-        :mod:`uaq_monitor.serve.protocol`). Shed when they are more work than ``max_lag``
-        (``whole`` times ``cost``: this one would wait longer than that), or while the
+        ``cost``: the worker's seconds per such request while they queue, ``unread``: how
+        far into the event loop's turn the request was read, the least it waited unread
+        (all three measured by :mod:`uaq_monitor.serve.protocol`). Shed when the queue is
+        more work than ``max_lag`` (``whole`` times ``cost``: this one would wait longer
+        than that), when the request waited more than ``max_turn`` unread (under an open
+        loop the turn answers every connection that has a request, and the ones at its end
+        waited the whole turn: without this bound a turn grows with the load), or while the
         event loop has run more than ``max_lag`` late for ``shed_after`` seconds with others
         waiting (a queue, not one stall); never while
         draining. Called by the protocol before it makes a task: a request shed here costs
         its parse and one write. Counted like every shed request."""
         if whole * cost > self.max_lag:
-            late = False
+            why = "queue"
+        elif unread > self.max_turn:
+            why = "turn"
         elif whole >= 2 and self._persists(self.lag_since, time.monotonic()):
-            late = True
+            why = "late"
         else:
             return None
         if self.draining():
             return None
         self.on_shed(path)
         self.on_request(path, 503, 0.0)
-        key = (late, path == "/v2" or path.startswith("/v2/"))
+        key = (why, path == "/v2" or path.startswith("/v2/"))
         if self._shed_responses is None:
             self._shed_responses = {}
         response = self._shed_responses.get(key)
-        if response is None:  # the same bytes every time: made once (4 at most)
+        if response is None:  # the same bytes every time: made once (6 at most)
             limit = f"{self.max_lag * 1000:g} ms"
-            why = f"the server runs more than {limit} late" if late else (
-                f"more than {limit} of requests queued")  # fmt: skip
-            body = orjson.dumps(problem_body(path, overloaded(why)))
+            reason = {
+                "queue": f"more than {limit} of requests queued",
+                "late": f"the server runs more than {limit} late",
+                "turn": f"the request waited more than {self.max_turn * 1000:g} ms before it "
+                "was read",
+            }[why]
+            body = orjson.dumps(problem_body(path, overloaded(reason)))
             response = self._shed_responses[key] = json_response(503, body, RETRY_AFTER,
                                                                  close=False)  # fmt: skip
         return response

@@ -31,10 +31,16 @@ response (:class:`OneWrite`).
   before the parser sees it (``_shed_early``): shed, it is answered at once where the read
   holds exactly the whole request (its head, a Content-Length, no Transfer-Encoding, its
   body), else the parser frames it with the answer decided; anything else is judged at its
-  head. A shed request costs its read and one write, less than a decision but not nothing
-  (at twice the capacity a worker still answers about two thirds of it 200:
-  docs/results/service-overload-single.md). Only where no response is in progress on the
-  connection (a pipelined request waits its turn and is judged by the app).
+  head. A shed request costs its read and one write, less than a decision but not nothing.
+  Only where no response is in progress on the connection (a pipelined request waits its
+  turn and is judged by the app).
+* **The wait unread.** Under an open loop every connection holds a request and each turn of
+  the event loop reads and answers all that came: the requests read late in a turn waited
+  the whole turn unread, where no count of queued requests sees them, and the turn grows
+  with the load (at twice the capacity, 1,024 connections: an accepted p99 of about 100 ms
+  with every request answered at once). The gate also gets how far into the turn each POST
+  was read (``uaq_turn``: the time of the turn's first POST, cleared by a callback the turn
+  makes, which runs in the next), the least it waited; the app sheds past ``max_turn``.
 * **The hot routes answered here.** A single-observation ``POST /v1/act`` or ``/v1/score``
   whose body comes whole with its head, to a worker with nothing queued, is answered by the
   protocol: the app says at the head whether it takes it (``ServiceApp.answer_now``: the
@@ -174,6 +180,7 @@ if HttpToolsProtocol is not None:
                 state.uaq_cost = 0.0  # seconds of the worker's time per whole request
                 state.uaq_busy_since = None  # the last answer that left others queued
                 state.uaq_sweep = None  # the next sweep (a timer), None while none is due
+                state.uaq_turn = None  # when this turn of the loop read its first POST
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
@@ -246,7 +253,11 @@ if HttpToolsProtocol is not None:
             if self.root_path and path.startswith(self.root_path):
                 path = path[len(self.root_path) :]
             state = self.server_state
-            return self._gate(path, state.uaq_whole, state.uaq_cost)
+            now = time.perf_counter()
+            if state.uaq_turn is None:  # the turn's first: the next turn starts afresh
+                state.uaq_turn = now
+                self.loop.call_soon(_end_turn, state)
+            return self._gate(path, state.uaq_whole, state.uaq_cost, now - state.uaq_turn)
 
         def on_message_begin(self) -> None:
             self._in_message = True
@@ -399,6 +410,12 @@ if HttpToolsProtocol is not None:
             detail = f"the request head did not arrive within {self.head_timeout:g} s"
             self.transport.write(problem_response(408, detail, self.server_state.default_headers))
             self.transport.close()
+
+
+def _end_turn(state) -> None:
+    """The loop's turn is over (a callback made in it runs in the next turn, before that
+    turn's reads): the next POST read starts a new turn's clock."""
+    state.uaq_turn = None
 
 
 def _sweep(state, loop) -> None:

@@ -73,6 +73,14 @@ class Settings(BaseSettings):
         "after its last byte came (pure-Python server: while the event loop runs this "
         "late); raise it for large batches",
     )
+    max_turn_ms: float = Field(
+        20.0,
+        gt=0,
+        description="shed (503) a request read this many ms into one turn of the server's "
+        "event loop: it waited at least that long unread while the turn answered others "
+        "(an open loop's queue; httptools server only); raise it where one worker has "
+        "hundreds of busy connections",
+    )
     body_timeout_seconds: float = Field(
         10.0,
         gt=0,
