@@ -37,8 +37,9 @@ response (:class:`OneWrite`).
 * **The wait unread.** Under an open loop every connection holds a request and each turn of
   the event loop reads and answers all that came: the requests read late in a turn waited
   the whole turn unread, where no count of queued requests sees them, and the turn grows
-  with the load (at twice the capacity, 1,024 connections: an accepted p99 of about 100 ms
-  with every request answered at once). The gate also gets how far into the turn each POST
+  with the load (at twice the capacity from 1,024 connections the accepted p99 was 70 to
+  120 ms without a bound, about 40 ms with it: docs/results/service-overload-single.md).
+  The gate also gets how far into the turn each POST
   was read (``uaq_turn``: the time of the turn's first POST, cleared by a callback the turn
   makes, which runs in the next), the least it waited; the app sheds past ``max_turn``.
 * **The hot routes answered here.** A single-observation ``POST /v1/act`` or ``/v1/score``
