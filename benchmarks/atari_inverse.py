@@ -87,6 +87,7 @@ def main() -> None:
     from sklearn.metrics import roc_auc_score
 
     from uaq_monitor.envs import make_env
+    from uaq_monitor.envs.atari import game_name
     from uaq_monitor.envs.atari_shifts import atari_scenarios, make_atari_shifted, whole_game
     from uaq_monitor.runtime.guard import Guard
 
@@ -105,7 +106,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     t_start = time.perf_counter()
-    game = args.game.split("/")[-1].split("NoFrameskip")[0].split("-")[0]
+    game = game_name(args.game)
     guard = Guard.load(args.agent, threshold=-1e9, fallback_action=0)
     rng = np.random.default_rng(DATA_SEED)
 

@@ -46,6 +46,7 @@ def changes(ep) -> np.ndarray:
 def main() -> None:
     from uaq_monitor.artifact import load_artifact
     from uaq_monitor.envs import make_env
+    from uaq_monitor.envs.atari import game_name
     from uaq_monitor.envs.atari_shifts import atari_scenarios, make_atari_shifted, whole_game
     from uaq_monitor.envs.rollouts import guarded_episode
     from uaq_monitor.evaluation import calibrate as lib
@@ -70,7 +71,7 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="default docs/results/atari-shifts-<game>.md")
     args = ap.parse_args()
     t_start = time.perf_counter()
-    game = args.game.split("/")[-1].split("NoFrameskip")[0].split("-")[0]
+    game = game_name(args.game)
 
     art = load_artifact(args.agent)
     states, source = lib.rollout_states(art, args.game, args.cal_games, CAL_SEED)
