@@ -9,6 +9,7 @@ from typing import Annotated, Any
 import typer
 
 from uaq_monitor.envs.ood_states import DEFAULT_TEST_OOD, TEST_OOD_SETS
+from uaq_monitor.evaluation.calibrate import FIT_TRANSITIONS, FRAME_FIT_TRANSITIONS
 
 #: The --ood-scenario help: the named sets and the envs they are for.
 OOD_SCENARIO_HELP = "named test OOD set: " + "; ".join(
@@ -392,11 +393,19 @@ def calibrate(
     dynamics: Annotated[
         str,
         typer.Option(
-            help="the dynamics model to fit: auto (all three; the more likely learned one "
-            "where its held-out likelihood is clearly higher than ridge's, else ridge) | ridge "
-            "| ensemble | hybrid (the ensemble on the ridge model's residual)"
+            help="the dynamics model to fit: auto (vectors: all three, the more likely "
+            "learned one where its held-out likelihood is clearly higher than ridge's, else "
+            "ridge; frames: inverse) | ridge | ensemble | hybrid (the ensemble on the ridge "
+            "model's residual) | inverse (frames: which action the frames show) | none"
         ),
     ] = "auto",
+    fit_transitions: Annotated[
+        int | None,
+        typer.Option(
+            help="transitions the dynamics fit plays for (default: "
+            f"{FIT_TRANSITIONS:,} on vectors, {FRAME_FIT_TRANSITIONS:,} on frames)"
+        ),
+    ] = None,
     on_ood: Annotated[
         str,
         typer.Option(
@@ -434,7 +443,7 @@ def calibrate(
             cal.alarm, notes = lib.calibrate_alarm(
                 artifact, env, episodes=alarm_episodes, seed=seed, rate_per_1000=alarm_rate,
                 out=out, calibration=cal, transition_model=transition_model,
-                dynamics=dynamics, on_ood=on_ood,
+                dynamics=dynamics, fit_transitions=fit_transitions, on_ood=on_ood,
                 fallback_action=fallback_action, noop_action=noop_action,
                 check_episodes=check_episodes, confidence=alarm_confidence,
             )  # fmt: skip

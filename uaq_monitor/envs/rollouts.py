@@ -54,12 +54,15 @@ def plays_on(played: int, steps: int, episodes: int, min_steps: int = 0,
 def rollout(
     policy: Policy, env_id: str, episodes: int, seed: int, epsilon: float = 0.0,
     min_steps: int = 0, max_episodes: int | None = None,
+    keep: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> RolloutResult:  # fmt: skip
     """Run ``episodes`` greedy episodes; episode i is reset with seed ``seed + i``. With
     ``epsilon > 0`` that share of actions is uniformly random (seeded by ``seed``): wider
     coverage of the transitions, for fitting a dynamics model. ``min_steps``: go on with
     further episodes (seeds ``seed + episodes``, ...) until that many steps were played, at
-    most ``max_episodes`` in all (short episodes: as many transitions as long ones give)."""
+    most ``max_episodes`` in all (short episodes: as many transitions as long ones give).
+    ``keep``: what to keep of each observation (``states`` and ``next_states`` hold
+    ``keep(obs)``; default the whole observation): a frame stack's last frames, say."""
     from uaq_monitor.envs import make_env
 
     env = make_env(env_id)
@@ -78,14 +81,14 @@ def rollout(
             obs, _ = env.reset(seed=ep_seed)
             total, length, done = 0.0, 0, False
             while not done:
-                states.append(np.asarray(obs))
+                states.append(np.asarray(obs) if keep is None else keep(obs))
                 if epsilon > 0 and rng.random() < epsilon:
                     action = int(rng.integers(n_actions))
                 else:
                     action = int(np.asarray(policy(np.asarray(obs)[None]))[0])
                 obs, reward, terminated, truncated, _ = env.step(action)
                 actions.append(action)
-                nexts.append(np.asarray(obs))
+                nexts.append(np.asarray(obs) if keep is None else keep(obs))
                 total += float(reward)
                 length += 1
                 done = terminated or truncated

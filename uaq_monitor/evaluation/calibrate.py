@@ -118,6 +118,12 @@ FIT_EPSILON = 0.1
 FIT_EPISODES = 50
 FIT_TRANSITIONS = 20_000
 MAX_FIT_EPISODES = 2_000
+#: On frames, the inverse-dynamics fit's (:mod:`uaq_monitor.train.inverse`): at least
+#: FRAME_FIT_TRANSITIONS transitions of the agent's play with FRAME_FIT_EPSILON of its
+#: actions random (each action's effect seen in the agent's own states; the probe of
+#: ``benchmarks/atari_inverse.py`` on Pong: 40,263 transitions, half random).
+FRAME_FIT_TRANSITIONS = 40_000
+FRAME_FIT_EPSILON = 0.5
 #: The alarm's nominal episodes when their number follows from the asked rate: at least
 #: MIN_ALARM_EPISODES, and enough that each group of its parts can set its thresholds below
 #: its largest nominal sums (:func:`~uaq_monitor.runtime.alarm.resolving_episodes`), at
@@ -155,6 +161,92 @@ def dynamics_path(calibration_path: str | Path) -> Path:
     return p.with_name(p.stem + ".dynamics.onnx")
 
 
+#: The ``--dynamics`` choices: the vector models' kinds
+#: (:data:`~uaq_monitor.train.dynamics.DYNAMICS_KINDS`), ``inverse`` (frames:
+#: :mod:`uaq_monitor.train.inverse`) and ``none`` (no model); ``auto`` picks by the
+#: observation (vectors: the three vector kinds' choice; frames: inverse).
+DYNAMICS_CHOICES = ("auto", "ridge", "ensemble", "hybrid", "inverse", "none")
+#: The choices that fit frame observations.
+FRAME_DYNAMICS = ("auto", "inverse", "none")
+
+
+def _check_dynamics_kind(kind: str, frames: bool) -> None:
+    if kind not in DYNAMICS_CHOICES:
+        raise CalibrationError(f"--dynamics is one of {', '.join(DYNAMICS_CHOICES)}; got "
+                               f"{kind!r}")  # fmt: skip
+    if frames and kind not in FRAME_DYNAMICS:
+        raise CalibrationError(f"--dynamics {kind} is a model of vector observations; on "
+                               f"frames: {', '.join(FRAME_DYNAMICS)}")  # fmt: skip
+    if not frames and kind == "inverse":
+        raise CalibrationError("--dynamics inverse is a model of frame observations; on "
+                               "vectors: auto, ridge, ensemble, hybrid or none")  # fmt: skip
+
+
+def _fit_vector_dynamics(artifact: ModelArtifact, env_id: str, *, seed: int, out: Path,
+                         notes: list[str], fit_episodes: int, kind: str,
+                         fit_transitions: int | None) -> Path:  # fmt: skip
+    """Fit the dynamics model of a vector world (and its contact tail count where the
+    observation has contact flags) on nominal episodes with :data:`FIT_EPSILON` random
+    actions; write it to :func:`dynamics_path` of ``out``."""
+    from uaq_monitor.envs.rollouts import rollout
+    from uaq_monitor.runtime.transition import model_choice_text
+    from uaq_monitor.train.dynamics import (
+        export_dynamics,
+        fit_contact_tail,
+        fit_dynamics,
+        flag_dims,
+    )
+
+    fit = rollout(greedy_policy(artifact), env_id, fit_episodes, seed + FIT_SEED_OFFSET,
+                  FIT_EPSILON, min_steps=fit_transitions or FIT_TRANSITIONS,
+                  max_episodes=MAX_FIT_EPISODES)  # fmt: skip
+    model, record = fit_dynamics(fit.states, fit.actions, fit.next_states,
+                                 artifact.n_actions, seed=seed, kind=kind)  # fmt: skip
+    flags = flag_dims(fit.states, fit.next_states)
+    if flags:
+        n_q = TAIL_QUANTILE_EPISODES
+        runs = episode_runs(rollout(greedy_policy(artifact), env_id,
+                                    n_q + TAIL_SELECTION_EPISODES,
+                                    seed + TAIL_SEED_OFFSET))  # fmt: skip
+        model.tail, record["tail"] = fit_contact_tail(
+            fit.states, fit.actions, fit.next_states, artifact.n_actions, runs[:n_q],
+            runs[n_q:], flags=flags)  # fmt: skip
+        t = record["tail"]
+        notes.append(f"contact tail count: flags {t['flags']}, {t['cells']} cells "
+                     f"(ranges from {n_q} nominal episodes, {t['cells_widened']} "
+                     f"widened past stretches in {len(runs) - n_q} more)")  # fmt: skip
+    path = dynamics_path(out)
+    export_dynamics(model, path, env_id=env_id, fit=record)
+    notes.append(f"wrote {path} (dynamics model: {model_choice_text(record)}; "
+                 f"{record['n_transitions']} nominal transitions of {len(fit.lengths)} "
+                 f"episodes, observer gain {record['observer_gain']})")  # fmt: skip
+    return path
+
+
+def _fit_inverse(artifact: ModelArtifact, env_id: str, *, seed: int, out: Path,
+                 notes: list[str], fit_episodes: int, kind: str,
+                 fit_transitions: int | None) -> Path:  # fmt: skip
+    """Fit the inverse-dynamics model of a frame world (:mod:`uaq_monitor.train.inverse`) on
+    the agent's play with :data:`FRAME_FIT_EPSILON` of its actions random, at least
+    ``fit_transitions`` transitions (default :data:`FRAME_FIT_TRANSITIONS`); write it to
+    :func:`dynamics_path` of ``out``."""
+    from uaq_monitor.envs.rollouts import rollout
+    from uaq_monitor.train import inverse
+
+    shape = inverse.frame_shape(artifact.obs_shape)  # refused before the rollout if unfit
+    fit = rollout(greedy_policy(artifact), env_id, 1, seed + FIT_SEED_OFFSET,
+                  FRAME_FIT_EPSILON, min_steps=fit_transitions or FRAME_FIT_TRANSITIONS,
+                  max_episodes=MAX_FIT_EPISODES, keep=inverse.last_frames)  # fmt: skip
+    model, record = inverse.fit_inverse(fit.states, fit.actions, fit.next_states, shape,
+                                        artifact.n_actions, seed=seed)  # fmt: skip
+    path = dynamics_path(out)
+    inverse.export_inverse(model, path, env_id=env_id, fit=record)
+    notes.append(f"wrote {path} ({inverse.fit_text(record)}; {record['n_transitions']} "
+                 f"transitions of {len(fit.lengths)} episodes with "
+                 f"{FRAME_FIT_EPSILON:.0%} random actions)")  # fmt: skip
+    return path
+
+
 def _per_episode(values: np.ndarray, lengths: list[int]) -> list[np.ndarray]:
     return np.split(np.asarray(values, float), np.cumsum(lengths)[:-1])
 
@@ -170,6 +262,7 @@ def calibrate_alarm(
     calibration: Calibration | None = None,
     transition_model: str | Path | None = None,
     fit_episodes: int = FIT_EPISODES,
+    fit_transitions: int | None = None,
     dynamics: str = "auto",
     on_ood: str = "report",
     fallback_action: int | None = None,
@@ -200,21 +293,24 @@ def calibrate_alarm(
     episodes where ``episodes`` is None); recorded as the record's ``confidence``.
 
     The transition parts need a dynamics model: ``transition_model`` (an ONNX file from
-    :mod:`uaq_monitor.train.dynamics`), else one is fit on ``fit_episodes`` nominal episodes
-    with 10% random actions, more where they hold fewer than :data:`FIT_TRANSITIONS`
-    transitions (extra ``train``; ``dynamics``: the model kind,
-    :data:`~uaq_monitor.train.dynamics.DYNAMICS_KINDS`) and written to :func:`dynamics_path`
-    of ``out`` (the calibration file). Without either (torch missing) the alarm watches the
-    energy only, and a note says so. On frames (no dynamics model) it watches the energy and
-    the frames' change score (:func:`~uaq_monitor.runtime.transition.frame_change`).
+    :mod:`uaq_monitor.train.dynamics` or :mod:`uaq_monitor.train.inverse`), else one is fit
+    (extra ``train``; ``dynamics``: :data:`DYNAMICS_CHOICES`) and written to
+    :func:`dynamics_path` of ``out`` (the calibration file): on vectors a dynamics model on
+    ``fit_episodes`` nominal episodes with 10% random actions, more where they hold fewer
+    than ``fit_transitions`` (default :data:`FIT_TRANSITIONS`) transitions; on frames the
+    inverse-dynamics model on the agent's play with half its actions random (at least
+    ``fit_transitions``, default :data:`FRAME_FIT_TRANSITIONS`). Without
+    either (``dynamics='none'``, torch missing, or frames the model cannot read) the alarm
+    watches the energy, and on frames the frames' change score
+    (:func:`~uaq_monitor.runtime.transition.frame_change`, which a frame stream has with a
+    model too); a note says so.
 
     Returns the calibration's ``alarm`` record and notes for the user.
     """
     from uaq_monitor.envs import make_env
-    from uaq_monitor.envs.rollouts import rollout
     from uaq_monitor.errors import DependencyNotInstalled
     from uaq_monitor.runtime.guard import Guard
-    from uaq_monitor.runtime.transition import TransitionMonitor, model_choice_text
+    from uaq_monitor.runtime.transition import TransitionMonitor
 
     if episodes is not None and episodes < 2:
         raise CalibrationError(f"the alarm needs at least 2 nominal episodes, got {episodes}")
@@ -229,46 +325,29 @@ def calibrate_alarm(
     notes: list[str] = []
     out = Path(out)
     monitor = None
-    if transition_model is None and len(artifact.obs_shape) != 1:
-        notes.append("note: the dynamics model is for vector observations; on "
-                     f"{list(artifact.obs_shape)} observations the alarm watches the energy "
-                     "and how far the frames move (the change score)")  # fmt: skip
+    frames = len(artifact.obs_shape) != 1
+    _check_dynamics_kind(dynamics, frames)
+    if transition_model is None and dynamics == "none":
+        notes.append(
+            "note: no dynamics model (--dynamics none): the alarm watches the energy"
+            + (" and how far the frames move (the change score)" if frames else "")
+        )
     elif transition_model is None:
         try:
-            from uaq_monitor.train.dynamics import (
-                export_dynamics,
-                fit_contact_tail,
-                fit_dynamics,
-                flag_dims,
-            )
+            fit_model = _fit_inverse if frames else _fit_vector_dynamics
+            transition_model = fit_model(artifact, env_id, seed=seed, out=out, notes=notes,
+                                         fit_episodes=fit_episodes, kind=dynamics,
+                                         fit_transitions=fit_transitions)  # fmt: skip
         except DependencyNotInstalled as exc:
-            notes.append(f"note: the alarm watches the energy only ({exc})")
-        else:
-            fit = rollout(greedy_policy(artifact), env_id, fit_episodes, seed + FIT_SEED_OFFSET,
-                          FIT_EPSILON, min_steps=FIT_TRANSITIONS,
-                          max_episodes=MAX_FIT_EPISODES)  # fmt: skip
-            model, record = fit_dynamics(fit.states, fit.actions, fit.next_states,
-                                         artifact.n_actions, seed=seed, kind=dynamics)  # fmt: skip
-            flags = flag_dims(fit.states, fit.next_states)
-            if flags:
-                n_q = TAIL_QUANTILE_EPISODES
-                runs = episode_runs(rollout(greedy_policy(artifact), env_id,
-                                            n_q + TAIL_SELECTION_EPISODES,
-                                            seed + TAIL_SEED_OFFSET))  # fmt: skip
-                model.tail, record["tail"] = fit_contact_tail(
-                    fit.states, fit.actions, fit.next_states, artifact.n_actions, runs[:n_q],
-                    runs[n_q:], flags=flags)  # fmt: skip
-                t = record["tail"]
-                notes.append(f"contact tail count: flags {t['flags']}, {t['cells']} cells "
-                             f"(ranges from {n_q} nominal episodes, {t['cells_widened']} "
-                             f"widened past stretches in {len(runs) - n_q} more)")  # fmt: skip
-            transition_model = dynamics_path(out)
-            export_dynamics(model, transition_model, env_id=env_id, fit=record)
-            notes.append(f"wrote {transition_model} (dynamics model: "
-                         f"{model_choice_text(record)}; "
-                         f"{record['n_transitions']} nominal transitions of "
-                         f"{len(fit.lengths)} episodes, observer gain "
-                         f"{record['observer_gain']})")  # fmt: skip
+            notes.append(
+                f"note: the alarm watches the energy"
+                f"{' and the change score' if frames else ''} only ({exc})"
+            )
+        except ConfigError as exc:
+            if dynamics != "auto" or not frames:
+                raise CalibrationError(f"the dynamics model: {exc}") from exc
+            notes.append(f"note: {exc}: the alarm watches the energy and how far the frames "
+                         "move (the change score)")  # fmt: skip
     if transition_model is not None:
         monitor = TransitionMonitor.load(transition_model)
     has_fallback = fallback_action is not None or fallback_policy is not None
@@ -454,18 +533,13 @@ def alarm_from_episodes(played, monitor, rate_per_1000: float, k: float = 0.5,
             episodes["observer"] = present("observer_score")
         if monitor.has_tail:
             episodes["tail"] = present("tail_score")
-        has = {"whiteness": monitor.has_innovation, "change": monitor.change_scale is not None}
-    else:  # frames: the stream's model-free change score where it gives one
-        has = {"whiteness": False, "change": True}
     for field, names in LAGGED.items():
-        if not has[field]:
-            continue
         for i, name in enumerate(names):
             cols = [np.array([w[i] for r in ep.records
                               if (w := getattr(r, field)) is not None and w[i] is not None],
                              float) for ep in played]  # fmt: skip
-            if monitor is None and not any(len(c) for c in cols):
-                continue  # no such score without a model (frames: no lag 2): no part
+            if not any(len(c) for c in cols):
+                continue  # a score the stream never gives (frames: no lag 2; no model): no part
             episodes[name] = cols
     return ShiftAlarm.calibrate(
         episodes, rate_per_1000, k, notes=notes, parts=parts, confidence=confidence

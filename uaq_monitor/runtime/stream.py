@@ -209,9 +209,10 @@ class StreamState:
 
 def scores_frames(guard: Guard) -> bool:
     """Whether the stream gives ``guard``'s observations the model-free frame change score
-    (:func:`~uaq_monitor.runtime.transition.frame_change`): frames (more than one axis)
-    without a dynamics model."""
-    return guard.transition is None and len(guard.artifact.obs_shape) > 1
+    (:func:`~uaq_monitor.runtime.transition.frame_change`): frames (more than one axis),
+    with or without a model (an inverse-dynamics model of frames,
+    :mod:`uaq_monitor.train.inverse`, gives the transition score beside it)."""
+    return len(guard.artifact.obs_shape) > 1
 
 
 def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | None) -> None:
@@ -366,14 +367,14 @@ class GuardStream:
         st, monitor = self.state, self.guard.transition
         if st.observation is None:
             return None, None, None, None, False, None
-        if monitor is None:
-            if not scores_frames(self.guard):
-                return None, None, None, None, False, None
+        change = None
+        if scores_frames(self.guard):
             with np.errstate(over="ignore", invalid="ignore"):
                 diff = np.asarray(obs, np.float32).reshape(1, -1) - st.observation.reshape(1, -1)
             c = frame_change(diff)[0] if np.isfinite(diff).all() else (math.nan,) * 2
-            return None, None, None, tuple(None if v != v else float(v) for v in c), False, None
-        change = None
+            change = tuple(None if v != v else float(v) for v in c)
+        if monitor is None:
+            return None, None, None, change, False, None
         if monitor.change_scale is not None:
             with np.errstate(over="ignore", invalid="ignore"):
                 diff = np.asarray(obs, np.float32).reshape(-1) - st.observation.reshape(-1)
@@ -604,8 +605,10 @@ class GuardStreams:
                 ok_d = np.isfinite(diff).all(axis=1)
                 change[ok_d] = change_scores(diff[ok_d], self._diff[ok_d], monitor.change_scale)
                 self._diff = np.where(ok_d[:, None], diff, np.nan).astype(np.float32)
-            new_est = np.full_like(self._estimate, np.nan)
-            new_innov = np.full_like(self._innov, np.nan)
+            # the observer's estimates and the innovations, where the model has them
+            new_est = None if monitor.observer_gain is None else np.full_like(self._estimate,
+                                                                              np.nan)  # fmt: skip
+            new_innov = np.full_like(self._innov, np.nan) if monitor.has_innovation else None
             if ok.any():
                 r = monitor.step_batch(self._estimate[ok], self._prev[ok], self._prev_action[ok],
                                        x[ok])  # fmt: skip
@@ -623,8 +626,11 @@ class GuardStreams:
             trans[bad] = tail[bad] = np.nan
             if monitor.observer_gain is not None:
                 observer[bad] = np.nan
-            self._estimate, self._innov = new_est, new_innov
-        elif self._frames and has_prev.any():
+            if new_est is not None:
+                self._estimate = new_est
+            if new_innov is not None:
+                self._innov = new_innov
+        if self._frames and has_prev.any():
             with np.errstate(over="ignore", invalid="ignore"):
                 diff = x[has_prev] - self._prev[has_prev]
             change[has_prev] = frame_change(diff)
