@@ -1,13 +1,14 @@
-"""Probe: does a frame-level inverse-dynamics score see Pong's in-game shifts, sticky actions
-above all, which the energy and the frames' change score barely see?
+"""The inverse-dynamics score on an Atari game's in-game shifts, step by step and over windows:
+does it see sticky actions, which the energy and the frames' change score barely see?
 
     python benchmarks/atari_inverse.py --agent pong-energy-dqn --game PongNoFrameskip-v4
 
-Not part of the monitor yet: a measurement of the part it would add. A small CNN learns which
-of the game's actions was executed from two consecutive frame stacks (the last two frames of
-each and their differences: 6 channels); its data are ``--transitions`` steps of the agent
-playing with ``--random`` of its actions drawn uniformly (seeds from ``DATA_SEED``). The
-score of a step is ``-log p(requested action | frames)``: high where the frames say another
+The monitor's inverse-dynamics model (``uaq_monitor.train.inverse``: which of the game's
+actions was executed, from two consecutive frame stacks) fit on ``--transitions`` steps of
+the agent playing with ``--random`` of its actions drawn uniformly (seeds from
+``DATA_SEED``; games of at most 3,000 steps). The alarm reads ``log p``; here, as the
+probe this script was first, the score of a step is ``-log p(requested action | frames)``:
+high where the frames say another
 action was executed than the one the agent asked for (sticky actions repeat the previous
 one). Then the agent plays greedily, ``--games`` nominal games and as many of each shift of
 ``uaq_monitor.envs.atari_shifts`` (seeds from ``TEST_SEED``, at most ``--steps`` steps a game,
@@ -25,62 +26,36 @@ import numpy as np
 import torch
 from report import emit
 
+from uaq_monitor.evaluation.calibrate import FRAME_FIT_EPSILON, FRAME_FIT_TRANSITIONS
+from uaq_monitor.train.inverse import EPOCHS, last_frames
+
 DATA_SEED, TEST_SEED = 0, 90_000
 
 
-def features(x):
-    """The classifier's input from ``[n, 4, 84, 84]`` uint8: frames t-1, t of the first
-    stack and of the next one, and the two frame differences."""
-    x = x.float() / 255
-    return torch.cat([x, x[:, 2:4] - x[:, 0:2]], 1)
-
-
 def play(guard, env, seed: int, steps: int, random_share: float, rng):
-    """(inputs [n, 4, 84, 84] uint8: the last two frames of s_t and s_t+1; actions asked)."""
+    """(the kept frames of s_t and of s_t+1 [n, 2, 84, 84] uint8; the actions asked)."""
     obs, _ = env.reset(seed=seed)
-    xs, actions = [], []
+    frames, nexts, actions = [], [], []
     for _ in range(steps):
         a = int(guard.decide(obs).requested_action)
         if random_share and rng.random() < random_share:
             a = int(rng.integers(env.action_space.n))
         nxt, _, term, trunc, _ = env.step(a)
-        xs.append(np.concatenate([obs[-2:], nxt[-2:]], 0))
+        frames.append(last_frames(obs))
+        nexts.append(last_frames(nxt))
         actions.append(a)
         obs = nxt
         if term or trunc:
             break
-    return np.array(xs, np.uint8), np.array(actions, np.int64)
+    return np.array(frames), np.array(actions, np.int64), np.array(nexts)
 
 
-def fit(x: np.ndarray, y: np.ndarray, n_actions: int, epochs: int, seed: int):
-    from torch import nn
-
-    torch.manual_seed(seed)
-    net = nn.Sequential(
-        nn.Conv2d(6, 16, 8, 4), nn.ReLU(), nn.Conv2d(16, 32, 4, 2), nn.ReLU(),
-        nn.Conv2d(32, 32, 3, 1), nn.ReLU(), nn.Flatten(), nn.Linear(32 * 7 * 7, 128), nn.ReLU(),
-        nn.Linear(128, n_actions),
-    )  # fmt: skip
-    opt = torch.optim.Adam(net.parameters(), 3e-4)
-    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
-    accuracy = 0.0
-    for _ in range(epochs):
-        hits = 0
-        for idx in torch.randperm(len(x)).split(128):
-            out = net(features(xt[idx]))
-            loss = nn.functional.cross_entropy(out, yt[idx])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            hits += int((out.argmax(1) == yt[idx]).sum())
-        accuracy = hits / len(x)
-    return net.eval(), accuracy
-
-
-def scores(net, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def scores(model, frames: np.ndarray, actions: np.ndarray, nexts: np.ndarray) -> np.ndarray:
+    """``-log p(action | frames)`` of each transition."""
     with torch.no_grad():
-        logp = torch.log_softmax(net(features(torch.from_numpy(x))), 1).numpy()
-    return -logp[np.arange(len(y)), y]
+        logp = torch.log_softmax(model.logits(torch.from_numpy(frames),
+                                              torch.from_numpy(nexts)), 1).numpy()  # fmt: skip
+    return -logp[np.arange(len(actions)), actions]
 
 
 def main() -> None:
@@ -90,13 +65,16 @@ def main() -> None:
     from uaq_monitor.envs.atari import game_name
     from uaq_monitor.envs.atari_shifts import atari_scenarios, make_atari_shifted, whole_game
     from uaq_monitor.runtime.guard import Guard
+    from uaq_monitor.train.inverse import fit_inverse
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agent", default="pong-energy-dqn", help="ONNX file or bundled name")
     ap.add_argument("--game", default="PongNoFrameskip-v4")
-    ap.add_argument("--transitions", type=int, default=40_000)
-    ap.add_argument("--random", type=float, default=0.5, help="share of random actions")
-    ap.add_argument("--epochs", type=int, default=8)
+    ap.add_argument("--transitions", type=int, default=FRAME_FIT_TRANSITIONS)
+    ap.add_argument(
+        "--random", type=float, default=FRAME_FIT_EPSILON, help="share of random actions"
+    )
+    ap.add_argument("--epochs", type=int, default=EPOCHS)
     ap.add_argument("--games", type=int, default=6, help="games per row")
     ap.add_argument("--steps", type=int, default=1500, help="at most this many steps a game")
     ap.add_argument("--onset", type=int, default=100)
@@ -111,16 +89,16 @@ def main() -> None:
     rng = np.random.default_rng(DATA_SEED)
 
     env = make_env(args.game)
-    xs, ys, seed = [], [], DATA_SEED
-    while sum(len(y) for y in ys) < args.transitions:
-        x, y = play(guard, env, seed, 3000, args.random, rng)
-        xs.append(x)
-        ys.append(y)
+    runs, seed = [], DATA_SEED
+    while sum(len(r[1]) for r in runs) < args.transitions:
+        runs.append(play(guard, env, seed, 3000, args.random, rng))
         seed += 1
     env.close()
     n_actions = int(env.action_space.n)
-    net, accuracy = fit(np.concatenate(xs), np.concatenate(ys), n_actions, args.epochs, DATA_SEED)
-    n_data = sum(len(y) for y in ys)
+    data = [np.concatenate(v) for v in zip(*runs, strict=True)]
+    model, record = fit_inverse(data[0], data[1], data[2], guard.artifact.obs_shape, n_actions,
+                                seed=DATA_SEED, epochs=args.epochs)  # fmt: skip
+    n_data = len(data[1])
 
     def row(name: str) -> list[np.ndarray]:
         out = []
@@ -132,9 +110,9 @@ def main() -> None:
                     args.game, name, 0 if whole_game(name) else args.onset, seed=TEST_SEED + i
                 )
             )
-            x, y = play(guard, env, TEST_SEED + i, args.steps, 0.0, rng)
+            frames, actions, nexts = play(guard, env, TEST_SEED + i, args.steps, 0.0, rng)
             env.close()
-            s = scores(net, x, y)
+            s = scores(model, frames, actions, nexts)
             out.append(s if name == "none" or whole_game(name) else s[args.onset :])
         return out
 
@@ -163,10 +141,12 @@ def main() -> None:
         f"Produced by `python benchmarks/atari_inverse.py --agent {args.agent} --game "
         f"{args.game} --transitions {args.transitions} --random {args.random} --epochs "
         f"{args.epochs} --games {args.games} --steps {args.steps} --onset {args.onset} "
-        f"--window {args.window}` ({wall / 60:.1f} min). A probe, not a part of the monitor: "
-        f"the classifier of the executed action (the script's docstring) learned on {n_data} "
-        f"transitions with {args.random:.0%} random actions (seeds {DATA_SEED}..; train "
-        f"accuracy {accuracy:.2f} over {n_actions} actions); score `-log p(requested action "
+        f"--window {args.window}` ({wall / 60:.1f} min). The monitor's inverse-dynamics model "
+        f"(`uaq_monitor.train.inverse`) learned on {n_data} transitions with "
+        f"{args.random:.0%} random actions (seeds {DATA_SEED}..; held-out accuracy "
+        f"{record['heldout_accuracy']:.2f} over {n_actions} actions, log p "
+        f"{record['heldout_loglik']:.2f} against a uniform guess's "
+        f"{record['uniform_loglik']:.2f}); score `-log p(requested action "
         f"| frames)`. Greedy play, {args.games} games a row of at most {args.steps} steps "
         f"(seeds {TEST_SEED}..); game settings and sticky actions from the reset, frame faults "
         f"from step {args.onset} (their steps after it). AUROC one-sided (high = shifted) "

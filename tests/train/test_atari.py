@@ -311,22 +311,70 @@ def test_frame_stacks_get_the_model_free_change_score(pong_run, pong_onnx):
     assert dark.step(frames[1] // 2).change[0] < got[1][0]
 
 
-def test_calibrate_on_atari_rollouts(pong_onnx, tmp_path):
+def test_calibrate_on_atari_rollouts_fits_the_inverse_dynamics_model(pong_run, pong_onnx,
+                                                                     tmp_path):  # fmt: skip
+    """On frames `uaq calibrate` fits the inverse-dynamics model beside the calibration; the
+    alarm watches its transition score, the energy and the frames' change score, and a
+    stream of frames gives the model's score of each transition (one stream and B at once
+    alike) with the change score beside it."""
     from typer.testing import CliRunner
 
     from uaq_monitor import Guard
     from uaq_monitor.cli import app
+    from uaq_monitor.runtime.stream import GuardStream, GuardStreams
 
     out = tmp_path / "new-folder" / "calibration.json"  # the folder is created
     r = CliRunner().invoke(app, ["calibrate", "--check-episodes", "2",
                                  str(pong_onnx), "--env", PONG, "--episodes", "2",
-                                 "--alarm-episodes", "2", "-o", str(out)])  # fmt: skip
+                                 "--alarm-episodes", "2", "--fit-transitions", "300",
+                                 "-o", str(out)])  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert "the alarm watches the energy and how far the frames move" in r.output
+    assert "calibration.dynamics.onnx (inverse dynamics (held-out log p" in r.output
     guard = Guard.load(pong_onnx, out, fallback_action=0)
-    # the energy's parts and the frames' lag-1 change score, from the calibration
-    assert {"energy", "change1"} <= set(guard.new_alarm().part_names)
-    assert "change2" not in guard.new_alarm().part_names  # no lag 2 on frames: missing
+    assert guard.transition.metadata["kind"] == "inverse"
+    parts = set(guard.new_alarm().part_names)
+    assert {"energy", "change1", "transition"} <= parts
+    assert "change2" not in parts and "observer" not in parts  # no lag 2, no observer
+    _, result = pong_run
+    frames = result.evaluation.states[:5]
+    actions = [guard.decide(f).requested_action for f in frames]
+    one = GuardStream(guard, on_alarm="report")
+    got = [one.step(f) for f in frames]
+    assert got[0].transition_score is None and got[0].change is None
+    want = guard.transition.score_batch(frames[:-1].reshape(4, -1).astype(np.float32),
+                                        actions[:-1], frames[1:].reshape(4, -1))  # fmt: skip
+    assert np.allclose([g.transition_score for g in got[1:]], want, atol=1e-5)
+    assert all(g.change[0] is not None and g.whiteness is None for g in got[1:])
+    many = GuardStreams(guard, 2, on_alarm="report")
+    for t in range(3):
+        rec = many.step(np.stack([frames[t], frames[t]]))
+    assert np.allclose(rec.transition_score, want[1], atol=1e-5)
+    assert np.allclose(rec.change[:, 0], got[2].change[0])
+
+    # a stateless client of /v1/act sends the previous frame stack and the action executed
+    pytest.importorskip("fastapi")
+    from fastapi.testclient import TestClient
+
+    from uaq_monitor.serve import Settings, create_app
+
+    settings = Settings(model=str(pong_onnx), calibration=out, fallback_action=0)
+    with TestClient(create_app(settings)) as c:
+        body = {
+            "observation": frames[1].tolist(),
+            "previous": {"observation": frames[0].tolist(), "action": actions[0]},
+        }
+        r = c.post("/v1/act", json=body)
+        assert r.status_code == 200, r.text
+        (dec,) = r.json()["decisions"]
+        assert dec["transition_score"] == pytest.approx(want[0], abs=1e-5)
+        assert dec["change"][0] == pytest.approx(got[1].change[0])
+    with pytest.raises(Exception, match="--dynamics ridge is a model of vector observations"):
+        from uaq_monitor.artifact import load_artifact
+        from uaq_monitor.evaluation.calibrate import calibrate_alarm
+
+        calibrate_alarm(load_artifact(str(pong_onnx)), PONG, episodes=2, seed=0,
+                        rate_per_1000=1.0, out=tmp_path / "c.json", calibration=guard.calibration,
+                        dynamics="ridge")  # fmt: skip
     frames = random_policy_states(PONG, 3, seed=0)
     assert guard.decide_batch(frames).energy.shape == (3,)
 

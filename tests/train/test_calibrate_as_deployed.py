@@ -113,3 +113,21 @@ def test_an_alarm_confidence_raises_the_thresholds_on_the_same_episodes(tmp_path
     r = CliRunner().invoke(app, ["calibrate", *args, "--env", "CartPole-v1", *bad])
     assert r.exit_code != 0 and "--alarm-confidence must be in (0, 1)" in r.output
     assert "Traceback" not in r.output
+
+
+def test_dynamics_none_calibrates_the_energy_alone_and_a_frame_model_is_refused(tmp_path):
+    out = calibrate("cartpole-energy-dqn", "--dynamics", "none", "-o", str(tmp_path / "c.json"))
+    assert "no dynamics model (--dynamics none): the alarm watches the energy" in out
+    assert not (tmp_path / "c.dynamics.onnx").exists()
+    alarm = Calibration.load(tmp_path / "c.json").alarm
+    assert alarm["transition_model"] is None
+    assert set(alarm["settings"]) <= {"energy", "energy_fast"}
+    g = Guard.load("cartpole-energy-dqn", tmp_path / "c.json", on_ood="abstain")
+    assert g.transition is None and g.new_alarm().part_names[0] == "energy"
+    for kind, why in (("inverse", "--dynamics inverse is a model of frame observations"),
+                      ("forest", "--dynamics is one of auto, ridge")):  # fmt: skip
+        r = CliRunner().invoke(app, ["calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
+                                     "--episodes", "2", "--dynamics", kind,
+                                     "-o", str(tmp_path / f"{kind}.json")])  # fmt: skip
+        assert r.exit_code != 0 and why in r.output, r.output
+        assert not (tmp_path / f"{kind}.json").exists()
