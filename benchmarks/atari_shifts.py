@@ -100,8 +100,14 @@ def main() -> None:
         check_episodes=0, dynamics=args.dynamics,
     )  # fmt: skip
     guard = Guard(art, cal.threshold, calibration=cal, on_ood="abstain")
+    model_text = "none (`--dynamics none`)"
     if cal.alarm["transition_model"] is not None:
+        from uaq_monitor.train.inverse import fit_text
+
         guard.transition = TransitionMonitor.load(lib.dynamics_path(CAL_OUT))
+        fit = guard.transition.metadata["fit"]
+        model_text = (f"{fit_text(fit)}, fit on {fit['n_transitions']:,} transitions of the "
+                      f"agent's play with {lib.FRAME_FIT_EPSILON:.0%} random actions")  # fmt: skip
     stream = GuardStream(guard, on_ood="report", on_alarm="report")
     settings = cal.alarm["settings"]
 
@@ -166,7 +172,8 @@ def main() -> None:
         f"{args.cal_games} games (seeds {CAL_SEED}..); shift alarm ({', '.join(settings)}) "
         f"calibrated for "
         f"{args.rate} false alarms per 1,000 steps on {cal.alarm['episodes']} nominal games "
-        f"(seeds {cal.alarm['seeds'][0]}..). Nominal: {args.nominal} fresh games (seeds "
+        f"(seeds {cal.alarm['seeds'][0]}..); its transition model: {model_text}. Nominal: "
+        f"{args.nominal} fresh games (seeds "
         f"{NOMINAL_SEED}..), return {nominal_return:.1f}, **{fa:.3f} false alarms per 1,000 "
         f"steps**. Shifted: {args.episodes} games each (seeds {TEST_SEED}..); game settings "
         f"from the reset (delay counted from step 0), frame faults from a step uniform in "

@@ -31,8 +31,10 @@ alarm reported and counted, no action changed.
 One rule for the scores the alarm is given: a missing one (a stream's first step, or no
 dynamics model) leaves that part's sum alone; a non-finite one counts as the largest step
 (:func:`~uaq_monitor.runtime.alarm.cusum_step`). Frames (observations with more than one
-axis), which no dynamics model scores, get the model-free change score of
-:func:`~uaq_monitor.runtime.transition.frame_change` (:func:`scores_frames`).
+axis) get the model-free change score of
+:func:`~uaq_monitor.runtime.transition.frame_change` (:func:`scores_frames`), and where the
+calibration has one, the transition score of the inverse-dynamics model
+(:mod:`uaq_monitor.train.inverse`) beside it.
 """
 
 from __future__ import annotations
@@ -116,7 +118,7 @@ class StepRecord(NamedTuple):
     how far the observation moved in 1 and in 2 steps
     (:func:`~uaq_monitor.runtime.transition.change_scores`; None on the first step or with a
     dynamics file without ``change_scale``, the lag-2 one None until the third; on frames
-    without a dynamics model :func:`~uaq_monitor.runtime.transition.frame_change`, lag 1
+    :func:`~uaq_monitor.runtime.transition.frame_change`, lag 1
     only); ``tail_score``: -1 where the transition left a counted cell of its contact mode,
     else 0 (:class:`~uaq_monitor.train.dynamics.ContactTail`; None without contact flags, or
     on the first step).
@@ -610,8 +612,8 @@ class GuardStreams:
                                                                               np.nan)  # fmt: skip
             new_innov = np.full_like(self._innov, np.nan) if monitor.has_innovation else None
             if ok.any():
-                r = monitor.step_batch(self._estimate[ok], self._prev[ok], self._prev_action[ok],
-                                       x[ok])  # fmt: skip
+                est = None if new_est is None else self._estimate[ok]
+                r = monitor.step_batch(est, self._prev[ok], self._prev_action[ok], x[ok])
                 trans[ok] = r.transition_score
                 if r.tail_score is not None:
                     tail[ok] = r.tail_score
