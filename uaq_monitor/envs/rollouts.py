@@ -141,12 +141,13 @@ def guarded_episode(stream, env, seed: int | None, policy: Callable | None = Non
     return ep
 
 
-def _play(ep: GuardedEpisode, rec, obs, env):
-    """One guarded step of ``ep``: the record ``rec`` of ``obs`` kept and its executed action
-    executed on ``env``; the next observation, or None where the episode ends (nothing to
-    execute: an abstaining step; or the env's end)."""
+def _play(ep: GuardedEpisode, rec, obs, env, keep: bool = True):
+    """One guarded step of ``ep``: the record ``rec`` of ``obs`` kept (and ``obs`` where
+    ``keep``) and its executed action executed on ``env``; the next observation, or None
+    where the episode ends (nothing to execute: an abstaining step; or the env's end)."""
     ep.records.append(rec)
-    ep.observations.append(obs)
+    if keep:
+        ep.observations.append(obs)
     if rec.executed_action is None:
         ep.ended_by_guard = True
         return None
@@ -155,14 +156,17 @@ def _play(ep: GuardedEpisode, rec, obs, env):
     return None if terminated or truncated else obs
 
 
-def guarded_episodes(streams, make_env: Callable, seeds: list[int]) -> list[GuardedEpisode]:
+def guarded_episodes(streams, make_env: Callable, seeds: list[int],
+                     keep_observations: bool = True) -> list[GuardedEpisode]:  # fmt: skip
     """The episodes of :func:`guarded_episode`, one per seed (in their order), played side by
     side by ``streams`` (a :class:`~uaq_monitor.runtime.stream.GuardStreams` of width B:
     one batched Guard call and one batched transition call a step for B episodes, the same
     rule row by row) on an env of ``make_env()`` per row (B, or one per seed where fewer); a
     row whose episode ends (the env's end, or nothing to execute: an abstaining step) starts
     the next seed's. Once no seed is left, the streams of the finished rows (and of rows
-    beyond the seeds) step their last observation again, read by no episode."""
+    beyond the seeds) step their last observation again, read by no episode.
+    ``keep_observations=False``: the episodes keep their records only (a hundred Pong games'
+    frame stacks are 7 GB)."""
     if not seeds:
         return []
     envs = [make_env() for _ in range(min(streams.n, len(seeds)))]
@@ -191,7 +195,7 @@ def guarded_episodes(streams, make_env: Callable, seeds: list[int]) -> list[Guar
             for row, i in enumerate(current):
                 if i is None:
                     continue
-                nxt = _play(episodes[i], batch[row], obs[row], envs[row])
+                nxt = _play(episodes[i], batch[row], obs[row], envs[row], keep_observations)
                 if nxt is None:
                     start(row)
                 else:

@@ -434,7 +434,8 @@ def play_nominal(guard, make_env, seeds: list[int], *, on_ood: str = "report",
     """Nominal episodes of ``make_env()`` (one per seed) played by ``guard``'s guarded step
     with the deployment's ``on_ood`` and the alarm only reported (``GuardedEpisode``s),
     :data:`PLAY_WIDTH` side by side (the vector env's guarded step: the same rule as one
-    stream's, row by row)."""
+    stream's, row by row). The episodes keep their observations on vectors only: what the
+    calibration reads is the records, and frame stacks are large (28 KB a step on Atari)."""
     from uaq_monitor.envs.rollouts import guarded_episodes
     from uaq_monitor.runtime.stream import GuardStreams
 
@@ -443,7 +444,9 @@ def play_nominal(guard, make_env, seeds: list[int], *, on_ood: str = "report",
                                on_alarm="report", noop_action=noop_action)  # fmt: skip
     except ConfigError as exc:
         raise CalibrationError(f"the deployment to calibrate for: {exc}") from exc
-    return guarded_episodes(streams, make_env, seeds)
+    return guarded_episodes(
+        streams, make_env, seeds, keep_observations=len(guard.artifact.obs_shape) == 1
+    )
 
 
 def _with_alarm(guard, record: dict | None):
