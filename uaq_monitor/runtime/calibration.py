@@ -282,14 +282,18 @@ def observation_bounds(states) -> dict[str, Any]:
     for vector observations of at most :data:`MAX_BOUNDS_COMPONENTS`, else one pair for all
     components; the range widened by :data:`BOUNDS_MARGIN` ranges on each side (and by a
     small floor where a component never moved)."""
-    x = np.asarray(states, dtype=np.float64)
+    x = np.asarray(states)
+    if not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
+        x = x.astype(np.float64)
     x = x.reshape(len(x), -1)
-    x = x[np.isfinite(x).all(axis=1)]
+    if not np.issubdtype(x.dtype, np.integer) and x.dtype != bool:  # integers are finite
+        finite = np.isfinite(x).all(axis=1)
+        x = x if finite.all() else x[finite]  # no copy of frame stacks: 26,000 are 0.7 GB
     if x.size == 0:
         raise CalibrationError("bounds need at least one finite calibration state")
     per = x.shape[1] <= MAX_BOUNDS_COMPONENTS
     lo, hi = (x.min(axis=0), x.max(axis=0)) if per else (x.min(), x.max())
-    lo, hi = np.asarray(lo), np.asarray(hi)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     pad = BOUNDS_MARGIN * (hi - lo) + 1e-3 * np.maximum(1.0, np.maximum(abs(lo), abs(hi)))
     low, high = (lo - pad).tolist(), (hi + pad).tolist()
     return {"low": low, "high": high, "margin": BOUNDS_MARGIN}

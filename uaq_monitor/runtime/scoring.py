@@ -35,13 +35,24 @@ def as_batch(artifact: ModelArtifact, states) -> np.ndarray:
     return check_observations(states, artifact.obs_shape, batched=True)
 
 
-def score_states(artifact: ModelArtifact, states, batch_size: int = 4096) -> np.ndarray:
-    """The model's OOD score of each state, float64 [n]; higher = in-distribution."""
-    x = as_batch(artifact, states)
-    out = [
-        artifact.session.run([artifact.score_output], {"obs": x[i : i + batch_size]})[0]
-        for i in range(0, len(x), batch_size)
-    ]
+#: :func:`score_states`' batches hold at most 4096 states and at most this many numbers: on
+#: frames (28,224 numbers a Pong stack) 594 a batch, and onnxruntime's buffers for a batch of
+#: 4096 frame stacks held 1.9 GB.
+BATCH_NUMBERS = 2**24
+
+
+def score_states(artifact: ModelArtifact, states, batch_size: int | None = None) -> np.ndarray:
+    """The model's OOD score of each state, float64 [n]; higher = in-distribution. The states
+    are cast to float32 a batch at a time (26,000 Pong frame stacks are 0.7 GB as uint8 and
+    2.9 GB as float32); ``batch_size`` None: :data:`BATCH_NUMBERS`' rule."""
+    if batch_size is None:
+        batch_size = max(1, min(4096, BATCH_NUMBERS // int(np.prod(artifact.obs_shape))))
+    x = np.asarray(states)
+    if x.ndim == 0 or len(x) <= batch_size:
+        batches = [as_batch(artifact, x)]
+    else:
+        batches = (as_batch(artifact, x[i : i + batch_size]) for i in range(0, len(x), batch_size))
+    out = [artifact.session.run([artifact.score_output], {"obs": b})[0] for b in batches if len(b)]
     return np.concatenate(out).astype(np.float64) if out else np.empty(0)
 
 
