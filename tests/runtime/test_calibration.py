@@ -199,3 +199,18 @@ def test_evaluation_intervals_resample_whole_episodes(model_path):
 
     with pytest.raises(CalibrationError, match="at least 2 episodes"):
         evaluate_model(art, cal, ids, ood, episode_lengths=[500])
+
+
+def test_bounds_read_frames_as_they_are_and_vectors_without_their_non_finite_rows():
+    from uaq_monitor.runtime.calibration import BOUNDS_MARGIN, observation_bounds
+
+    frames = np.random.default_rng(0).integers(3, 250, (20, 4, 84, 84), dtype=np.uint8)
+    b = observation_bounds(frames)  # one pair for all components, the integers not copied
+    assert b == observation_bounds(frames.astype(np.float64))
+    span = float(frames.max()) - float(frames.min())
+    assert b["low"] < float(frames.min()) - BOUNDS_MARGIN * span + 1e-9 < b["high"]
+    vectors = np.array([[0.0, 1.0], [np.nan, 50.0], [2.0, 3.0]])
+    v = observation_bounds(vectors)  # per component; the NaN row left out
+    assert v["high"][1] < 50.0 and v == observation_bounds(vectors[[0, 2]].astype(np.float32))
+    with pytest.raises(Exception, match="at least one finite"):
+        observation_bounds(np.full((2, 3), np.nan))
