@@ -384,6 +384,9 @@ def test_the_bundled_pong_model_flags_other_games_frames():
 
     guard = Guard.load("pong-energy-dqn", fallback_action=0)  # its calibration comes with it
     assert guard.calibration.method == "episode"
+    # its alarm watches the inverse-dynamics model shipped beside the calibration
+    assert guard.transition.metadata["kind"] == "inverse"
+    assert {"energy", "transition", "change1"} <= set(guard.new_alarm().part_names)
     seaquest = random_policy_states("SeaquestNoFrameskip-v4", 100, seed=1)
     assert not guard.decide_batch(seaquest).in_distribution.any()  # the card: FPR 0.0000
     d = guard.decide(seaquest[0])
