@@ -759,15 +759,16 @@ def fit_dynamics(
     return model.eval(), record
 
 
-def export_dynamics(
-    model: _Dynamics, out: str | Path, *, env_id: str | None, fit: dict[str, Any]
-) -> dict[str, Any]:
-    """Write ``model`` as an ONNX graph with its metadata; returns the metadata."""
+def export_graph(model: nn.Module, out: str | Path, obs_dim: int, output_names: list[str],
+                 meta: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+    """Write ``model`` (``forward(obs [B, d], action [B], next_obs [B, d])``) as a transition
+    monitor's ONNX graph with its outputs ``output_names`` and ``meta`` under
+    :data:`~uaq_monitor.runtime.transition.METADATA_KEY`, with the fields every such file
+    has (the schema version, the score's output and direction, the package version);
+    returns the metadata. The dynamics model's graph and the inverse-dynamics model's
+    (:mod:`uaq_monitor.train.inverse`)."""
     onnx = require("onnx", "train")
-    d, n_act = model.obs_dim, model.n_actions
-    names = ["pred_mean", "pred_var", SCORE_OUTPUT, OBSERVER_OUTPUT, INNOVATION_OUTPUT]
-    if model.tail is not None:
-        names.append(TAIL_OUTPUT)
+    d = int(obs_dim)
     ex = (torch.zeros(1, d), torch.zeros(1, dtype=torch.int64), torch.zeros(1, d))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -775,23 +776,15 @@ def export_dynamics(
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(
             model, ex, str(out), dynamo=False, input_names=["obs", "action", "next_obs"],
-            output_names=names, opset_version=17,
-            dynamic_axes={k: {0: "batch"} for k in ["obs", "action", "next_obs", *names]},
+            output_names=output_names, opset_version=17,
+            dynamic_axes={k: {0: "batch"} for k in ["obs", "action", "next_obs", *output_names]},
         )  # fmt: skip
     meta = {
         "schema_version": SCHEMA_VERSION,
-        "kind": model.KIND,
-        "env_id": env_id,
+        **meta,
         "obs_dim": d,
-        "n_actions": n_act,
         "score_output": SCORE_OUTPUT,
-        "observer_output": OBSERVER_OUTPUT,
-        "observer_gain": fit["observer_gain"],
-        "estimate_bounds": fit["estimate_bounds"],
-        "change_scale": fit.get("change_scale"),
-        "innovation_output": INNOVATION_OUTPUT,
         "score_direction": "higher_is_in_distribution",
-        "fit": fit,
         "package_version": __version__,
     }
     m = onnx.load(str(out))
@@ -800,3 +793,24 @@ def export_dynamics(
     onnx.checker.check_model(m, full_check=True)
     onnx.save(m, str(out))
     return meta
+
+
+def export_dynamics(
+    model: _Dynamics, out: str | Path, *, env_id: str | None, fit: dict[str, Any]
+) -> dict[str, Any]:
+    """Write ``model`` as an ONNX graph with its metadata; returns the metadata."""
+    names = ["pred_mean", "pred_var", SCORE_OUTPUT, OBSERVER_OUTPUT, INNOVATION_OUTPUT]
+    if model.tail is not None:
+        names.append(TAIL_OUTPUT)
+    meta = {
+        "kind": model.KIND,
+        "env_id": env_id,
+        "n_actions": model.n_actions,
+        "observer_output": OBSERVER_OUTPUT,
+        "observer_gain": fit["observer_gain"],
+        "estimate_bounds": fit["estimate_bounds"],
+        "change_scale": fit.get("change_scale"),
+        "innovation_output": INNOVATION_OUTPUT,
+        "fit": fit,
+    }
+    return export_graph(model, out, model.obs_dim, names, meta)

@@ -28,9 +28,7 @@ score stays the model-free one (:func:`~uaq_monitor.runtime.transition.frame_cha
 
 from __future__ import annotations
 
-import json
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -38,9 +36,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from uaq_monitor import __version__
-from uaq_monitor.errors import ConfigError, require
-from uaq_monitor.runtime.transition import METADATA_KEY, SCHEMA_VERSION, SCORE_OUTPUT
+from uaq_monitor.errors import ConfigError
+from uaq_monitor.runtime.transition import SCORE_OUTPUT
+from uaq_monitor.train.dynamics import export_graph
 
 #: Adam's learning rate, the epochs and the batch: at 1e-3 or without the difference
 #: channels the classifier learned nothing in 3 epochs on Pong (the probe's runs).
@@ -182,33 +180,6 @@ def export_inverse(model: InverseDynamics, out: str | Path, *, env_id: str | Non
                    fit: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
     """Write ``model`` as the transition monitor's ONNX graph with its metadata; returns the
     metadata."""
-    onnx = require("onnx", "train")
-    d = model.obs_dim
-    ex = (torch.zeros(1, d), torch.zeros(1, dtype=torch.int64), torch.zeros(1, d))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(
-            model, ex, str(out), dynamo=False, input_names=["obs", "action", "next_obs"],
-            output_names=[SCORE_OUTPUT], opset_version=17,
-            dynamic_axes={k: {0: "batch"} for k in ["obs", "action", "next_obs", SCORE_OUTPUT]},
-        )  # fmt: skip
-    meta = {
-        "schema_version": SCHEMA_VERSION,
-        "kind": model.KIND,
-        "env_id": env_id,
-        "obs_dim": d,
-        "obs_shape": list(model.obs_shape),
-        "n_actions": model.n_actions,
-        "score_output": SCORE_OUTPUT,
-        "score_direction": "higher_is_in_distribution",
-        "fit": fit,
-        "package_version": __version__,
-    }
-    m = onnx.load(str(out))
-    entry = m.metadata_props.add()
-    entry.key, entry.value = METADATA_KEY, json.dumps(meta, sort_keys=True)
-    onnx.checker.check_model(m, full_check=True)
-    onnx.save(m, str(out))
-    return meta
+    meta = {"kind": model.KIND, "env_id": env_id, "obs_shape": list(model.obs_shape),
+            "n_actions": model.n_actions, "fit": fit}  # fmt: skip
+    return export_graph(model, out, model.obs_dim, [SCORE_OUTPUT], meta)
