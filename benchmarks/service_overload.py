@@ -303,7 +303,8 @@ def main() -> None:
         "request",
         "",
         f"Produced by `python benchmarks/service_overload.py --seconds {args.seconds:g} "
-        f"--batch {args.batch} --client {args.client} --settings {' '.join(args.settings)}`. "
+        f"--batch {args.batch} --client {args.client} --settings {' '.join(args.settings)} "
+        f"--repeats {args.repeats}`. "
         "Latency from the scheduled send time (open loop); setting = "
         "max_in_flight:max_queue_ms[:max_turn_ms], off = no shedding. The client runs on the "
         "same 2-core machine as the server"
