@@ -112,9 +112,8 @@ def main() -> None:
     settings = cal.alarm["settings"]
 
     def play(env, seed):
-        ep = guarded_episode(stream, env, seed)
-        ep.observations.clear()  # frame stacks are large; the records are what is read
-        return ep
+        # frame stacks are large; the records are what is read
+        return guarded_episode(stream, env, seed, keep_observations=False)
 
     env = make_env(args.game)
     nominal = [play(env, NOMINAL_SEED + i) for i in range(args.nominal)]

@@ -128,16 +128,19 @@ class GuardedEpisode:
 
 
 def guarded_episode(stream, env, seed: int | None, policy: Callable | None = None,
-                    options: dict | None = None) -> GuardedEpisode:  # fmt: skip
+                    options: dict | None = None,
+                    keep_observations: bool = True) -> GuardedEpisode:  # fmt: skip
     """Play one episode of ``env`` (reset with ``seed``) under ``stream``, exactly as
     :class:`~uaq_monitor.wrappers.GuardedEnv` does: each observation acted on is one
     ``stream.step(obs, policy(obs))`` (``policy`` None: the model's greedy action) and the
-    record's ``executed_action`` is executed; a None ends the episode."""
+    record's ``executed_action`` is executed; a None ends the episode.
+    ``keep_observations=False``: the episode keeps its records only."""
     obs, _ = env.reset(seed=seed, options=options)
     stream.reset()
     ep = GuardedEpisode([], 0.0)
     while obs is not None:
-        obs = _play(ep, stream.step(obs, None if policy is None else int(policy(obs))), obs, env)
+        rec = stream.step(obs, None if policy is None else int(policy(obs)))
+        obs = _play(ep, rec, obs, env, keep_observations)
     return ep
 
 

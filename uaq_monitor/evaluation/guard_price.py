@@ -50,7 +50,8 @@ def price_of_guarding(
     for name, stream in runs.items():
         env = make_env()
         try:
-            eps = [guarded_episode(stream, env, s) for s in seeds]
+            # the records are what is read (a Pong game's frame stacks are 70 MB)
+            eps = [guarded_episode(stream, env, s, keep_observations=False) for s in seeds]
         finally:
             env.close()
         steps = sum(ep.length for ep in eps)
