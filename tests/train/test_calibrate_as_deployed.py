@@ -124,10 +124,14 @@ def test_dynamics_none_calibrates_the_energy_alone_and_a_frame_model_is_refused(
     assert set(alarm["settings"]) <= {"energy", "energy_fast"}
     g = Guard.load("cartpole-energy-dqn", tmp_path / "c.json", on_ood="abstain")
     assert g.transition is None and g.new_alarm().part_names[0] == "energy"
-    for kind, why in (("inverse", "--dynamics inverse is a model of frame observations"),
-                      ("forest", "--dynamics is one of auto, ridge")):  # fmt: skip
+    refused = [
+        ("inverse", "--dynamics inverse is a model of frame observations"),
+        ("forest", "--dynamics is one of auto, ridge"),
+        ("auto --fit-transitions 0", "--fit-transitions must be at least 1"),
+    ]
+    for kind, why in refused:
         r = CliRunner().invoke(app, ["calibrate", "cartpole-energy-dqn", "--env", "CartPole-v1",
-                                     "--episodes", "2", "--dynamics", kind,
-                                     "-o", str(tmp_path / f"{kind}.json")])  # fmt: skip
+                                     "--episodes", "2", "--dynamics", *kind.split(),
+                                     "-o", str(tmp_path / "refused.json")])  # fmt: skip
         assert r.exit_code != 0 and why in r.output, r.output
-        assert not (tmp_path / f"{kind}.json").exists()
+        assert not (tmp_path / "refused.json").exists()

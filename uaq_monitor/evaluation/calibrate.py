@@ -318,6 +318,8 @@ def calibrate_alarm(
         raise CalibrationError(f"--alarm-rate must be > 0, got {rate_per_1000}")
     if check_episodes < 0:
         raise CalibrationError(f"--check-episodes must be >= 0, got {check_episodes}")
+    if fit_transitions is not None and fit_transitions < 1:
+        raise CalibrationError(f"--fit-transitions must be at least 1, got {fit_transitions}")
     if confidence is not None and not 0.0 < confidence < 1.0:
         raise CalibrationError(f"--alarm-confidence must be in (0, 1), got {confidence}")
     if calibration is None:
