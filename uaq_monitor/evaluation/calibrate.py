@@ -21,6 +21,7 @@ from uaq_monitor.runtime.calibration import (
 )
 from uaq_monitor.runtime.metrics import auroc, detection_metrics, fpr_at_tpr
 from uaq_monitor.runtime.scoring import greedy_policy, score_states
+from uaq_monitor.runtime.transition import DYNAMICS_KINDS
 
 
 def load_states(path: str | Path) -> np.ndarray:
@@ -162,10 +163,10 @@ def dynamics_path(calibration_path: str | Path) -> Path:
 
 
 #: The ``--dynamics`` choices: the vector models' kinds
-#: (:data:`~uaq_monitor.train.dynamics.DYNAMICS_KINDS`), ``inverse`` (frames:
+#: (:data:`~uaq_monitor.runtime.transition.DYNAMICS_KINDS`), ``inverse`` (frames:
 #: :mod:`uaq_monitor.train.inverse`) and ``none`` (no model); ``auto`` picks by the
 #: observation (vectors: the three vector kinds' choice; frames: inverse).
-DYNAMICS_CHOICES = ("auto", "ridge", "ensemble", "hybrid", "inverse", "none")
+DYNAMICS_CHOICES = (*DYNAMICS_KINDS, "inverse", "none")
 #: The choices that fit frame observations.
 FRAME_DYNAMICS = ("auto", "inverse", "none")
 
@@ -179,7 +180,7 @@ def _check_dynamics_kind(kind: str, frames: bool) -> None:
                                f"frames: {', '.join(FRAME_DYNAMICS)}")  # fmt: skip
     if not frames and kind == "inverse":
         raise CalibrationError("--dynamics inverse is a model of frame observations; on "
-                               "vectors: auto, ridge, ensemble, hybrid or none")  # fmt: skip
+                               f"vectors: {', '.join(DYNAMICS_KINDS)} or none")  # fmt: skip
 
 
 def _fit_vector_dynamics(artifact: ModelArtifact, env_id: str, *, seed: int, out: Path,

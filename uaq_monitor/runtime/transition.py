@@ -32,6 +32,12 @@ INNOVATION_OUTPUT = "innovation"
 #: The contact tail count's output: -1 where a transition leaves a counted cell of its
 #: contact mode, else 0 (higher = nominal): :class:`uaq_monitor.train.dynamics.ContactTail`.
 TAIL_OUTPUT = "tail_score"
+#: The vector dynamics models :func:`uaq_monitor.train.dynamics.fit_dynamics` can fit;
+#: ``auto`` fits the three and keeps the ridge model unless the more likely of the learned
+#: ones (the ensemble, the hybrid) is clearly more likely on held-out runs
+#: (:data:`uaq_monitor.train.dynamics.ENSEMBLE_MARGIN`). Here, torch-free, for ``uaq
+#: calibrate``'s check of ``--dynamics``.
+DYNAMICS_KINDS = ("auto", "ridge", "ensemble", "hybrid")
 #: The lags of the whiteness score: the correlation of a stream's innovations with those
 #: 1 and 2 steps before (AR(2) observation noise moves lag 2 only, ``benchmarks/peers.py``).
 WHITENESS_LAGS = (1, 2)

@@ -67,6 +67,7 @@ from uaq_monitor import __version__
 from uaq_monitor.errors import ConfigError, require
 from uaq_monitor.runtime.calibration import observation_bounds
 from uaq_monitor.runtime.transition import (
+    DYNAMICS_KINDS,
     INNOVATION_OUTPUT,
     METADATA_KEY,
     OBSERVER_OUTPUT,
@@ -91,10 +92,6 @@ COV_RIDGE = 1e-5
 #: kept. g = 1 is the one-step model itself (the estimate is the prediction from the
 #: observation), stable wherever the one-step prediction is.
 OBSERVER_GAINS = (0.3, 0.5, 0.7, 1.0)
-#: The dynamics models :func:`fit_dynamics` can fit; ``auto`` fits the three and keeps the
-#: ridge model unless the more likely of the learned ones (the ensemble, the hybrid) is
-#: clearly more likely on held-out runs (:data:`ENSEMBLE_MARGIN`).
-DYNAMICS_KINDS = ("auto", "ridge", "ensemble", "hybrid")
 #: The contact tail count (:class:`ContactTail`): at most MAX_FLAGS contact flags make its
 #: modes (4 ** flags of them per action); a mode's own regression and its cells need
 #: MODE_ROWS rows (thinner modes take their action's regression, or the pooled one, and have
