@@ -68,7 +68,6 @@ def main() -> None:
     )
     from uaq_monitor.runtime.guard import Guard
     from uaq_monitor.runtime.stream import GuardStream
-    from uaq_monitor.runtime.transition import TransitionMonitor
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agent", default="pong-energy-dqn", help="ONNX file or bundled name")
@@ -99,12 +98,13 @@ def main() -> None:
         rate_per_1000=args.rate, out=CAL_OUT, calibration=cal,
         check_episodes=0, dynamics=args.dynamics,
     )  # fmt: skip
-    guard = Guard(art, cal.threshold, calibration=cal, on_ood="abstain")
+    cal.save(CAL_OUT)
+    # loaded as a deployment loads it: the calibration's transition model, its hash checked
+    guard = Guard.load(args.agent, CAL_OUT, on_ood="abstain")
     model_text = "none (`--dynamics none`)"
-    if cal.alarm["transition_model"] is not None:
+    if guard.transition is not None:
         from uaq_monitor.train.inverse import fit_text
 
-        guard.transition = TransitionMonitor.load(lib.dynamics_path(CAL_OUT))
         fit = guard.transition.metadata["fit"]
         model_text = (f"{fit_text(fit)}, fit on {fit['n_transitions']:,} transitions of the "
                       f"agent's play with {lib.FRAME_FIT_EPSILON:.0%} random actions")  # fmt: skip

@@ -148,6 +148,13 @@ class ModelArtifact:
     def obs_shape(self) -> tuple[int, ...]:
         return tuple(int(d) for d in self.metadata["observation"]["shape"])
 
+    @property
+    def frames(self) -> bool:
+        """Observations of more than one axis (an Atari frame stack): the monitor scores
+        them with the frames' change score and the inverse-dynamics model, vectors with the
+        dynamics model."""
+        return len(self.obs_shape) > 1
+
     @cached_property
     def n_actions(self) -> int:
         return int(self.metadata["n_actions"])

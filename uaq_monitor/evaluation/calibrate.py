@@ -328,7 +328,7 @@ def calibrate_alarm(
     notes: list[str] = []
     out = Path(out)
     monitor = None
-    frames = len(artifact.obs_shape) != 1
+    frames = artifact.frames
     _check_dynamics_kind(dynamics, frames)
     if transition_model is None and dynamics == "none":
         notes.append(
@@ -447,9 +447,7 @@ def play_nominal(guard, make_env, seeds: list[int], *, on_ood: str = "report",
                                on_alarm="report", noop_action=noop_action)  # fmt: skip
     except ConfigError as exc:
         raise CalibrationError(f"the deployment to calibrate for: {exc}") from exc
-    return guarded_episodes(
-        streams, make_env, seeds, keep_observations=len(guard.artifact.obs_shape) == 1
-    )
+    return guarded_episodes(streams, make_env, seeds, keep_observations=not guard.artifact.frames)
 
 
 def _with_alarm(guard, record: dict | None):

@@ -214,7 +214,7 @@ def scores_frames(guard: Guard) -> bool:
     (:func:`~uaq_monitor.runtime.transition.frame_change`): frames (more than one axis),
     with or without a model (an inverse-dynamics model of frames,
     :mod:`uaq_monitor.train.inverse`, gives the transition score beside it)."""
-    return len(guard.artifact.obs_shape) > 1
+    return guard.artifact.frames
 
 
 def check_modes(guard: Guard, on_ood: str, on_alarm: str, noop_action: int | None) -> None:
